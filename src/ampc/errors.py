@@ -1,0 +1,19 @@
+"""Errors that ampc reports to a user as one line, without a traceback."""
+
+from __future__ import annotations
+
+
+class AmpcError(Exception):
+    """A problem with the user's input or environment; the message says what to do."""
+
+
+class PlantError(AmpcError):
+    """An unknown plant, or a plant definition that does not load."""
+
+
+class DataError(AmpcError):
+    """A missing, malformed or inconsistent file of states, labels or a data set."""
+
+
+class SolveError(AmpcError):
+    """The teacher (MPC) could not produce a label where one was required."""

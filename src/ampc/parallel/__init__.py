@@ -1,0 +1,113 @@
+"""Executors: run labelling work on every core (local process pool) or a Ray cluster.
+
+Work is a list of tasks, each a picklable argument to a module-level function.  Results come
+back *as they finish* together with the task's index, so a caller can write each one to disk at
+once: a killed run loses only the tasks in flight.  Workers build their teacher once and reuse
+it (see :func:`cached_teacher`).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from typing import Any, Callable, Iterable, Iterator, Protocol
+
+from ampc.plants import Plant
+from ampc.teacher import MPCConfig, MPCTeacher
+
+_TEACHERS: dict[tuple, MPCTeacher] = {}
+
+
+def cached_teacher(plant: Plant, config: MPCConfig) -> MPCTeacher:
+    """This process's teacher for ``(plant, config)``, built on first use."""
+    key = (plant.name, repr(plant.describe()), getattr(plant.dynamics, "__qualname__", ""), repr(config))
+    teacher = _TEACHERS.get(key)
+    if teacher is None:
+        teacher = _TEACHERS[key] = MPCTeacher(plant, config)
+    return teacher
+
+
+class Executor(Protocol):
+    """Runs ``fn(task)`` for every task; yields ``(index, result)`` in completion order."""
+
+    workers: int
+
+    def run(self, fn: Callable[[Any], Any], tasks: Iterable[Any]) -> Iterator[tuple[int, Any]]: ...
+
+    def close(self) -> None: ...
+
+
+def _single_thread() -> None:
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = "1"
+
+
+class SerialExecutor:
+    """Everything in this process, in order (``--workers 1``)."""
+
+    workers = 1
+
+    def run(self, fn: Callable[[Any], Any], tasks: Iterable[Any]) -> Iterator[tuple[int, Any]]:
+        for i, task in enumerate(tasks):
+            yield i, fn(task)
+
+    def close(self) -> None:
+        pass
+
+
+class LocalExecutor:
+    """A pool of ``workers`` processes on this machine (the default backend).
+
+    :param workers: number of processes; each solves one task at a time on one core.
+    :param max_in_flight: tasks submitted ahead of the results (default ``2 * workers``).
+    """
+
+    def __init__(self, workers: int, *, max_in_flight: int | None = None) -> None:
+        self.workers = workers
+        self.max_in_flight = max_in_flight or 2 * workers
+        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
+        self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_single_thread)
+
+    def run(self, fn: Callable[[Any], Any], tasks: Iterable[Any]) -> Iterator[tuple[int, Any]]:
+        pending: dict[Future, int] = {}
+        it = enumerate(tasks)
+        exhausted = False
+        while True:
+            while not exhausted and len(pending) < self.max_in_flight:
+                try:
+                    i, task = next(it)
+                except StopIteration:
+                    exhausted = True
+                    break
+                pending[self._pool.submit(fn, task)] = i
+            if not pending:
+                return
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                i = pending.pop(fut)
+                yield i, fut.result()
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def make_executor(workers: int | None = None, backend: str = "local", address: str | None = None) -> Executor:
+    """The executor for ``--workers``, ``--backend`` and ``--address``.
+
+    ``workers=None`` uses every core.  ``backend='ray'`` connects to a Ray cluster at ``address``
+    (or starts a local one) -- see :mod:`ampc.parallel.ray_backend`.
+    """
+    from ampc.errors import AmpcError
+
+    if workers is None:
+        workers = os.cpu_count() or 1
+    if workers < 1:
+        raise AmpcError(f"--workers must be at least 1, got {workers}")
+    if backend == "local":
+        return SerialExecutor() if workers == 1 else LocalExecutor(workers)
+    if backend == "ray":
+        from ampc.parallel.ray_backend import RayExecutor
+
+        return RayExecutor(workers, address=address)
+    raise AmpcError(f"unknown backend {backend!r}: use local or ray")

@@ -1,0 +1,222 @@
+"""The plant type: data plus one symbolic dynamics function.
+
+A :class:`Plant` holds the names, units, training box, control bounds and sampling time of a
+system, and its continuous dynamics ``f(x, u)`` written once with CasADi symbolics.  Everything
+else is derived from that one function:
+
+* :meth:`Plant.discrete` -- the discrete map ``F(x, u)``: zero-order hold on ``u`` and classic RK4
+  with ``substeps`` steps per control interval (SPEC section 1);
+* :meth:`Plant.step` -- a vectorised NumPy step for a batch of states (the same CasADi map,
+  evaluated column-wise in C);
+* :meth:`Plant.linearise` -- the Jacobians ``A = dF/dx`` and ``B = dF/du`` at a point.
+
+A model mismatch between simulator and teacher is a second plant made by
+:meth:`Plant.with_mismatch` (finer sub-steps, other parameter values).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Callable, Mapping, Sequence
+
+import casadi as ca
+import numpy as np
+
+#: ``dynamics(x, u, params) -> xdot`` with ``x``, ``u`` CasADi column vectors (SX or MX) and
+#: ``params`` a mapping of parameter name to value.  Must return something ``ca.vertcat`` accepts.
+Dynamics = Callable[[ca.SX, ca.SX, Mapping[str, float]], object]
+
+
+def rk4(f: Callable[[object, object], object], x: object, u: object, h: float, substeps: int) -> object:
+    """Classic fourth-order Runge-Kutta over ``substeps`` steps of ``h / substeps`` (ZOH on u)."""
+    dt = h / substeps
+    for _ in range(substeps):
+        k1 = f(x, u)
+        k2 = f(x + dt / 2 * k1, u)
+        k3 = f(x + dt / 2 * k2, u)
+        k4 = f(x + dt * k3, u)
+        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+@dataclass(frozen=True)
+class Plant:
+    """A controlled system: x' = f(x, u), sampled every ``dt`` seconds.
+
+    :param name: short identifier, used on the command line and in files.
+    :param state_names: one name per state (column names in data sets).
+    :param state_units: one unit string per state.
+    :param control_names: one name per control (column names in data sets).
+    :param control_units: one unit string per control.
+    :param state_box: ``(nx, 2)`` lower and upper corners of the training box B.
+    :param control_bounds: ``(nu, 2)`` hard lower and upper control bounds.
+    :param dt: control interval in seconds.
+    :param dynamics: continuous dynamics ``f(x, u, params)`` in CasADi symbolics.
+    :param params: physical parameters passed to ``dynamics`` (e.g. wheelbase).
+    :param substeps: RK4 steps per control interval.
+    :param cost_q: default diagonal of the MPC state weight Q.
+    :param cost_r: default diagonal of the MPC control weight R.
+    :param description: one line shown by ``ampc plants``.
+    """
+
+    name: str
+    state_names: tuple[str, ...]
+    state_units: tuple[str, ...]
+    control_names: tuple[str, ...]
+    control_units: tuple[str, ...]
+    state_box: np.ndarray
+    control_bounds: np.ndarray
+    dt: float
+    dynamics: Dynamics
+    params: Mapping[str, float] = field(default_factory=dict)
+    substeps: int = 1
+    cost_q: tuple[float, ...] | None = None
+    cost_r: tuple[float, ...] | None = None
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        box = np.asarray(self.state_box, dtype=float)
+        ubox = np.asarray(self.control_bounds, dtype=float)
+        object.__setattr__(self, "state_box", box)
+        object.__setattr__(self, "control_bounds", ubox)
+        object.__setattr__(self, "params", dict(self.params))
+        nx, nu = len(self.state_names), len(self.control_names)
+        problems = []
+        if box.shape != (nx, 2):
+            problems.append(f"state_box must have shape ({nx}, 2), got {box.shape}")
+        elif not np.all(box[:, 0] < box[:, 1]):
+            problems.append("state_box lower corners must be below upper corners")
+        if ubox.shape != (nu, 2):
+            problems.append(f"control_bounds must have shape ({nu}, 2), got {ubox.shape}")
+        elif not np.all(ubox[:, 0] < ubox[:, 1]):
+            problems.append("control_bounds lower bounds must be below upper bounds")
+        if len(self.state_units) != nx or len(self.control_units) != nu:
+            problems.append("one unit per state and per control is required")
+        if not (self.dt > 0):
+            problems.append("dt must be positive")
+        if self.substeps < 1:
+            problems.append("substeps must be at least 1")
+        for label, w, n in (("cost_q", self.cost_q, nx), ("cost_r", self.cost_r, nu)):
+            if w is not None and len(w) != n:
+                problems.append(f"{label} must have {n} entries")
+        if problems:
+            from ampc.errors import PlantError
+
+            raise PlantError(f"plant {self.name!r}: " + "; ".join(problems))
+
+    # ------------------------------------------------------------------ sizes and boxes
+    @property
+    def nx(self) -> int:
+        return len(self.state_names)
+
+    @property
+    def nu(self) -> int:
+        return len(self.control_names)
+
+    @property
+    def state_low(self) -> np.ndarray:
+        return self.state_box[:, 0]
+
+    @property
+    def state_high(self) -> np.ndarray:
+        return self.state_box[:, 1]
+
+    @property
+    def u_low(self) -> np.ndarray:
+        return self.control_bounds[:, 0]
+
+    @property
+    def u_high(self) -> np.ndarray:
+        return self.control_bounds[:, 1]
+
+    def in_box(self, states: np.ndarray, scale: float = 1.0) -> np.ndarray:
+        """Boolean mask: which rows of ``states`` lie in ``scale`` x the training box."""
+        centre = self.state_box.mean(axis=1)
+        half = (self.state_box[:, 1] - self.state_box[:, 0]) / 2 * scale
+        return np.all(np.abs(np.asarray(states) - centre) <= half, axis=-1)
+
+    # ------------------------------------------------------------------ derived functions
+    def xdot(self, x: object, u: object) -> object:
+        """Continuous dynamics evaluated symbolically (CasADi SX or MX)."""
+        return ca.vertcat(*ca.vertsplit(ca.vertcat(self.dynamics(x, u, self.params))))
+
+    @cached_property
+    def continuous(self) -> ca.Function:
+        """``f(x, u) -> xdot`` as a CasADi Function."""
+        x = ca.SX.sym("x", self.nx)
+        u = ca.SX.sym("u", self.nu)
+        return ca.Function("f", [x, u], [self.xdot(x, u)], ["x", "u"], ["xdot"])
+
+    @cached_property
+    def discrete(self) -> ca.Function:
+        """``F(x, u) -> x_next``: RK4 with zero-order hold, the MPC's prediction model."""
+        x = ca.SX.sym("x", self.nx)
+        u = ca.SX.sym("u", self.nu)
+        xn = rk4(self.xdot, x, u, self.dt, self.substeps)
+        return ca.Function("F", [x, u], [xn], ["x", "u"], ["x_next"])
+
+    @cached_property
+    def _jacobians(self) -> ca.Function:
+        x = ca.SX.sym("x", self.nx)
+        u = ca.SX.sym("u", self.nu)
+        xn = self.discrete(x, u)
+        return ca.Function("AB", [x, u], [ca.jacobian(xn, x), ca.jacobian(xn, u)])
+
+    def step(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+        """Advance a batch: ``states`` (n, nx), ``controls`` (n, nu) -> next states (n, nx)."""
+        states = np.atleast_2d(np.asarray(states, dtype=float))
+        controls = np.atleast_2d(np.asarray(controls, dtype=float))
+        # CasADi evaluates a Function column-wise when given horizontally stacked inputs.
+        out = self.discrete(states.T, controls.T)
+        return np.asarray(out).T.reshape(states.shape)
+
+    def linearise(
+        self, x: Sequence[float] | None = None, u: Sequence[float] | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Discrete-time Jacobians ``(A, B)`` of ``F`` at ``(x, u)`` (default: the origin)."""
+        x = np.zeros(self.nx) if x is None else np.asarray(x, dtype=float)
+        u = np.zeros(self.nu) if u is None else np.asarray(u, dtype=float)
+        a, b = self._jacobians(x, u)
+        return np.asarray(a), np.asarray(b)
+
+    def with_mismatch(self, *, substeps: int | None = None, **params: float) -> "Plant":
+        """A copy with other sub-steps or parameter values (simulator-vs-model mismatch)."""
+        unknown = set(params) - set(self.params)
+        if unknown:
+            from ampc.errors import PlantError
+
+            raise PlantError(
+                f"plant {self.name!r} has no parameter(s) {sorted(unknown)}; "
+                f"known: {sorted(self.params)}"
+            )
+        new_params = {**self.params, **params}
+        return dataclasses.replace(
+            self, params=new_params, substeps=self.substeps if substeps is None else substeps
+        )
+
+    def __getstate__(self) -> dict:
+        # Drop cached CasADi functions: they are rebuilt on first use in the other process.
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    def __setstate__(self, state: dict) -> None:
+        for key, value in state.items():
+            object.__setattr__(self, key, value)
+
+    def describe(self) -> dict:
+        """A JSON-ready description (for manifests, sidecars and ``ampc plants``)."""
+        return {
+            "name": self.name,
+            "states": [
+                {"name": n, "unit": un, "low": float(lo), "high": float(hi)}
+                for n, un, (lo, hi) in zip(self.state_names, self.state_units, self.state_box)
+            ],
+            "controls": [
+                {"name": n, "unit": un, "low": float(lo), "high": float(hi)}
+                for n, un, (lo, hi) in zip(self.control_names, self.control_units, self.control_bounds)
+            ],
+            "dt": self.dt,
+            "substeps": self.substeps,
+            "params": dict(self.params),
+        }
