@@ -58,6 +58,8 @@ class Plant:
     :param substeps: RK4 steps per control interval.
     :param cost_q: default diagonal of the MPC state weight Q.
     :param cost_r: default diagonal of the MPC control weight R.
+    :param target_set: per-state half-widths of the target set around the origin that an
+        episode must end in to succeed (SPEC section 5); ``None``: 5% of the box half-width.
     :param description: one line shown by ``ampc plants``.
     """
 
@@ -74,6 +76,7 @@ class Plant:
     substeps: int = 1
     cost_q: tuple[float, ...] | None = None
     cost_r: tuple[float, ...] | None = None
+    target_set: tuple[float, ...] | None = None
     description: str = ""
 
     def __post_init__(self) -> None:
@@ -98,7 +101,10 @@ class Plant:
             problems.append("dt must be positive")
         if self.substeps < 1:
             problems.append("substeps must be at least 1")
-        for label, w, n in (("cost_q", self.cost_q, nx), ("cost_r", self.cost_r, nu)):
+        if self.target_set is None:
+            half = (box[:, 1] - box[:, 0]) / 2 if box.shape == (nx, 2) else np.ones(nx)
+            object.__setattr__(self, "target_set", tuple(float(h) * 0.05 for h in half))
+        for label, w, n in (("cost_q", self.cost_q, nx), ("cost_r", self.cost_r, nu), ("target_set", self.target_set, nx)):
             if w is not None and len(w) != n:
                 problems.append(f"{label} must have {n} entries")
         if problems:
@@ -217,6 +223,7 @@ class Plant:
                 for n, un, (lo, hi) in zip(self.control_names, self.control_units, self.control_bounds)
             ],
             "dt": self.dt,
+            "target_set": list(self.target_set),
             "substeps": self.substeps,
             "params": dict(self.params),
         }

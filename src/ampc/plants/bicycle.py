@@ -37,5 +37,6 @@ def make_bicycle(*, L: float = 1.0, v_r: float = 1.0, dt: float = 0.1, substeps:
         substeps=substeps,
         cost_q=(0.25, 0.25, 1.0, 1.0),
         cost_r=(0.01, 0.01),
+        target_set=(0.1, 0.1, 0.05, 0.1),
         description="bicycle robot tracking a straight line (the report's plant)",
     )

@@ -1,0 +1,198 @@
+"""The ``ampc`` command line: thin wrappers that parse options and call the library."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from ampc.errors import AmpcError
+
+app = typer.Typer(
+    add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+    help="ampc: turn a slow MPC into a fast neural-network policy by imitation learning.",
+)
+console = Console()
+err_console = Console(stderr=True)
+
+# ---------------------------------------------------------------------- shared options
+PLANT = typer.Option("bicycle", "--plant", help="Built-in plant name (see `ampc plants`) or an import path module:factory.")
+SOLVER = typer.Option("fatrop", "--solver", help="NLP solver of the MPC: fatrop (fast, default), ipopt (reference) or sqpmethod.")
+HORIZON = typer.Option(20, "--horizon", min=1, help="MPC prediction horizon N (control intervals).")
+MAX_ITER = typer.Option(200, "--max-iter", min=1, help="Iteration limit of one MPC solve.")
+GUESSES = typer.Option("lqr", "--guesses", help="Comma-separated deterministic initial guesses (lqr, zero); the cheapest solution is kept.")
+JIT = typer.Option(False, "--jit/--no-jit", help="Compile the MPC's functions with the C compiler (faster solves, ~10 s to build).")
+FALLBACK = typer.Option("ipopt", "--fallback", help="Solver that retries a failed solve from the same guess, or 'none'.")
+WORKERS = typer.Option(None, "--workers", min=1, help="Processes that solve MPCs in parallel (default: every core).")
+BACKEND = typer.Option("local", "--backend", help="Where workers run: local (process pool) or ray (a Ray cluster).")
+ADDRESS = typer.Option(None, "--address", help="Ray cluster address HOST:PORT (with --backend ray).")
+ALLOW_FAILURES = typer.Option(False, "--allow-failures", help="Exit 0 even if some MPC solves failed (they are still recorded, marked).")
+QUIET = typer.Option(False, "--quiet", help="No progress bars.")
+
+
+def _mpc_config(solver: str, horizon: int, max_iter: int, guesses: str, jit: bool, fallback: str):
+    from ampc.teacher import MPCConfig
+
+    return MPCConfig(
+        solver=solver, horizon=horizon, max_iter=max_iter, jit=jit,
+        guesses=tuple(g.strip() for g in guesses.split(",") if g.strip()),
+        fallback=None if fallback.lower() == "none" else fallback,
+    )
+
+
+def _failures_exit(failed: int, total: int, statuses: dict, allow: bool, where: str) -> None:
+    if failed and not allow:
+        detail = ", ".join(f"{k} x{v}" for k, v in sorted(statuses.items()))
+        raise AmpcError(f"{failed} of {total} MPC solves failed ({detail}); they are recorded in {where} "
+                        "with their solver_status; pass --allow-failures to accept them")
+
+
+# ---------------------------------------------------------------------- commands
+@app.command()
+def plants() -> None:
+    """List the built-in plants: their states with units and training box, controls and dt."""
+    from ampc.plants import BUILTIN
+
+    for name, factory in BUILTIN.items():
+        plant = factory()
+        table = Table(title=f"{name}: {plant.description} (dt = {plant.dt} s)", title_justify="left")
+        for col in ("kind", "name", "unit", "low", "high"):
+            table.add_column(col)
+        for s in plant.describe()["states"]:
+            table.add_row("state", s["name"], s["unit"], f"{s['low']:g}", f"{s['high']:g}")
+        for c in plant.describe()["controls"]:
+            table.add_row("control", c["name"], c["unit"], f"{c['low']:g}", f"{c['high']:g}")
+        console.print(table)
+    console.print("A plant of your own: --plant mypkg.mymodule:make_plant (see examples/).")
+
+
+@app.command()
+def collect(
+    out: Path = typer.Option(..., "--out", help="Data set directory to write (resumed if it exists)."),
+    plant: str = PLANT,
+    episodes: int = typer.Option(1600, "--episodes", min=1, help="Number of closed-loop MPC episodes."),
+    steps: int = typer.Option(250, "--steps", min=1, help="Control steps per episode."),
+    region: str = typer.Option("inside", "--region", help="Initial states: inside the training box, or outside it (in 1.5x the box)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the initial states (same seed, same data set)."),
+    chunk_episodes: int = typer.Option(20, "--chunk-episodes", min=1, help="Episodes per chunk file (the unit of resumption)."),
+    solver: str = SOLVER, horizon: int = HORIZON, max_iter: int = MAX_ITER, guesses: str = GUESSES,
+    jit: bool = JIT, fallback: str = FALLBACK, workers: Optional[int] = WORKERS, backend: str = BACKEND,
+    address: Optional[str] = ADDRESS, allow_failures: bool = ALLOW_FAILURES, quiet: bool = QUIET,
+) -> None:
+    """Run the MPC in closed loop and write every visited state with its label to a data set."""
+    from ampc import jobs
+    from ampc.data import Dataset
+    from ampc.parallel import make_executor
+    from ampc.plants import load_plant
+
+    p = load_plant(plant)
+    if region not in ("inside", "outside"):
+        raise AmpcError(f"unknown region {region!r}: use inside or outside")
+    mpc = _mpc_config(solver, horizon, max_iter, guesses, jit, fallback)
+    config = {"job": "collect", "plant": plant, "episodes": episodes, "steps": steps, "region": region,
+              "seed": seed, "chunk_episodes": chunk_episodes, "mpc": jobs.mpc_config_dict(mpc)}
+    ds = Dataset.create(out, p, config=config)
+    executor = make_executor(workers, backend, address)
+    t0 = time.perf_counter()
+    try:
+        jobs.collect(p, mpc, ds, episodes=episodes, steps=steps, region=region, seed=seed,
+                     executor=executor, chunk_episodes=chunk_episodes, progress=not quiet)
+    finally:
+        executor.close()
+    elapsed = time.perf_counter() - t0
+    ds.set_info(last_run_seconds=round(elapsed, 2), workers=executor.workers, backend=backend)
+    counts = ds.manifest["counts"]
+    console.print(f"wrote {counts['rows']} labelled states ({episodes} episodes x {steps} steps) to {out} "
+                  f"in {elapsed:.1f} s; content hash {ds.content_hash[:16]}")
+    if counts["failed"]:
+        table = ds.table()
+        status = table.column("solver_status").to_numpy(zero_copy_only=False)
+        vals, cnt = __import__("numpy").unique(status[status != "ok"], return_counts=True)
+        _failures_exit(counts["failed"], counts["rows"], dict(zip(vals, cnt.tolist())), allow_failures, str(out))
+
+
+@app.command()
+def label(
+    states: Path = typer.Option(..., "--states", help="States to label: .csv or .parquet with one column per state name, or .npy of shape (n, nx)."),
+    out: Path = typer.Option(..., "--out", help="Parquet file to write: the states, the controls and the solver's record."),
+    plant: str = PLANT,
+    solver: str = SOLVER, horizon: int = HORIZON, max_iter: int = MAX_ITER, guesses: str = GUESSES,
+    jit: bool = JIT, fallback: str = FALLBACK, workers: Optional[int] = WORKERS, backend: str = BACKEND,
+    address: Optional[str] = ADDRESS, allow_failures: bool = ALLOW_FAILURES, quiet: bool = QUIET,
+) -> None:
+    """Label arbitrary states with the MPC's first control.
+
+    Work is written in chunks to OUT.parts/ as it finishes, so an interrupted run resumes; the
+    output file is written atomically at the end.
+    """
+    import shutil
+
+    import numpy as np
+
+    from ampc import jobs
+    from ampc.data import Dataset
+    from ampc.parallel import make_executor
+    from ampc.plants import load_plant
+    from ampc.statesio import check_writable, read_states, write_parquet
+
+    p = load_plant(plant)
+    if out.suffix.lower() != ".parquet":
+        raise AmpcError(f"--out must be a .parquet file, got {out}")
+    x = read_states(states, p)
+    check_writable(out)
+    mpc = _mpc_config(solver, horizon, max_iter, guesses, jit, fallback)
+    parts = out.with_name(out.name + ".parts")
+    import hashlib
+
+    digest = hashlib.sha256(np.ascontiguousarray(x).tobytes()).hexdigest()
+    config = {"job": "label", "plant": plant, "states_sha256": digest, "mpc": jobs.mpc_config_dict(mpc)}
+    ds = Dataset.create(parts, p, config=config)
+    executor = make_executor(workers, backend, address)
+    t0 = time.perf_counter()
+    try:
+        jobs.label_into(p, mpc, ds, x, source="label", seed=0, key_prefix="label",
+                        executor=executor, progress=not quiet)
+    finally:
+        executor.close()
+    table = ds.table()
+    keep = [*p.state_names, *p.control_names, "solver_status", "solver_iterations", "solve_time_s", "solver", "cost"]
+    write_parquet(table.select(keep), out)
+    shutil.rmtree(parts, ignore_errors=True)
+    status = table.column("solver_status").to_numpy(zero_copy_only=False)
+    failed = int(np.sum(status != "ok"))
+    console.print(f"labelled {len(x)} states in {time.perf_counter() - t0:.1f} s -> {out}")
+    vals, cnt = np.unique(status[status != "ok"], return_counts=True)
+    _failures_exit(failed, len(x), dict(zip(vals, cnt.tolist())), allow_failures, str(out))
+
+
+def main() -> None:
+    """Entry point: user mistakes print one line and exit non-zero, without a traceback."""
+    try:
+        app(standalone_mode=False)
+    except AmpcError as exc:
+        err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        err_console.print("[bold red]interrupted[/]: finished chunks are saved; rerun the same command to resume")
+        sys.exit(130)
+    except SystemExit:
+        raise
+    except Exception as exc:  # click's usage errors come through standalone_mode=False
+        import click
+
+        if isinstance(exc, click.exceptions.ClickException):
+            exc.show()
+            sys.exit(exc.exit_code)
+        if isinstance(exc, click.exceptions.Abort):
+            sys.exit(1)
+        raise
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,74 @@
+"""What an evaluation runs: sizes, seed, and the initial states every learner is tested from."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ampc.data.sampling import REGIONS, sample_initial_states
+from ampc.plants import Plant
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    """Settings of one evaluation (SPEC section 5).
+
+    :param episodes_inside: episodes started uniformly in the training box B.
+    :param episodes_outside: episodes started in 1.5 x B with a coordinate outside B.
+    :param steps: control steps per episode.
+    :param seed: fixes the initial states (see :func:`evaluation_states`).
+    :param workers: processes for MPC solves (``None``: every core).
+    :param timing_samples: states at which batch-1 latency of MPC and policy is measured.
+    :param label_chunk: policy-visited states per labelling task.
+    :param diverged_scale: a state outside this multiple of B (or non-finite) counts as
+        diverged and is not labelled.
+    :param outer_scale: size of the outer box for ``outside`` starts, relative to B.
+    """
+
+    episodes_inside: int = 200
+    episodes_outside: int = 200
+    steps: int = 250
+    seed: int = 0
+    workers: int | None = None
+    timing_samples: int = 200
+    label_chunk: int = 500
+    diverged_scale: float = 10.0
+    outer_scale: float = 1.5
+
+    def __post_init__(self) -> None:
+        from ampc.errors import AmpcError
+
+        if self.episodes_inside < 0 or self.episodes_outside < 0:
+            raise AmpcError("the number of evaluation episodes must be non-negative")
+        if self.episodes_inside + self.episodes_outside == 0:
+            raise AmpcError("an evaluation needs at least one episode")
+        if self.steps < 1:
+            raise AmpcError(f"steps must be at least 1, got {self.steps}")
+        if self.timing_samples < 0 or self.label_chunk < 1:
+            raise AmpcError("timing_samples must be >= 0 and label_chunk >= 1")
+
+    def episodes(self, region: str) -> int:
+        """Number of episodes of ``region`` (``inside`` or ``outside``)."""
+        return {"inside": self.episodes_inside, "outside": self.episodes_outside}[region]
+
+
+def evaluation_states(plant: Plant, config: EvaluationConfig) -> dict[str, np.ndarray]:
+    """The initial states of an evaluation, identical for every learner given the same seed.
+
+    ``inside`` states come from ``np.random.default_rng([seed, 0])`` and ``outside`` states from
+    ``np.random.default_rng([seed, 1])``, so changing one region's size leaves the other's states
+    unchanged (and a larger size extends, not reshuffles, the inside states).  Regions with zero
+    episodes are left out of the result.
+
+    :param plant: gives the training box.
+    :param config: episode counts, seed and outer scale.
+    :returns: ``{"inside": (n_in, nx), "outside": (n_out, nx)}``.
+    """
+    out: dict[str, np.ndarray] = {}
+    for index, region in enumerate(REGIONS):
+        n = config.episodes(region)
+        if n:
+            rng = np.random.default_rng([config.seed, index])
+            out[region] = sample_initial_states(plant, n, region, rng, outer_scale=config.outer_scale)
+    return out

@@ -1,0 +1,125 @@
+"""The metrics of SPEC section 5 as plain functions of trajectories and controls."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from ampc.plants import Plant
+
+
+def control_rmse(u_true: np.ndarray, u_pred: np.ndarray) -> float:
+    """The report's RMSE: ``sqrt( sum_i sum_j (u_true_ij - u_pred_ij)^2 / (nu * n) )``.
+
+    :param u_true: ``(n, nu)`` reference controls (the MPC's labels).
+    :param u_pred: ``(n, nu)`` controls to compare.
+    :returns: the RMSE, or NaN for ``n = 0``.
+    """
+    a = np.asarray(u_true, dtype=float)
+    b = np.asarray(u_pred, dtype=float)
+    if a.size == 0:
+        return float("nan")
+    return float(np.sqrt(np.sum((a - b) ** 2) / a.size))
+
+
+def target_half_widths(plant: Plant, target_set: Sequence[float] | None = None) -> np.ndarray:
+    """Half-widths of the target set around the origin.
+
+    :param plant: its ``target_set`` attribute is used when present, else 5% of the box
+        half-width per state.
+    :param target_set: overrides the plant's.
+    """
+    ts = target_set if target_set is not None else getattr(plant, "target_set", None)
+    if ts is None:
+        ts = 0.05 * (plant.state_high - plant.state_low) / 2
+    ts = np.asarray(ts, dtype=float)
+    if ts.shape != (plant.nx,):
+        from ampc.errors import AmpcError
+
+        raise AmpcError(f"target_set needs {plant.nx} entries, got {ts.shape}")
+    return ts
+
+
+def episode_success(
+    plant: Plant, states: np.ndarray, target_set: Sequence[float] | None = None, *, exit_scale: float = 1.05
+) -> np.ndarray:
+    """Which episodes succeed (SPEC section 5).
+
+    An episode succeeds when its trajectory is finite, its final state lies in the target set,
+    its state enters the training box B at some step, and from the first such step on it never
+    leaves ``exit_scale`` x B.
+
+    :param plant: gives the box.
+    :param states: ``(n, T + 1, nx)`` trajectories.
+    :param target_set: target half-widths (see :func:`target_half_widths`).
+    :param exit_scale: the box, relative to B, that an episode must stay in once in B.
+    :returns: ``(n,)`` booleans.
+    """
+    x = np.asarray(states, dtype=float)
+    finite = np.all(np.isfinite(x), axis=(1, 2))
+    with np.errstate(invalid="ignore"):
+        final_ok = np.all(np.abs(x[:, -1]) <= target_half_widths(plant, target_set), axis=-1)
+        inside = plant.in_box(x)
+        within = plant.in_box(x, exit_scale)
+    entered = inside.any(axis=1)
+    first = np.argmax(inside, axis=1)
+    after = np.arange(x.shape[1])[None, :] >= first[:, None]
+    stays = np.all(within | ~after, axis=1)
+    return finite & final_ok & entered & stays
+
+
+def diverged(plant: Plant, states: np.ndarray, scale: float = 10.0) -> np.ndarray:
+    """Mask of states (any leading shape) that are non-finite or outside ``scale`` x B."""
+    x = np.asarray(states, dtype=float)
+    with np.errstate(invalid="ignore"):
+        return ~(np.all(np.isfinite(x), axis=-1) & plant.in_box(x, scale))
+
+
+def closed_loop_cost(states: np.ndarray, controls: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """``sum_t x_t' Q x_t + u_t' R u_t`` over the T applied steps of each episode.
+
+    :param states: ``(n, T + 1, nx)``; the final state carries no cost.
+    :param controls: ``(n, T, nu)``.
+    :returns: ``(n,)`` costs; ``inf`` where the episode is not finite.
+    """
+    x = np.asarray(states, dtype=float)[:, :-1]
+    u = np.asarray(controls, dtype=float)
+    with np.errstate(over="ignore", invalid="ignore"):
+        c = np.einsum("nti,ij,ntj->n", x, q, x) + np.einsum("nti,ij,ntj->n", u, r, u)
+    return np.where(np.isfinite(c), c, np.inf)
+
+
+def summary(values: np.ndarray, quantiles: Sequence[tuple[str, float]] = (("median", 50), ("p95", 95))) -> dict:
+    """Named percentiles of ``values``; a percentile that touches an infinite value is ``inf``.
+
+    NaNs are ignored; an empty input gives NaN.
+    """
+    v = np.asarray(values, dtype=float).ravel()
+    v = v[~np.isnan(v)]
+    if v.size == 0:
+        return {name: float("nan") for name, _ in quantiles}
+    big = np.finfo(float).max / 4
+    capped = np.where(np.isinf(v), np.sign(v) * big, v)
+    out = {}
+    for name, q in quantiles:
+        p = float(np.percentile(capped, q))
+        out[name] = float(np.sign(p) * np.inf) if abs(p) > big / 1e6 else p
+    return out
+
+
+def json_ready(obj: object) -> object:
+    """``obj`` with NumPy scalars made Python numbers and non-finite floats made ``None``."""
+    if isinstance(obj, dict):
+        return {str(k): json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_ready(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_ready(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if np.isfinite(obj) else None
+    return obj

@@ -1,0 +1,265 @@
+"""The one trainer every learner uses (SPEC section 4): Adam, MSE on normalised controls.
+
+States and labels are normalised once with the policy's boxes and kept as tensors on the
+training device; each epoch draws a permutation from a seeded :class:`torch.Generator` and slices
+mini-batches from it, so the same seed (and the same starting weights) gives the same weights.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import torch
+
+from ampc.errors import AmpcError, DataError
+from ampc.policy.mlp import Policy
+
+LR_SCHEDULES = ("constant", "cosine", "step")
+LOG_COLUMNS = ("epoch", "train_loss", "val_loss", "lr", "seconds")
+#: Cosine decay ends at this fraction of the initial learning rate.
+COSINE_FLOOR = 0.01
+_EVAL_CHUNK = 65536
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of one training run.
+
+    :param epochs: passes over the training split (the report uses 5).
+    :param batch_size: samples per Adam step.
+    :param learning_rate: Adam's initial step size.
+    :param lr_schedule: ``"constant"``; ``"cosine"`` (default), which decays per step from
+        ``learning_rate`` to ``0.01 * learning_rate`` at the last step; or ``"step"``, which
+        multiplies the rate by 0.1 after 50% and again after 75% of the steps.
+    :param weight_decay: Adam's L2 penalty on the weights.
+    :param validation_fraction: share of the samples held out at random for validation (ignored
+        when an explicit validation set is given); 0 disables validation.
+    :param seed: seeds the split, the shuffling and torch's global generator.
+    :param device: ``"cpu"`` or ``"cuda"`` (``"cuda:N"``); an unavailable device is an error.
+    """
+
+    epochs: int = 5
+    batch_size: int = 256
+    learning_rate: float = 1e-3
+    lr_schedule: str = "cosine"
+    weight_decay: float = 0.0
+    validation_fraction: float = 0.2
+    seed: int = 0
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        problems = []
+        if self.epochs < 1:
+            problems.append("epochs must be at least 1")
+        if self.batch_size < 1:
+            problems.append("batch_size must be at least 1")
+        if not self.learning_rate > 0:
+            problems.append("learning_rate must be positive")
+        if self.lr_schedule not in LR_SCHEDULES:
+            problems.append(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}")
+        if self.weight_decay < 0:
+            problems.append("weight_decay must be non-negative")
+        if not 0 <= self.validation_fraction < 1:
+            problems.append("validation_fraction must be in [0, 1)")
+        if problems:
+            raise AmpcError("training config: " + "; ".join(problems))
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What a training run reports.
+
+    :param history: one dict per epoch with the keys of :data:`LOG_COLUMNS`.
+    :param train_loss: mean training MSE (normalised units) over the last epoch's batches.
+    :param val_loss: validation MSE after the last epoch, or ``None`` without validation.
+    :param seconds: wall time of the whole run.
+    """
+
+    history: list[dict] = field(default_factory=list)
+    train_loss: float = math.nan
+    val_loss: float | None = None
+    seconds: float = 0.0
+
+
+def resolve_device(name: str) -> torch.device:
+    """The torch device for ``name``, or an :class:`AmpcError` if it cannot be used.
+
+    :param name: e.g. ``"cpu"``, ``"cuda"``, ``"cuda:1"``.
+    """
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError):
+        raise AmpcError(f"unknown training device {name!r}: use 'cpu' or 'cuda'") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise AmpcError(f"training device {name!r} asked for, but CUDA is not available here; "
+                            "use device 'cpu'")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise AmpcError(f"training device {name!r} does not exist "
+                            f"({torch.cuda.device_count()} CUDA device(s))")
+    elif device.type != "cpu":
+        raise AmpcError(f"training device {name!r} is not supported: use 'cpu' or 'cuda'")
+    return device
+
+
+def _check_pair(policy: Policy, states: np.ndarray, controls: np.ndarray, label: str) -> None:
+    nx, nu = policy.spec.nx, policy.spec.nu
+    if states.ndim != 2 or states.shape[1] != nx:
+        raise DataError(f"{label} states must have shape (n, {nx}), got {states.shape}")
+    if controls.ndim != 2 or controls.shape[1] != nu:
+        raise DataError(f"{label} controls must have shape (n, {nu}), got {controls.shape}")
+    if len(states) != len(controls):
+        raise DataError(f"{label}: {len(states)} states but {len(controls)} controls")
+    if not (np.isfinite(states).all() and np.isfinite(controls).all()):
+        raise DataError(f"{label} states and controls must be finite (found NaN or inf)")
+
+
+def _lr_factor(schedule: str, step: int, total: int) -> float:
+    frac = step / max(total - 1, 1)
+    if schedule == "cosine":
+        return COSINE_FLOOR + (1 - COSINE_FLOOR) * 0.5 * (1 + math.cos(math.pi * frac))
+    if schedule == "step":
+        return 1.0 if frac < 0.5 else 0.1 if frac < 0.75 else 0.01
+    return 1.0
+
+
+@contextmanager
+def _deterministic() -> Iterator[None]:
+    previous = torch.are_deterministic_algorithms_enabled()
+    previous_warn = torch.is_deterministic_algorithms_warn_only_enabled()
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(previous, warn_only=previous_warn)
+
+
+@torch.no_grad()
+def _mse(policy: Policy, x: torch.Tensor, z: torch.Tensor) -> float:
+    total = torch.zeros((), dtype=torch.float64, device=x.device)
+    for i in range(0, len(x), _EVAL_CHUNK):
+        err = policy.forward_normalised(x[i:i + _EVAL_CHUNK]) - z[i:i + _EVAL_CHUNK]
+        total += err.double().pow(2).sum()
+    return float(total) / z.numel()
+
+
+def _progress(enabled: bool, total: int):
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
+                               TimeElapsedColumn, TimeRemainingColumn)
+
+    return Progress(TextColumn("[bold]training[/] {task.description}"), BarColumn(),
+                    MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn(),
+                    disable=not enabled, transient=False)
+
+
+def train(
+    policy: Policy,
+    states: np.ndarray,
+    controls: np.ndarray,
+    config: TrainConfig = TrainConfig(),
+    *,
+    log_path: Path | None = None,
+    progress: bool = True,
+    validation: tuple[np.ndarray, np.ndarray] | None = None,
+) -> TrainResult:
+    """Fit ``policy`` (fresh or already trained: it is fine-tuned in place) to labelled states.
+
+    The loss is the MSE between the unsaturated network output and the labels, both in
+    normalised control units (the bounds map to +-1), averaged over controls.
+
+    :param policy: the policy to train; it ends in eval mode on the device it started on.
+    :param states: ``(n, nx)`` states in physical units.
+    :param controls: ``(n, nu)`` MPC labels in physical units.
+    :param config: training settings.
+    :param log_path: if given, a CSV with one row per epoch (:data:`LOG_COLUMNS`), written as
+        training goes.
+    :param progress: show a Rich progress bar over the batches of all epochs.
+    :param validation: an explicit ``(states, controls)`` validation set; then all of ``states``
+        is used for training and ``config.validation_fraction`` is ignored.
+    :raises DataError: on malformed data.  :raises AmpcError: on an unavailable device.
+    """
+    started = time.perf_counter()
+    states = np.asarray(states, dtype=np.float64)
+    controls = np.asarray(controls, dtype=np.float64)
+    _check_pair(policy, states, controls, "training")
+    device = resolve_device(config.device)
+    home = next(policy.parameters()).device
+    dtype = next(policy.parameters()).dtype
+    torch.manual_seed(config.seed)
+    generator = torch.Generator().manual_seed(config.seed)
+
+    def tensors(x: np.ndarray, u: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        xn = torch.as_tensor(policy.normalise_states(x), dtype=dtype).to(device)
+        zn = torch.as_tensor(policy.normalise_controls(u), dtype=dtype).to(device)
+        return xn, zn
+
+    if validation is not None:
+        vx, vu = (np.asarray(a, dtype=np.float64) for a in validation)
+        _check_pair(policy, vx, vu, "validation")
+        (x_train, z_train), (x_val, z_val) = tensors(states, controls), tensors(vx, vu)
+    else:
+        n_val = int(round(len(states) * config.validation_fraction))
+        if config.validation_fraction > 0 and len(states) > 1:
+            n_val = min(max(n_val, 1), len(states) - 1)
+        order = torch.randperm(len(states), generator=generator).numpy()
+        x_all, z_all = tensors(states[order], controls[order])
+        x_train, z_train = x_all[n_val:], z_all[n_val:]
+        x_val, z_val = x_all[:n_val], z_all[:n_val]
+    n = len(x_train)
+    if n == 0:
+        raise DataError("no training samples: the data set is empty")
+
+    policy.to(device).train()
+    optimiser = torch.optim.Adam(policy.parameters(), lr=config.learning_rate,
+                                 weight_decay=config.weight_decay)
+    steps_per_epoch = math.ceil(n / config.batch_size)
+    total_steps = steps_per_epoch * config.epochs
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimiser, lambda s: _lr_factor(config.lr_schedule, s, total_steps))
+    history: list[dict] = []
+    with ExitStack() as stack:
+        stack.enter_context(_deterministic())
+        bar = stack.enter_context(_progress(progress, total_steps))
+        task = bar.add_task(f"epoch 1/{config.epochs}", total=total_steps)
+        writer = None
+        if log_path is not None:
+            Path(log_path).parent.mkdir(parents=True, exist_ok=True)
+            fh = stack.enter_context(open(log_path, "w", newline=""))
+            writer = csv.DictWriter(fh, fieldnames=LOG_COLUMNS)
+            writer.writeheader()
+        for epoch in range(1, config.epochs + 1):
+            t0 = time.perf_counter()
+            policy.train()
+            perm = torch.randperm(n, generator=generator).to(device)
+            running = torch.zeros((), dtype=torch.float64, device=device)
+            for i in range(0, n, config.batch_size):
+                idx = perm[i:i + config.batch_size]
+                loss = torch.nn.functional.mse_loss(policy.forward_normalised(x_train[idx]), z_train[idx])
+                optimiser.zero_grad(set_to_none=True)
+                loss.backward()
+                lr = optimiser.param_groups[0]["lr"]
+                optimiser.step()
+                scheduler.step()
+                running += loss.detach().double() * len(idx)
+                bar.advance(task)
+            policy.eval()
+            row = {"epoch": epoch, "train_loss": float(running) / n,
+                   "val_loss": _mse(policy, x_val, z_val) if len(x_val) else None,
+                   "lr": lr, "seconds": time.perf_counter() - t0}
+            history.append(row)
+            if writer is not None:
+                writer.writerow({k: "" if v is None else v for k, v in row.items()})
+                fh.flush()
+            val_text = "-" if row["val_loss"] is None else f"{row['val_loss']:.3g}"
+            bar.update(task, description=f"epoch {min(epoch + 1, config.epochs)}/{config.epochs} "
+                                         f"train {row['train_loss']:.3g} val {val_text}")
+    policy.to(home).eval()
+    return TrainResult(history=history, train_loss=history[-1]["train_loss"],
+                       val_loss=history[-1]["val_loss"], seconds=time.perf_counter() - started)

@@ -1,0 +1,176 @@
+"""Policy files (SPEC section 6): ``policy.safetensors``, ``policy.json`` and ``policy.onnx``.
+
+* ``policy.safetensors`` -- every tensor of the state dict (weights and normalisation buffers);
+  loads without executing code.
+* ``policy.json`` -- the sidecar: the :class:`PolicySpec`, the sha256 and tensor shapes of the
+  weights file, the parameter count, versions, the ONNX file's hash, and caller extras (e.g. the
+  training data hash).
+* ``policy.onnx`` -- input ``state`` [batch, nx] float32, output ``control`` [batch, nu] float32,
+  normalisation and saturation included.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import warnings
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+import ampc
+from ampc.errors import AmpcError, DataError
+from ampc.policy.mlp import Policy
+from ampc.policy.spec import PolicySpec
+
+WEIGHTS_FILE = "policy.safetensors"
+SIDECAR_FILE = "policy.json"
+ONNX_FILE = "policy.onnx"
+FORMAT = "ampc-policy"
+FORMAT_VERSION = 1
+ONNX_OPSET = 17
+_RESERVED = {"format", "format_version", "spec", "weights", "onnx", "parameter_count",
+             "ampc_version", "torch_version"}
+
+
+def sha256_file(path: Path) -> str:
+    """Hex sha256 of a file's bytes.
+
+    :param path: the file.
+    """
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def export_onnx(policy: Policy, path: Path) -> None:
+    """Write ``policy`` as ONNX (``state`` -> ``control``, dynamic batch, float32).
+
+    Uses the TorchScript ("legacy") exporter, which needs no extra packages; falls back to the
+    torch.export-based one (needs ``onnxscript``) if the legacy exporter is unavailable.
+
+    :param policy: the policy (copied to CPU float32 in eval mode; the original is untouched).
+    :param path: the ``.onnx`` file to write.
+    """
+    model = copy.deepcopy(policy).to("cpu", torch.float32).eval()
+    dummy = torch.zeros(2, policy.spec.nx, dtype=torch.float32)
+    names = {"input_names": ["state"], "output_names": ["control"], "opset_version": ONNX_OPSET}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            torch.onnx.export(model, (dummy,), str(path), dynamo=False,
+                              dynamic_axes={"state": {0: "batch"}, "control": {0: "batch"}}, **names)
+            return
+        except Exception as legacy_error:  # legacy exporter removed or failing: try dynamo
+            try:
+                batch = torch.export.Dim("batch")
+                torch.onnx.export(model, (dummy,), str(path), dynamo=True, external_data=False,
+                                  dynamic_shapes=({0: batch},), **names)
+            except Exception as exc:
+                raise AmpcError(
+                    f"ONNX export failed (legacy exporter: {legacy_error}; dynamo exporter: {exc}); "
+                    "installing onnxscript may help"
+                ) from None
+
+
+def save_policy(policy: Policy, directory: str | Path, *, extra: dict | None = None) -> Path:
+    """Write the three policy files into ``directory`` (created if needed).
+
+    :param policy: the policy to save.
+    :param directory: target folder; existing policy files there are overwritten.
+    :param extra: JSON-ready entries added to the sidecar's top level (e.g.
+        ``{"training_data_hash": "..."}``); keys used by the sidecar itself are refused.
+    :returns: the directory.
+    """
+    directory = Path(directory)
+    extra = dict(extra or {})
+    clash = _RESERVED & set(extra)
+    if clash:
+        raise AmpcError(f"save_policy: extra keys {sorted(clash)} are reserved by the sidecar")
+    directory.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().to("cpu").contiguous() for k, v in policy.state_dict().items()}
+    save_file(tensors, str(directory / WEIGHTS_FILE), metadata={"format": FORMAT})
+    export_onnx(policy, directory / ONNX_FILE)
+    sidecar: dict[str, Any] = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "spec": policy.spec.to_dict(),
+        "weights": {
+            "file": WEIGHTS_FILE,
+            "sha256": sha256_file(directory / WEIGHTS_FILE),
+            "tensors": {k: {"shape": list(v.shape), "dtype": str(v.dtype).removeprefix("torch.")}
+                        for k, v in tensors.items()},
+        },
+        "onnx": {"file": ONNX_FILE, "sha256": sha256_file(directory / ONNX_FILE), "opset": ONNX_OPSET,
+                 "input": "state", "output": "control"},
+        "parameter_count": policy.parameter_count(),
+        "ampc_version": ampc.__version__,
+        "torch_version": torch.__version__,
+        **extra,
+    }
+    (directory / SIDECAR_FILE).write_text(json.dumps(sidecar, indent=2) + "\n")
+    return directory
+
+
+def read_sidecar(directory: str | Path) -> dict:
+    """The parsed ``policy.json`` of a policy directory.
+
+    :param directory: the policy folder.
+    :raises DataError: when the file is missing or not a JSON object.
+    """
+    path = Path(directory) / SIDECAR_FILE
+    if not path.is_file():
+        raise DataError(f"no policy sidecar {path}: save the policy with ampc first")
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DataError(f"policy sidecar {path} is not valid JSON: {exc}") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise DataError(f"{path} is not an ampc policy sidecar (format must be {FORMAT!r})")
+    return data
+
+
+def load_policy(directory: str | Path) -> Policy:
+    """Load a policy saved by :func:`save_policy`, without unpickling anything.
+
+    Checks the weights file's sha256 against the sidecar, and every tensor's name and shape (and
+    the normalisation buffers' values) against the sidecar's spec.
+
+    :param directory: the policy folder.
+    :raises DataError: on a missing, tampered or inconsistent file (one-line message).
+    """
+    directory = Path(directory)
+    sidecar = read_sidecar(directory)
+    spec = PolicySpec.from_dict(sidecar.get("spec"))
+    weights = directory / WEIGHTS_FILE
+    if not weights.is_file():
+        raise DataError(f"policy weights {weights} are missing")
+    expected = (sidecar.get("weights") or {}).get("sha256")
+    actual = sha256_file(weights)
+    if expected != actual:
+        raise DataError(f"{weights} does not match its sidecar (sha256 {actual[:12]}..., "
+                        f"sidecar says {str(expected)[:12]}...): the file was changed or replaced")
+    try:
+        tensors = load_file(str(weights))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise DataError(f"cannot read {weights}: {exc}") from None
+    policy = Policy(spec)
+    wanted = policy.state_dict()
+    if set(tensors) != set(wanted):
+        raise DataError(f"{weights} holds tensors {sorted(tensors)}, the spec in {SIDECAR_FILE} "
+                        f"needs {sorted(wanted)}")
+    for name, ref in wanted.items():
+        if tuple(tensors[name].shape) != tuple(ref.shape):
+            raise DataError(f"{weights}: tensor {name} has shape {tuple(tensors[name].shape)}, the "
+                            f"spec in {SIDECAR_FILE} needs {tuple(ref.shape)}")
+        if name.startswith(("state_", "control_")) and not torch.equal(tensors[name].to(ref.dtype), ref):
+            raise DataError(f"{weights}: normalisation tensor {name} disagrees with the boxes in "
+                            f"{SIDECAR_FILE}")
+    policy.load_state_dict({k: v.to(wanted[k].dtype) for k, v in tensors.items()})
+    return policy.eval()
