@@ -197,6 +197,7 @@ class MPCTeacher:
         self._lbx, self._ubx = np.concatenate(lbw), np.concatenate(ubw)
         self._lbg, self._ubg = np.concatenate(lbg), np.concatenate(ubg)
         self._stage = 2 * nx + nu
+        self._nlp, self._equality = nlp, equality
         self._solvers = {cfg.solver: ca.nlpsol("mpc", cfg.solver, nlp, self._solver_options(cfg.solver, equality))}
         if cfg.fallback is not None and cfg.fallback != cfg.solver:
             self._solvers[cfg.fallback] = ca.nlpsol(
@@ -275,6 +276,24 @@ class MPCTeacher:
             iterations=int(stats.get("iter_count", -1)), solve_time_s=elapsed, cost=cost,
             solver=solver, states=states, controls=controls,
         )
+
+    def resolve_from(self, x0: Sequence[float], solution: Solution, *, solver: str | None = None) -> Solution:
+        """Solve again from another solution's trajectory (a check that it is a local optimum).
+
+        Not used for labels (those start from deterministic guesses only); used by tests and
+        diagnostics to show that two different labels are two different local minima.
+        """
+        x0 = np.asarray(x0, dtype=float).reshape(self.plant.nx)
+        solver = solver or self.config.solver
+        if solver not in self._solvers:
+            self._solvers[solver] = ca.nlpsol("mpc_" + solver, solver, self._nlp, self._solver_options(solver, self._equality))
+        lo, hi = self.plant.state_low, self.plant.state_high
+        parts = []
+        for k in range(self.config.horizon):
+            nxt = solution.states[k + 1]
+            parts += [solution.states[k], solution.controls[k], np.maximum(0, np.maximum(nxt - hi, lo - nxt))]
+        parts.append(solution.states[-1])
+        return self._solve_with(solver, x0, ca.DM(np.concatenate(parts)))
 
     def solve(self, x0: Sequence[float]) -> Solution:
         """Solve the MPC from ``x0`` from every configured guess; keep the cheapest success."""

@@ -1,0 +1,482 @@
+"""Benchmark of ampc's MPC teacher on the bicycle, and of do-mpc on the same OCP.
+
+Run from the repository root::
+
+    python -m benchmarks.teacher            # full run (a few minutes)
+    python -m benchmarks.teacher --quick    # smoke run (seconds)
+
+Everything runs single-threaded (``OMP_NUM_THREADS=1`` etc. are set before NumPy/CasADi load).
+
+What is measured
+----------------
+**Trajectories.**  ``--episodes`` initial states are drawn uniformly inside the training box
+(``sample_initial_states(plant, n, "inside", default_rng(seed))``) and the reference teacher
+(IPOPT) is run in closed loop for ``--steps`` steps with :func:`ampc.sim.rollout`.  The visited
+states (``episodes x steps`` of them) are the benchmark set: every solver below solves exactly
+these states, in closed-loop order (episode by episode, step by step), so that timings and
+first controls can be compared state by state.
+
+**1. Per-solve time of ampc's teacher**, for each solver configuration (``--solvers``):
+
+* ``ipopt``      -- ``MPCConfig(solver="ipopt")``, the reference;
+* ``fatrop``     -- ``MPCConfig(solver="fatrop")``, the default (falls back to IPOPT on failure);
+* ``fatrop-jit`` -- ``MPCConfig(solver="fatrop", jit=True)`` (C-compiled problem functions);
+* ``sqpmethod``  -- ``MPCConfig(solver="sqpmethod")`` (SQP with qrqp; IPOPT fallback).
+
+For each state, ``teacher.solve(x)`` is called once (ampc never warm-starts: every solve starts
+from the deterministic LQR guess).  Reported: ``Solution.solve_time_s`` (the nlpsol call(s),
+fallback included) as median / p95 / max; the wall time of the whole ``solve()`` call (guess,
+solve, unpacking: the per-step cost a controller pays); failures (``success`` False, after the
+fallback); fallbacks (labels produced by the fallback solver); mean iterations; the build time of
+the teacher (``MPCTeacher(...)``, dominated by the C compiler for JIT); and the agreement of the
+first control with the IPOPT configuration at the same state (max |du|, number of states with
+|du| > 1e-6, and the worst few states).  One untimed warm-up solve precedes each measurement.
+
+**2. Labels per second** of the default teacher (``--label-solver``) on ``--label-states``
+random inside states (seed + 1), split into chunks of ``--chunk`` states and labelled through
+``ampc.parallel.make_executor(workers)`` for each ``--workers`` count.  The task function is
+module level and calls ``cached_teacher(plant, config).label(chunk)``.  The time is end to end:
+pool start-up and each worker's teacher build included.  Larger worker counts run first so that
+no worker inherits a teacher built by the main process.
+
+**3. do-mpc 5.1.2 on the same OCP** (optional dependency: ``pip install do-mpc==5.1.2``).  The
+bicycle's continuous dynamics (ampc's own symbolic ``plant.xdot``), do-mpc's default
+discretisation (orthogonal collocation, Radau, degree 2, one finite element per interval),
+``n_horizon = N``, ``t_step = dt``, the same Q, R and terminal P (``ampc.teacher.lqr``), hard
+control bounds, and soft state bounds.  do-mpc's soft constraints (``set_nl_cons(...,
+soft_constraint=True, penalty_term_cons=rho1)``) add one slack vector per interval with a
+*linear* penalty only, evaluated at the interval's start node x_k (k = 0..N-1; the default
+``nl_cons_check_colloc_points=False``).  The closest equivalent of ampc's penalty
+``rho2*s^2 + rho1*s`` on x_1..x_N is therefore:
+
+* linear part: do-mpc's soft constraints ``x - high <= eps``, ``low - x <= eps`` with penalty
+  ``rho1``, on x_0..x_{N-1} (x_0 is fixed, so its slack is a constant; x_N has no linear term);
+* quadratic part: ``rho2 * |max(0, x - high, low - x)|^2`` added to the stage cost (on x_k,
+  k = 0..N-1) and to the terminal cost (x_N), which at the optimum equals ``rho2 * |s|^2``.
+
+IPOPT runs with ampc's tolerance and iteration limit (``ipopt.tol``, ``ipopt.max_iter``), printing
+suppressed (``settings.supress_ipopt_output()``), rterm zero (no Delta-u penalty, as ampc).
+Variants (``--dompc``):
+
+* ``warm``        -- do-mpc as shipped: each ``make_step`` starts from the previous solution
+  (do-mpc's warm start); at each episode start the guess is reset (x0 everywhere, u = 0);
+* ``cold``        -- the guess is reset to do-mpc's ``set_initial_guess()`` (x0 everywhere,
+  u = 0, slacks 0) before *every* step, so each step is independent of the last;
+* ``warm-expand`` -- as ``warm`` with ``nlpsol_opts["expand"] = True`` (SX instead of do-mpc's
+  default MX evaluation of the NLP), to separate do-mpc's overhead from IPOPT's;
+* ``warm-rk4``    -- as ``warm`` with a *discrete* do-mpc model whose map is ampc's RK4
+  ``plant.discrete``: not do-mpc's default discretisation, but the same NLP as ampc's up to the
+  soft-constraint mapping above, so its first controls should match ampc-IPOPT closely (a check
+  that Q, R, P, bounds and slacks were carried over correctly).
+
+Reported per variant: wall time of ``make_step`` (the per-step cost a do-mpc user pays),
+IPOPT's own ``t_wall_total``, failures, mean iterations, max |du| to ampc-IPOPT at the same state
+(nonzero by design: collocation is not ampc's RK4 map), and the ratio of the medians
+do-mpc / ampc-fatrop (``make_step`` vs ``solve()`` wall, and ``t_wall_total`` vs
+``solve_time_s``) measured in the same run.
+
+Results: a Rich table on stdout and JSON in ``benchmarks/results/teacher.json``
+(``teacher-quick.json`` with ``--quick``), with machine info and the command line.
+"""
+
+from __future__ import annotations
+
+from benchmarks._common import single_thread
+
+single_thread()  # before NumPy / CasADi are imported
+
+import argparse  # noqa: E402
+import os  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+import warnings  # noqa: E402
+from collections import Counter  # noqa: E402
+from dataclasses import asdict, dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from ampc.data.sampling import sample_initial_states  # noqa: E402
+from ampc.parallel import cached_teacher, make_executor  # noqa: E402
+from ampc.plants import Plant, load_plant  # noqa: E402
+from ampc.sim import rollout  # noqa: E402
+from ampc.teacher import MPCConfig, MPCTeacher, lqr  # noqa: E402
+from benchmarks._common import RESULTS_DIR, command_line, machine_info, summarise, write_json  # noqa: E402
+
+PLANT = "bicycle"
+
+#: The ampc solver configurations benchmarked, by name.
+CONFIGS: dict[str, MPCConfig] = {
+    "ipopt": MPCConfig(solver="ipopt"),
+    "fatrop": MPCConfig(solver="fatrop"),
+    "fatrop-jit": MPCConfig(solver="fatrop", jit=True),
+    "sqpmethod": MPCConfig(solver="sqpmethod"),
+}
+REFERENCE = "ipopt"
+BASELINE = "fatrop"  # denominator of the do-mpc ratios
+DOMPC_VARIANTS = ("warm", "cold", "warm-expand", "warm-rk4")
+AGREE_TOL = 1e-6  # SPEC section 2: solvers must agree with IPOPT to 1e-6 on the first control
+WORST = 5  # worst-disagreement states kept in the JSON
+
+
+@dataclass
+class Run:
+    """The per-state record of one solver configuration over the benchmark states."""
+
+    name: str
+    build_time_s: float
+    solve_time_s: np.ndarray  # the solver's own time (ampc: Solution.solve_time_s; do-mpc: t_wall_total)
+    step_wall_s: np.ndarray  # wall time of the call a controller makes (solve() / make_step)
+    success: np.ndarray
+    iterations: np.ndarray
+    controls: np.ndarray  # (n, nu) first controls
+    cost: np.ndarray
+    solver: np.ndarray  # solver that produced each control
+    status: np.ndarray
+
+
+# ---------------------------------------------------------------------------- trajectories
+def reference_states(teacher: MPCTeacher, episodes: int, steps: int, seed: int) -> np.ndarray:
+    """States visited by the reference teacher in closed loop: ``(episodes, steps, nx)``."""
+    x0 = sample_initial_states(teacher.plant, episodes, "inside", np.random.default_rng(seed))
+    return rollout(teacher.label, teacher.plant, x0, steps).states[:, :-1]
+
+
+# ---------------------------------------------------------------------------- 1. ampc
+def time_ampc(name: str, plant: Plant, config: MPCConfig, states: np.ndarray) -> Run:
+    """Build the teacher, then solve every state of ``states`` (episodes, steps, nx) in order."""
+    start = time.perf_counter()
+    teacher = MPCTeacher(plant, config)
+    build = time.perf_counter() - start
+    flat = states.reshape(-1, plant.nx)
+    teacher.solve(flat[0])  # warm-up, untimed
+    sols, walls = [], np.empty(len(flat))
+    for i, x in enumerate(flat):
+        t0 = time.perf_counter()
+        sols.append(teacher.solve(x))
+        walls[i] = time.perf_counter() - t0
+    return Run(
+        name=name, build_time_s=build,
+        solve_time_s=np.array([s.solve_time_s for s in sols]), step_wall_s=walls,
+        success=np.array([s.success for s in sols]), iterations=np.array([s.iterations for s in sols]),
+        controls=np.array([s.control for s in sols]), cost=np.array([s.cost for s in sols]),
+        solver=np.array([s.solver for s in sols], dtype=object),
+        status=np.array([s.status for s in sols], dtype=object),
+    )
+
+
+# ---------------------------------------------------------------------------- 3. do-mpc
+def build_dompc(plant: Plant, teacher: MPCTeacher, *, expand: bool = False, rk4: bool = False) -> Any:
+    """do-mpc's MPC for the OCP of ``teacher`` (see the module docstring for the mapping).
+
+    :param expand: evaluate the NLP with SX (``nlpsol_opts["expand"] = True``).
+    :param rk4: a discrete-time do-mpc model whose map is ampc's RK4 ``plant.discrete`` instead of
+        the continuous model with collocation (a check that the OCPs are the same).
+    """
+    import casadi as ca
+    import do_mpc
+
+    cfg = teacher.config
+    model = do_mpc.model.Model("discrete" if rk4 else "continuous", "SX")
+    x = ca.vertcat(*[model.set_variable("_x", n) for n in plant.state_names])
+    u = ca.vertcat(*[model.set_variable("_u", n) for n in plant.control_names])
+    rhs = plant.discrete(x, u) if rk4 else plant.xdot(x, u)
+    for i, n in enumerate(plant.state_names):
+        model.set_rhs(n, rhs[i])
+    model.setup()
+    x, u = model.x.cat, model.u.cat  # after setup(), expressions must use the model's own symbols
+
+    mpc = do_mpc.controller.MPC(model)
+    s = mpc.settings
+    s.n_horizon = cfg.horizon
+    s.t_step = plant.dt
+    # do-mpc defaults kept: state_discretization='collocation', collocation_type='radau',
+    # collocation_deg=2, collocation_ni=1, nl_cons_check_colloc_points=False, store_full_solution=False.
+    s.supress_ipopt_output()
+    # record_time: keep CasADi's t_wall_total in the stats although print_time is off.
+    s.nlpsol_opts.update({"ipopt.tol": cfg.tol, "ipopt.max_iter": cfg.max_iter, "record_time": True})
+    if expand:
+        s.nlpsol_opts["expand"] = True
+
+    lo, hi = ca.DM(plant.state_low), ca.DM(plant.state_high)
+    violation = ca.fmax(0, ca.fmax(x - hi, lo - x))
+    quad = cfg.slack_quadratic * ca.sumsqr(violation)
+    mpc.set_objective(
+        lterm=ca.bilin(ca.DM(teacher.q), x) + ca.bilin(ca.DM(teacher.r), u) + quad,
+        mterm=ca.bilin(ca.DM(teacher.P), x) + quad,
+    )
+    mpc.set_rterm(**{n: 0.0 for n in plant.control_names})
+    for i, n in enumerate(plant.control_names):
+        mpc.bounds["lower", "_u", n] = plant.u_low[i]
+        mpc.bounds["upper", "_u", n] = plant.u_high[i]
+    mpc.set_nl_cons("x_above_box", x - hi, ub=0.0, soft_constraint=True, penalty_term_cons=cfg.slack_linear)
+    mpc.set_nl_cons("x_below_box", lo - x, ub=0.0, soft_constraint=True, penalty_term_cons=cfg.slack_linear)
+    mpc.setup()
+    return mpc
+
+
+def _dompc_reset_guess(mpc: Any, x0: np.ndarray) -> None:
+    """do-mpc's own cold initial guess: x0 at every node, u = 0, everything else 0."""
+    import casadi as ca
+
+    mpc.opt_x_num.master = ca.DM.zeros(mpc.opt_x_num.shape[0])
+    mpc.x0 = x0
+    mpc.u0 = np.zeros(mpc.model.n_u)
+    mpc.set_initial_guess()
+
+
+def time_dompc(name: str, plant: Plant, teacher: MPCTeacher, states: np.ndarray, variant: str) -> Run:
+    """Time ``make_step`` along ``states`` (episodes, steps, nx); see the module docstring."""
+    start = time.perf_counter()
+    mpc = build_dompc(plant, teacher, expand=variant.endswith("expand"), rk4=variant.endswith("rk4"))
+    build = time.perf_counter() - start
+    cold = variant == "cold"
+    _dompc_reset_guess(mpc, states[0, 0])
+    mpc.make_step(states[0, 0])  # warm-up, untimed
+    rows = []
+    for episode in states:
+        mpc.reset_history()
+        for t, x in enumerate(episode):
+            if t == 0 or cold:
+                _dompc_reset_guess(mpc, x)
+            t0 = time.perf_counter()
+            u = mpc.make_step(x)
+            wall = time.perf_counter() - t0
+            stats = mpc.solver_stats
+            rows.append((wall, float(stats["t_wall_total"]), bool(stats["success"]), int(stats["iter_count"]),
+                         np.asarray(u).ravel(), str(stats["return_status"])))
+    wall, solve, success, iters, u, status = zip(*rows)
+    n = len(rows)
+    return Run(
+        name=name, build_time_s=build, solve_time_s=np.array(solve), step_wall_s=np.array(wall),
+        success=np.array(success), iterations=np.array(iters), controls=np.array(u),
+        cost=np.full(n, np.nan), solver=np.full(n, "do-mpc/ipopt", dtype=object),
+        status=np.array(["ok" if ok else st for ok, st in zip(success, status)], dtype=object),
+    )
+
+
+# ---------------------------------------------------------------------------- 2. labels/s
+def _label_chunk(task: tuple[str, MPCConfig, np.ndarray]) -> tuple[int, int, float]:
+    """Worker task: label one chunk with this process's cached teacher.
+
+    Returns (labels, failures, summed solve time)."""
+    plant_name, config, chunk = task
+    labels = cached_teacher(load_plant(plant_name), config).label(chunk)
+    return len(labels), int((~labels.success).sum()), float(labels.solve_time_s.sum())
+
+
+def labels_per_second(config: MPCConfig, n_states: int, chunk: int, workers: int, seed: int) -> dict:
+    """Label ``n_states`` random inside states through ``make_executor(workers)``, end to end."""
+    plant = load_plant(PLANT)
+    states = sample_initial_states(plant, n_states, "inside", np.random.default_rng(seed))
+    tasks = [(PLANT, config, states[i : i + chunk]) for i in range(0, n_states, chunk)]
+    start = time.perf_counter()
+    executor = make_executor(workers)
+    try:
+        results = [r for _, r in executor.run(_label_chunk, tasks)]
+    finally:
+        executor.close()
+    elapsed = time.perf_counter() - start
+    done = sum(r[0] for r in results)
+    return {
+        "workers": workers, "states": done, "chunks": len(tasks), "chunk": chunk,
+        "elapsed_s": elapsed, "labels_per_s": done / elapsed,
+        "failures": sum(r[1] for r in results), "summed_solve_time_s": sum(r[2] for r in results),
+    }
+
+
+# ---------------------------------------------------------------------------- summaries
+def summarise_run(run: Run, ref: Run | None, solver_name: str | None) -> dict:
+    """JSON summary of one run; ``ref`` is the IPOPT run for the control agreement."""
+    out: dict[str, Any] = {
+        "build_time_s": run.build_time_s,
+        "solve_time_s": summarise(run.solve_time_s),
+        "step_wall_s": summarise(run.step_wall_s),
+        "failures": int((~run.success).sum()),
+        "mean_iterations": float(run.iterations[run.iterations >= 0].mean()),
+        "statuses": dict(Counter(run.status.tolist())),
+    }
+    if solver_name is not None:
+        out["fallbacks"] = int((run.solver != solver_name).sum())
+        out["produced_by"] = dict(Counter(run.solver.tolist()))
+    if ref is not None and ref is not run:
+        both = run.success & ref.success
+        du = np.max(np.abs(run.controls - ref.controls), axis=1)
+        du = np.where(both, du, np.nan)
+        worst = np.argsort(-np.nan_to_num(du, nan=-1.0))[:WORST]
+        out["vs_ipopt"] = {
+            "compared": int(both.sum()),
+            "max_abs_du": float(np.nanmax(du)) if both.any() else float("nan"),
+            "median_abs_du": float(np.nanmedian(du)) if both.any() else float("nan"),
+            f"n_above_{AGREE_TOL:g}": int((du > AGREE_TOL).sum()),
+            "worst": [
+                {"index": int(i), "abs_du": float(du[i]), "u": run.controls[i].tolist(),
+                 "u_ipopt": ref.controls[i].tolist(), "cost": float(run.cost[i]),
+                 "cost_ipopt": float(ref.cost[i]), "solver": str(run.solver[i])}
+                for i in worst if np.isfinite(du[i]) and du[i] > AGREE_TOL
+            ],
+        }
+    return out
+
+
+def _ms(v: float) -> str:
+    return f"{1e3 * v:.2f}" if np.isfinite(v) else "-"
+
+
+def print_tables(results: dict, n_states: int) -> None:
+    """Print the Rich tables of the per-solve and labels/s results."""
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(width=max(Console().width, 150))
+    runs = {**results["ampc"], **results.get("dompc", {})}
+    base = results["ampc"].get(BASELINE)
+    table = Table(title=f"MPC per-solve time on {n_states} closed-loop states (bicycle, N={results['horizon']}, "
+                  "1 thread)", title_justify="left")
+    for col in ("config", "build s", "solve med ms", "p95", "max", "step med ms", "step p95",
+                "fail", "fallb.", "mean it", f"max|du| vs ipopt", f">{AGREE_TOL:g}", "step / fatrop"):
+        table.add_column(col, justify="left" if col == "config" else "right")
+    for name, r in runs.items():
+        vs = r.get("vs_ipopt")
+        ratio = r["step_wall_s"]["median"] / base["step_wall_s"]["median"] if base else float("nan")
+        table.add_row(
+            name, f"{r['build_time_s']:.2f}",
+            _ms(r["solve_time_s"]["median"]), _ms(r["solve_time_s"]["p95"]), _ms(r["solve_time_s"]["max"]),
+            _ms(r["step_wall_s"]["median"]), _ms(r["step_wall_s"]["p95"]),
+            str(r["failures"]), str(r.get("fallbacks", "-")), f"{r['mean_iterations']:.1f}",
+            f"{vs['max_abs_du']:.1e}" if vs else "(ref)", str(vs[f"n_above_{AGREE_TOL:g}"]) if vs else "-",
+            f"{ratio:.2f}",
+        )
+    console.print(table)
+    console.print("solve = the solver's own time (ampc Solution.solve_time_s, do-mpc IPOPT t_wall_total); "
+                  "step = wall time of teacher.solve(x) / mpc.make_step(x).")
+
+    if results.get("labels"):
+        lt = Table(title=f"Labels per second ({results['labels_config']}, end to end)", title_justify="left")
+        for col in ("workers", "states", "elapsed s", "labels/s", "failures", "vs 1 worker"):
+            lt.add_column(col, justify="right")
+        for row in results["labels"]:
+            lt.add_row(str(row["workers"]), str(row["states"]), f"{row['elapsed_s']:.2f}",
+                       f"{row['labels_per_s']:.1f}", str(row["failures"]),
+                       f"{row.get('speedup_vs_1', float('nan')):.2f}")
+        console.print(lt)
+    for name, ratio in results.get("dompc_ratios", {}).items():
+        console.print(f"{name} / ampc-fatrop (medians): make_step/solve() wall {ratio['step_wall']:.2f}x, "
+                      f"IPOPT t_wall_total/solve_time_s {ratio['solve_time']:.2f}x")
+
+
+# ---------------------------------------------------------------------------- main
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--episodes", type=int, default=20, help="closed-loop episodes (default 20)")
+    p.add_argument("--steps", type=int, default=50, help="steps per episode (default 50)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the initial states (default 0)")
+    p.add_argument("--solvers", nargs="+", choices=list(CONFIGS), default=list(CONFIGS),
+                   help="ampc configurations to time (ipopt is always run: it is the reference)")
+    p.add_argument("--dompc", nargs="*", choices=DOMPC_VARIANTS, default=list(DOMPC_VARIANTS),
+                   help="do-mpc variants (none: skip do-mpc)")
+    p.add_argument("--label-states", type=int, default=2000, help="states labelled for labels/s (default 2000)")
+    p.add_argument("--chunk", type=int, default=100, help="states per labelling task (default 100)")
+    p.add_argument("--workers", type=int, nargs="*", default=[1, 2], help="worker counts for labels/s (default 1 2)")
+    p.add_argument("--label-solver", choices=list(CONFIGS), default="fatrop",
+                   help="configuration labelled for labels/s (default fatrop)")
+    p.add_argument("--quick", action="store_true",
+                   help="smoke run: 2 episodes x 10 steps, 200 label states, no JIT; writes teacher-quick.json")
+    p.add_argument("--output", type=Path, default=None, help="JSON path (default benchmarks/results/teacher.json)")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.episodes, args.steps, args.label_states, args.chunk = 2, 10, 200, 50
+        args.solvers = [s for s in args.solvers if s != "fatrop-jit"]
+    if REFERENCE not in args.solvers:
+        args.solvers.insert(0, REFERENCE)
+    return args
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parse_args(argv)
+    output = args.output or RESULTS_DIR / ("teacher-quick.json" if args.quick else "teacher.json")
+    plant = load_plant(PLANT)
+    started = time.perf_counter()
+    cwd = os.getcwd()
+    # JIT writes its C sources and shared objects to the working directory: keep them out of the tree.
+    with tempfile.TemporaryDirectory(prefix="ampc-bench-") as scratch:
+        os.chdir(scratch)
+        try:
+            ref_teacher = MPCTeacher(plant, CONFIGS[REFERENCE])
+            states = reference_states(ref_teacher, args.episodes, args.steps, args.seed)
+            n_states = states.shape[0] * states.shape[1]
+            runs: dict[str, Run] = {}
+            for name in args.solvers:
+                print(f"[ampc] {name}: {n_states} solves ...", flush=True)
+                runs[name] = time_ampc(name, plant, CONFIGS[name], states)
+            ref = runs[REFERENCE]
+            results: dict[str, Any] = {
+                "plant": PLANT, "horizon": ref_teacher.config.horizon,
+                "states": {"episodes": args.episodes, "steps": args.steps, "seed": args.seed,
+                           "region": "inside", "generated_by": f"ampc {REFERENCE} closed loop"},
+                "configs": {name: asdict(CONFIGS[name]) for name in args.solvers},
+                "ampc": {name: summarise_run(r, ref, CONFIGS[name].solver) for name, r in runs.items()},
+            }
+
+            if args.dompc:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")  # "opcua feature is not available"
+                    import do_mpc
+
+                results["dompc_version"] = do_mpc.__version__
+                results["dompc"], results["dompc_ratios"] = {}, {}
+                base = results["ampc"].get(BASELINE)
+                for variant in args.dompc:
+                    name = f"do-mpc {variant}"
+                    print(f"[do-mpc] {variant}: {n_states} make_step ...", flush=True)
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore")
+                        run = time_dompc(name, plant, ref_teacher, states, variant)
+                    results["dompc"][name] = summarise_run(run, ref, None)
+                    if base:
+                        summary = results["dompc"][name]
+                        results["dompc_ratios"][name] = {
+                            "step_wall": summary["step_wall_s"]["median"] / base["step_wall_s"]["median"],
+                            "solve_time": summary["solve_time_s"]["median"] / base["solve_time_s"]["median"],
+                            "step_wall_p95": summary["step_wall_s"]["p95"] / base["step_wall_s"]["p95"],
+                        }
+                results["dompc_settings"] = {
+                    "n_horizon": ref_teacher.config.horizon, "t_step": plant.dt,
+                    "state_discretization": "collocation", "collocation_type": "radau",
+                    "collocation_deg": 2, "collocation_ni": 1, "nl_cons_check_colloc_points": False,
+                    "soft_constraints": "set_nl_cons(x-high<=0 and low-x<=0, soft_constraint=True, "
+                                        "penalty_term_cons=slack_linear) on x_0..x_{N-1}; "
+                                        "slack_quadratic*|max(0,x-high,low-x)|^2 in lterm and mterm",
+                    "ipopt": {"tol": ref_teacher.config.tol, "max_iter": ref_teacher.config.max_iter,
+                              "print_level": 0, "linear_solver": "mumps (casadi default)"},
+                    "rterm": 0.0,
+                }
+
+            results["labels_config"] = args.label_solver
+            results["labels"] = []
+            for workers in sorted(set(args.workers), reverse=True):
+                print(f"[labels] {workers} worker(s): {args.label_states} states ...", flush=True)
+                results["labels"].append(
+                    labels_per_second(CONFIGS[args.label_solver], args.label_states, args.chunk, workers,
+                                      args.seed + 1))
+            results["labels"].sort(key=lambda r: r["workers"])
+            one = next((r for r in results["labels"] if r["workers"] == 1), None)
+            for row in results["labels"]:
+                if one:
+                    row["speedup_vs_1"] = row["labels_per_s"] / one["labels_per_s"]
+        finally:
+            os.chdir(cwd)
+
+    results["total_runtime_s"] = time.perf_counter() - started
+    results["machine"] = machine_info()
+    results["command"] = command_line()
+    print_tables(results, n_states)
+    path = write_json(output.stem, results, output.parent)
+    print(f"wrote {path}")
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,221 @@
+"""One evaluator for every learner: MPC and policy from the same initial states (SPEC section 5)."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Callable, Sequence, Union
+
+import numpy as np
+
+from ampc.evaluate.config import EvaluationConfig, evaluation_states
+from ampc.evaluate.metrics import (
+    closed_loop_cost, control_rmse, diverged, episode_success, json_ready, summary, target_half_widths,
+)
+from ampc.evaluate.reference import label_states, mpc_reference
+from ampc.parallel import Executor, cached_teacher, make_executor
+from ampc.plants import Plant
+from ampc.sim import Rollout, rollout
+from ampc.teacher import MPCConfig, MPCTeacher
+
+#: Pass this as ``policy_act`` to evaluate the MPC itself as the policy.
+MPC = "mpc"
+PolicyAct = Union[Callable[[np.ndarray], np.ndarray], str]
+
+
+class Evaluation(dict):
+    """The ``metrics.json`` dictionary, plus the trajectories behind it.
+
+    :ivar rollouts: ``rollouts[region]["mpc" | "policy"]``: the :class:`~ampc.sim.Rollout` of
+        every episode of that region (the policy's is the MPC's own when the MPC is evaluated).
+    :ivar states: the initial states by region.
+    """
+
+    def __init__(self, metrics: dict, rollouts: dict[str, dict[str, Rollout]], states: dict[str, np.ndarray]):
+        super().__init__(metrics)
+        self.rollouts = rollouts
+        self.states = states
+
+    @property
+    def metrics(self) -> dict:
+        """The metrics as a plain dict (JSON-ready: non-finite numbers are ``None``)."""
+        return dict(self)
+
+    def episode(self, region: str, source: str, index: int = 0) -> np.ndarray:
+        """The ``(T + 1, nx)`` trajectory of one episode; ``source`` is ``mpc`` or ``policy``."""
+        return self.rollouts[region][source].states[index]
+
+
+def clipped_lqr_act(teacher: MPCTeacher) -> Callable[[np.ndarray], np.ndarray]:
+    """A baseline policy: the teacher's LQR law ``u = clip(-K x)`` at the control bounds."""
+    k, lo, hi = np.array(teacher.K), teacher.plant.u_low, teacher.plant.u_high
+
+    def act(states: np.ndarray) -> np.ndarray:
+        return np.clip(-np.atleast_2d(states) @ k.T, lo, hi)
+
+    return act
+
+
+def _policy_on(policy_act: Callable, plant: Plant, states: np.ndarray, batch: int = 10_000) -> np.ndarray:
+    parts = [np.asarray(policy_act(states[i : i + batch]), dtype=float).reshape(-1, plant.nu)
+             for i in range(0, len(states), batch)]
+    u = np.concatenate(parts) if parts else np.empty((0, plant.nu))
+    return np.clip(u, plant.u_low, plant.u_high)
+
+
+def _mpc_region(plant: Plant, ref: Rollout, target: np.ndarray, teacher: MPCTeacher, scale: float) -> dict:
+    cost = closed_loop_cost(ref.states, ref.controls, teacher.q, teacher.r)
+    return {
+        "success_rate": float(np.mean(episode_success(plant, ref.states, target))),
+        "episodes": ref.episodes,
+        "cost": {**summary(cost), "mean": float(np.mean(cost))},
+        "label_failures": float(np.mean(~ref.labels.success)),
+        "solve_time_s": summary(ref.labels.solve_time_s),
+        "diverged_rate": float(np.mean(diverged(plant, ref.states, scale).any(axis=1))),
+    }
+
+
+def _policy_region(
+    plant: Plant, mpc_config: MPCConfig, ref: Rollout, pol: Rollout, policy_act: PolicyAct,
+    executor: Executor, config: EvaluationConfig, target: np.ndarray, teacher: MPCTeacher,
+) -> dict:
+    is_mpc = isinstance(policy_act, str)
+    nu = plant.nu
+    # rmse_policy_states: MPC labels at every state the policy visits (diverged ones excluded).
+    visited, u_pol = pol.visited(), pol.controls.reshape(-1, nu)
+    far = diverged(plant, visited, config.diverged_scale)
+    bad_u = ~np.all(np.isfinite(u_pol), axis=1) & ~far
+    use = ~far & ~bad_u
+    if is_mpc:  # the reference already holds the MPC's label of every state it visits
+        lab_u, lab_ok = ref.labels.controls[use], ref.labels.success[use]
+    else:
+        lab = label_states(plant, mpc_config, visited[use], executor, chunk=config.label_chunk)
+        lab_u, lab_ok = lab.controls, lab.success
+    lab_ok = lab_ok & np.all(np.isfinite(lab_u), axis=1)
+    u_mpc, u_nn = lab_u[lab_ok], u_pol[use][lab_ok]
+    err = np.sqrt(np.mean((u_mpc - u_nn) ** 2, axis=1)) if len(u_nn) else np.empty(0)
+    keep = err <= np.quantile(err, 0.99) if len(err) else err.astype(bool)
+    # rmse_expert_states: the policy's output at the states the MPC visits.
+    ref_states, u_ref = ref.visited(), ref.controls.reshape(-1, nu)
+    u_at_ref = u_ref if is_mpc else _policy_on(policy_act, plant, ref_states)
+    ok_ref = ref.labels.success & np.all(np.isfinite(u_at_ref), axis=1)
+    # Closed-loop comparison.
+    cost_ratio = (closed_loop_cost(pol.states, pol.controls, teacher.q, teacher.r)
+                  / closed_loop_cost(ref.states, ref.controls, teacher.q, teacher.r))
+    both = np.all(np.isfinite(pol.states), axis=(1, 2)) & np.all(np.isfinite(ref.states), axis=(1, 2))
+    with np.errstate(over="ignore", invalid="ignore"):
+        sq = (pol.states[both] - ref.states[both]) ** 2
+        srmse = np.sqrt(sq.mean(axis=(0, 1))) if both.any() else np.full(plant.nx, np.nan)
+    return {
+        "rmse_policy_states": control_rmse(u_mpc, u_nn),
+        "rmse_expert_states": control_rmse(u_ref[ok_ref], u_at_ref[ok_ref]),
+        "success_rate": float(np.mean(episode_success(plant, pol.states, target))),
+        "mpc_success_rate": float(np.mean(episode_success(plant, ref.states, target))),
+        "state_rmse": dict(zip(plant.state_names, map(float, srmse))),
+        "cost_ratio": {**summary(cost_ratio), "non_finite": int(np.sum(~np.isfinite(cost_ratio)))},
+        "episodes": pol.episodes,
+        "diverged_rate": float(np.mean(diverged(plant, pol.states, config.diverged_scale).any(axis=1))),
+        "states_visited": int(len(visited)),
+        "states_excluded_diverged": int(far.sum()),
+        "states_non_finite_control": int(bad_u.sum()),
+        "mpc_label_failures": int(np.sum(~lab_ok)),
+        "rmse_policy_states_without_worst_1pct": control_rmse(u_mpc[keep], u_nn[keep]),
+        "control_error": summary(err, (("median", 50), ("p99", 99))),
+    }
+
+
+def _latency(fn: Callable[[np.ndarray], object], states: np.ndarray, warmup: int = 3) -> np.ndarray:
+    for x in states[:warmup]:
+        fn(x)
+    times = np.empty(len(states))
+    for i, x in enumerate(states):
+        start = time.perf_counter()
+        fn(x)
+        times[i] = time.perf_counter() - start
+    return times
+
+
+def _timing(policy_act: PolicyAct, teacher: MPCTeacher, refs: Sequence[Rollout], config: EvaluationConfig) -> dict:
+    pool = np.concatenate([r.visited() for r in refs])
+    pool = pool[np.all(np.isfinite(pool), axis=1)]
+    n = min(config.timing_samples, len(pool))
+    if n == 0:
+        nan = {"median": float("nan"), "p95": float("nan")}
+        return {"mpc": nan, "policy": nan, "speedup_median": float("nan"), "samples": 0}
+    pick = np.random.default_rng([config.seed, 2]).choice(len(pool), size=n, replace=False)
+    states = pool[pick]
+    mpc_t = _latency(teacher.solve, states)
+    pol_t = mpc_t if isinstance(policy_act, str) else _latency(lambda x: policy_act(x[None, :]), states)
+    mpc_s, pol_s = summary(mpc_t), summary(pol_t)
+    return {"mpc": mpc_s, "policy": pol_s, "speedup_median": mpc_s["median"] / pol_s["median"], "samples": n}
+
+
+def evaluate(
+    policy_act: PolicyAct,
+    plant: Plant,
+    mpc_config: MPCConfig,
+    config: EvaluationConfig | None = None,
+    *,
+    executor: Executor | None = None,
+    reference_cache: bool = True,
+    cache_dir: str | Path | None = None,
+    simulator: Plant | None = None,
+    target_set: Sequence[float] | None = None,
+    states: dict[str, np.ndarray] | None = None,
+) -> Evaluation:
+    """Evaluate a policy against the MPC from the same initial states.
+
+    :param policy_act: batch controller ``(n, nx) -> (n, nu)`` (stateless; stepped for the whole
+        batch at once), or ``"mpc"`` to evaluate the MPC itself (its reference rollouts are the
+        policy's, so both RMSEs are exactly 0).
+    :param plant: the plant (the MPC's model; also the simulated plant unless ``simulator``).
+    :param mpc_config: the teacher's settings; labels and reference use this teacher.
+    :param config: sizes and seed (default :class:`EvaluationConfig`).
+    :param executor: runs MPC solves; default one of ``config.workers`` processes, closed after.
+    :param reference_cache: reuse MPC reference rollouts from the on-disk cache.
+    :param cache_dir: the cache directory (see :mod:`ampc.evaluate.reference`).
+    :param simulator: the simulated plant for a model mismatch.
+    :param target_set: target half-widths; default the plant's ``target_set``.
+    :param states: initial states by region, instead of :func:`evaluation_states`.
+    :returns: an :class:`Evaluation`: the ``metrics.json`` dict with ``.rollouts``.
+    """
+    from ampc.errors import AmpcError
+
+    if isinstance(policy_act, str) and policy_act != MPC:
+        raise AmpcError(f"unknown policy {policy_act!r}: pass a callable or 'mpc'")
+    config = config or EvaluationConfig()
+    states = states if states is not None else evaluation_states(plant, config)
+    target = target_half_widths(plant, target_set)
+    teacher = cached_teacher(plant, mpc_config)
+    own = executor is None
+    executor = executor or make_executor(config.workers)
+    mpc_m, pol_m, rollouts = {}, {}, {}
+    try:
+        for region, x0 in states.items():
+            ref = mpc_reference(plant, mpc_config, x0, config.steps, executor, cache=reference_cache,
+                                cache_dir=cache_dir, simulator=simulator)
+            pol = ref if isinstance(policy_act, str) else rollout(
+                policy_act, plant, x0, config.steps, simulator=simulator)
+            rollouts[region] = {"mpc": ref, "policy": pol}
+            mpc_m[region] = _mpc_region(plant, ref, target, teacher, config.diverged_scale)
+            pol_m[region] = _policy_region(plant, mpc_config, ref, pol, policy_act, executor, config,
+                                           target, teacher)
+    finally:
+        if own:
+            executor.close()
+    timing = _timing(policy_act, teacher, [r["mpc"] for r in rollouts.values()], config)
+    metrics = {
+        "plant": plant.name,
+        "evaluation": {
+            "episodes": {r: int(len(states.get(r, ()))) for r in ("inside", "outside")},
+            "steps": config.steps, "seed": config.seed, "timing_samples": timing.pop("samples"),
+            "target_set": target.tolist(), "diverged_scale": config.diverged_scale,
+            "simulator": None if simulator is None else simulator.describe(),
+        },
+        "mpc": mpc_m,
+        "policy": pol_m,
+        "time_per_step_s": timing,
+        "mpc_config": dataclasses.asdict(mpc_config),
+    }
+    return Evaluation(json_ready(metrics), rollouts, states)
