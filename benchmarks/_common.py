@@ -60,6 +60,14 @@ def _git_commit(root: Path) -> str | None:
         return None
 
 
+def load_average() -> list[float] | None:
+    """The 1, 5 and 15 minute load averages (other work on the machine skews timings)."""
+    try:
+        return [round(v, 2) for v in os.getloadavg()]
+    except (AttributeError, OSError):
+        return None
+
+
 def machine_info() -> dict[str, Any]:
     """Platform, CPU, Python and library versions, thread settings and the git commit."""
     cpu_model = None
@@ -83,6 +91,7 @@ def machine_info() -> dict[str, Any]:
         "python": sys.version.split()[0],
         "versions": {d: _version(d) for d in ("ampc", "casadi", "numpy", "scipy", "do-mpc")},
         "threads": {var: os.environ.get(var) for var in THREAD_VARS},
+        "load_average": load_average(),
         "git_commit": _git_commit(Path(__file__).resolve().parent.parent),
     }
 

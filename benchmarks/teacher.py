@@ -102,7 +102,9 @@ from ampc.parallel import cached_teacher, make_executor  # noqa: E402
 from ampc.plants import Plant, load_plant  # noqa: E402
 from ampc.sim import rollout  # noqa: E402
 from ampc.teacher import MPCConfig, MPCTeacher, lqr  # noqa: E402
-from benchmarks._common import RESULTS_DIR, command_line, machine_info, summarise, write_json  # noqa: E402
+from benchmarks._common import (  # noqa: E402
+    RESULTS_DIR, command_line, load_average, machine_info, summarise, write_json,
+)
 
 PLANT = "bicycle"
 
@@ -336,7 +338,7 @@ def print_tables(results: dict, n_states: int) -> None:
                   "1 thread)", title_justify="left")
     for col in ("config", "build s", "solve med ms", "p95", "max", "step med ms", "step p95",
                 "fail", "fallb.", "mean it", f"max|du| vs ipopt", f">{AGREE_TOL:g}", "step / fatrop"):
-        table.add_column(col, justify="left" if col == "config" else "right")
+        table.add_column(col, justify="left" if col == "config" else "right", no_wrap=col == "config")
     for name, r in runs.items():
         vs = r.get("vs_ipopt")
         ratio = r["step_wall_s"]["median"] / base["step_wall_s"]["median"] if base else float("nan")
@@ -398,6 +400,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
     output = args.output or RESULTS_DIR / ("teacher-quick.json" if args.quick else "teacher.json")
     plant = load_plant(PLANT)
+    load_at_start = load_average()
     started = time.perf_counter()
     cwd = os.getcwd()
     # JIT writes its C sources and shared objects to the working directory: keep them out of the tree.
@@ -471,6 +474,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     results["total_runtime_s"] = time.perf_counter() - started
     results["machine"] = machine_info()
+    results["machine"]["load_average_at_start"] = load_at_start
     results["command"] = command_line()
     print_tables(results, n_states)
     path = write_json(output.stem, results, output.parent)

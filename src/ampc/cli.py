@@ -174,24 +174,13 @@ def label(
 def main() -> None:
     """Entry point: user mistakes print one line and exit non-zero, without a traceback."""
     try:
-        app(standalone_mode=False)
+        app()  # standalone mode: usage errors print a short message and exit 2
     except AmpcError as exc:
         err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
         sys.exit(2)
     except KeyboardInterrupt:
         err_console.print("[bold red]interrupted[/]: finished chunks are saved; rerun the same command to resume")
         sys.exit(130)
-    except SystemExit:
-        raise
-    except Exception as exc:  # click's usage errors come through standalone_mode=False
-        import click
-
-        if isinstance(exc, click.exceptions.ClickException):
-            exc.show()
-            sys.exit(exc.exit_code)
-        if isinstance(exc, click.exceptions.Abort):
-            sys.exit(1)
-        raise
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ STEPS = 10
 
 @pytest.fixture
 def counted(monkeypatch):
-    calls = []
+    calls = []  # episodes per computed task
     real = reference._rollout_task
 
     def task(args):
@@ -56,7 +56,7 @@ def test_cache_off_always_computes(tmp_path, counted):
     plant, ex = make_bicycle(), make_executor(1)
     mpc_reference(plant, MPCConfig(), X0, STEPS, ex, cache=False, cache_dir=tmp_path)
     mpc_reference(plant, MPCConfig(), X0, STEPS, ex, cache=False, cache_dir=tmp_path)
-    assert len(counted) == 2 and not list(tmp_path.iterdir())
+    assert sum(counted) == 2 * len(X0) and not list(tmp_path.iterdir())
 
 
 def test_cache_file_loads_without_pickle_and_damage_is_recomputed(tmp_path, counted):
@@ -69,7 +69,7 @@ def test_cache_file_loads_without_pickle_and_damage_is_recomputed(tmp_path, coun
     assert load_rollout(path).labels.controls.shape == (2 * STEPS, 2)
     path.write_bytes(b"not a zip file")
     ro = mpc_reference(plant, MPCConfig(), X0, STEPS, ex, cache_dir=tmp_path)
-    assert len(counted) == 2 and ro.states.shape == (2, STEPS + 1, 4)
+    assert sum(counted) == 2 * len(X0) and ro.states.shape == (2, STEPS + 1, 4)
     assert load_rollout(path).states.shape == (2, STEPS + 1, 4)
 
 
