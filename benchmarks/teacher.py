@@ -14,7 +14,9 @@ What is measured
 (IPOPT) is run in closed loop for ``--steps`` steps with :func:`ampc.sim.rollout`.  The visited
 states (``episodes x steps`` of them) are the benchmark set: every solver below solves exactly
 these states, in closed-loop order (episode by episode, step by step), so that timings and
-first controls can be compared state by state.
+first controls can be compared state by state.  The configurations take turns episode by episode
+(see :func:`measure`), so that other load on the machine affects them alike; the ratios are
+therefore more trustworthy than the absolute times on a shared machine.
 
 **1. Per-solve time of ampc's teacher**, for each solver configuration (``--solvers``):
 
@@ -30,7 +32,9 @@ solve, unpacking: the per-step cost a controller pays); failures (``success`` Fa
 fallback); fallbacks (labels produced by the fallback solver); mean iterations; the build time of
 the teacher (``MPCTeacher(...)``, dominated by the C compiler for JIT); and the agreement of the
 first control with the IPOPT configuration at the same state (max |du|, number of states with
-|du| > 1e-6, and the worst few states).  One untimed warm-up solve precedes each measurement.
+|du| > 1e-6, and the worst few states with ampc's OCP cost of both predicted control sequences,
+which tells a different local minimum from a discretisation difference).  One untimed warm-up
+solve precedes each measurement.
 
 **2. Labels per second** of the default teacher (``--label-solver``) on ``--label-states``
 random inside states (seed + 1), split into chunks of ``--chunk`` states and labelled through
@@ -62,8 +66,9 @@ Variants (``--dompc``):
   (do-mpc's warm start); at each episode start the guess is reset (x0 everywhere, u = 0);
 * ``cold``        -- the guess is reset to do-mpc's ``set_initial_guess()`` (x0 everywhere,
   u = 0, slacks 0) before *every* step, so each step is independent of the last;
-* ``warm-expand`` -- as ``warm`` with ``nlpsol_opts["expand"] = True`` (SX instead of do-mpc's
-  default MX evaluation of the NLP), to separate do-mpc's overhead from IPOPT's;
+* ``warm-expand`` -- as ``warm`` with ``nlpsol_opts["expand"] = True`` (ampc expands, do-mpc
+  does not by default; with an SX model do-mpc's NLP is already SX, so this should change
+  little -- it checks that no speed is left on the table by do-mpc's defaults);
 * ``warm-rk4``    -- as ``warm`` with a *discrete* do-mpc model whose map is ampc's RK4
   ``plant.discrete``: not do-mpc's default discretisation, but the same NLP as ampc's up to the
   soft-constraint mapping above, so its first controls should match ampc-IPOPT closely (a check
@@ -86,6 +91,7 @@ from benchmarks._common import single_thread
 single_thread()  # before NumPy / CasADi are imported
 
 import argparse  # noqa: E402
+import gc  # noqa: E402
 import os  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
@@ -123,19 +129,29 @@ WORST = 5  # worst-disagreement states kept in the JSON
 
 
 @dataclass
+class Step:
+    """The record of one solve."""
+
+    solve_time_s: float  # the solver's own time (ampc: Solution.solve_time_s; do-mpc: t_wall_total)
+    step_wall_s: float  # wall time of the call a controller makes (teacher.solve / mpc.make_step)
+    success: bool
+    iterations: int
+    control: np.ndarray  # first control
+    cost: float  # ampc's OCP cost of the solver's predicted control sequence from this state
+    solver: str  # solver that produced the control
+    status: str
+
+
+@dataclass
 class Run:
-    """The per-state record of one solver configuration over the benchmark states."""
+    """The per-state records of one solver configuration over the benchmark states."""
 
     name: str
     build_time_s: float
-    solve_time_s: np.ndarray  # the solver's own time (ampc: Solution.solve_time_s; do-mpc: t_wall_total)
-    step_wall_s: np.ndarray  # wall time of the call a controller makes (solve() / make_step)
-    success: np.ndarray
-    iterations: np.ndarray
-    controls: np.ndarray  # (n, nu) first controls
-    cost: np.ndarray
-    solver: np.ndarray  # solver that produced each control
-    status: np.ndarray
+    steps: list[Step]
+
+    def column(self, field: str, dtype: Any = None) -> np.ndarray:
+        return np.array([getattr(s, field) for s in self.steps], dtype=dtype)
 
 
 # ---------------------------------------------------------------------------- trajectories
@@ -145,27 +161,54 @@ def reference_states(teacher: MPCTeacher, episodes: int, steps: int, seed: int) 
     return rollout(teacher.label, teacher.plant, x0, steps).states[:, :-1]
 
 
+def ocp_cost_function(teacher: MPCTeacher) -> Any:
+    """``cost(x0, U)``: ampc's OCP objective of the control sequence ``U`` (nu, N) from ``x0``.
+
+    States follow the RK4 map and each slack is at its optimal value max(0, x - high, low - x).
+    For ampc's solutions this is ``Solution.cost`` up to IPOPT's ``bound_relax_factor`` (its
+    slacks sit at about -1e-8, which lowers ``Solution.cost`` by ~1e-8 * rho1 * N * nx = 8e-5);
+    for do-mpc it scores the predicted control sequence on ampc's OCP, which tells which local
+    minimum is cheaper.
+    """
+    import casadi as ca
+
+    plant, cfg = teacher.plant, teacher.config
+    x0 = ca.SX.sym("x0", plant.nx)
+    us = ca.SX.sym("U", plant.nu, cfg.horizon)
+    lo, hi = ca.DM(plant.state_low), ca.DM(plant.state_high)
+    x, cost = x0, 0
+    for k in range(cfg.horizon):
+        u = us[:, k]
+        cost += ca.bilin(ca.DM(teacher.q), x) + ca.bilin(ca.DM(teacher.r), u)
+        x = plant.discrete(x, u)
+        slack = ca.fmax(0, ca.fmax(x - hi, lo - x))
+        cost += cfg.slack_quadratic * ca.sumsqr(slack) + cfg.slack_linear * ca.sum1(slack)
+    cost += ca.bilin(ca.DM(teacher.P), x)
+    return ca.Function("ocp_cost", [x0, us], [cost])
+
+
 # ---------------------------------------------------------------------------- 1. ampc
-def time_ampc(name: str, plant: Plant, config: MPCConfig, states: np.ndarray) -> Run:
-    """Build the teacher, then solve every state of ``states`` (episodes, steps, nx) in order."""
-    start = time.perf_counter()
-    teacher = MPCTeacher(plant, config)
-    build = time.perf_counter() - start
-    flat = states.reshape(-1, plant.nx)
-    teacher.solve(flat[0])  # warm-up, untimed
-    sols, walls = [], np.empty(len(flat))
-    for i, x in enumerate(flat):
+class AmpcBench:
+    """ampc's teacher under one configuration: ``step(x)`` times one ``teacher.solve(x)``."""
+
+    def __init__(self, name: str, plant: Plant, config: MPCConfig) -> None:
+        self.name = name
+        start = time.perf_counter()
+        self.teacher = MPCTeacher(plant, config)
+        self.build_time_s = time.perf_counter() - start
+        self.cost = ocp_cost_function(self.teacher)
+
+    def start_episode(self, x0: np.ndarray) -> None:
+        """ampc never warm-starts: nothing carries over between solves."""
+
+    def step(self, x: np.ndarray) -> Step:
         t0 = time.perf_counter()
-        sols.append(teacher.solve(x))
-        walls[i] = time.perf_counter() - t0
-    return Run(
-        name=name, build_time_s=build,
-        solve_time_s=np.array([s.solve_time_s for s in sols]), step_wall_s=walls,
-        success=np.array([s.success for s in sols]), iterations=np.array([s.iterations for s in sols]),
-        controls=np.array([s.control for s in sols]), cost=np.array([s.cost for s in sols]),
-        solver=np.array([s.solver for s in sols], dtype=object),
-        status=np.array([s.status for s in sols], dtype=object),
-    )
+        sol = self.teacher.solve(x)
+        wall = time.perf_counter() - t0
+        # The cost is re-evaluated with ocp_cost_function (not Solution.cost) so that every
+        # configuration, do-mpc included, is scored by the same function.
+        return Step(sol.solve_time_s, wall, sol.success, sol.iterations, sol.control,
+                    float(self.cost(x, sol.controls.T)), sol.solver, sol.status)
 
 
 # ---------------------------------------------------------------------------- 3. do-mpc
@@ -218,54 +261,88 @@ def build_dompc(plant: Plant, teacher: MPCTeacher, *, expand: bool = False, rk4:
     return mpc
 
 
-def _dompc_reset_guess(mpc: Any, x0: np.ndarray) -> None:
-    """do-mpc's own cold initial guess: x0 at every node, u = 0, everything else 0."""
-    import casadi as ca
+class DompcBench:
+    """do-mpc on the same OCP: ``step(x)`` times one ``mpc.make_step(x)``.
 
-    mpc.opt_x_num.master = ca.DM.zeros(mpc.opt_x_num.shape[0])
-    mpc.x0 = x0
-    mpc.u0 = np.zeros(mpc.model.n_u)
-    mpc.set_initial_guess()
+    :param variant: ``warm``, ``cold``, ``warm-expand`` or ``warm-rk4`` (module docstring).
+    """
+
+    def __init__(self, name: str, plant: Plant, teacher: MPCTeacher, variant: str) -> None:
+        self.name, self.plant = name, plant
+        self.cold = variant == "cold"
+        start = time.perf_counter()
+        with warnings.catch_warnings():
+            # do-mpc's setup() calls np.any on casadi values: casadi 3.8 prints a notice about it.
+            warnings.filterwarnings("ignore", message=r"\s*casadi: a numpy function", category=FutureWarning)
+            self.mpc = build_dompc(plant, teacher, expand=variant.endswith("expand"),
+                                   rk4=variant.endswith("rk4"))
+        self.build_time_s = time.perf_counter() - start
+        self.cost = ocp_cost_function(teacher)
+
+    def _reset_guess(self, x0: np.ndarray) -> None:
+        """do-mpc's own cold initial guess: x0 at every node, u = 0, everything else 0."""
+        import casadi as ca
+
+        mpc = self.mpc
+        mpc.opt_x_num.master = ca.DM.zeros(mpc.opt_x_num.shape[0])
+        mpc.x0 = x0
+        mpc.u0 = np.zeros(mpc.model.n_u)
+        mpc.set_initial_guess()
+
+    def start_episode(self, x0: np.ndarray) -> None:
+        """A new episode: clear do-mpc's history and start from its cold guess."""
+        self.mpc.reset_history()
+        self._reset_guess(x0)
+
+    def step(self, x: np.ndarray) -> Step:
+        mpc = self.mpc
+        if self.cold:
+            self._reset_guess(x)
+        t0 = time.perf_counter()
+        u = mpc.make_step(x)
+        wall = time.perf_counter() - t0
+        stats = mpc.solver_stats
+        n = mpc.settings.n_horizon
+        useq = np.hstack([np.asarray(mpc.opt_x_num["_u", k, 0]).reshape(-1, 1) for k in range(n)])
+        success = bool(stats["success"])
+        return Step(float(stats["t_wall_total"]), wall, success, int(stats["iter_count"]),
+                    np.asarray(u, dtype=float).ravel(), float(self.cost(x, useq)), "do-mpc/ipopt",
+                    "ok" if success else str(stats["return_status"]))
 
 
-def time_dompc(name: str, plant: Plant, teacher: MPCTeacher, states: np.ndarray, variant: str) -> Run:
-    """Time ``make_step`` along ``states`` (episodes, steps, nx); see the module docstring."""
-    start = time.perf_counter()
-    mpc = build_dompc(plant, teacher, expand=variant.endswith("expand"), rk4=variant.endswith("rk4"))
-    build = time.perf_counter() - start
-    cold = variant == "cold"
-    _dompc_reset_guess(mpc, states[0, 0])
-    mpc.make_step(states[0, 0])  # warm-up, untimed
-    rows = []
-    for episode in states:
-        mpc.reset_history()
-        for t, x in enumerate(episode):
-            if t == 0 or cold:
-                _dompc_reset_guess(mpc, x)
-            t0 = time.perf_counter()
-            u = mpc.make_step(x)
-            wall = time.perf_counter() - t0
-            stats = mpc.solver_stats
-            rows.append((wall, float(stats["t_wall_total"]), bool(stats["success"]), int(stats["iter_count"]),
-                         np.asarray(u).ravel(), str(stats["return_status"])))
-    wall, solve, success, iters, u, status = zip(*rows)
-    n = len(rows)
-    return Run(
-        name=name, build_time_s=build, solve_time_s=np.array(solve), step_wall_s=np.array(wall),
-        success=np.array(success), iterations=np.array(iters), controls=np.array(u),
-        cost=np.full(n, np.nan), solver=np.full(n, "do-mpc/ipopt", dtype=object),
-        status=np.array(["ok" if ok else st for ok, st in zip(success, status)], dtype=object),
-    )
+def measure(benches: list[Any], states: np.ndarray) -> dict[str, Run]:
+    """Solve every state of ``states`` (episodes, steps, nx) with every bench.
+
+    The benches take turns episode by episode (in an order rotated every episode), so that a
+    change of load on the machine during the run affects all of them alike; within an episode each
+    bench solves the states in closed-loop order (what do-mpc's warm start relies on).  One
+    untimed warm-up step per bench precedes the measurement.
+    """
+    for b in benches:
+        b.start_episode(states[0, 0])
+        b.step(states[0, 0])
+    records: dict[str, list[Step]] = {b.name: [None] * states.shape[0] * states.shape[1] for b in benches}
+    for e, episode in enumerate(states):
+        k = e % len(benches)
+        for b in benches[k:] + benches[:k]:
+            b.start_episode(episode[0])
+            for t, x in enumerate(episode):
+                records[b.name][e * states.shape[1] + t] = b.step(x)
+    return {b.name: Run(b.name, b.build_time_s, records[b.name]) for b in benches}
 
 
 # ---------------------------------------------------------------------------- 2. labels/s
-def _label_chunk(task: tuple[str, MPCConfig, np.ndarray]) -> tuple[int, int, float]:
-    """Worker task: label one chunk with this process's cached teacher.
-
-    Returns (labels, failures, summed solve time)."""
+def _label_chunk(task: tuple[str, MPCConfig, np.ndarray]) -> dict[str, float]:
+    """Worker task: label one chunk with this process's cached teacher; return its counts."""
     plant_name, config, chunk = task
     labels = cached_teacher(load_plant(plant_name), config).label(chunk)
-    return len(labels), int((~labels.success).sum()), float(labels.solve_time_s.sum())
+    return {
+        "states": len(labels),
+        "failures": int((~labels.success).sum()),
+        "fallbacks": int((labels.solver != config.solver).sum()),
+        "iterations": int(labels.iterations.clip(min=0).sum()),
+        "solve_time_s": float(labels.solve_time_s.sum()),
+    }
 
 
 def labels_per_second(config: MPCConfig, n_states: int, chunk: int, workers: int, seed: int) -> dict:
@@ -280,42 +357,53 @@ def labels_per_second(config: MPCConfig, n_states: int, chunk: int, workers: int
     finally:
         executor.close()
     elapsed = time.perf_counter() - start
-    done = sum(r[0] for r in results)
+    total = {k: sum(r[k] for r in results) for k in results[0]} if results else {}
+    done = total.get("states", 0)
     return {
         "workers": workers, "states": done, "chunks": len(tasks), "chunk": chunk,
         "elapsed_s": elapsed, "labels_per_s": done / elapsed,
-        "failures": sum(r[1] for r in results), "summed_solve_time_s": sum(r[2] for r in results),
+        "failures": total.get("failures", 0), "fallbacks": total.get("fallbacks", 0),
+        "mean_iterations": total.get("iterations", 0) / max(done, 1),
+        "summed_solve_time_s": total.get("solve_time_s", 0.0),
     }
 
 
 # ---------------------------------------------------------------------------- summaries
-def summarise_run(run: Run, ref: Run | None, solver_name: str | None) -> dict:
-    """JSON summary of one run; ``ref`` is the IPOPT run for the control agreement."""
+def summarise_run(run: Run, ref: Run | None, solver_name: str | None, steps: int) -> dict:
+    """JSON summary of one run; ``ref`` is the IPOPT run for the control agreement.
+
+    ``steps`` (per episode) locates the worst states as (episode, step)."""
+    success, iterations = run.column("success", bool), run.column("iterations")
+    solver, status = run.column("solver", object), run.column("status", object)
     out: dict[str, Any] = {
         "build_time_s": run.build_time_s,
-        "solve_time_s": summarise(run.solve_time_s),
-        "step_wall_s": summarise(run.step_wall_s),
-        "failures": int((~run.success).sum()),
-        "mean_iterations": float(run.iterations[run.iterations >= 0].mean()),
-        "statuses": dict(Counter(run.status.tolist())),
+        "solve_time_s": summarise(run.column("solve_time_s")),
+        "step_wall_s": summarise(run.column("step_wall_s")),
+        "failures": int((~success).sum()),
+        "mean_iterations": float(iterations[iterations >= 0].mean()),
+        "statuses": dict(Counter(status.tolist())),
     }
     if solver_name is not None:
-        out["fallbacks"] = int((run.solver != solver_name).sum())
-        out["produced_by"] = dict(Counter(run.solver.tolist()))
+        out["fallbacks"] = int((solver != solver_name).sum())
+        out["produced_by"] = dict(Counter(solver.tolist()))
     if ref is not None and ref is not run:
-        both = run.success & ref.success
-        du = np.max(np.abs(run.controls - ref.controls), axis=1)
-        du = np.where(both, du, np.nan)
+        u, u_ref = run.column("control", float), ref.column("control", float)
+        cost, cost_ref = run.column("cost", float), ref.column("cost", float)
+        both = success & ref.column("success", bool)
+        du = np.where(both, np.max(np.abs(u - u_ref), axis=1), np.nan)
         worst = np.argsort(-np.nan_to_num(du, nan=-1.0))[:WORST]
+        far = both & (du > 1e-2)  # a different local minimum, not a discretisation difference
         out["vs_ipopt"] = {
             "compared": int(both.sum()),
             "max_abs_du": float(np.nanmax(du)) if both.any() else float("nan"),
             "median_abs_du": float(np.nanmedian(du)) if both.any() else float("nan"),
             f"n_above_{AGREE_TOL:g}": int((du > AGREE_TOL).sum()),
+            "n_above_1e-2": int(far.sum()),
+            "n_above_1e-2_cheaper_than_ipopt": int((far & (cost < cost_ref - 1e-9 * np.abs(cost_ref))).sum()),
             "worst": [
-                {"index": int(i), "abs_du": float(du[i]), "u": run.controls[i].tolist(),
-                 "u_ipopt": ref.controls[i].tolist(), "cost": float(run.cost[i]),
-                 "cost_ipopt": float(ref.cost[i]), "solver": str(run.solver[i])}
+                {"episode": int(i) // steps, "step": int(i) % steps, "abs_du": float(du[i]),
+                 "u": u[i].tolist(), "u_ipopt": u_ref[i].tolist(), "ocp_cost": float(cost[i]),
+                 "ocp_cost_ipopt": float(cost_ref[i]), "solver": str(solver[i])}
                 for i in worst if np.isfinite(du[i]) and du[i] > AGREE_TOL
             ],
         }
@@ -356,13 +444,18 @@ def print_tables(results: dict, n_states: int) -> None:
 
     if results.get("labels"):
         lt = Table(title=f"Labels per second ({results['labels_config']}, end to end)", title_justify="left")
-        for col in ("workers", "states", "elapsed s", "labels/s", "failures", "vs 1 worker"):
+        for col in ("workers", "states", "elapsed s", "labels/s", "failures", "fallbacks", "mean it",
+                    "vs 1 worker", "mean solve ms"):
             lt.add_column(col, justify="right")
         for row in results["labels"]:
             lt.add_row(str(row["workers"]), str(row["states"]), f"{row['elapsed_s']:.2f}",
-                       f"{row['labels_per_s']:.1f}", str(row["failures"]),
-                       f"{row.get('speedup_vs_1', float('nan')):.2f}")
+                       f"{row['labels_per_s']:.1f}", str(row["failures"]), str(row["fallbacks"]),
+                       f"{row['mean_iterations']:.1f}",
+                       f"{row.get('speedup_vs_1', float('nan')):.2f}",
+                       _ms(row["summed_solve_time_s"] / max(row["states"], 1)))
         console.print(lt)
+        console.print("mean solve = summed Solution.solve_time_s / labels, inside the workers: if it grows "
+                      "with the worker count, the cores are shared with other work.")
     for name, ratio in results.get("dompc_ratios", {}).items():
         console.print(f"{name} / ampc-fatrop (medians): make_step/solve() wall {ratio['step_wall']:.2f}x, "
                       f"IPOPT t_wall_total/solve_time_s {ratio['solve_time']:.2f}x")
@@ -396,6 +489,79 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+def run_benchmark(args: argparse.Namespace, plant: Plant) -> dict:
+    """Parts 1-3 of the module docstring; returns the results (without machine info)."""
+    ref_teacher = MPCTeacher(plant, CONFIGS[REFERENCE])
+    states = reference_states(ref_teacher, args.episodes, args.steps, args.seed)
+    n_states = states.shape[0] * states.shape[1]
+    benches: list[Any] = []
+    for name in args.solvers:
+        print(f"[build] ampc {name}", flush=True)
+        benches.append(AmpcBench(name, plant, CONFIGS[name]))
+    dompc_names = []
+    if args.dompc:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "opcua feature is not available"
+            import do_mpc
+        for variant in args.dompc:
+            print(f"[build] do-mpc {variant}", flush=True)
+            benches.append(DompcBench(f"do-mpc {variant}", plant, ref_teacher, variant))
+            dompc_names.append(f"do-mpc {variant}")
+    print(f"[measure] {len(benches)} configurations x {n_states} states, interleaved by episode",
+          flush=True)
+    runs = measure(benches, states)
+    ref = runs[REFERENCE]
+    results: dict[str, Any] = {
+        "plant": PLANT, "horizon": ref_teacher.config.horizon,
+        "states": {"episodes": args.episodes, "steps": args.steps, "seed": args.seed,
+                   "region": "inside", "generated_by": f"ampc {REFERENCE} closed loop"},
+        "configs": {name: asdict(CONFIGS[name]) for name in args.solvers},
+        "ampc": {name: summarise_run(runs[name], ref, CONFIGS[name].solver, args.steps)
+                 for name in args.solvers},
+    }
+    if dompc_names:
+        results["dompc_version"] = do_mpc.__version__
+        results["dompc"] = {n: summarise_run(runs[n], ref, None, args.steps) for n in dompc_names}
+        base = results["ampc"].get(BASELINE)
+        results["dompc_ratios"] = {
+            n: {
+                "step_wall": d["step_wall_s"]["median"] / base["step_wall_s"]["median"],
+                "solve_time": d["solve_time_s"]["median"] / base["solve_time_s"]["median"],
+                "step_wall_p95": d["step_wall_s"]["p95"] / base["step_wall_s"]["p95"],
+            }
+            for n, d in results["dompc"].items()
+        } if base else {}
+        results["dompc_settings"] = {
+            "n_horizon": ref_teacher.config.horizon, "t_step": plant.dt,
+            "state_discretization": "collocation", "collocation_type": "radau",
+            "collocation_deg": 2, "collocation_ni": 1, "nl_cons_check_colloc_points": False,
+            "soft_constraints": "set_nl_cons(x-high<=0 and low-x<=0, soft_constraint=True, "
+                                "penalty_term_cons=slack_linear) on x_0..x_{N-1}; "
+                                "slack_quadratic*|max(0,x-high,low-x)|^2 in lterm and mterm",
+            "ipopt": {"tol": ref_teacher.config.tol, "max_iter": ref_teacher.config.max_iter,
+                      "print_level": 0, "linear_solver": "mumps (casadi default)"},
+            "rterm": 0.0,
+            "warm_start": "do-mpc default (previous solution as the primal guess); "
+                          "reset to x0 / u=0 at each episode start",
+        }
+    benches.clear()  # free the solvers (JIT ones delete their files) before forking workers
+    gc.collect()
+
+    results["labels_config"] = args.label_solver
+    results["labels"] = []
+    for workers in sorted(set(args.workers), reverse=True):
+        print(f"[labels] {workers} worker(s): {args.label_states} states ...", flush=True)
+        results["labels"].append(
+            labels_per_second(CONFIGS[args.label_solver], args.label_states, args.chunk, workers,
+                              args.seed + 1))
+    results["labels"].sort(key=lambda r: r["workers"])
+    one = next((r for r in results["labels"] if r["workers"] == 1), None)
+    for row in results["labels"]:
+        if one:
+            row["speedup_vs_1"] = row["labels_per_s"] / one["labels_per_s"]
+    return results
+
+
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
     output = args.output or RESULTS_DIR / ("teacher-quick.json" if args.quick else "teacher.json")
@@ -407,68 +573,8 @@ def main(argv: list[str] | None = None) -> dict:
     with tempfile.TemporaryDirectory(prefix="ampc-bench-") as scratch:
         os.chdir(scratch)
         try:
-            ref_teacher = MPCTeacher(plant, CONFIGS[REFERENCE])
-            states = reference_states(ref_teacher, args.episodes, args.steps, args.seed)
-            n_states = states.shape[0] * states.shape[1]
-            runs: dict[str, Run] = {}
-            for name in args.solvers:
-                print(f"[ampc] {name}: {n_states} solves ...", flush=True)
-                runs[name] = time_ampc(name, plant, CONFIGS[name], states)
-            ref = runs[REFERENCE]
-            results: dict[str, Any] = {
-                "plant": PLANT, "horizon": ref_teacher.config.horizon,
-                "states": {"episodes": args.episodes, "steps": args.steps, "seed": args.seed,
-                           "region": "inside", "generated_by": f"ampc {REFERENCE} closed loop"},
-                "configs": {name: asdict(CONFIGS[name]) for name in args.solvers},
-                "ampc": {name: summarise_run(r, ref, CONFIGS[name].solver) for name, r in runs.items()},
-            }
-
-            if args.dompc:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")  # "opcua feature is not available"
-                    import do_mpc
-
-                results["dompc_version"] = do_mpc.__version__
-                results["dompc"], results["dompc_ratios"] = {}, {}
-                base = results["ampc"].get(BASELINE)
-                for variant in args.dompc:
-                    name = f"do-mpc {variant}"
-                    print(f"[do-mpc] {variant}: {n_states} make_step ...", flush=True)
-                    with warnings.catch_warnings():
-                        warnings.simplefilter("ignore")
-                        run = time_dompc(name, plant, ref_teacher, states, variant)
-                    results["dompc"][name] = summarise_run(run, ref, None)
-                    if base:
-                        summary = results["dompc"][name]
-                        results["dompc_ratios"][name] = {
-                            "step_wall": summary["step_wall_s"]["median"] / base["step_wall_s"]["median"],
-                            "solve_time": summary["solve_time_s"]["median"] / base["solve_time_s"]["median"],
-                            "step_wall_p95": summary["step_wall_s"]["p95"] / base["step_wall_s"]["p95"],
-                        }
-                results["dompc_settings"] = {
-                    "n_horizon": ref_teacher.config.horizon, "t_step": plant.dt,
-                    "state_discretization": "collocation", "collocation_type": "radau",
-                    "collocation_deg": 2, "collocation_ni": 1, "nl_cons_check_colloc_points": False,
-                    "soft_constraints": "set_nl_cons(x-high<=0 and low-x<=0, soft_constraint=True, "
-                                        "penalty_term_cons=slack_linear) on x_0..x_{N-1}; "
-                                        "slack_quadratic*|max(0,x-high,low-x)|^2 in lterm and mterm",
-                    "ipopt": {"tol": ref_teacher.config.tol, "max_iter": ref_teacher.config.max_iter,
-                              "print_level": 0, "linear_solver": "mumps (casadi default)"},
-                    "rterm": 0.0,
-                }
-
-            results["labels_config"] = args.label_solver
-            results["labels"] = []
-            for workers in sorted(set(args.workers), reverse=True):
-                print(f"[labels] {workers} worker(s): {args.label_states} states ...", flush=True)
-                results["labels"].append(
-                    labels_per_second(CONFIGS[args.label_solver], args.label_states, args.chunk, workers,
-                                      args.seed + 1))
-            results["labels"].sort(key=lambda r: r["workers"])
-            one = next((r for r in results["labels"] if r["workers"] == 1), None)
-            for row in results["labels"]:
-                if one:
-                    row["speedup_vs_1"] = row["labels_per_s"] / one["labels_per_s"]
+            results = run_benchmark(args, plant)
+            gc.collect()  # JIT teachers remove their C files and .so while the scratch folder exists
         finally:
             os.chdir(cwd)
 
@@ -476,7 +582,7 @@ def main(argv: list[str] | None = None) -> dict:
     results["machine"] = machine_info()
     results["machine"]["load_average_at_start"] = load_at_start
     results["command"] = command_line()
-    print_tables(results, n_states)
+    print_tables(results, args.episodes * args.steps)
     path = write_json(output.stem, results, output.parent)
     print(f"wrote {path}")
     return results

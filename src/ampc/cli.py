@@ -171,6 +171,142 @@ def label(
     _failures_exit(failed, len(x), dict(zip(vals, cnt.tolist())), allow_failures, str(out))
 
 
+# ---------------------------------------------------------------------- learning
+CONFIG = typer.Option(None, "--config", help="Experiment TOML file (see configs/report/); its defaults are in ampc.config.")
+DATA_ROOT = typer.Option(None, "--data-root", help="Folder of shared MPC data sets (default: RUN/data).")
+
+
+def _load_experiment(config: Optional[Path], learner: Optional[str] = None):
+    from ampc.config import ExperimentConfig, load_config
+
+    cfg = load_config(config) if config is not None else ExperimentConfig()
+    if learner is not None and cfg.learner != learner:
+        if config is not None and learner == "dagger":
+            raise AmpcError(f"{config} is a {cfg.learner!r} experiment; run it with `ampc train --config`")
+        if config is not None and cfg.learner == "dagger":
+            raise AmpcError(f"{config} is a DAgger experiment; run it with `ampc dagger --config`")
+        cfg = cfg.with_updates(learner=learner)
+    return cfg
+
+
+def _summary_table(metrics: dict, title: str) -> Table:
+    table = Table(title=title, title_justify="left")
+    for col in ("region", "MPC success", "policy success", "RMSE (policy states)", "RMSE (MPC states)", "cost ratio (median)"):
+        table.add_column(col, justify="right")
+    for region, pol in metrics.get("policy", {}).items():
+        fmt = lambda v: "-" if v is None else f"{v:.4g}"  # noqa: E731
+        table.add_row(region, fmt(metrics["mpc"][region]["success_rate"]), fmt(pol["success_rate"]),
+                      fmt(pol["rmse_policy_states"]), fmt(pol["rmse_expert_states"]),
+                      fmt((pol.get("cost_ratio") or {}).get("median")))
+    return table
+
+
+@app.command()
+def train(
+    out: Path = typer.Option(..., "--out", help="Run directory to write (config.toml, policy/, metrics.json, report.html)."),
+    data: Optional[Path] = typer.Option(None, "--data", help="Train on this existing data set (from `ampc collect`) instead of collecting."),
+    config: Optional[Path] = CONFIG,
+    data_root: Optional[Path] = DATA_ROOT,
+    workers: Optional[int] = WORKERS, backend: str = BACKEND, address: Optional[str] = ADDRESS, quiet: bool = QUIET,
+) -> None:
+    """Behaviour cloning (plain or perturbed, per the config): data, training, evaluation, report."""
+    from ampc.experiment import run_experiment, train_on_dataset
+
+    cfg = _load_experiment(config)
+    if cfg.learner == "dagger":
+        raise AmpcError(f"{config} is a DAgger experiment; run it with `ampc dagger --config {config}`")
+    if data is not None:
+        metrics = train_on_dataset(cfg, data, out, workers=workers, backend=backend, address=address, progress=not quiet)
+    else:
+        metrics = run_experiment(cfg, out, data_root=data_root, workers=workers, backend=backend, address=address,
+                                 progress=not quiet)
+    console.print(_summary_table(metrics, f"{cfg.name}: {out}"))
+    console.print(f"report: {out / 'report.html'}")
+
+
+@app.command()
+def dagger(
+    config: Optional[Path] = CONFIG,
+    out: Path = typer.Option(..., "--out", help="Run directory (resumed from the last finished iteration if it exists)."),
+    workers: Optional[int] = WORKERS, backend: str = BACKEND, address: Optional[str] = ADDRESS, quiet: bool = QUIET,
+) -> None:
+    """DAgger with the MPC as expert: D0, then N iterations of rollout, label, aggregate, retrain."""
+    from ampc.experiment import run_experiment
+
+    cfg = _load_experiment(config, "dagger")
+    metrics = run_experiment(cfg, out, workers=workers, backend=backend, address=address, progress=not quiet)
+    table = Table(title="DAgger: control RMSE on the policy's own states", title_justify="left")
+    for col in ("iteration", "labels", "RMSE inside", "RMSE outside", "success inside", "success outside"):
+        table.add_column(col, justify="right")
+    fmt = lambda v: "-" if v is None else f"{v:.4g}"  # noqa: E731
+    for r in metrics["dagger"]:
+        table.add_row(str(r["iteration"]), str(r["labels"]), fmt(r["rmse_inside"]), fmt(r["rmse_outside"]),
+                      fmt(r["success_inside"]), fmt(r["success_outside"]))
+    console.print(table)
+    console.print(f"report: {out / 'report.html'}")
+
+
+@app.command()
+def evaluate(
+    policy: Path = typer.Option(..., "--policy", help="A run directory (with policy/ and config.toml) or a policy folder."),
+    out: Path = typer.Option(..., "--out", help="Directory for metrics.json, plots and report.html."),
+    config: Optional[Path] = typer.Option(None, "--config", help="Experiment TOML for the teacher and evaluation settings (default: the run's config.toml)."),
+    episodes_inside: Optional[int] = typer.Option(None, "--episodes-inside", min=0, help="Evaluation episodes from inside the box."),
+    episodes_outside: Optional[int] = typer.Option(None, "--episodes-outside", min=0, help="Evaluation episodes from outside the box."),
+    steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Steps per evaluation episode."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the evaluation's initial states."),
+    workers: Optional[int] = WORKERS, backend: str = BACKEND, address: Optional[str] = ADDRESS,
+) -> None:
+    """Evaluate a policy in closed loop against the MPC (SPEC section 5) and write a report."""
+    from ampc.experiment import evaluate_run
+
+    overrides = {k: v for k, v in dict(episodes_inside=episodes_inside, episodes_outside=episodes_outside,
+                                       steps=steps, seed=seed).items() if v is not None}
+    metrics = evaluate_run(policy, out, config=config, evaluation=overrides, workers=workers, backend=backend,
+                           address=address)
+    console.print(_summary_table(metrics, f"evaluation of {policy}"))
+    console.print(f"report: {out / 'report.html'}")
+
+
+@app.command()
+def reproduce(
+    out: Path = typer.Option(..., "--out", help="Directory for every experiment's run and the combined report."),
+    scale: str = typer.Option("small", "--scale", help="small (minutes, for CI) or full (the report's sizes)."),
+    seeds: int = typer.Option(3, "--seeds", min=1, help="DAgger seeds (mean and spread over them)."),
+    only: Optional[str] = typer.Option(None, "--only", help="Comma-separated experiment names to run (default: all)."),
+    workers: Optional[int] = WORKERS, backend: str = BACKEND, address: Optional[str] = ADDRESS, quiet: bool = QUIET,
+) -> None:
+    """Run every experiment of the report (configs/report/) and write one report beside the report's numbers."""
+    from ampc.reproduce import reproduce as run_reproduce
+
+    if scale not in ("small", "full"):
+        raise AmpcError(f"unknown scale {scale!r}: use small or full")
+    result = run_reproduce(out, scale=scale, seeds=seeds, only=only.split(",") if only else None,
+                           workers=workers, backend=backend, address=address, progress=not quiet)
+    console.print(result["summary_table"])
+    console.print(f"report: {result['report']}  ({result['seconds']:.0f} s)")
+
+
+@app.command()
+def demo(
+    out: Path = typer.Option(Path("runs/demo"), "--out", help="Run directory."),
+    workers: Optional[int] = WORKERS, quiet: bool = QUIET,
+) -> None:
+    """DAgger on the bicycle at a small scale (a few minutes): the quickest look at what ampc does."""
+    from ampc.experiment import demo_config, run_experiment
+
+    t0 = time.perf_counter()
+    metrics = run_experiment(demo_config(), out, workers=workers, progress=not quiet)
+    console.print(_summary_table(metrics, f"ampc demo: DAgger on the bicycle ({time.perf_counter() - t0:.0f} s)"))
+    table = Table(title="RMSE per DAgger iteration (policy's own states)", title_justify="left")
+    for col in ("iteration", "labels", "inside", "outside"):
+        table.add_column(col, justify="right")
+    for r in metrics["dagger"]:
+        table.add_row(str(r["iteration"]), str(r["labels"]), f"{r['rmse_inside']:.4g}", f"{r['rmse_outside']:.4g}")
+    console.print(table)
+    console.print(f"report: {(out / 'report.html').resolve()}")
+
+
 def main() -> None:
     """Entry point: user mistakes print one line and exit non-zero, without a traceback."""
     try:

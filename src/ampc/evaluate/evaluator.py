@@ -101,8 +101,9 @@ def _policy_region(
     u_at_ref = u_ref if is_mpc else _policy_on(policy_act, plant, ref_states)
     ok_ref = ref.labels.success & np.all(np.isfinite(u_at_ref), axis=1)
     # Closed-loop comparison.
-    cost_ratio = (closed_loop_cost(pol.states, pol.controls, teacher.q, teacher.r)
-                  / closed_loop_cost(ref.states, ref.controls, teacher.q, teacher.r))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cost_ratio = (closed_loop_cost(pol.states, pol.controls, teacher.q, teacher.r)
+                      / closed_loop_cost(ref.states, ref.controls, teacher.q, teacher.r))
     both = np.all(np.isfinite(pol.states), axis=(1, 2)) & np.all(np.isfinite(ref.states), axis=(1, 2))
     with np.errstate(over="ignore", invalid="ignore"):
         sq = (pol.states[both] - ref.states[both]) ** 2

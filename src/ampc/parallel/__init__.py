@@ -38,12 +38,22 @@ class Executor(Protocol):
     def close(self) -> None: ...
 
 
+class _Closing:
+    """``with make_executor(...) as ex:`` closes the executor at the end."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 def _single_thread() -> None:
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = "1"
 
 
-class SerialExecutor:
+class SerialExecutor(_Closing):
     """Everything in this process, in order (``--workers 1``)."""
 
     workers = 1
@@ -56,7 +66,7 @@ class SerialExecutor:
         pass
 
 
-class LocalExecutor:
+class LocalExecutor(_Closing):
     """A pool of ``workers`` processes on this machine (the default backend).
 
     :param workers: number of processes; each solves one task at a time on one core.

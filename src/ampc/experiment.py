@@ -1,0 +1,303 @@
+"""Run one experiment (a config) into a run directory: data, learner, evaluation, report.
+
+Run directory (SPEC section 6)::
+
+    RUN/config.toml        the configuration as run
+    RUN/policy/            policy.safetensors, policy.json, policy.onnx (the final policy)
+    RUN/train_log.csv      per-epoch log (for DAgger: every iteration, with an iteration column)
+    RUN/metrics.json       SPEC section 5 metrics of the final policy
+    RUN/plots/*.png        MPC-vs-network state plots (inside, outside); RMSE per iteration
+    RUN/report.html        all of it, self-contained
+    RUN/iterations/itNN/   DAgger: each iteration's policy, training log and metrics
+
+Data sets of MPC rollouts live under ``data_root`` (default ``RUN/data``) and are shared between
+experiments that use the same plant, teacher, seed and episode length.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import shutil
+import time
+from pathlib import Path
+
+from ampc.config import ExperimentConfig
+from ampc.data import Dataset
+from ampc.data.dataset import atomic_write_text
+from ampc.parallel import Executor, make_executor
+from ampc.plants import Plant, load_plant
+from ampc.policy import Policy, load_policy
+
+
+def _short_hash(obj: object) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:10]
+
+
+def rollout_dataset(data_root: Path, plant: Plant, config: ExperimentConfig) -> Dataset:
+    """The shared data set of MPC rollouts for this plant, teacher, region, seed and length."""
+    d = config.data
+    spec = {"job": "mpc_rollouts", "plant": config.plant, "steps": d.steps, "region": d.region,
+            "seed": config.seed, "chunk_episodes": d.chunk_episodes, "mpc": config.mpc.model_dump()}
+    name = f"rollouts-{plant.name}-{d.region}-seed{config.seed}-{_short_hash(spec)}"
+    return Dataset.create(data_root / name, plant, config=spec)
+
+
+def perturbed_dataset(data_root: Path, plant: Plant, config: ExperimentConfig) -> Dataset:
+    d = config.data
+    spec = {"job": "perturbed", "plant": config.plant, "steps": d.steps, "region": d.region, "seed": config.seed,
+            "sigma": config.perturb.sigma, "chunk_episodes": d.chunk_episodes, "mpc": config.mpc.model_dump()}
+    name = f"perturbed-{plant.name}-sigma{config.perturb.sigma:g}-seed{config.seed}-{_short_hash(spec)}"
+    return Dataset.create(data_root / name, plant, config=spec)
+
+
+def new_policy_factory(plant: Plant, config: ExperimentConfig):
+    def make() -> Policy:
+        import torch
+
+        torch.manual_seed(config.seed)
+        return Policy.from_plant(plant, hidden=tuple(config.policy.hidden), activation=config.policy.activation)
+
+    return make
+
+
+def evaluate_policy(policy_act, plant: Plant, config: ExperimentConfig, out: Path, *, executor: Executor,
+                    title: str, plots: bool = True) -> dict:
+    """Evaluate with the one evaluator, write ``metrics.json`` and the state plots into ``out``."""
+    from ampc.evaluate import evaluate, json_ready, plot_state_comparison
+
+    out.mkdir(parents=True, exist_ok=True)
+    ev = evaluate(policy_act, plant, config.mpc.build(), config.evaluation.build(executor.workers), executor=executor)
+    metrics = json_ready(dict(ev))
+    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
+    if plots:
+        (out / "plots").mkdir(exist_ok=True)
+        for region in ev.rollouts:
+            plot_state_comparison(plant, ev.episode(region, "mpc"), ev.episode(region, "policy"),
+                                  out / "plots" / f"states_{region}.png",
+                                  title=f"{title}: MPC vs network from an {region} initial state")
+    return metrics
+
+
+def _figures(run: Path) -> list[tuple[Path, str]]:
+    captions = {"states_inside": "MPC vs network, initial state inside the training box",
+                "states_outside": "MPC vs network, initial state outside the training box",
+                "rmse_by_iteration": "Control RMSE on the policy's own states per DAgger iteration"}
+    return [(p, captions.get(p.stem, p.stem)) for p in sorted((run / "plots").glob("*.png"))]
+
+
+def write_run_report(run: Path, config: ExperimentConfig, metrics: dict, extra_tables: list | None = None) -> Path:
+    from ampc.evaluate import metrics_tables, write_report
+
+    tables = list(extra_tables or []) + metrics_tables(metrics)
+    return write_report(run, title=f"ampc: {config.name} ({config.learner}, {config.plant})",
+                        config_toml_text=config.to_toml(), metrics=tables, figures=_figures(run))
+
+
+def run_experiment(
+    config: ExperimentConfig, out: str | Path, *, data_root: str | Path | None = None,
+    executor: Executor | None = None, workers: int | None = None, backend: str = "local",
+    address: str | None = None, progress: bool = True,
+) -> dict:
+    """Run ``config`` into the run directory ``out``; returns the final metrics (resumable)."""
+    from ampc.learners.bc import behaviour_cloning
+    from ampc.learners.perturbed import perturbed_behaviour_cloning
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    config_path = out / "config.toml"
+    if config_path.exists() and config_path.read_text() != config.to_toml():
+        from ampc.errors import AmpcError
+
+        raise AmpcError(f"{out} holds a run with another configuration; choose another --out")
+    atomic_write_text(config_path, config.to_toml())
+    data_root = Path(data_root) if data_root is not None else out / "data"
+    plant = load_plant(config.plant)
+    teacher = config.mpc.build()
+    train_config = config.train.build(config.seed)
+    own_executor = executor is None
+    executor = executor or make_executor(workers, backend, address)
+    started = time.perf_counter()
+    try:
+        if config.learner == "dagger":
+            return _run_dagger(config, out, plant, teacher, train_config, executor, progress, started)
+        policy = new_policy_factory(plant, config)()
+        rollouts = rollout_dataset(data_root, plant, config)
+        common = dict(plant=plant, teacher=teacher, policy=policy, train_config=train_config,
+                      episodes=config.data.episodes, steps=config.data.steps, region=config.data.region,
+                      seed=config.seed, validation_fraction=config.data.validation_fraction,
+                      chunk_episodes=config.data.chunk_episodes, executor=executor,
+                      log_path=out / "train_log.csv", progress=progress)
+        if config.learner == "bc":
+            result = behaviour_cloning(dataset=rollouts, **common)
+            trained_on = rollouts
+        else:
+            trained_on = perturbed_dataset(data_root, plant, config)
+            result = perturbed_behaviour_cloning(bc_dataset=rollouts, perturbed_dataset=trained_on,
+                                                 sigma=config.perturb.sigma,
+                                                 include_clean=config.perturb.include_clean, **common)
+        from ampc.learners.common import save
+
+        save(policy, out / "policy", dataset=trained_on, result=result)
+        metrics = evaluate_policy(policy.act, plant, config, out, executor=executor, title=config.name)
+        metrics["run"] = {"seconds": round(time.perf_counter() - started, 1), "learner": config.learner,
+                          "train_loss": result.train_loss, "val_loss": result.val_loss,
+                          "labels": trained_on.rows}
+        atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
+        write_run_report(out, config, metrics)
+        return metrics
+    finally:
+        if own_executor:
+            executor.close()
+
+
+def _run_dagger(config, out, plant, teacher, train_config, executor, progress, started) -> dict:
+    from ampc.evaluate import REPORT_TABLE1, plot_rmse_by_iteration
+    from ampc.learners.dagger import beta_schedule, dagger
+
+    dc = config.dagger
+    dataset = Dataset.create(out / "data", plant, config={"job": "dagger", "config": config.model_dump()})
+    last = dc.iterations
+
+    def on_iteration(i: int, policy: Policy, info: dict) -> None:
+        if i % dc.evaluate_every == 0 or i == last:
+            it = out / "iterations" / f"it{i:02d}"
+            evaluate_policy(policy.act, plant, config, it, executor=executor, title=f"{config.name} iteration {i}",
+                            plots=i in (0, last // 2, last))
+
+    policy = dagger(
+        plant=plant, teacher=teacher, dataset=dataset, new_policy=new_policy_factory(plant, config),
+        train_config=train_config, run_dir=out, iterations=dc.iterations, d0_episodes=dc.d0_episodes,
+        episodes_per_iteration=dc.episodes_per_iteration, steps=dc.steps, beta=beta_schedule(dc.beta),
+        retrain=dc.retrain, rollout_region=dc.rollout_region,
+        validation_fraction=config.data.validation_fraction, max_box_scale=dc.max_box_scale,
+        seed=config.seed, chunk_episodes=config.data.chunk_episodes, executor=executor,
+        on_iteration=on_iteration, progress=progress,
+    )
+    # the final policy and its metrics at the top of the run directory
+    final = out / "iterations" / f"it{last:02d}"
+    if (out / "policy").exists():
+        shutil.rmtree(out / "policy")
+    shutil.copytree(final / "policy", out / "policy")
+    metrics = json.loads((final / "metrics.json").read_text())
+    (out / "plots").mkdir(exist_ok=True)
+    for png in (final / "plots").glob("*.png"):
+        shutil.copy(png, out / "plots" / png.name)
+    per_iter = dagger_table(out)
+    metrics["dagger"] = per_iter
+    metrics["run"] = {"seconds": round(time.perf_counter() - started, 1), "learner": "dagger", "labels": dataset.rows}
+    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
+    its = [r["iteration"] for r in per_iter]
+    plot_rmse_by_iteration(its, {"inside": [r["rmse_inside"] for r in per_iter],
+                                 "outside": [r["rmse_outside"] for r in per_iter]},
+                           out / "plots" / "rmse_by_iteration.png", reference=REPORT_TABLE1)
+    _merge_train_logs(out, last)
+    rows = [[r["iteration"], r["labels"], r["rmse_inside"], r["rmse_outside"], r["success_inside"],
+             r["success_outside"], REPORT_TABLE1.get(r["iteration"])] for r in per_iter]
+    table = ("DAgger: RMSE on the policy's own states per iteration (report: Table 1)",
+             ["iteration", "labels", "RMSE inside", "RMSE outside", "success inside", "success outside", "report"], rows)
+    write_run_report(out, config, metrics, extra_tables=[table])
+    load_policy(out / "policy")  # the copy is intact
+    return metrics
+
+
+def dagger_table(run: Path) -> list[dict]:
+    """One row per evaluated DAgger iteration of a run directory."""
+    state = json.loads((run / "state.json").read_text())
+    rows = []
+    for it_dir in sorted((run / "iterations").glob("it*")):
+        mfile = it_dir / "metrics.json"
+        if not mfile.exists():
+            continue
+        i = int(it_dir.name[2:])
+        m = json.loads(mfile.read_text())
+        info = state.get("iterations", {}).get(str(i), {})
+        pol = m["policy"]
+        rows.append({
+            "iteration": i, "labels": info.get("train_size", 0) + info.get("validation_size", 0),
+            "rmse_inside": pol.get("inside", {}).get("rmse_policy_states"),
+            "rmse_outside": pol.get("outside", {}).get("rmse_policy_states"),
+            "success_inside": pol.get("inside", {}).get("success_rate"),
+            "success_outside": pol.get("outside", {}).get("success_rate"),
+        })
+    return rows
+
+
+def _merge_train_logs(out: Path, last: int) -> None:
+    rows = []
+    for i in range(last + 1):
+        log = out / "iterations" / f"it{i:02d}" / "train_log.csv"
+        if log.exists():
+            with log.open() as f:
+                for row in csv.DictReader(f):
+                    rows.append({"iteration": i, **row})
+    if rows:
+        with (out / "train_log.csv").open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+
+
+def train_on_dataset(config: ExperimentConfig, data: str | Path, out: str | Path, *, workers: int | None = None,
+                     backend: str = "local", address: str | None = None, progress: bool = True) -> dict:
+    """BC on an existing data set (every successful row), then evaluation and report."""
+    from ampc.learners.common import fit, save, split_by_episode
+
+    out = Path(out)
+    dataset = Dataset.open(data)
+    plant = load_plant(config.plant)
+    if dataset.manifest["plant"] != plant.describe():
+        from ampc.errors import AmpcError
+
+        raise AmpcError(f"{data} holds data of plant {dataset.manifest['plant']['name']!r}, not {config.plant!r}; "
+                        "pass --config with the right plant")
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "config.toml", config.to_toml())
+    policy = new_policy_factory(plant, config)()
+    split = split_by_episode(dataset.table(), plant.state_names, plant.control_names, config.data.validation_fraction)
+    result = fit(policy, split, config.train.build(config.seed), log_path=out / "train_log.csv", progress=progress)
+    save(policy, out / "policy", dataset=dataset, result=result)
+    with make_executor(workers, backend, address) as executor:
+        metrics = evaluate_policy(policy.act, plant, config, out, executor=executor, title=config.name)
+    metrics["run"] = {"learner": "bc", "train_loss": result.train_loss, "val_loss": result.val_loss,
+                      "labels": dataset.rows, "data": str(data)}
+    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
+    write_run_report(out, config, metrics)
+    return metrics
+
+
+def evaluate_run(policy_path: str | Path, out: str | Path, *, config: str | Path | None = None,
+                 evaluation: dict | None = None, workers: int | None = None, backend: str = "local",
+                 address: str | None = None) -> dict:
+    """Evaluate a saved policy (a run directory or a policy folder) into ``out``."""
+    from ampc.config import load_config
+    from ampc.errors import AmpcError
+
+    policy_path = Path(policy_path)
+    policy_dir = policy_path / "policy" if (policy_path / "policy" / "policy.json").exists() else policy_path
+    policy = load_policy(policy_dir)
+    if config is None and (policy_path / "config.toml").exists():
+        config = policy_path / "config.toml"
+    cfg = load_config(config) if config is not None else ExperimentConfig(plant=policy.spec.plant)
+    if evaluation:
+        cfg = cfg.with_updates(evaluation=evaluation)
+    plant = load_plant(cfg.plant)
+    if tuple(plant.state_names) != tuple(policy.spec.state_names):
+        raise AmpcError(f"the policy's states {policy.spec.state_names} are not plant {cfg.plant!r}'s {plant.state_names}")
+    out = Path(out)
+    with make_executor(workers, backend, address) as executor:
+        metrics = evaluate_policy(policy.act, plant, cfg, out, executor=executor, title=f"{cfg.name} (evaluation)")
+    atomic_write_text(out / "config.toml", cfg.to_toml())
+    write_run_report(out, cfg, metrics)
+    return metrics
+
+
+def demo_config() -> ExperimentConfig:
+    """DAgger on the bicycle, small enough for a few minutes on two cores."""
+    return ExperimentConfig(name="demo", learner="dagger").with_updates(
+        data={"steps": 100},
+        dagger={"iterations": 5, "episodes_per_iteration": 20, "steps": 100, "d0_episodes": 100,
+                "evaluate_every": 1},
+        evaluation={"episodes_inside": 50, "episodes_outside": 50, "steps": 100, "timing_samples": 100},
+    )

@@ -1,0 +1,55 @@
+"""Behaviour Cloning (BC): supervised learning on the MPC's own closed-loop trajectories.
+
+The report's recipe, top to bottom:
+
+1. roll out the MPC in closed loop from ``episodes`` initial states inside the training box;
+2. every visited state, labelled with the MPC's control, is a training sample;
+3. train the network on them (5 epochs), holding out the last episodes for validation.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ampc import jobs
+from ampc.data import Dataset
+from ampc.learn import TrainConfig, TrainResult
+from ampc.learners.common import episodes_up_to, fit, split_by_episode
+from ampc.parallel import Executor
+from ampc.plants import Plant
+from ampc.policy import Policy
+from ampc.teacher import MPCConfig
+
+
+def behaviour_cloning(
+    *, plant: Plant, teacher: MPCConfig, dataset: Dataset, policy: Policy, train_config: TrainConfig,
+    episodes: int, steps: int, region: str = "inside", seed: int = 0, validation_fraction: float = 0.2,
+    chunk_episodes: int = 20, executor: Executor | None = None, log_path: Path | None = None,
+    progress: bool = False,
+) -> TrainResult:
+    """Train ``policy`` by BC on ``episodes`` MPC rollouts (collected into ``dataset`` if missing).
+
+    :param plant: the plant.
+    :param teacher: the MPC's settings.
+    :param dataset: where the rollouts are (or will be) stored; a larger collection with the
+        same seed is reused, taking its first ``episodes`` episodes.
+    :param policy: the network to train (in place).
+    :param train_config: the trainer's settings.
+    :param episodes: MPC episodes of training data (report: 1600 / 3200 / 5600).
+    :param steps: steps per episode (report: 250).
+    :param region: where the episodes start.
+    :param seed: seed of the initial states.
+    :param validation_fraction: share of episodes held out for validation.
+    :param chunk_episodes: episodes per chunk file.
+    :param executor: runs the MPC solves.
+    :param log_path: per-epoch CSV log.
+    :param progress: show progress bars.
+    """
+    # 1. MPC rollouts (only the missing chunks are computed)
+    jobs.collect(plant, teacher, dataset, episodes=episodes, steps=steps, region=region, seed=seed,
+                 executor=executor, chunk_episodes=chunk_episodes, progress=progress)
+    # 2. the visited states and their labels
+    table = dataset.table(keys=episodes_up_to(dataset, episodes))
+    split = split_by_episode(table, plant.state_names, plant.control_names, validation_fraction)
+    # 3. supervised learning
+    return fit(policy, split, train_config, log_path=log_path, progress=progress)

@@ -1,0 +1,199 @@
+"""``ampc reproduce``: every experiment of the report, on the same evaluation states, one report.
+
+The experiments are the files of ``configs/report/``.  ``--scale full`` runs them as written
+(the report's sizes); ``--scale small`` shrinks data, episodes and evaluation so that the whole
+thing runs in minutes (CI), keeping the 4-512-512-2 network and the 10 DAgger iterations.
+DAgger runs once per seed; its RMSE per iteration is shown as mean and spread over seeds, beside
+the report's Table 1.  The BC and perturbed experiments share one data set of MPC rollouts
+(the 400k set is the first 1600 episodes of the 1400k one).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ampc.config import ExperimentConfig, load_config
+from ampc.data.dataset import atomic_write_text
+from ampc.errors import AmpcError
+from ampc.experiment import run_experiment
+from ampc.parallel import make_executor
+
+ORDER = ("bc-400k", "bc-800k", "bc-1400k", "perturbed-800k", "perturbed-1400k", "dagger")
+REPORT_CLAIMS = {
+    "bc": "BC is near-perfect inside the bounds and fails outside them; more BC data does not fix that.",
+    "perturbed": "Gaussian perturbation helps outside the bounds but oscillates and fails to converge.",
+    "dagger": "DAgger generalises outside the bounds; RMSE falls over iterations to 0.2324 at iteration 10.",
+}
+
+
+def configs_dir() -> Path:
+    here = Path(__file__).resolve()
+    for parent in here.parents:
+        candidate = parent / "configs" / "report"
+        if candidate.is_dir():
+            return candidate
+    raise AmpcError("configs/report/ not found: run ampc reproduce from a checkout of the ampc repository")
+
+
+def small(config: ExperimentConfig) -> ExperimentConfig:
+    """The same experiment at a size that runs in CI (about 1/100 of the data)."""
+    return config.with_updates(
+        data={"episodes": max(4, config.data.episodes // 100), "steps": 100, "chunk_episodes": 4},
+        dagger={"d0_episodes": 20, "episodes_per_iteration": 4, "steps": 100},
+        evaluation={"episodes_inside": 10, "episodes_outside": 10, "steps": 100, "timing_samples": 20},
+    )
+
+
+def experiments(scale: str, seeds: int, only: list[str] | None) -> list[ExperimentConfig]:
+    folder = configs_dir()
+    names = [n for n in ORDER if only is None or n in only]
+    unknown = set(only or []) - set(ORDER)
+    if unknown:
+        raise AmpcError(f"unknown experiment(s) {sorted(unknown)}: choose from {', '.join(ORDER)}")
+    out = []
+    for name in names:
+        cfg = load_config(folder / f"{name}.toml")
+        if scale == "small":
+            cfg = small(cfg)
+        if cfg.learner == "dagger":
+            out += [cfg.with_updates(name=f"{name}-seed{s}", seed=s) for s in range(seeds)]
+        else:
+            out.append(cfg)
+    return out
+
+
+def _stat(values: list) -> tuple[float | None, float | None]:
+    vals = [v for v in values if v is not None]
+    if not vals:
+        return None, None
+    return float(np.mean(vals)), float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0
+
+
+def reproduce(out: str | Path, *, scale: str = "small", seeds: int = 3, only: list[str] | None = None,
+              workers: int | None = None, backend: str = "local", address: str | None = None,
+              progress: bool = True) -> dict:
+    """Run the experiments into ``out/<name>/`` and write ``out/report.html`` and ``out/summary.json``."""
+    from rich.table import Table
+
+    from ampc.evaluate import REPORT_TABLE1, plot_rmse_by_iteration, write_report
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    runs: dict[str, dict] = {}
+    seconds: dict[str, float] = {}
+    configs = experiments(scale, seeds, only)
+    with make_executor(workers, backend, address) as executor:
+        for cfg in configs:
+            t0 = time.perf_counter()
+            runs[cfg.name] = run_experiment(cfg, out / cfg.name, data_root=out / "data", executor=executor,
+                                            progress=progress)
+            seconds[cfg.name] = round(time.perf_counter() - t0, 1)
+            atomic_write_text(out / "summary.json", json.dumps({"scale": scale, "seconds": seconds}, indent=2))
+
+    # ---- table: every learner beside the MPC on the same evaluation states
+    rows = []
+    fmt = lambda v: None if v is None else round(float(v), 4)  # noqa: E731
+    for name, m in runs.items():
+        pol, mpc = m["policy"], m["mpc"]
+        rows.append([name, m["run"].get("labels"),
+                     fmt(mpc.get("inside", {}).get("success_rate")), fmt(pol.get("inside", {}).get("success_rate")),
+                     fmt(mpc.get("outside", {}).get("success_rate")), fmt(pol.get("outside", {}).get("success_rate")),
+                     fmt(pol.get("inside", {}).get("rmse_policy_states")), fmt(pol.get("outside", {}).get("rmse_policy_states")),
+                     fmt((pol.get("inside", {}).get("cost_ratio") or {}).get("median")),
+                     seconds[name]])
+    learners_table = ("Every learner beside the MPC, on the same evaluation states",
+                      ["experiment", "labels", "MPC success in", "policy success in", "MPC success out",
+                       "policy success out", "RMSE in", "RMSE out", "cost ratio in (median)", "wall s"], rows)
+
+    # ---- table: DAgger RMSE per iteration, mean and spread over seeds, beside Table 1
+    dagger_runs = {n: m for n, m in runs.items() if "dagger" in m}
+    iters = sorted({r["iteration"] for m in dagger_runs.values() for r in m["dagger"]})
+    by_iter = {i: {"in": [], "out": [], "succ_in": [], "succ_out": []} for i in iters}
+    for m in dagger_runs.values():
+        for r in m["dagger"]:
+            by_iter[r["iteration"]]["in"].append(r["rmse_inside"])
+            by_iter[r["iteration"]]["out"].append(r["rmse_outside"])
+            by_iter[r["iteration"]]["succ_in"].append(r["success_inside"])
+            by_iter[r["iteration"]]["succ_out"].append(r["success_outside"])
+    dagger_rows, dagger_summary = [], []
+    for i in iters:
+        (mi, si), (mo, so) = _stat(by_iter[i]["in"]), _stat(by_iter[i]["out"])
+        (ms_in, _), (ms_out, _) = _stat(by_iter[i]["succ_in"]), _stat(by_iter[i]["succ_out"])
+        dagger_rows.append([i, REPORT_TABLE1.get(i), fmt(mi), fmt(si), fmt(mo), fmt(so), fmt(ms_in), fmt(ms_out)])
+        dagger_summary.append({"iteration": i, "rmse_inside_mean": mi, "rmse_inside_sd": si, "rmse_outside_mean": mo,
+                               "rmse_outside_sd": so, "success_inside_mean": ms_in, "success_outside_mean": ms_out,
+                               "report": REPORT_TABLE1.get(i)})
+    dagger_table = (f"DAgger: RMSE on the policy's own states per iteration, mean and sd over {len(dagger_runs)} seed(s), "
+                    "beside the report's Table 1",
+                    ["iteration", "report RMSE", "RMSE in (mean)", "sd", "RMSE out (mean)", "sd",
+                     "success in", "success out"], dagger_rows)
+
+    # ---- figures
+    figures = []
+    plots = out / "plots"
+    plots.mkdir(exist_ok=True)
+    if dagger_runs:
+        series = {}
+        for region, key in (("inside", "rmse_inside"), ("outside", "rmse_outside")):
+            series[region] = np.array([[next((r[key] for r in m["dagger"] if r["iteration"] == i), np.nan)
+                                        for i in iters] for m in dagger_runs.values()], dtype=float)
+        plot_rmse_by_iteration(iters, series, plots / "dagger_rmse.png", reference=REPORT_TABLE1)
+        figures.append((plots / "dagger_rmse.png", "DAgger RMSE per iteration (mean and sd over seeds) and the report's Table 1"))
+    for name in runs:
+        for region in ("inside", "outside"):
+            png = out / name / "plots" / f"states_{region}.png"
+            if png.exists() and (not name.startswith("dagger") or name.endswith("seed0")):
+                dest = plots / f"{name}-{region}.png"
+                shutil.copy(png, dest)
+                figures.append((dest, f"{name}: MPC vs network from an {region} initial state"))
+
+    total = round(time.perf_counter() - started, 1)
+    claims_html = _claims_html(runs, dagger_summary)
+    summary = {"scale": scale, "seeds": seeds, "seconds": seconds, "total_seconds": total,
+               "learners": {r[0]: dict(zip(learners_table[1][1:], r[1:])) for r in rows}, "dagger": dagger_summary}
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+    config_text = "\n".join(f"# {c.name}\n{c.to_toml()}" for c in configs)
+    report = write_report(out, title=f"ampc reproduce --scale {scale}: the report's experiments",
+                          config_toml_text=config_text, metrics=[learners_table, dagger_table], figures=figures,
+                          extra_html=claims_html)
+    table = Table(title=f"ampc reproduce --scale {scale} ({total:.0f} s)", title_justify="left")
+    for col in learners_table[1]:
+        table.add_column(col, justify="right")
+    for r in rows:
+        table.add_row(*("-" if v is None else str(v) for v in r))
+    return {"report": report, "summary": summary, "summary_table": table, "seconds": total}
+
+
+def _claims_html(runs: dict, dagger_summary: list[dict]) -> str:
+    """The report's claims beside what this run measured, in plain words and numbers."""
+    import html
+
+    def succ(name: str, region: str):
+        m = runs.get(name)
+        return None if m is None else m["policy"].get(region, {}).get("success_rate")
+
+    lines = []
+    bc = [n for n in runs if n.startswith("bc-")]
+    if bc:
+        parts = ", ".join(f"{n}: {succ(n, 'inside')} inside / {succ(n, 'outside')} outside" for n in bc)
+        lines.append((REPORT_CLAIMS["bc"], f"success rates measured here: {parts}."))
+    pert = [n for n in runs if n.startswith("perturbed-")]
+    if pert:
+        parts = ", ".join(f"{n}: {succ(n, 'inside')} inside / {succ(n, 'outside')} outside" for n in pert)
+        lines.append((REPORT_CLAIMS["perturbed"], f"success rates measured here: {parts}."))
+    if dagger_summary:
+        first, last = dagger_summary[0], dagger_summary[-1]
+        lines.append((REPORT_CLAIMS["dagger"],
+                      f"measured here (mean over seeds): RMSE inside {first['rmse_inside_mean']:.4g} at iteration "
+                      f"{first['iteration']} -> {last['rmse_inside_mean']:.4g} at iteration {last['iteration']}; outside "
+                      f"{first['rmse_outside_mean']:.4g} -> {last['rmse_outside_mean']:.4g}; success at the last iteration "
+                      f"{last['success_inside_mean']:.3g} inside / {last['success_outside_mean']:.3g} outside."))
+    items = "".join(f"<tr><td>{html.escape(c)}</td><td>{html.escape(m)}</td></tr>" for c, m in lines)
+    return ("<h2>The report's claims and what was measured</h2><table><tr><th>report says</th>"
+            f"<th>this run</th></tr>{items}</table>")
