@@ -131,13 +131,21 @@ def _lr_factor(schedule: str, step: int, total: int) -> float:
 
 
 @contextmanager
-def _deterministic() -> Iterator[None]:
+def _numerics() -> Iterator[None]:
+    """Deterministic kernels, and denormals flushed to zero while training.
+
+    Adam's first moment of weights that stop receiving gradient (dead ReLU units) decays into
+    the float32 denormal range, where CPU arithmetic is ~60x slower; flushing them keeps epochs
+    at a constant speed.  torch has no getter for the flag, so it is reset to off (the default).
+    """
     previous = torch.are_deterministic_algorithms_enabled()
     previous_warn = torch.is_deterministic_algorithms_warn_only_enabled()
     torch.use_deterministic_algorithms(True, warn_only=True)
+    torch.set_flush_denormal(True)
     try:
         yield
     finally:
+        torch.set_flush_denormal(False)
         torch.use_deterministic_algorithms(previous, warn_only=previous_warn)
 
 
@@ -225,7 +233,7 @@ def train(
         optimiser, lambda s: _lr_factor(config.lr_schedule, s, total_steps))
     history: list[dict] = []
     with ExitStack() as stack:
-        stack.enter_context(_deterministic())
+        stack.enter_context(_numerics())
         bar = stack.enter_context(_progress(progress, total_steps))
         task = bar.add_task(f"epoch 1/{config.epochs}", total=total_steps)
         writer = None

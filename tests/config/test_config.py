@@ -1,0 +1,57 @@
+import glob
+import subprocess
+import sys
+
+import pytest
+
+from ampc.config import ExperimentConfig, load_config, parse_config
+from ampc.errors import AmpcError
+from ampc.learners.dagger import beta_schedule
+
+
+def test_report_configs_load_and_match_the_report():
+    configs = {c.name: c for c in map(load_config, sorted(glob.glob("configs/report/*.toml")))}
+    assert set(configs) == {"bc-400k", "bc-800k", "bc-1400k", "perturbed-800k", "perturbed-1400k", "dagger"}
+    assert [configs[n].data.episodes * configs[n].data.steps for n in ("bc-400k", "bc-800k", "bc-1400k")] == [400_000, 800_000, 1_400_000]
+    d = configs["dagger"].dagger
+    assert (d.d0_episodes * d.steps, d.iterations, d.episodes_per_iteration * d.steps) == (50_000, 10, 10_000)
+    assert all(c.policy.hidden == [512, 512] and c.train.epochs == 5 for c in configs.values())
+
+
+def test_round_trip_through_toml(tmp_path):
+    cfg = ExperimentConfig(name="x", learner="dagger").with_updates(dagger={"iterations": 3})
+    path = tmp_path / "c.toml"
+    path.write_text(cfg.to_toml())
+    assert load_config(path) == cfg
+
+
+@pytest.mark.parametrize("raw, message", [
+    ({"learnr": "bc"}, "learnr"), ({"train": {"epochs": 0}}, "train.epochs"),
+    ({"dagger": {"beta": "sometimes"}}, "beta"), ({"mpc": {"solver": "cplex"}}, "mpc.solver"),
+])
+def test_bad_configs_name_the_key(raw, message):
+    with pytest.raises(AmpcError, match=message):
+        parse_config(raw)
+
+
+def test_beta_schedules():
+    assert [beta_schedule("first")(i) for i in range(3)] == [1.0, 0.0, 0.0]
+    assert [beta_schedule("linear:2")(i) for i in range(4)] == [1.0, 0.5, 0.0, 0.0]
+    assert beta_schedule("exponential:0.5")(3) == 0.125
+
+
+@pytest.mark.parametrize("content, message", [(None, "does not exist"), ("a = [", "not valid TOML"), ("epochs = 3", "epochs")])
+def test_bad_config_files_through_cli(tmp_path, content, message):
+    path = tmp_path / "c.toml"
+    if content is not None:
+        path.write_text(content)
+    proc = subprocess.run([sys.executable, "-m", "ampc.cli", "train", "--config", str(path), "--out", str(tmp_path / "r")],
+                          capture_output=True, text=True)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    assert proc.stderr.startswith("error:") and message in proc.stderr
+
+
+def test_dagger_config_is_refused_by_train(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "ampc.cli", "train", "--config", "configs/report/dagger.toml",
+                           "--out", str(tmp_path / "r")], capture_output=True, text=True)
+    assert proc.returncode != 0 and "ampc dagger" in proc.stderr
