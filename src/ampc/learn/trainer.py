@@ -149,6 +149,15 @@ def _numerics() -> Iterator[None]:
         torch.use_deterministic_algorithms(previous, warn_only=previous_warn)
 
 
+def _adam(policy: Policy, config: TrainConfig) -> torch.optim.Adam:
+    """Adam, with the fused kernel (one pass over all weights) where this torch has it."""
+    kwargs = {"lr": config.learning_rate, "weight_decay": config.weight_decay}
+    try:
+        return torch.optim.Adam(policy.parameters(), fused=True, **kwargs)
+    except (RuntimeError, TypeError, ValueError):
+        return torch.optim.Adam(policy.parameters(), **kwargs)
+
+
 @torch.no_grad()
 def _mse(policy: Policy, x: torch.Tensor, z: torch.Tensor) -> float:
     total = torch.zeros((), dtype=torch.float64, device=x.device)
@@ -225,8 +234,7 @@ def train(
         raise DataError("no training samples: the data set is empty")
 
     policy.to(device).train()
-    optimiser = torch.optim.Adam(policy.parameters(), lr=config.learning_rate,
-                                 weight_decay=config.weight_decay)
+    optimiser = _adam(policy, config)
     steps_per_epoch = math.ceil(n / config.batch_size)
     total_steps = steps_per_epoch * config.epochs
     scheduler = torch.optim.lr_scheduler.LambdaLR(
