@@ -98,7 +98,7 @@ class RayExecutor(_Closing):
         if workers is not None and workers < 1:
             raise AmpcError(f"--workers must be at least 1, got {workers}")
         if not ray.is_initialized():
-            kwargs: dict[str, Any] = dict(log_to_driver=False, configure_logging=True, logging_level=logging.WARNING)
+            kwargs: dict[str, Any] = dict(log_to_driver=False, configure_logging=True, logging_level=logging.ERROR)
             if address:
                 _check_reachable(address)
                 kwargs["address"] = address
