@@ -1,14 +1,19 @@
 """The Ray backend against a real Ray head on 127.0.0.1 (started here, stopped at the end).
 
-Everything stays on the loopback interface: the head and every driver run with
-``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, which makes Ray advertise (and bind) 127.0.0.1 instead of
-the machine's network address.
+Everything stays on the loopback interface and away from the user's own Ray: the head and every
+driver (this process and the ``ampc`` subprocesses) run with
+
+* ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, which makes Ray advertise and bind 127.0.0.1 instead of
+  the machine's network address (Ray reads it when it is imported);
+* ``RAY_AUTH_MODE=token`` with a fresh ``RAY_AUTH_TOKEN``: Ray >= 2.5x turns token authentication
+  on for clusters it starts, and a driver given an explicit address must then be told the token.
 """
 
 import importlib.util
 import json
 import math
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -22,13 +27,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-# read by Ray when it is imported: keep this process's Ray (in-process tests) on 127.0.0.1 too
-LOOPBACK_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
-for _k, _v in LOOPBACK_ENV.items():
-    os.environ.setdefault(_k, _v)
-
-from ampc.data import Dataset, sample_initial_states, table_hash  # noqa: E402
-from ampc.errors import AmpcError, PlantError  # noqa: E402
+from ampc.data import Dataset, sample_initial_states, table_hash
+from ampc.errors import AmpcError, PlantError
 
 HAVE_RAY = importlib.util.find_spec("ray") is not None
 needs_ray = pytest.mark.skipif(not HAVE_RAY, reason="Ray is not installed (pip install 'ampc[ray]')")
@@ -37,6 +37,8 @@ pytestmark = pytest.mark.ray
 
 EPISODES, STEPS, SEED = 8, 300, 3  # 8 chunks of ~0.6 s each: long enough to kill a worker mid-chunk
 RAY_BIN = Path(sys.executable).with_name("ray")
+RAY_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0",
+           "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(32)}
 
 
 # ---------------------------------------------------------------------- helpers
@@ -90,37 +92,52 @@ class Head:
     def processes(self) -> set[int]:
         """Every live process of this cluster: its daemons (found by their temp dir) and their children."""
         procs = _procs()
-        roots = {pid for pid, (_, state, cmd) in procs.items() if self.temp_dir in cmd and state != "Z"}
+        me = {os.getpid(), os.getppid()}
+        roots = {pid for pid, (_, state, cmd) in procs.items()
+                 if f"{self.temp_dir}/session_" in cmd and state != "Z" and pid not in me}
         return {pid for pid in _descendants(roots, procs) if procs[pid][1] != "Z"}
 
     def workers_running(self, task_name: str) -> list[int]:
         """Worker processes of this cluster that are running ``task_name`` now."""
         procs = _procs()
-        raylets = {pid for pid, (_, _, cmd) in procs.items() if self.temp_dir in cmd and "raylet" in cmd.split(" ")[0]}
+        raylets = {pid for pid, (_, _, cmd) in procs.items()
+                   if f"{self.temp_dir}/session_" in cmd and os.path.basename(cmd.split(" ")[0]) == "raylet"}
         return [pid for pid in _descendants(raylets, procs) - raylets
                 if procs[pid][2].startswith(f"ray::{task_name}") and procs[pid][1] != "Z"]
 
     def stop(self) -> None:
-        """Ends this cluster's processes by id (``ray stop`` would end every Ray on the machine)."""
+        """Ends this cluster's processes by id, in ``ray stop``'s order: the raylet, the rest, the GCS.
+
+        (``ray stop`` itself would end every Ray process on the machine, not only this cluster's.)
+        """
+        procs = _procs()
         pids = self.processes()
-        for sig, grace in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
-            for pid in pids:
-                try:
-                    os.kill(pid, sig)
-                except OSError:
-                    pass
-            deadline = time.time() + grace
-            while time.time() < deadline and any(_alive(p) for p in pids):
-                time.sleep(0.1)
-            pids = {p for p in pids if _alive(p)}
-            if not pids:
-                break
+        exe = lambda pid: os.path.basename(procs.get(pid, (0, "", ""))[2].split(" ")[0])  # noqa: E731
+        raylet = {p for p in pids if exe(p) == "raylet"}
+        gcs = {p for p in pids if exe(p) == "gcs_server"}
+        for bucket in (raylet, pids - raylet - gcs, gcs):
+            for sig in (signal.SIGTERM, signal.SIGKILL):
+                for pid in bucket:
+                    try:
+                        os.kill(pid, sig)
+                    except OSError:
+                        pass
+                deadline = time.time() + 5.0
+                while time.time() < deadline and any(_alive(p) for p in bucket):
+                    time.sleep(0.05)
+                bucket = {p for p in bucket if _alive(p)}
+                if not bucket:
+                    break
+        # workers started since (children of the raylet) end with it; anything left goes now
+        for pid in self.processes():
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pass
 
 
 def _env() -> dict:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_ADDRESS")}
-    env.update(LOOPBACK_ENV)
-    return env
+    return {**os.environ, **RAY_ENV}
 
 
 def _ampc(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
@@ -142,8 +159,19 @@ def _same_data(a: Dataset, b: Dataset) -> None:
 
 
 # ---------------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module", autouse=True)
+def ray_env():
+    """RAY_ENV for this module's tests (before any of them imports Ray), undone afterwards."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.delenv("RAY_ADDRESS", raising=False)
+        mp.delenv("RAY_AUTH_TOKEN_PATH", raising=False)
+        for k, v in RAY_ENV.items():
+            mp.setenv(k, v)
+        yield
+
+
 @pytest.fixture(scope="module")
-def head():
+def head(ray_env):
     if not HAVE_RAY:
         pytest.skip("Ray is not installed (pip install 'ampc[ray]')")
     if not os.path.isdir("/proc/self"):
@@ -201,10 +229,21 @@ def test_unreachable_address_is_one_line_error(tmp_path):
 
 # ---------------------------------------------------------------------- in-process executor
 @needs_ray
-def test_local_instance_runs_tasks_and_stops(bicycle):
+def test_local_instance_runs_tasks_and_stops(monkeypatch):
     import ray
 
     from ampc.parallel.ray_backend import RayExecutor
+
+    temp_dir = tempfile.mkdtemp(prefix="ampc-ray-", dir="/tmp")
+    monkeypatch.setenv("RAY_TMPDIR", temp_dir)  # the local instance's files, not /tmp/ray
+    try:
+        _run_on_local_instance(ray, RayExecutor)
+    finally:
+        shutil.rmtree(temp_dir, ignore_errors=True)
+
+
+def _run_on_local_instance(ray, RayExecutor) -> None:
+    from ampc.plants import load_plant
 
     with RayExecutor(2) as ex:
         assert ex.started_local and ex.workers == 2 and ex.max_in_flight == 4
@@ -214,7 +253,7 @@ def test_local_instance_runs_tasks_and_stops(bicycle):
         assert list(ex.run(math.sqrt, [])) == []
         # an AmpcError raised by the work reaches the caller as itself (one line), not retried
         with pytest.raises(PlantError, match="unknown plant 'nope'"):
-            list(ex.run(__import__("ampc.plants", fromlist=["load_plant"]).load_plant, ["nope"]))
+            list(ex.run(load_plant, ["nope"]))
     assert not ray.is_initialized()
 
 

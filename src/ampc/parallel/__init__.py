@@ -110,14 +110,13 @@ def make_executor(workers: int | None = None, backend: str = "local", address: s
     """
     from ampc.errors import AmpcError
 
-    if workers is None:
-        workers = os.cpu_count() or 1
-    if workers < 1:
+    if workers is not None and workers < 1:
         raise AmpcError(f"--workers must be at least 1, got {workers}")
     if backend == "local":
+        workers = workers or os.cpu_count() or 1
         return SerialExecutor() if workers == 1 else LocalExecutor(workers)
     if backend == "ray":
         from ampc.parallel.ray_backend import RayExecutor
 
-        return RayExecutor(workers, address=address)
+        return RayExecutor(workers, address=address)  # None: every CPU of the cluster
     raise AmpcError(f"unknown backend {backend!r}: use local or ray")

@@ -16,6 +16,11 @@ exception raised by the work itself is not retried and reaches the caller (an
 On a cluster, every node must be able to import ``ampc`` and the plant: install the package (the
 same version, ``pip install 'ampc[ray]'``) into the Python environment that runs ``ray start`` on
 each node.  Nothing is shipped with the tasks but their arguments.
+
+Ray (2.5x and later) turns token authentication on for the clusters it starts where a token
+exists (``~/.ray/auth_token``).  A driver given an explicit ``HOST:PORT`` only sends it when told
+to: run ``ampc`` with ``RAY_AUTH_MODE=token`` and the cluster's token in ``RAY_AUTH_TOKEN`` or
+``~/.ray/auth_token`` (``--address auto`` on the head finds it by itself).
 """
 
 from __future__ import annotations
@@ -109,8 +114,12 @@ class RayExecutor(_Closing):
                 where = "a local Ray instance"
             try:
                 ray.init(**kwargs)
-            except Exception as exc:  # ConnectionError, RuntimeError, ValueError, ...
-                raise AmpcError(f"could not connect to {where}: {_one_line(exc)}") from None
+            except Exception as exc:  # ConnectionError, RuntimeError, ValueError, AuthenticationError, ...
+                hint = ""
+                if address and address != "auto" and os.environ.get("RAY_AUTH_MODE", "").lower() != "token":
+                    hint = ("; if the cluster uses token authentication (Ray's default where a token exists), "
+                            "set RAY_AUTH_MODE=token and its token in RAY_AUTH_TOKEN or ~/.ray/auth_token")
+                raise AmpcError(f"could not connect to {where}: {_one_line(exc)}{hint}") from None
             self._connected = True
             self.started_local = not address
         if workers is None:

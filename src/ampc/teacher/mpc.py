@@ -1,6 +1,6 @@
 """The teacher: the nonlinear MPC of SPEC section 2, built in CasADi.
 
-The optimal control problem, for a measured state ``x0``::
+The optimal control problem (OCP), for a measured state ``x0``::
 
     minimise   sum_{k=0}^{N-1} (x_k' Q x_k + u_k' R u_k) + x_N' P x_N
                + sum_{k=1}^{N} (rho2 * |s_k|^2 + rho1 * sum(s_k))
@@ -18,18 +18,47 @@ control structure; IPOPT and sqpmethod solve the very same NLP.
 **The label is a function of the state alone.**  Every solve starts from a deterministic initial
 guess computed from ``x0`` only, never from a previous solve.  The guesses (``MPCConfig.guesses``):
 
-* ``"lqr"``: the LQR law ``u = clip(-K x)`` of the linearisation, rolled out through ``F`` from
-  ``x0``; slacks set to the bound violations of that rollout.
+* ``"lqr"`` (default): the LQR law ``u = clip(-K x)`` of the linearisation, rolled out through
+  ``F`` from ``x0``; slacks set to the bound violations of that rollout.
 * ``"zero"``: ``u = 0`` rolled out from ``x0``.
+
+From each guess the label is produced by these steps, the first that succeeds giving the label
+(``MPCConfig`` defaults; ``Solution.stage`` records which step it was):
+
+1. ``"presolve"`` (fatrop only, ``presolve=True``): fatrop solves the OCP *without* the soft state
+   bounds (no slacks: states and controls only, about half the work per iteration) from the
+   guess.  If it converges and its predicted states ``x_1..x_N`` all lie in the box, that
+   trajectory with zero slacks satisfies the KKT conditions of the full OCP (every state-bound
+   constraint is inactive and the slack bounds carry the penalty's gradient), and it is a local
+   minimum of the full OCP: near it the full objective equals the bounds-free one.  It is the label.
+2. ``"full"``: the main solver (``solver``, fatrop by default) solves the full OCP from the guess.
+   For fatrop the objective is multiplied by ``min(1, 100 / max|grad J(guess)|)``, IPOPT's own
+   default gradient-based objective scaling, so that fatrop follows IPOPT's path (and reaches
+   IPOPT's local minimum) more often; IPOPT computes the same factor itself.
+3. ``"fallback"``: if the main solver fails, ``fallback`` (IPOPT by default) solves the full OCP
+   from the same guess.
+
+fatrop's tolerance is ``fatrop_tol`` (default 3e-9 on its scaled KKT conditions; SPEC asks for
+1e-8) and its iteration limit ``min(max_iter, fatrop_max_iter)``: its Riccati factorisation loses
+precision when state bounds are active at a tiny barrier parameter, so at IPOPT's 1e-10 it stalls
+on a few percent of the states, and beyond ~50 iterations it rarely converges at all, while
+IPOPT (``tol``, default 1e-10) from the same guess does.  With these settings fatrop's first
+control matches IPOPT's to 1e-6 (see ``benchmarks/teacher.py`` and ``tests/teacher``).
 
 With several guesses, each is solved and the successful solution of lowest cost is kept (ties go
 to the earlier guess).  The problem is non-convex, so this choice is part of the teacher's
 definition: two solvers started from the same guesses may still reach different local minima.
+
+The problem's functions (and the guesses) are compiled to C once per problem and cached on disk
+(``jit``, see :mod:`ampc.teacher.jit`); without a C compiler CasADi's virtual machine evaluates
+the same expressions.
 """
 
 from __future__ import annotations
 
 import time
+import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Literal, Sequence
 
@@ -38,10 +67,13 @@ import numpy as np
 import scipy.linalg
 
 from ampc.plants import Plant
+from ampc.teacher import jit as _jit
 
 SolverName = Literal["fatrop", "ipopt", "sqpmethod"]
 SOLVERS: tuple[str, ...] = ("fatrop", "ipopt", "sqpmethod")
 GUESSES: tuple[str, ...] = ("lqr", "zero")
+#: Largest objective gradient at the guess after scaling (IPOPT's ``nlp_scaling_max_gradient``).
+SCALING_MAX_GRADIENT = 100.0
 
 
 @dataclass(frozen=True)
@@ -55,12 +87,20 @@ class MPCConfig:
     :param slack_linear: weight of the slack itself (an exact L1 penalty).
     :param solver: ``fatrop`` (default, structure-exploiting interior point), ``ipopt``
         (the reference) or ``sqpmethod`` (SQP with the qrqp QP solver).
-    :param tol: convergence tolerance on the KKT conditions.
-    :param max_iter: iteration limit of one solve.
+    :param tol: KKT tolerance of IPOPT and sqpmethod (default 1e-10).
+    :param max_iter: iteration limit of one solve (default 200).
     :param guesses: deterministic initial guesses, tried in order; lowest cost is kept.
-    :param jit: compile the problem's functions with the C compiler (faster solves, ~10 s build).
+    :param jit: compile the problem's functions to C, cached on disk (:mod:`ampc.teacher.jit`):
+        ``None`` (default) when a C compiler is found, ``True`` always (a warning and no
+        compilation if it fails), ``False`` never (CasADi's virtual machine, same numbers).
     :param fallback: solver that re-solves, from the same guess, a problem the main solver
         failed on (``None``: no second attempt).  The label records which solver produced it.
+    :param fatrop_tol: KKT tolerance of fatrop (default 3e-9, on the scaled problem; see the
+        module docstring).
+    :param fatrop_max_iter: fatrop's iteration limit is ``min(max_iter, fatrop_max_iter)``
+        (default 50: beyond that fatrop seldom converges and the fallback is cheaper).
+    :param presolve: with fatrop, first solve the OCP without the soft state bounds and keep it
+        when its predicted states stay in the box (step 1 of the module docstring; default True).
     """
 
     horizon: int = 20
@@ -72,8 +112,11 @@ class MPCConfig:
     tol: float = 1e-10
     max_iter: int = 200
     guesses: tuple[str, ...] = ("lqr",)
-    jit: bool = False
+    jit: bool | None = None
     fallback: str | None = "ipopt"
+    fatrop_tol: float = 3e-9
+    fatrop_max_iter: int = 50
+    presolve: bool = True
 
     def __post_init__(self) -> None:
         from ampc.errors import AmpcError
@@ -87,6 +130,10 @@ class MPCConfig:
         bad = [g for g in self.guesses if g not in GUESSES]
         if bad or not self.guesses:
             raise AmpcError(f"unknown initial guess(es) {bad}: use some of {', '.join(GUESSES)}")
+        if not (self.tol > 0 and self.fatrop_tol > 0):
+            raise AmpcError("tolerances must be positive")
+        if self.max_iter < 1 or self.fatrop_max_iter < 1:
+            raise AmpcError("iteration limits must be at least 1")
         object.__setattr__(self, "guesses", tuple(self.guesses))
         for name in ("q", "r"):
             value = getattr(self, name)
@@ -96,7 +143,11 @@ class MPCConfig:
 
 @dataclass(frozen=True)
 class Solution:
-    """One MPC solve: the first control, how the solve went, and the predicted trajectory."""
+    """One MPC solve: the first control, how the solve went, and the predicted trajectory.
+
+    ``stage`` is the step of the module docstring that produced it: ``"presolve"``, ``"full"``
+    or ``"fallback"``.
+    """
 
     control: np.ndarray
     success: bool
@@ -107,6 +158,7 @@ class Solution:
     solver: str
     states: np.ndarray = field(repr=False)
     controls: np.ndarray = field(repr=False)
+    stage: str = "full"
 
 
 @dataclass(frozen=True)
@@ -137,6 +189,16 @@ def lqr(plant: Plant, q: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndar
     return k, p
 
 
+class _Problem:
+    """One NLP with its bounds, and the nlpsol instances that solve it (built on demand)."""
+
+    def __init__(self, nlp: dict, lbx, ubx, lbg, ubg, equality: list[bool]) -> None:
+        self.nlp, self.equality = nlp, equality
+        self.lbx, self.ubx, self.lbg, self.ubg = (ca.DM(np.asarray(v, dtype=float)) for v in (lbx, ubx, lbg, ubg))
+        self.lam_x0, self.lam_g0 = ca.DM.zeros(self.lbx.numel()), ca.DM.zeros(self.lbg.numel())
+        self.solvers: dict[str, ca.Function] = {}
+
+
 class MPCTeacher:
     """The MPC as a teacher: ``label(states)`` and ``solve(x0)``.
 
@@ -147,7 +209,7 @@ class MPCTeacher:
     def __init__(self, plant: Plant, config: MPCConfig | None = None) -> None:
         self.plant = plant
         self.config = config = config or MPCConfig()
-        nx, nu, n = plant.nx, plant.nu, config.horizon
+        nx, nu = plant.nx, plant.nu
         self.q = np.diag(config.q if config.q is not None else (plant.cost_q or (1.0,) * nx))
         self.r = np.diag(config.r if config.r is not None else (plant.cost_r or (1.0,) * nu))
         if self.q.shape != (nx, nx) or self.r.shape != (nu, nu):
@@ -163,23 +225,30 @@ class MPCTeacher:
         nx, nu, n = plant.nx, plant.nu, cfg.horizon
         f = plant.discrete
         lo, hi = plant.state_low, plant.state_high
+        inf = np.full(nx, np.inf)
         x0 = ca.SX.sym("x0", nx)
+        sigma = ca.SX.sym("sigma")  # objective scaling (1 for IPOPT and sqpmethod)
         xs = [ca.SX.sym(f"x{k}", nx) for k in range(n + 1)]
         us = [ca.SX.sym(f"u{k}", nu) for k in range(n)]
         ss = [ca.SX.sym(f"s{k + 1}", nx) for k in range(n)]
+
+        # The full OCP: stages (x_k, u_k, s_{k+1}), then x_N.
         w, lbw, ubw, g, lbg, ubg, equality = [], [], [], [], [], [], []
-        inf = np.full(nx, np.inf)
-        cost = 0
+        w1, lbw1, ubw1, g1 = [], [], [], []  # the bounds-free OCP: stages (x_k, u_k), then x_N
+        cost = cost1 = 0
         for k in range(n):
             w += [xs[k], us[k], ss[k]]
             lbw += [-inf, plant.u_low, np.zeros(nx)]
             ubw += [inf, plant.u_high, inf]
+            w1 += [xs[k], us[k]]
+            lbw1 += [-inf, plant.u_low]
+            ubw1 += [inf, plant.u_high]
             x_next = f(xs[k], us[k])
             if k == 0:
-                g.append(xs[0] - x0)
+                g.append(xs[0] - x0), g1.append(xs[0] - x0)
                 lbg.append(np.zeros(nx)), ubg.append(np.zeros(nx))
                 equality += [True] * nx
-            g.append(xs[k + 1] - x_next)
+            g.append(xs[k + 1] - x_next), g1.append(xs[k + 1] - x_next)
             lbg.append(np.zeros(nx)), ubg.append(np.zeros(nx))
             equality += [True] * nx
             g.append(x_next - ss[k])
@@ -188,33 +257,82 @@ class MPCTeacher:
             g.append(x_next + ss[k])
             lbg.append(lo), ubg.append(inf)
             equality += [False] * nx
-            cost += ca.bilin(self.q, xs[k]) + ca.bilin(self.r, us[k])
-            cost += cfg.slack_quadratic * ca.sumsqr(ss[k]) + cfg.slack_linear * ca.sum1(ss[k])
-        w.append(xs[n])
-        lbw.append(-inf), ubw.append(inf)
+            stage = ca.bilin(self.q, xs[k]) + ca.bilin(self.r, us[k])
+            cost += stage + cfg.slack_quadratic * ca.sumsqr(ss[k]) + cfg.slack_linear * ca.sum1(ss[k])
+            cost1 += stage
+        w.append(xs[n]), w1.append(xs[n])
+        lbw.append(-inf), ubw.append(inf), lbw1.append(-inf), ubw1.append(inf)
         cost += ca.bilin(self.P, xs[n])
-        nlp = {"x": ca.vertcat(*w), "p": x0, "f": cost, "g": ca.vertcat(*g)}
-        self._lbx, self._ubx = np.concatenate(lbw), np.concatenate(ubw)
-        self._lbg, self._ubg = np.concatenate(lbg), np.concatenate(ubg)
+        cost1 += ca.bilin(self.P, xs[n])
+        wv, w1v = ca.vertcat(*w), ca.vertcat(*w1)
+        self._cost = ca.Function("ocp_cost", [wv, x0], [cost])
+        nlp = {"x": wv, "p": ca.vertcat(x0, sigma), "f": sigma * cost, "g": ca.vertcat(*g)}
+        self._full = _Problem(nlp, np.concatenate(lbw), np.concatenate(ubw),
+                              np.concatenate(lbg), np.concatenate(ubg), equality)
+        nlp1 = {"x": w1v, "p": x0, "f": cost1, "g": ca.vertcat(*g1)}
+        ng1 = nlp1["g"].numel()
+        self._bounds_free = _Problem(nlp1, np.concatenate(lbw1), np.concatenate(ubw1),
+                                     np.zeros(ng1), np.zeros(ng1), [True] * ng1)
         self._stage = 2 * nx + nu
-        self._nlp, self._equality = nlp, equality
-        self._solvers = {cfg.solver: ca.nlpsol("mpc", cfg.solver, nlp, self._solver_options(cfg.solver, equality))}
+        self._presolve = cfg.presolve and cfg.solver == "fatrop"
+        # sigma(w, x0): IPOPT's gradient-based objective scaling factor at the point w.
+        grad = ca.gradient(cost, wv)
+        self._sigma = ca.Function("ocp_sigma", [wv, x0],
+                                  [ca.fmin(1, SCALING_MAX_GRADIENT / ca.mmax(ca.fabs(grad)))])
+        guesses = [self._guess_function(name) for name in cfg.guesses]
+        self._guess = dict(zip(cfg.guesses, guesses))
+
+        # Main solver (compiled when jit allows) and fallback (CasADi's VM: seldom used).
+        self.compiled = False
+        use_jit = cfg.jit is not False and (_jit.find_compiler() is not None or cfg.jit)
+        if use_jit:
+            self.compiled = self._build_compiled(cfg.solver, guesses)
+        if not self.compiled:
+            self._full.solvers[cfg.solver] = self._nlpsol(self._full, cfg.solver)
+            if self._presolve:
+                self._bounds_free.solvers[cfg.solver] = self._nlpsol(self._bounds_free, cfg.solver)
         if cfg.fallback is not None and cfg.fallback != cfg.solver:
-            self._solvers[cfg.fallback] = ca.nlpsol(
-                "mpc_fallback", cfg.fallback, nlp, self._solver_options(cfg.fallback, equality)
-            )
-        self._guess = {name: self._guess_function(name) for name in cfg.guesses}
+            self._full.solvers[cfg.fallback] = self._nlpsol(self._full, cfg.fallback)
+
+    def _nlpsol(self, problem: _Problem, solver: str, library: str | None = None) -> ca.Function:
+        name = f"mpc_{solver}_{'free' if problem is self._bounds_free else 'full'}"
+        opts = self._solver_options(solver, problem.equality)
+        if library is None:
+            return ca.nlpsol(name, solver, problem.nlp, opts)
+        opts.pop("expand", None)
+        return ca.nlpsol(name, solver, library, opts)
+
+    def _build_compiled(self, solver: str, guesses: list[ca.Function]) -> bool:
+        """Compile the main solver's NLP functions (and the guesses) once, cached on disk."""
+        problems = [self._full] + ([self._bounds_free] if self._presolve else [])
+        sources = []
+        for problem in problems:
+            src = [_jit.nlp_source(self._nlpsol(problem, solver))]
+            if problem is self._full:
+                src.append(_jit.function_source(guesses, "guesses"))
+            sources.append(src)
+        tag = f"{self.plant.name}_{solver}"
+        with ThreadPoolExecutor(len(sources)) as pool:  # the compilers run in parallel
+            libraries = list(pool.map(lambda s: _jit.compile_functions(tag, s), sources))
+        if any(lib is None for lib in libraries):
+            if self.config.jit:
+                warnings.warn("ampc: jit=True but the MPC functions could not be compiled", stacklevel=4)
+            return False
+        for problem, lib in zip(problems, libraries):
+            problem.solvers[solver] = self._nlpsol(problem, solver, str(lib))
+        self._guess = {name: ca.external(g.name(), str(libraries[0])) for name, g in self._guess.items()}
+        self.library = libraries[0]
+        return True
 
     def _solver_options(self, solver: str, equality: list[bool]) -> dict:
         cfg = self.config
         opts: dict = {"print_time": False, "expand": True}
-        if cfg.jit:
-            opts.update(jit=True, compiler="shell", jit_options={"flags": ["-O2"], "verbose": False})
         if solver == "ipopt":
             opts["ipopt"] = {"print_level": 0, "sb": "yes", "tol": cfg.tol, "max_iter": cfg.max_iter}
         elif solver == "fatrop":
             opts.update(structure_detection="auto", equality=equality)
-            opts["fatrop"] = {"print_level": 0, "tol": cfg.tol, "max_iter": cfg.max_iter}
+            opts["fatrop"] = {"print_level": 0, "tol": cfg.fatrop_tol,
+                              "max_iter": min(cfg.max_iter, cfg.fatrop_max_iter)}
         else:  # sqpmethod + qrqp
             opts.update(
                 qpsol="qrqp",
@@ -225,12 +343,12 @@ class MPCTeacher:
         return opts
 
     def _guess_function(self, name: str) -> ca.Function:
-        """A CasADi function x0 -> initial guess of all decision variables (deterministic)."""
+        """x0 -> (guess of the full OCP, guess of the bounds-free OCP, objective scaling)."""
         plant, n = self.plant, self.config.horizon
         x0 = ca.SX.sym("x0", plant.nx)
         lo, hi = ca.DM(plant.state_low), ca.DM(plant.state_high)
         ulo, uhi = ca.DM(plant.u_low), ca.DM(plant.u_high)
-        parts, x = [], x0
+        parts, parts1, x = [], [], x0
         for _ in range(n):
             if name == "lqr":
                 u = ca.fmin(ca.fmax(-ca.DM(self.K) @ x, ulo), uhi)
@@ -239,65 +357,120 @@ class MPCTeacher:
             x_next = plant.discrete(x, u)
             s = ca.fmax(0, ca.fmax(x_next - hi, lo - x_next))
             parts += [x, u, s]
+            parts1 += [x, u]
             x = x_next
         parts.append(x)
-        return ca.Function(f"guess_{name}", [x0], [ca.vertcat(*parts)])
+        parts1.append(x)
+        w0 = ca.vertcat(*parts)
+        return ca.Function(f"guess_{name}", [x0], [w0, ca.vertcat(*parts1), self._sigma(w0, x0)])
 
     # ------------------------------------------------------------------ solving
     def _solve_from(self, x0: np.ndarray, guess: str) -> Solution:
-        w0 = self._guess[guess](x0)
-        sol = self._solve_with(self.config.solver, x0, w0)
-        if not sol.success and self.config.fallback in self._solvers and self.config.fallback != sol.solver:
-            again = self._solve_with(self.config.fallback, x0, w0)
-            spent = {"solve_time_s": sol.solve_time_s + again.solve_time_s,
-                     "iterations": max(sol.iterations, 0) + max(again.iterations, 0)}
-            sol = Solution(**{**(again if again.success else sol).__dict__, **spent})
+        cfg = self.config
+        p0 = ca.DM(x0)
+        w0, w1, sigma = self._guess[guess](p0)
+        attempts = []
+        if self._presolve:
+            first = self._solve_bounds_free(p0, w1)
+            if first.success:
+                return first
+            attempts.append(first)
+        sol = self._solve_with(cfg.solver, p0, w0, float(sigma) if cfg.solver == "fatrop" else 1.0)
+        attempts.append(sol)
+        if not sol.success and cfg.fallback in self._full.solvers and cfg.fallback != cfg.solver:
+            again = self._solve_with(cfg.fallback, p0, w0, 1.0, stage="fallback")
+            attempts.append(again)
+            if again.success:
+                sol = again
+        if len(attempts) > 1:  # the label's cost in time and iterations includes every attempt
+            sol = Solution(**{**sol.__dict__, "solve_time_s": sum(a.solve_time_s for a in attempts),
+                              "iterations": sum(max(a.iterations, 0) for a in attempts)})
         return sol
 
-    def _solve_with(self, solver: str, x0: np.ndarray, w0: ca.DM) -> Solution:
-        nlpsol = self._solvers[solver]
+    def _solve_bounds_free(self, p0: ca.DM, w1: ca.DM) -> Solution:
+        """Step 1: the OCP without state bounds; success only if its states stay in the box."""
+        plant, n, nx, nu = self.plant, self.config.horizon, self.plant.nx, self.plant.nu
+        prob = self._bounds_free
+        nlpsol = prob.solvers[self.config.solver]
         start = time.perf_counter()
-        out = nlpsol(x0=w0, p=x0, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
+        out = nlpsol.call([w1, p0, prob.lbx, prob.ubx, prob.lbg, prob.ubg, prob.lam_x0, prob.lam_g0])
         elapsed = time.perf_counter() - start
         stats = nlpsol.stats()
-        w = np.asarray(out["x"]).ravel()
-        cost = float(out["f"])
+        w = out[0].full().ravel()
+        cost = float(out[1])
+        stride = nx + nu
+        states = np.concatenate([w[: n * stride].reshape(n, stride)[:, :nx], w[n * stride :][None]])
+        controls = w[: n * stride].reshape(n, stride)[:, nx:]
+        inside = bool(np.all(states[1:] >= plant.state_low) and np.all(states[1:] <= plant.state_high))
+        success = bool(stats["success"]) and inside and np.isfinite(cost) and bool(np.all(np.isfinite(w)))
+        return Solution(
+            control=np.clip(controls[0], plant.u_low, plant.u_high), success=success,
+            status="ok" if success else f"{self.config.solver}:presolve",
+            iterations=int(stats.get("iter_count", -1)), solve_time_s=elapsed, cost=cost,
+            solver=self.config.solver, states=states, controls=controls, stage="presolve",
+        )
+
+    def _solve_with(self, solver: str, p0: ca.DM, w0: ca.DM, sigma: float, stage: str = "full") -> Solution:
+        prob = self._full
+        nlpsol = prob.solvers[solver]
+        p = ca.vertcat(p0, sigma)
+        start = time.perf_counter()
+        out = nlpsol.call([w0, p, prob.lbx, prob.ubx, prob.lbg, prob.ubg, prob.lam_x0, prob.lam_g0])
+        elapsed = time.perf_counter() - start
+        stats = nlpsol.stats()
+        w = out[0].full().ravel()
+        cost = float(out[1]) / sigma
         finite = bool(np.all(np.isfinite(w)) and np.isfinite(cost))
         success = bool(stats.get("success", False)) and finite
         raw = stats.get("return_status", "unknown")
         status = "ok" if success else f"{solver}:{raw if finite else 'non_finite'}"
         plant, n = self.plant, self.config.horizon
-        stage = self._stage
-        states = np.stack([w[k * stage : k * stage + plant.nx] for k in range(n)] + [w[n * stage :]])
-        controls = np.stack([w[k * stage + plant.nx : k * stage + plant.nx + plant.nu] for k in range(n)])
-        control = np.clip(controls[0], plant.u_low, plant.u_high) if finite else np.full(plant.nu, np.nan)
+        nx, nu, stride = plant.nx, plant.nu, self._stage
+        body = w[: n * stride].reshape(n, stride)
+        states = np.concatenate([body[:, :nx], w[n * stride :][None]])
+        controls = body[:, nx : nx + nu]
+        control = np.clip(controls[0], plant.u_low, plant.u_high) if finite else np.full(nu, np.nan)
         return Solution(
             control=control, success=success, status=status,
             iterations=int(stats.get("iter_count", -1)), solve_time_s=elapsed, cost=cost,
-            solver=solver, states=states, controls=controls,
+            solver=solver, states=states, controls=controls, stage=stage,
         )
 
     def resolve_from(self, x0: Sequence[float], solution: Solution, *, solver: str | None = None) -> Solution:
-        """Solve again from another solution's trajectory (a check that it is a local optimum).
+        """Solve the full OCP again from another solution's trajectory (a local-optimum check).
 
         Not used for labels (those start from deterministic guesses only); used by tests and
         diagnostics to show that two different labels are two different local minima.
         """
         x0 = np.asarray(x0, dtype=float).reshape(self.plant.nx)
         solver = solver or self.config.solver
-        if solver not in self._solvers:
-            self._solvers[solver] = ca.nlpsol("mpc_" + solver, solver, self._nlp, self._solver_options(solver, self._equality))
+        if solver not in self._full.solvers:
+            self._full.solvers[solver] = self._nlpsol(self._full, solver)
         lo, hi = self.plant.state_low, self.plant.state_high
         parts = []
         for k in range(self.config.horizon):
             nxt = solution.states[k + 1]
             parts += [solution.states[k], solution.controls[k], np.maximum(0, np.maximum(nxt - hi, lo - nxt))]
         parts.append(solution.states[-1])
-        return self._solve_with(solver, x0, ca.DM(np.concatenate(parts)))
+        w0, p0 = ca.DM(np.concatenate(parts)), ca.DM(x0)
+        sigma = float(self._sigma(w0, p0)) if solver == "fatrop" else 1.0
+        return self._solve_with(solver, p0, w0, sigma)
+
+    def cost(self, x0: Sequence[float], states: np.ndarray, controls: np.ndarray) -> float:
+        """The full OCP's objective of a trajectory (slacks at their optimal values)."""
+        lo, hi = self.plant.state_low, self.plant.state_high
+        parts = []
+        for k in range(self.config.horizon):
+            nxt = states[k + 1]
+            parts += [states[k], controls[k], np.maximum(0, np.maximum(nxt - hi, lo - nxt))]
+        parts.append(states[-1])
+        return float(self._cost(np.concatenate(parts), np.asarray(x0, dtype=float)))
 
     def solve(self, x0: Sequence[float]) -> Solution:
         """Solve the MPC from ``x0`` from every configured guess; keep the cheapest success."""
         x0 = np.asarray(x0, dtype=float).reshape(self.plant.nx)
+        if len(self.config.guesses) == 1:
+            return self._solve_from(x0, self.config.guesses[0])
         best: Solution | None = None
         total_time, total_iter = 0.0, 0
         for guess in self.config.guesses:
@@ -307,9 +480,7 @@ class MPCTeacher:
             if best is None or (sol.success and (not best.success or sol.cost < best.cost - 1e-12)):
                 best = sol
         assert best is not None
-        if len(self.config.guesses) > 1:
-            best = Solution(**{**best.__dict__, "solve_time_s": total_time, "iterations": total_iter})
-        return best
+        return Solution(**{**best.__dict__, "solve_time_s": total_time, "iterations": total_iter})
 
     def label(self, states: np.ndarray) -> Labels:
         """Label each row of ``states`` (n, nx) with the MPC's first control (sequentially)."""

@@ -1,0 +1,145 @@
+"""Compile the MPC's CasADi functions to C once and cache the shared library on disk.
+
+CasADi's own ``jit`` option compiles in every process (~10 s per teacher, in every worker).
+Here the NLP functions of a solver (``nlp``, ``nlp_f``, ``nlp_g``, ``nlp_grad_f``, ``nlp_jac_g``,
+``nlp_hess_l``, written by ``Function.generate_dependencies``) and any extra functions (the
+initial guess) are generated as C, compiled into one shared library named by a hash, and loaded
+with ``nlpsol(name, solver, library, opts)`` / ``external(name, library)``.  Later builds, in this
+process or any other (forked workers, later runs), load the library in milliseconds.
+
+* Cache directory: ``$AMPC_CACHE_DIR/teacher`` when that variable is set, else
+  ``~/.cache/ampc/teacher``.
+* Key: SHA-256 of the generated C source (which encodes the whole problem: dynamics, horizon,
+  weights, bounds), the CasADi version, the compiler command and flags, and the platform.
+* Writes are atomic (compiled to a temporary name in the cache directory, then renamed) and
+  guarded by a lock file, so concurrent processes compile a problem once.
+* Compiler: ``$CC`` if set, else ``cc`` or ``gcc`` on the ``PATH``.  Without one (or if
+  compilation fails) :func:`compile_functions` returns ``None`` and the caller evaluates the
+  functions with CasADi's virtual machine instead: the same operations in the same order, so the
+  same numbers, only slower.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import warnings
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import casadi as ca
+
+#: Optimisation flags of the C compiler.  ``-O1`` compiles the ~25k lines of straight-line code
+#: of an N = 20 problem in a few seconds; ``-O2`` takes 2.5x as long for no measurable speed-up.
+CFLAGS: tuple[str, ...] = ("-O1", "-fPIC", "-shared")
+
+
+def cache_dir() -> Path:
+    """``$AMPC_CACHE_DIR/teacher`` if set, else ``~/.cache/ampc/teacher``."""
+    root = os.environ.get("AMPC_CACHE_DIR")
+    return (Path(root) if root else Path.home() / ".cache" / "ampc") / "teacher"
+
+
+def find_compiler() -> str | None:
+    """The C compiler to use (``$CC``, else ``cc`` / ``gcc`` on the PATH), or ``None``."""
+    cc = os.environ.get("CC")
+    if cc:
+        return shutil.which(cc) or (cc if Path(cc).is_file() else None)
+    for name in ("cc", "gcc"):
+        found = shutil.which(name)
+        if found:
+            return found
+    return None
+
+
+@contextmanager
+def _locked(path: Path) -> Iterator[None]:
+    """An exclusive advisory lock on ``path`` (no-op where ``fcntl`` is missing)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows
+        yield
+        return
+    with open(path, "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def compile_functions(tag: str, sources: Sequence[str]) -> Path | None:
+    """Compile C ``sources`` into one cached shared library; its path, or ``None`` on failure.
+
+    :param tag: a readable prefix of the library's file name (e.g. the plant's name).
+    :param sources: C translation units (CasADi-generated code; helpers are ``static``).
+    """
+    cc = find_compiler()
+    if cc is None:
+        return None
+    key = hashlib.sha256()
+    for part in (ca.__version__, cc, " ".join(CFLAGS), sys.platform, platform.machine(), *sources):
+        key.update(part.encode())
+        key.update(b"\0")
+    directory = cache_dir()
+    safe_tag = "".join(c if c.isalnum() else "_" for c in tag)[:40]
+    lib = directory / f"{safe_tag}_{key.hexdigest()[:24]}.so"
+    if lib.is_file():
+        return lib
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        with _locked(directory / f"{lib.stem}.lock"):
+            if lib.is_file():  # another process compiled it while we waited
+                return lib
+            with tempfile.TemporaryDirectory(dir=directory, prefix=".build-") as build:
+                files = []
+                for i, source in enumerate(sources):
+                    path = Path(build) / f"{safe_tag}_{i}.c"
+                    path.write_text(source)
+                    files.append(str(path))
+                out = Path(build) / lib.name
+                result = subprocess.run([cc, *CFLAGS, *files, "-o", str(out), "-lm"],
+                                        capture_output=True, text=True)
+                if result.returncode != 0 or not out.is_file():
+                    warnings.warn(f"ampc: compiling the MPC functions failed ({cc}); using CasADi's "
+                                  f"virtual machine instead.\n{result.stderr[-2000:]}", stacklevel=3)
+                    return None
+                os.replace(out, lib)  # atomic: readers see no library or a complete one
+        return lib
+    except OSError as exc:
+        warnings.warn(f"ampc: cannot compile or cache the MPC functions in {directory} ({exc}); "
+                      "using CasADi's virtual machine instead.", stacklevel=3)
+        return None
+
+
+def nlp_source(solver: ca.Function) -> str:
+    """C source of an ``nlpsol``'s NLP functions (``Function.generate_dependencies``)."""
+    with tempfile.TemporaryDirectory(prefix="ampc-codegen-") as tmp:
+        cwd = os.getcwd()
+        os.chdir(tmp)  # generate_dependencies writes to the working directory
+        try:
+            solver.generate_dependencies("nlp.c")
+            return Path(tmp, "nlp.c").read_text()
+        finally:
+            os.chdir(cwd)
+
+
+def function_source(functions: Sequence[ca.Function], name: str = "extra") -> str:
+    """C source of plain CasADi functions (loaded back with ``casadi.external``)."""
+    cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+    for f in functions:
+        cg.add(f)
+    with tempfile.TemporaryDirectory(prefix="ampc-codegen-") as tmp:
+        cwd = os.getcwd()
+        os.chdir(tmp)
+        try:
+            cg.generate()
+            return Path(tmp, f"{name}.c").read_text()
+        finally:
+            os.chdir(cwd)
