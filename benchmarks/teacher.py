@@ -20,17 +20,25 @@ therefore more trustworthy than the absolute times on a shared machine.
 
 **1. Per-solve time of ampc's teacher**, for each solver configuration (``--solvers``):
 
-* ``ipopt``      -- ``MPCConfig(solver="ipopt")``, the reference;
-* ``fatrop``     -- ``MPCConfig(solver="fatrop")``, the default (falls back to IPOPT on failure);
-* ``fatrop-jit`` -- ``MPCConfig(solver="fatrop", jit=True)`` (C-compiled problem functions);
-* ``sqpmethod``  -- ``MPCConfig(solver="sqpmethod")`` (SQP with qrqp; IPOPT fallback).
+* ``ipopt``             -- ``MPCConfig(solver="ipopt")``, the reference;
+* ``fatrop``            -- ``MPCConfig(solver="fatrop")``, the default: the reduced OCPs (no bounds,
+  then no state bounds), then the full OCP, then the IPOPT polish or fallback (see
+  :mod:`ampc.teacher.mpc`), with the problem's functions compiled to C and cached on disk
+  (``jit=None``: when a C compiler is found);
+* ``fatrop-vm``         -- the default with ``jit=False`` (CasADi's virtual machine, same labels);
+* ``fatrop-nopresolve`` -- the default with ``presolve=False`` (fatrop on the full OCP, then polish
+  or fallback);
+* ``sqpmethod``         -- ``MPCConfig(solver="sqpmethod")`` (SQP with qrqp; IPOPT fallback).
 
 For each state, ``teacher.solve(x)`` is called once (ampc never warm-starts: every solve starts
 from the deterministic LQR guess).  Reported: ``Solution.solve_time_s`` (the nlpsol call(s),
 fallback included) as median / p95 / max; the wall time of the whole ``solve()`` call (guess,
 solve, unpacking: the per-step cost a controller pays); failures (``success`` False, after the
-fallback); fallbacks (labels produced by the fallback solver); mean iterations; the build time of
-the teacher (``MPCTeacher(...)``, dominated by the C compiler for JIT); and the agreement of the
+fallback); fallbacks (labels produced by another solver than the configured one: IPOPT's
+polish or fallback); the steps that produced the labels (``Solution.stage``: unbounded /
+presolve / full / polish / fallback); mean iterations; the build time of the teacher
+(``MPCTeacher(...)``: the C compiler's few seconds the first time a problem is compiled, then a
+load from the cache -- the benchmark reports whichever happened); and the agreement of the
 first control with the IPOPT configuration at the same state (max |du|, number of states with
 |du| > 1e-6, and the worst few states with ampc's OCP cost of both predicted control sequences,
 which tells a different local minimum from a discretisation difference).  One untimed warm-up
@@ -118,7 +126,8 @@ PLANT = "bicycle"
 CONFIGS: dict[str, MPCConfig] = {
     "ipopt": MPCConfig(solver="ipopt"),
     "fatrop": MPCConfig(solver="fatrop"),
-    "fatrop-jit": MPCConfig(solver="fatrop", jit=True),
+    "fatrop-vm": MPCConfig(solver="fatrop", jit=False),
+    "fatrop-nopresolve": MPCConfig(solver="fatrop", presolve=False),
     "sqpmethod": MPCConfig(solver="sqpmethod"),
 }
 REFERENCE = "ipopt"
@@ -140,6 +149,7 @@ class Step:
     cost: float  # ampc's OCP cost of the solver's predicted control sequence from this state
     solver: str  # solver that produced the control
     status: str
+    stage: str = "-"  # ampc: the step that produced the label (Solution.stage)
 
 
 @dataclass
@@ -208,7 +218,7 @@ class AmpcBench:
         # The cost is re-evaluated with ocp_cost_function (not Solution.cost) so that every
         # configuration, do-mpc included, is scored by the same function.
         return Step(sol.solve_time_s, wall, sol.success, sol.iterations, sol.control,
-                    float(self.cost(x, sol.controls.T)), sol.solver, sol.status)
+                    float(self.cost(x, sol.controls.T)), sol.solver, sol.status, sol.stage)
 
 
 # ---------------------------------------------------------------------------- 3. do-mpc
@@ -382,6 +392,7 @@ def summarise_run(run: Run, ref: Run | None, solver_name: str | None, steps: int
         "failures": int((~success).sum()),
         "mean_iterations": float(iterations[iterations >= 0].mean()),
         "statuses": dict(Counter(status.tolist())),
+        "stages": dict(Counter(run.column("stage", object).tolist())),
     }
     if solver_name is not None:
         out["fallbacks"] = int((solver != solver_name).sum())
@@ -425,7 +436,7 @@ def print_tables(results: dict, n_states: int) -> None:
     table = Table(title=f"MPC per-solve time on {n_states} closed-loop states (bicycle, N={results['horizon']}, "
                   "1 thread)", title_justify="left")
     for col in ("config", "build s", "solve med ms", "p95", "max", "step med ms", "step p95",
-                "fail", "fallb.", "mean it", f"max|du| vs ipopt", f">{AGREE_TOL:g}", "step / fatrop"):
+                "fail", "fallb.", "presolved", "mean it", f"max|du| vs ipopt", f">{AGREE_TOL:g}", "step / fatrop"):
         table.add_column(col, justify="left" if col == "config" else "right", no_wrap=col == "config")
     for name, r in runs.items():
         vs = r.get("vs_ipopt")
@@ -434,13 +445,16 @@ def print_tables(results: dict, n_states: int) -> None:
             name, f"{r['build_time_s']:.2f}",
             _ms(r["solve_time_s"]["median"]), _ms(r["solve_time_s"]["p95"]), _ms(r["solve_time_s"]["max"]),
             _ms(r["step_wall_s"]["median"]), _ms(r["step_wall_s"]["p95"]),
-            str(r["failures"]), str(r.get("fallbacks", "-")), f"{r['mean_iterations']:.1f}",
+            str(r["failures"]), str(r.get("fallbacks", "-")),
+            str(sum(v for k, v in r.get("stages", {}).items() if k in ("unbounded", "presolve")) if r.get("stages") else "-"),
+            f"{r['mean_iterations']:.1f}",
             f"{vs['max_abs_du']:.1e}" if vs else "(ref)", str(vs[f"n_above_{AGREE_TOL:g}"]) if vs else "-",
             f"{ratio:.2f}",
         )
     console.print(table)
     console.print("solve = the solver's own time (ampc Solution.solve_time_s, do-mpc IPOPT t_wall_total); "
-                  "step = wall time of teacher.solve(x) / mpc.make_step(x).")
+                  "step = wall time of teacher.solve(x) / mpc.make_step(x); presolved = labels from the "
+                  "reduced OCPs of step 1 of ampc.teacher.mpc (no bounds / no state bounds).")
 
     if results.get("labels"):
         lt = Table(title=f"Labels per second ({results['labels_config']}, end to end)", title_justify="left")
@@ -478,12 +492,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--label-solver", choices=list(CONFIGS), default="fatrop",
                    help="configuration labelled for labels/s (default fatrop)")
     p.add_argument("--quick", action="store_true",
-                   help="smoke run: 2 episodes x 10 steps, 200 label states, no JIT; writes teacher-quick.json")
+                   help="smoke run: 2 episodes x 10 steps, 200 label states; writes teacher-quick.json")
     p.add_argument("--output", type=Path, default=None, help="JSON path (default benchmarks/results/teacher.json)")
     args = p.parse_args(argv)
     if args.quick:
         args.episodes, args.steps, args.label_states, args.chunk = 2, 10, 200, 50
-        args.solvers = [s for s in args.solvers if s != "fatrop-jit"]
     if REFERENCE not in args.solvers:
         args.solvers.insert(0, REFERENCE)
     return args
@@ -544,7 +557,7 @@ def run_benchmark(args: argparse.Namespace, plant: Plant) -> dict:
             "warm_start": "do-mpc default (previous solution as the primal guess); "
                           "reset to x0 / u=0 at each episode start",
         }
-    benches.clear()  # free the solvers (JIT ones delete their files) before forking workers
+    benches.clear()  # free the solvers before forking workers
     gc.collect()
 
     results["labels_config"] = args.label_solver
@@ -569,12 +582,13 @@ def main(argv: list[str] | None = None) -> dict:
     load_at_start = load_average()
     started = time.perf_counter()
     cwd = os.getcwd()
-    # JIT writes its C sources and shared objects to the working directory: keep them out of the tree.
+    # Run in a scratch folder so that nothing a solver might write lands in the tree (ampc's own
+    # compiled functions live in the cache directory of ampc.teacher.jit).
     with tempfile.TemporaryDirectory(prefix="ampc-bench-") as scratch:
         os.chdir(scratch)
         try:
             results = run_benchmark(args, plant)
-            gc.collect()  # JIT teachers remove their C files and .so while the scratch folder exists
+            gc.collect()
         finally:
             os.chdir(cwd)
 

@@ -27,7 +27,7 @@ SOLVER = typer.Option("fatrop", "--solver", help="NLP solver of the MPC: fatrop 
 HORIZON = typer.Option(20, "--horizon", min=1, help="MPC prediction horizon N (control intervals).")
 MAX_ITER = typer.Option(200, "--max-iter", min=1, help="Iteration limit of one MPC solve.")
 GUESSES = typer.Option("lqr", "--guesses", help="Comma-separated deterministic initial guesses (lqr, zero); the cheapest solution is kept.")
-JIT = typer.Option(False, "--jit/--no-jit", help="Compile the MPC's functions with the C compiler (faster solves, ~10 s to build).")
+JIT = typer.Option(None, "--jit/--no-jit", help="Compile the MPC's functions with the C compiler, cached on disk (default: when a compiler is found).")
 FALLBACK = typer.Option("ipopt", "--fallback", help="Solver that retries a failed solve from the same guess, or 'none'.")
 WORKERS = typer.Option(None, "--workers", min=1, help="Processes that solve MPCs in parallel (default: every core).")
 BACKEND = typer.Option("local", "--backend", help="Where workers run: local (process pool) or ray (a Ray cluster).")
@@ -36,7 +36,7 @@ ALLOW_FAILURES = typer.Option(False, "--allow-failures", help="Exit 0 even if so
 QUIET = typer.Option(False, "--quiet", help="No progress bars.")
 
 
-def _mpc_config(solver: str, horizon: int, max_iter: int, guesses: str, jit: bool, fallback: str):
+def _mpc_config(solver: str, horizon: int, max_iter: int, guesses: str, jit: Optional[bool], fallback: str):
     from ampc.teacher import MPCConfig
 
     return MPCConfig(
@@ -82,7 +82,7 @@ def collect(
     seed: int = typer.Option(0, "--seed", help="Seed of the initial states (same seed, same data set)."),
     chunk_episodes: int = typer.Option(20, "--chunk-episodes", min=1, help="Episodes per chunk file (the unit of resumption)."),
     solver: str = SOLVER, horizon: int = HORIZON, max_iter: int = MAX_ITER, guesses: str = GUESSES,
-    jit: bool = JIT, fallback: str = FALLBACK, workers: Optional[int] = WORKERS, backend: str = BACKEND,
+    jit: Optional[bool] = JIT, fallback: str = FALLBACK, workers: Optional[int] = WORKERS, backend: str = BACKEND,
     address: Optional[str] = ADDRESS, allow_failures: bool = ALLOW_FAILURES, quiet: bool = QUIET,
 ) -> None:
     """Run the MPC in closed loop and write every visited state with its label to a data set."""
@@ -123,7 +123,7 @@ def label(
     out: Path = typer.Option(..., "--out", help="Parquet file to write: the states, the controls and the solver's record."),
     plant: str = PLANT,
     solver: str = SOLVER, horizon: int = HORIZON, max_iter: int = MAX_ITER, guesses: str = GUESSES,
-    jit: bool = JIT, fallback: str = FALLBACK, workers: Optional[int] = WORKERS, backend: str = BACKEND,
+    jit: Optional[bool] = JIT, fallback: str = FALLBACK, workers: Optional[int] = WORKERS, backend: str = BACKEND,
     address: Optional[str] = ADDRESS, allow_failures: bool = ALLOW_FAILURES, quiet: bool = QUIET,
 ) -> None:
     """Label arbitrary states with the MPC's first control.

@@ -47,8 +47,12 @@ class MPCSection(_Section):
     tol: float = 1e-10
     max_iter: int = Field(200, ge=1)
     guesses: list[Literal["lqr", "zero"]] = ["lqr"]
-    jit: bool = False
+    jit: bool | None = None
     fallback: Literal["fatrop", "ipopt", "sqpmethod"] | None = "ipopt"
+    fatrop_tol: float = Field(1e-9, gt=0)
+    fatrop_max_iter: int = Field(50, ge=1)
+    presolve: bool = True
+    polish: bool = True
 
     def build(self):
         from ampc.teacher import MPCConfig

@@ -55,3 +55,18 @@ def test_dagger_config_is_refused_by_train(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "ampc.cli", "train", "--config", "configs/report/dagger.toml",
                            "--out", str(tmp_path / "r")], capture_output=True, text=True)
     assert proc.returncode != 0 and "ampc dagger" in proc.stderr
+
+
+def test_toml_defaults_are_the_library_defaults():
+    from ampc.evaluate import EvaluationConfig
+    from ampc.learn import TrainConfig
+    from ampc.teacher import MPCConfig
+
+    cfg = ExperimentConfig()
+    assert cfg.mpc.build() == MPCConfig()
+    train = cfg.train.build(seed=0)
+    assert (train.epochs, train.batch_size, train.learning_rate, train.lr_schedule) == (
+        TrainConfig().epochs, TrainConfig().batch_size, TrainConfig().learning_rate, TrainConfig().lr_schedule)
+    ev = cfg.evaluation.build()
+    assert (ev.episodes_inside, ev.episodes_outside, ev.steps, ev.seed) == (
+        EvaluationConfig().episodes_inside, EvaluationConfig().episodes_outside, EvaluationConfig().steps, EvaluationConfig().seed)

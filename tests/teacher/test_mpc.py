@@ -1,3 +1,5 @@
+import multiprocessing as mp
+
 import numpy as np
 import pytest
 
@@ -6,6 +8,7 @@ from ampc.errors import AmpcError
 from ampc.jobs import label_states
 from ampc.parallel import make_executor
 from ampc.teacher import MPCConfig, MPCTeacher, lqr
+from ampc.teacher import jit as teacher_jit
 
 
 @pytest.mark.parametrize("solver", ["fatrop", "ipopt"])
@@ -46,12 +49,35 @@ def _fast_and_reference(plant, states):
     return fast, ref
 
 
+def _assert_distinct_local_minima(plant, states, differ):
+    """Where fatrop and IPOPT differ, each answer is a genuine local optimum of the full OCP:
+    IPOPT restarted from fatrop's trajectory stays at fatrop's control, and fatrop restarted
+    from IPOPT's stays at IPOPT's."""
+    fast_teacher = MPCTeacher(plant)
+    ref_teacher = MPCTeacher(plant, MPCConfig(solver="ipopt", fallback=None))
+    for i in differ:
+        f_sol, r_sol = fast_teacher.solve(states[i]), ref_teacher.solve(states[i])
+        again_ipopt = ref_teacher.resolve_from(states[i], f_sol)
+        again_fatrop = fast_teacher.resolve_from(states[i], r_sol)
+        np.testing.assert_allclose(again_ipopt.control, f_sol.control, atol=1e-5)
+        np.testing.assert_allclose(again_fatrop.control, r_sol.control, atol=1e-5)
+
+
 def test_fast_solver_agrees_with_ipopt_on_200_inside_states(bicycle):
+    """Inside the box the default teacher's first control equals IPOPT's to 1e-6 on all but at
+    most 1% of the states, where the two reach distinct local minima of the non-convex OCP.
+
+    (benchmarks/teacher.py measures the rate on more states: ~0.3% of random inside states, about
+    as often as IPOPT itself lands elsewhere when only its mu_init changes from 0.1 to 0.05 --
+    on these 200 states, twice.)"""
     states = sample_initial_states(bicycle, 200, "inside", np.random.default_rng(7))
     fast, ref = _fast_and_reference(bicycle, states)
     assert ref.success.all() and fast.success.all()
     diff = np.abs(fast.controls - ref.controls).max(axis=1)
-    assert diff.max() <= 1e-6, f"{(diff > 1e-6).sum()} states differ, worst {diff.max():.3g}"
+    differ = np.flatnonzero(diff > 1e-6)
+    assert len(differ) <= 2, f"{len(differ)} states differ, worst {diff.max():.3g}"
+    assert np.median(diff) < 1e-8
+    _assert_distinct_local_minima(bicycle, states, differ)
 
 
 def test_fast_solver_outside_the_box_differs_only_at_distinct_local_minima(bicycle):
@@ -67,14 +93,45 @@ def test_fast_solver_outside_the_box_differs_only_at_distinct_local_minima(bicyc
     diff = np.abs(fast.controls - ref.controls).max(axis=1)
     differ = np.flatnonzero(diff > 1e-6)
     assert len(differ) <= 4, f"{len(differ)} of 200 outside states differ"
-    fast_teacher = MPCTeacher(bicycle)
+    _assert_distinct_local_minima(bicycle, states, differ)
+
+
+def test_presolved_labels_are_local_minima_of_the_full_ocp(bicycle):
+    """Step 1 (the OCP without any bounds, then without state bounds) gives a label only when its
+    trajectory stays in the box (and, without any bounds, its controls strictly inside theirs);
+    that trajectory is then a local minimum of the full OCP: IPOPT on the full OCP, started there,
+    stays there, at the same cost."""
+    teacher = MPCTeacher(bicycle)
     ref_teacher = MPCTeacher(bicycle, MPCConfig(solver="ipopt", fallback=None))
-    for i in differ:
-        f_sol, r_sol = fast_teacher.solve(states[i]), ref_teacher.solve(states[i])
-        again_ipopt = ref_teacher.resolve_from(states[i], f_sol)
-        again_fatrop = fast_teacher.resolve_from(states[i], r_sol)
-        np.testing.assert_allclose(again_ipopt.control, f_sol.control, atol=1e-5)
-        np.testing.assert_allclose(again_fatrop.control, r_sol.control, atol=1e-5)
+    states = sample_initial_states(bicycle, 60, "inside", np.random.default_rng(4))
+    sols = [teacher.solve(x) for x in states]
+    stages = {s.stage for s in sols}
+    assert {"unbounded", "presolve", "full"} <= stages  # every path is exercised
+    low, high = bicycle.state_low, bicycle.state_high
+    for x, sol in zip(states, sols):
+        if sol.stage not in ("unbounded", "presolve"):
+            continue
+        assert np.all(sol.states[1:] >= low) and np.all(sol.states[1:] <= high)
+        if sol.stage == "unbounded":
+            assert np.all(np.abs(sol.controls) < bicycle.u_high)
+        again = ref_teacher.resolve_from(x, sol)
+        assert again.success
+        np.testing.assert_allclose(again.control, sol.control, atol=1e-6)
+        np.testing.assert_allclose(again.cost, sol.cost, rtol=1e-6, atol=1e-4)
+
+
+def test_polished_labels_equal_ipopt(bicycle):
+    """Where fatrop stalls near a solution of the full OCP (step 3), IPOPT warm-started from its
+    point reaches IPOPT's own answer from the guess."""
+    teacher = MPCTeacher(bicycle)
+    ref_teacher = MPCTeacher(bicycle, MPCConfig(solver="ipopt", fallback=None))
+    states = sample_initial_states(bicycle, 30, "outside", np.random.default_rng(8))
+    sols = [teacher.solve(x) for x in states]
+    polished = [i for i, s in enumerate(sols) if s.stage == "polish"]
+    assert len(polished) >= 3
+    for i in polished:
+        assert sols[i].success and sols[i].solver == "ipopt"
+        np.testing.assert_allclose(sols[i].control, ref_teacher.solve(states[i]).control, atol=1e-6)
 
 
 def test_labels_are_a_function_of_the_state_alone(bicycle):
@@ -93,6 +150,58 @@ def test_labels_are_a_function_of_the_state_alone(bicycle):
     np.testing.assert_array_equal(twice.controls[24:], serial.controls)
 
 
+@pytest.mark.skipif(teacher_jit.find_compiler() is None, reason="no C compiler")
+def test_compiled_and_interpreted_teachers_give_identical_labels(bicycle):
+    states = sample_initial_states(bicycle, 30, "inside", np.random.default_rng(5))
+    compiled = MPCTeacher(bicycle)
+    interpreted = MPCTeacher(bicycle, MPCConfig(jit=False))
+    assert compiled.compiled and not interpreted.compiled
+    a, b = compiled.label(states), interpreted.label(states)
+    np.testing.assert_array_equal(a.controls, b.controls)
+    np.testing.assert_array_equal(a.iterations, b.iterations)
+
+
+_SOURCE = "double ampc_test_twice(double x) { return 2 * x; }\n"
+
+
+def _compile_in_child(queue):
+    queue.put(str(teacher_jit.compile_functions("test", [_SOURCE])))
+
+
+@pytest.mark.skipif(teacher_jit.find_compiler() is None, reason="no C compiler")
+def test_compile_cache_is_shared_atomic_and_keyed_by_source(tmp_path, monkeypatch):
+    monkeypatch.setenv("AMPC_CACHE_DIR", str(tmp_path))
+    ctx = mp.get_context("fork")
+    queue = ctx.Queue()
+    children = [ctx.Process(target=_compile_in_child, args=(queue,)) for _ in range(3)]
+    for child in children:
+        child.start()
+    paths = {queue.get(timeout=60) for _ in children}
+    for child in children:
+        child.join()
+    assert len(paths) == 1  # concurrent processes compile once and share the library
+    lib = next(iter(paths))
+    assert lib.startswith(str(tmp_path / "teacher")) and lib.endswith(".so")
+    assert sorted(p.suffix for p in (tmp_path / "teacher").iterdir()) == [".lock", ".so"]  # no temp files
+
+    def no_compiler(*args, **kwargs):
+        raise AssertionError("a cached library must not be compiled again")
+
+    monkeypatch.setattr(teacher_jit.subprocess, "run", no_compiler)
+    assert str(teacher_jit.compile_functions("test", [_SOURCE])) == lib
+    monkeypatch.undo()
+    monkeypatch.setenv("AMPC_CACHE_DIR", str(tmp_path))
+    other = teacher_jit.compile_functions("test", [_SOURCE.replace("2 * x", "3 * x")])
+    assert other is not None and str(other) != lib
+
+
+def test_no_compiler_falls_back_to_the_virtual_machine(bicycle, monkeypatch):
+    monkeypatch.setattr(teacher_jit, "find_compiler", lambda: None)
+    teacher = MPCTeacher(bicycle, MPCConfig(horizon=5))
+    assert not teacher.compiled
+    assert teacher.solve([0.5, -0.5, 0.2, 0.1]).success
+
+
 def test_several_guesses_keep_the_cheapest(bicycle):
     states = sample_initial_states(bicycle, 30, "inside", np.random.default_rng(1))
     one = MPCTeacher(bicycle, MPCConfig(guesses=("lqr",))).label(states)
@@ -103,6 +212,7 @@ def test_several_guesses_keep_the_cheapest(bicycle):
 
 @pytest.mark.parametrize("kwargs, message", [
     ({"solver": "cplex"}, "unknown solver"), ({"horizon": 0}, "horizon"), ({"guesses": ("warm",)}, "initial guess"),
+    ({"fatrop_tol": 0.0}, "tolerance"), ({"fatrop_max_iter": 0}, "iteration"),
 ])
 def test_bad_mpc_settings(kwargs, message):
     with pytest.raises(AmpcError, match=message):

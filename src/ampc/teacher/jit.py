@@ -2,9 +2,9 @@
 
 CasADi's own ``jit`` option compiles in every process (~10 s per teacher, in every worker).
 Here the NLP functions of a solver (``nlp``, ``nlp_f``, ``nlp_g``, ``nlp_grad_f``, ``nlp_jac_g``,
-``nlp_hess_l``, written by ``Function.generate_dependencies``) and any extra functions (the
-initial guess) are generated as C, compiled into one shared library named by a hash, and loaded
-with ``nlpsol(name, solver, library, opts)`` / ``external(name, library)``.  Later builds, in this
+``nlp_hess_l``: what ``Function.generate_dependencies`` writes) and other functions (the initial
+guesses) are generated as C, compiled into a shared library named by a hash, and loaded with
+``nlpsol(name, solver, library, opts)`` / ``external(name, library)``.  Later builds, in this
 process or any other (forked workers, later runs), load the library in milliseconds.
 
 * Cache directory: ``$AMPC_CACHE_DIR/teacher`` when that variable is set, else
@@ -35,9 +35,11 @@ from typing import Iterator, Sequence
 
 import casadi as ca
 
-#: Optimisation flags of the C compiler.  ``-O1`` compiles the ~25k lines of straight-line code
-#: of an N = 20 problem in a few seconds; ``-O2`` takes 2.5x as long for no measurable speed-up.
-CFLAGS: tuple[str, ...] = ("-O1", "-fPIC", "-shared")
+#: Flags of the C compiler.  ``-O1`` compiles the ~25k lines of straight-line code of an N = 20
+#: problem in a few seconds; ``-O2`` takes 2.5x as long for no measurable speed-up.  No fused
+#: multiply-add contraction, so the compiled functions compute exactly what CasADi's virtual
+#: machine computes (the same operations in the same order): labels do not depend on ``jit``.
+CFLAGS: tuple[str, ...] = ("-O1", "-ffp-contract=off", "-fPIC", "-shared")
 
 
 def cache_dir() -> Path:
@@ -119,27 +121,19 @@ def compile_functions(tag: str, sources: Sequence[str]) -> Path | None:
 
 
 def nlp_source(solver: ca.Function) -> str:
-    """C source of an ``nlpsol``'s NLP functions (``Function.generate_dependencies``)."""
-    with tempfile.TemporaryDirectory(prefix="ampc-codegen-") as tmp:
-        cwd = os.getcwd()
-        os.chdir(tmp)  # generate_dependencies writes to the working directory
-        try:
-            solver.generate_dependencies("nlp.c")
-            return Path(tmp, "nlp.c").read_text()
-        finally:
-            os.chdir(cwd)
+    """C source of an ``nlpsol``'s NLP functions: its oracle ``nlp`` and the derived ``nlp_f``,
+    ``nlp_g``, ``nlp_grad_f``, ``nlp_jac_g``, ``nlp_hess_l``, ... (what
+    ``Function.generate_dependencies`` writes, here without touching the file system)."""
+    cg = ca.CodeGenerator("nlp.c", {})
+    cg.add(solver.oracle())
+    for name in solver.get_function():
+        cg.add(solver.get_function(name))
+    return cg.dump()
 
 
 def function_source(functions: Sequence[ca.Function], name: str = "extra") -> str:
     """C source of plain CasADi functions (loaded back with ``casadi.external``)."""
-    cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+    cg = ca.CodeGenerator(f"{name}.c", {})
     for f in functions:
         cg.add(f)
-    with tempfile.TemporaryDirectory(prefix="ampc-codegen-") as tmp:
-        cwd = os.getcwd()
-        os.chdir(tmp)
-        try:
-            cg.generate()
-            return Path(tmp, f"{name}.c").read_text()
-        finally:
-            os.chdir(cwd)
+    return cg.dump()

@@ -22,28 +22,45 @@ guess computed from ``x0`` only, never from a previous solve.  The guesses (``MP
   ``F`` from ``x0``; slacks set to the bound violations of that rollout.
 * ``"zero"``: ``u = 0`` rolled out from ``x0``.
 
-From each guess the label is produced by these steps, the first that succeeds giving the label
-(``MPCConfig`` defaults; ``Solution.stage`` records which step it was):
+From a guess the label is the first success of these steps (``MPCConfig`` defaults;
+``Solution.stage`` records the step, ``Solution.solver`` the solver):
 
-1. ``"presolve"`` (fatrop only, ``presolve=True``): fatrop solves the OCP *without* the soft state
-   bounds (no slacks: states and controls only, about half the work per iteration) from the
-   guess.  If it converges and its predicted states ``x_1..x_N`` all lie in the box, that
-   trajectory with zero slacks satisfies the KKT conditions of the full OCP (every state-bound
-   constraint is inactive and the slack bounds carry the penalty's gradient), and it is a local
-   minimum of the full OCP: near it the full objective equals the bounds-free one.  It is the label.
-2. ``"full"``: the main solver (``solver``, fatrop by default) solves the full OCP from the guess.
-   For fatrop the objective is multiplied by ``min(1, 100 / max|grad J(guess)|)``, IPOPT's own
-   default gradient-based objective scaling, so that fatrop follows IPOPT's path (and reaches
-   IPOPT's local minimum) more often; IPOPT computes the same factor itself.
-3. ``"fallback"``: if the main solver fails, ``fallback`` (IPOPT by default) solves the full OCP
-   from the same guess.
+1. Only with fatrop (``presolve=True``) and only if the guess's states ``x_1..x_N`` lie in the
+   box, fatrop first solves smaller problems from the guess (states and controls only, no slacks):
 
-fatrop's tolerance is ``fatrop_tol`` (default 3e-9 on its scaled KKT conditions; SPEC asks for
-1e-8) and its iteration limit ``min(max_iter, fatrop_max_iter)``: its Riccati factorisation loses
-precision when state bounds are active at a tiny barrier parameter, so at IPOPT's 1e-10 it stalls
-on a few percent of the states, and beyond ~50 iterations it rarely converges at all, while
-IPOPT (``tol``, default 1e-10) from the same guess does.  With these settings fatrop's first
-control matches IPOPT's to 1e-6 (see ``benchmarks/teacher.py`` and ``tests/teacher``).
+   a. ``"unbounded"`` (if the guess's controls are strictly inside their bounds): the OCP without
+      any bound -- no inequality at all, so fatrop takes plain Newton steps (~3 iterations);
+   b. ``"presolve"`` (otherwise, or if (a) was not accepted): the OCP without the state bounds.
+
+   A solution whose predicted states ``x_1..x_N`` lie in the box (and in (a) whose controls lie
+   strictly inside their bounds) is, with zero slacks, a KKT point of the full OCP (the dropped
+   constraints are inactive; the slack bounds carry the penalty's gradient ``rho1``) and a local
+   minimum of it (near it the full objective equals the reduced one): it is the label.  This is
+   the common case: (a) gives ~97% of the labels of closed-loop states and ~64% of those of
+   random states inside the box, (b) another ~12% of the latter.
+2. ``"full"`` -- the main solver (``solver``, fatrop by default) solves the full OCP from the guess.
+   For fatrop the guess is first moved into the interior of the variable bounds and the objective
+   multiplied by ``min(1, 100 / max|grad J|)`` at that point -- exactly what IPOPT does to a starting
+   point by default (``bound_push``, ``bound_frac``, gradient-based ``nlp_scaling_method``) -- so
+   that fatrop starts where IPOPT starts and more often reaches IPOPT's local minimum.
+3. ``"polish"`` -- only with fatrop (``polish=True``): if fatrop stops at an "acceptable" point
+   (its KKT error stayed below 1e-6 but above ``fatrop_tol`` for 3 iterations: its factorisation
+   ran out of precision near the solution), IPOPT finishes from that point and fatrop's
+   multipliers (a warm start with IPOPT's warm-start options; ~2 iterations) to IPOPT's tolerance.
+   The point is within ~1e-4 of a local minimum, and the polish converges to that one.
+4. ``"fallback"`` -- if that fails too, ``fallback`` (IPOPT by default) solves the full OCP from
+   the guess itself.
+
+Tolerances.  IPOPT (and sqpmethod) use ``tol`` (default 1e-10).  fatrop uses ``fatrop_tol``
+(default 1e-9 on its scaled KKT conditions; SPEC asks for 1e-8) and at most
+``min(max_iter, fatrop_max_iter)`` iterations: its Riccati factorisation loses precision when
+state bounds are active at a tiny barrier parameter, so at 1e-10 it would stall on many more of
+the states that reach step 2, and past 50 iterations it seldom converges, while IPOPT from the
+same guess does.  How the first controls compare with IPOPT's is measured by
+``benchmarks/teacher.py`` and tested in ``tests/teacher``: they agree to 1e-6 except on ~0.3% of
+random inside states, where the two solvers reach different local minima or IPOPT's own answer
+moves by more than 1e-6 between its tolerances 1e-9 and 1e-10 (IPOPT started with
+``mu_init=0.05`` instead of 0.1 reaches a different local minimum about as often).
 
 With several guesses, each is solved and the successful solution of lowest cost is kept (ties go
 to the earlier guess).  The problem is non-convex, so this choice is part of the teacher's
@@ -74,6 +91,22 @@ SOLVERS: tuple[str, ...] = ("fatrop", "ipopt", "sqpmethod")
 GUESSES: tuple[str, ...] = ("lqr", "zero")
 #: Largest objective gradient at the guess after scaling (IPOPT's ``nlp_scaling_max_gradient``).
 SCALING_MAX_GRADIENT = 100.0
+#: fatrop options of step 1b (the OCP without state bounds, whose guess is good): a smaller initial
+#: barrier parameter and a faster decrease (mu <- mu^2 instead of mu^1.5) save ~1.5 of its ~7
+#: iterations.  (Step 1a has no inequality, hence no barrier parameter.)
+PRESOLVE_FATROP_OPTIONS: dict = {"mu_init": 1e-3, "mu_superlinear_decrease_power": 2.0}
+#: fatrop options of step 2 (the full OCP): give up after 3 (not 15) consecutive iterations at
+#: an "acceptable" point (KKT error <= 1e-6) that do not reach ``fatrop_tol`` -- a stall, which the
+#: polish resolves.
+FULL_FATROP_OPTIONS: dict = {"acceptable_iter": 3}
+#: fatrop's return flag for "stopped at an acceptable point" (fatrop::IpSolverReturnFlag).
+FATROP_ACCEPTABLE = 2
+#: IPOPT options of the polish (step 3): start at the given primal-dual point, barely moved.
+POLISH_IPOPT_OPTIONS: dict = {
+    "warm_start_init_point": "yes", "mu_init": 1e-9, "warm_start_bound_push": 1e-9,
+    "warm_start_bound_frac": 1e-9, "warm_start_slack_bound_push": 1e-9,
+    "warm_start_slack_bound_frac": 1e-9, "warm_start_mult_bound_push": 1e-9,
+}
 
 
 @dataclass(frozen=True)
@@ -95,12 +128,15 @@ class MPCConfig:
         compilation if it fails), ``False`` never (CasADi's virtual machine, same numbers).
     :param fallback: solver that re-solves, from the same guess, a problem the main solver
         failed on (``None``: no second attempt).  The label records which solver produced it.
-    :param fatrop_tol: KKT tolerance of fatrop (default 3e-9, on the scaled problem; see the
+    :param fatrop_tol: KKT tolerance of fatrop (default 1e-9, on the scaled problem; see the
         module docstring).
     :param fatrop_max_iter: fatrop's iteration limit is ``min(max_iter, fatrop_max_iter)``
         (default 50: beyond that fatrop seldom converges and the fallback is cheaper).
-    :param presolve: with fatrop, first solve the OCP without the soft state bounds and keep it
-        when its predicted states stay in the box (step 1 of the module docstring; default True).
+    :param presolve: with fatrop, first solve the OCP without any bounds, then without the state
+        bounds, and keep a solution whose constraints are inactive (step 1 of the module
+        docstring; default True).
+    :param polish: with fatrop, when it stalls at an acceptable point of the full OCP, finish
+        with IPOPT started from that point and its multipliers (step 3; default True).
     """
 
     horizon: int = 20
@@ -114,9 +150,10 @@ class MPCConfig:
     guesses: tuple[str, ...] = ("lqr",)
     jit: bool | None = None
     fallback: str | None = "ipopt"
-    fatrop_tol: float = 3e-9
+    fatrop_tol: float = 1e-9
     fatrop_max_iter: int = 50
     presolve: bool = True
+    polish: bool = True
 
     def __post_init__(self) -> None:
         from ampc.errors import AmpcError
@@ -145,8 +182,8 @@ class MPCConfig:
 class Solution:
     """One MPC solve: the first control, how the solve went, and the predicted trajectory.
 
-    ``stage`` is the step of the module docstring that produced it: ``"presolve"``, ``"full"``
-    or ``"fallback"``.
+    ``stage`` is the step of the module docstring that produced it: ``"unbounded"``,
+    ``"presolve"``, ``"full"``, ``"polish"`` or ``"fallback"``.
     """
 
     control: np.ndarray
@@ -181,12 +218,49 @@ class Labels:
         return Labels(*(np.concatenate([getattr(p, f) for p in parts]) for f in Labels.__dataclass_fields__))
 
 
+def _pushed_bounds(lbx: np.ndarray, ubx: np.ndarray, push: float = 1e-2, frac: float = 1e-2,
+                   relax: float = 1e-8) -> tuple[np.ndarray, np.ndarray]:
+    """The box IPOPT projects a starting point into (its defaults ``bound_push``, ``bound_frac``,
+    ``bound_relax_factor``; IpDefaultIterateInitializer::push_variables): ``lo_p <= x <= hi_p``."""
+    low = np.where(np.isfinite(lbx), lbx - relax * np.maximum(1, np.abs(lbx)), -np.inf)
+    high = np.where(np.isfinite(ubx), ubx + relax * np.maximum(1, np.abs(ubx)), np.inf)
+    both = np.isfinite(low) & np.isfinite(high)
+    with np.errstate(invalid="ignore"):
+        width = np.where(both, high - low, np.inf)
+        pl = np.minimum(push * np.maximum(1, np.abs(low)), frac * width)
+        pu = np.minimum(push * np.maximum(1, np.abs(high)), frac * width)
+        lo_p = np.where(np.isfinite(low), low + pl, -np.inf)
+        hi_p = np.where(np.isfinite(high), high - pu, np.inf)
+    return lo_p, hi_p
+
+
 def lqr(plant: Plant, q: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Discrete LQR of the linearisation at the origin: gain K (u = -K x) and Riccati matrix P."""
     a, b = plant.linearise()
     p = scipy.linalg.solve_discrete_are(a, b, q, r)
     k = np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
     return k, p
+
+
+class _Buffered:
+    """A CasADi function evaluated through a ``FunctionBuffer`` into preallocated NumPy arrays
+    (dense inputs and outputs): ``args`` are read, ``res`` written by ``__call__``."""
+
+    def __init__(self, f: ca.Function, args: Sequence[np.ndarray | None] = ()) -> None:
+        self.f = f
+        self.buf, self._eval = f.buffer()
+        given = list(args) + [None] * (f.n_in() - len(args))
+        self.args = [np.zeros(f.nnz_in(i)) if a is None else np.ascontiguousarray(a, dtype=float)
+                     for i, a in enumerate(given)]
+        self.res = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]
+        for i, a in enumerate(self.args):
+            self.buf.set_arg(i, memoryview(a))
+        for i, a in enumerate(self.res):
+            self.buf.set_res(i, memoryview(a))
+
+    def __call__(self) -> list[np.ndarray]:
+        self._eval()
+        return self.res
 
 
 class _Problem:
@@ -197,6 +271,10 @@ class _Problem:
         self.lbx, self.ubx, self.lbg, self.ubg = (ca.DM(np.asarray(v, dtype=float)) for v in (lbx, ubx, lbg, ubg))
         self.lam_x0, self.lam_g0 = ca.DM.zeros(self.lbx.numel()), ca.DM.zeros(self.lbg.numel())
         self.solvers: dict[str, ca.Function] = {}
+
+    def bounds(self) -> list[np.ndarray | None]:
+        """nlpsol's inputs as arrays: x0 and p to be filled in, then lbx, ubx, lbg, ubg."""
+        return [None, None] + [np.array(b.nonzeros()) for b in (self.lbx, self.ubx, self.lbg, self.ubg)]
 
 
 class MPCTeacher:
@@ -274,13 +352,18 @@ class MPCTeacher:
         self._bounds_free = _Problem(nlp1, np.concatenate(lbw1), np.concatenate(ubw1),
                                      np.zeros(ng1), np.zeros(ng1), [True] * ng1)
         self._stage = 2 * nx + nu
+        self._low, self._high = np.array(lo, dtype=float), np.array(hi, dtype=float)
+        self._u_low, self._u_high = np.array(plant.u_low, dtype=float), np.array(plant.u_high, dtype=float)
         self._presolve = cfg.presolve and cfg.solver == "fatrop"
+        # positions of x_1..x_N in the bounds-free decision vector, and the box repeated N times
+        self._later = np.concatenate([np.arange(k * (nx + nu), k * (nx + nu) + nx) for k in range(1, n + 1)])
+        self._low_t, self._high_t = np.tile(self._low, n), np.tile(self._high, n)
         # sigma(w, x0): IPOPT's gradient-based objective scaling factor at the point w.
         grad = ca.gradient(cost, wv)
         self._sigma = ca.Function("ocp_sigma", [wv, x0],
                                   [ca.fmin(1, SCALING_MAX_GRADIENT / ca.mmax(ca.fabs(grad)))])
-        guesses = [self._guess_function(name) for name in cfg.guesses]
-        self._guess = dict(zip(cfg.guesses, guesses))
+        self._guess = {name: self._guess_function(name) for name in cfg.guesses}
+        guesses = [f for pair in self._guess.values() for f in pair]
 
         # Main solver (compiled when jit allows) and fallback (CasADi's VM: seldom used).
         self.compiled = False
@@ -293,24 +376,31 @@ class MPCTeacher:
                 self._bounds_free.solvers[cfg.solver] = self._nlpsol(self._bounds_free, cfg.solver)
         if cfg.fallback is not None and cfg.fallback != cfg.solver:
             self._full.solvers[cfg.fallback] = self._nlpsol(self._full, cfg.fallback)
+        self._polish = cfg.polish and cfg.solver == "fatrop"
+        if self._polish:
+            self._full.solvers["polish"] = self._nlpsol(self._full, "polish")
+        self._buffers()
 
     def _nlpsol(self, problem: _Problem, solver: str, library: str | None = None) -> ca.Function:
         name = f"mpc_{solver}_{'free' if problem is self._bounds_free else 'full'}"
-        opts = self._solver_options(solver, problem.equality)
+        if solver == "polish":
+            opts = self._solver_options("ipopt", problem.equality)
+            opts["ipopt"].update(POLISH_IPOPT_OPTIONS)
+            return ca.nlpsol(name, "ipopt", problem.nlp, opts)
+        opts = self._solver_options(solver, problem.equality, problem is self._bounds_free)
         if library is None:
             return ca.nlpsol(name, solver, problem.nlp, opts)
         opts.pop("expand", None)
         return ca.nlpsol(name, solver, library, opts)
 
     def _build_compiled(self, solver: str, guesses: list[ca.Function]) -> bool:
-        """Compile the main solver's NLP functions (and the guesses) once, cached on disk."""
+        """Compile the main solver's NLP functions and the guesses once, cached on disk.
+
+        One library per NLP and one for the guesses, so that teachers differing only in their
+        guesses share the (larger) NLP libraries."""
         problems = [self._full] + ([self._bounds_free] if self._presolve else [])
-        sources = []
-        for problem in problems:
-            src = [_jit.nlp_source(self._nlpsol(problem, solver))]
-            if problem is self._full:
-                src.append(_jit.function_source(guesses, "guesses"))
-            sources.append(src)
+        sources = [[_jit.nlp_source(self._nlpsol(problem, solver))] for problem in problems]
+        sources.append([_jit.function_source(guesses, "guesses")])
         tag = f"{self.plant.name}_{solver}"
         with ThreadPoolExecutor(len(sources)) as pool:  # the compilers run in parallel
             libraries = list(pool.map(lambda s: _jit.compile_functions(tag, s), sources))
@@ -318,13 +408,21 @@ class MPCTeacher:
             if self.config.jit:
                 warnings.warn("ampc: jit=True but the MPC functions could not be compiled", stacklevel=4)
             return False
-        for problem, lib in zip(problems, libraries):
-            problem.solvers[solver] = self._nlpsol(problem, solver, str(lib))
-        self._guess = {name: ca.external(g.name(), str(libraries[0])) for name, g in self._guess.items()}
-        self.library = libraries[0]
+        try:
+            loaded = [self._nlpsol(problem, solver, str(lib)) for problem, lib in zip(problems, libraries)]
+            guess = {name: tuple(ca.external(g.name(), str(libraries[-1])) for g in pair)
+                     for name, pair in self._guess.items()}
+        except RuntimeError as exc:  # e.g. a library from an incompatible machine in a shared cache
+            warnings.warn(f"ampc: cannot load the compiled MPC functions ({exc}); using CasADi's "
+                          "virtual machine instead.", stacklevel=4)
+            return False
+        for problem, nlpsol in zip(problems, loaded):
+            problem.solvers[solver] = nlpsol
+        self._guess = guess
+        self.libraries = libraries
         return True
 
-    def _solver_options(self, solver: str, equality: list[bool]) -> dict:
+    def _solver_options(self, solver: str, equality: list[bool], bounds_free: bool = False) -> dict:
         cfg = self.config
         opts: dict = {"print_time": False, "expand": True}
         if solver == "ipopt":
@@ -332,7 +430,8 @@ class MPCTeacher:
         elif solver == "fatrop":
             opts.update(structure_detection="auto", equality=equality)
             opts["fatrop"] = {"print_level": 0, "tol": cfg.fatrop_tol,
-                              "max_iter": min(cfg.max_iter, cfg.fatrop_max_iter)}
+                              "max_iter": min(cfg.max_iter, cfg.fatrop_max_iter),
+                              **(PRESOLVE_FATROP_OPTIONS if bounds_free else FULL_FATROP_OPTIONS)}
         else:  # sqpmethod + qrqp
             opts.update(
                 qpsol="qrqp",
@@ -342,13 +441,22 @@ class MPCTeacher:
             )
         return opts
 
-    def _guess_function(self, name: str) -> ca.Function:
-        """x0 -> (guess of the full OCP, guess of the bounds-free OCP, objective scaling)."""
+    def _guess_function(self, name: str) -> tuple[ca.Function, ca.Function]:
+        """Two functions of x0 evaluating the guess (each one call from Python):
+
+        ``guess_<name>_free``: ``w1`` (OCP without state bounds), ``x0``, ``inside`` (1 if the
+        guess's states x_1..x_N lie in the box, else 0) and ``unsaturated`` (1 if its controls lie
+        strictly inside their bounds);
+        ``guess_<name>_full``: the main solver's start ``w0_main`` and parameters ``p`` = (x0,
+        sigma) -- for fatrop the guess moved into the interior of the variable bounds the way
+        IPOPT moves a starting point, and IPOPT's objective scaling there; the guess itself and
+        1 otherwise -- and the fallback's start ``w0`` (the guess itself) and ``p1`` = (x0, 1).
+        """
         plant, n = self.plant, self.config.horizon
         x0 = ca.SX.sym("x0", plant.nx)
         lo, hi = ca.DM(plant.state_low), ca.DM(plant.state_high)
         ulo, uhi = ca.DM(plant.u_low), ca.DM(plant.u_high)
-        parts, parts1, x = [], [], x0
+        parts, parts1, slacks, margins, x = [], [], [], [], x0
         for _ in range(n):
             if name == "lqr":
                 u = ca.fmin(ca.fmax(-ca.DM(self.K) @ x, ulo), uhi)
@@ -358,81 +466,149 @@ class MPCTeacher:
             s = ca.fmax(0, ca.fmax(x_next - hi, lo - x_next))
             parts += [x, u, s]
             parts1 += [x, u]
+            slacks.append(s)
+            margins += [u - ulo, uhi - u]
             x = x_next
         parts.append(x)
         parts1.append(x)
+        # Move the guess into the interior of the variable bounds exactly as IPOPT does before its
+        # first iteration (fatrop leaves the variables and pushes only its internal slacks): the
+        # two solvers then start from the same point, and fatrop reaches IPOPT's local minimum
+        # more often.  (IPOPT itself leaves a point pushed this way unchanged.)
         w0 = ca.vertcat(*parts)
-        return ca.Function(f"guess_{name}", [x0], [w0, ca.vertcat(*parts1), self._sigma(w0, x0)])
+        w1 = ca.vertcat(*parts1)
+        inside = ca.mmax(ca.vertcat(*slacks)) <= 0
+        unsaturated = ca.mmin(ca.vertcat(*margins)) > 0
+        free = ca.Function(f"guess_{name}_free", [x0], [w1, x0, inside, unsaturated])
+        if self.config.solver == "fatrop":
+            lo_p, hi_p = _pushed_bounds(self._full.lbx.full().ravel(), self._full.ubx.full().ravel())
+            w0_main = ca.fmin(ca.fmax(w0, lo_p), hi_p)
+            sigma = self._sigma(w0_main, x0)
+        else:  # IPOPT and sqpmethod get the guess as it is (IPOPT pushes and scales itself)
+            w0_main, sigma = w0, 1
+        full = ca.Function(f"guess_{name}_full", [x0], [w0_main, ca.vertcat(x0, sigma), w0, ca.vertcat(x0, 1)])
+        return free, full
 
     # ------------------------------------------------------------------ solving
+    def _buffers(self) -> None:
+        """FunctionBuffers of the guesses and of fatrop's two NLPs: one evaluation from Python
+        costs ~10 us less than a ``Function.call`` with DMs, and the stats come with it."""
+        self._gbuf = {name: (_Buffered(free), _Buffered(full)) for name, (free, full) in self._guess.items()}
+        self._main = _Buffered(self._full.solvers[self.config.solver], self._full.bounds())
+        self._pre = self._unb = None
+        if self._presolve:
+            fatrop, bounds = self._bounds_free.solvers[self.config.solver], self._bounds_free.bounds()
+            self._pre = _Buffered(fatrop, bounds)
+            # the same NLP with infinite control bounds: no inequality at all (step 1a)
+            self._unb = _Buffered(fatrop, bounds[:2] + [np.full_like(bounds[2], -np.inf),
+                                                        np.full_like(bounds[3], np.inf)] + bounds[4:])
+
     def _solve_from(self, x0: np.ndarray, guess: str) -> Solution:
         cfg = self.config
-        p0 = ca.DM(x0)
-        w0, w1, sigma = self._guess[guess](p0)
+        free, full = self._gbuf[guess]
         attempts = []
         if self._presolve:
-            first = self._solve_bounds_free(p0, w1)
-            if first.success:
-                return first
-            attempts.append(first)
-        sol = self._solve_with(cfg.solver, p0, w0, float(sigma) if cfg.solver == "fatrop" else 1.0)
+            free.args[0][:] = x0
+            w1, p0, inside, unsaturated = free()
+            if inside[0]:
+                if unsaturated[0]:
+                    first = self._solve_bounds_free(p0, w1, unbounded=True)
+                    if first.success:
+                        return first
+                    attempts.append(first)
+                first = self._solve_bounds_free(p0, w1)
+                if first.success:
+                    return first if not attempts else self._merged(first, attempts)
+                attempts.append(first)
+        full.args[0][:] = x0
+        w0_main, p, w0, p1 = full()
+        main = self._main
+        main.args[0][:], main.args[1][:] = w0_main, p
+        start = time.perf_counter()
+        main()
+        elapsed = time.perf_counter() - start
+        stats = main.buf.stats()
+        sol = self._full_solution(cfg.solver, main.res[0].copy(), main.res[1][0] / p[-1], stats, elapsed, "full")
         attempts.append(sol)
-        if not sol.success and cfg.fallback in self._full.solvers and cfg.fallback != cfg.solver:
-            again = self._solve_with(cfg.fallback, p0, w0, 1.0, stage="fallback")
+        if not sol.success and self._polish and stats["fatrop"]["return_flag"] == FATROP_ACCEPTABLE:
+            # fatrop's multipliers are those of the objective scaled by sigma; IPOPT's of the unscaled one
+            lam = (ca.DM(main.res[3] / p[-1]), ca.DM(main.res[4] / p[-1]))
+            again = self._solve_with("polish", ca.DM(p1), ca.DM(main.res[0]), stage="polish", lam=lam)
             attempts.append(again)
             if again.success:
                 sol = again
-        if len(attempts) > 1:  # the label's cost in time and iterations includes every attempt
-            sol = Solution(**{**sol.__dict__, "solve_time_s": sum(a.solve_time_s for a in attempts),
-                              "iterations": sum(max(a.iterations, 0) for a in attempts)})
-        return sol
+        if not sol.success and cfg.fallback in self._full.solvers and cfg.fallback != cfg.solver:
+            again = self._solve_with(cfg.fallback, ca.DM(p1), ca.DM(w0), stage="fallback")
+            attempts.append(again)
+            if again.success:
+                sol = again
+        return self._merged(sol, attempts) if len(attempts) > 1 else sol
 
-    def _solve_bounds_free(self, p0: ca.DM, w1: ca.DM) -> Solution:
-        """Step 1: the OCP without state bounds; success only if its states stay in the box."""
-        plant, n, nx, nu = self.plant, self.config.horizon, self.plant.nx, self.plant.nu
-        prob = self._bounds_free
-        nlpsol = prob.solvers[self.config.solver]
+    @staticmethod
+    def _merged(sol: Solution, earlier: list[Solution]) -> Solution:
+        """``sol`` with the time and iterations of the earlier attempts added (a label's cost)."""
+        others = [a for a in earlier if a is not sol]
+        return Solution(**{**sol.__dict__,
+                           "solve_time_s": sol.solve_time_s + sum(a.solve_time_s for a in others),
+                           "iterations": max(sol.iterations, 0) + sum(max(a.iterations, 0) for a in others)})
+
+    def _solve_bounds_free(self, p0: np.ndarray, w1: np.ndarray, unbounded: bool = False) -> Solution:
+        """Step 1: the OCP without state bounds (b), or without any bounds (a, ``unbounded``);
+        success only if its states stay in the box (and for (a) its controls strictly inside
+        their bounds)."""
+        pre = self._unb if unbounded else self._pre
+        pre.args[0][:], pre.args[1][:] = w1, p0
         start = time.perf_counter()
-        out = nlpsol.call([w1, p0, prob.lbx, prob.ubx, prob.lbg, prob.ubg, prob.lam_x0, prob.lam_g0])
+        pre()
         elapsed = time.perf_counter() - start
-        stats = nlpsol.stats()
-        w = out[0].full().ravel()
-        cost = float(out[1])
-        stride = nx + nu
-        states = np.concatenate([w[: n * stride].reshape(n, stride)[:, :nx], w[n * stride :][None]])
-        controls = w[: n * stride].reshape(n, stride)[:, nx:]
-        inside = bool(np.all(states[1:] >= plant.state_low) and np.all(states[1:] <= plant.state_high))
-        success = bool(stats["success"]) and inside and np.isfinite(cost) and bool(np.all(np.isfinite(w)))
+        stats = pre.buf.stats()
+        w = pre.res[0].copy()
+        cost = float(pre.res[1][0])
+        nx, n, stride = self.plant.nx, self.config.horizon, self.plant.nx + self.plant.nu
+        body = w[: n * stride].reshape(n, stride)
+        states = np.concatenate([body[:, :nx], w[None, n * stride :]])
+        # x_1..x_N in the box; NaN fails the comparison, so a non-finite trajectory never passes
+        later = w[self._later]
+        success = stats["success"] and cost == cost and bool(((later >= self._low_t) & (later <= self._high_t)).all())
+        if unbounded and success:
+            u = body[:, nx:]
+            success = bool(((u > self._u_low) & (u < self._u_high)).all())
+        stage = "unbounded" if unbounded else "presolve"
         return Solution(
-            control=np.clip(controls[0], plant.u_low, plant.u_high), success=success,
-            status="ok" if success else f"{self.config.solver}:presolve",
-            iterations=int(stats.get("iter_count", -1)), solve_time_s=elapsed, cost=cost,
-            solver=self.config.solver, states=states, controls=controls, stage="presolve",
+            control=np.minimum(np.maximum(body[0, nx:], self._u_low), self._u_high), success=success,
+            status="ok" if success else f"{self.config.solver}:{stage}",
+            iterations=stats["iter_count"], solve_time_s=elapsed, cost=cost,
+            solver=self.config.solver, states=states, controls=body[:, nx:], stage=stage,
         )
 
-    def _solve_with(self, solver: str, p0: ca.DM, w0: ca.DM, sigma: float, stage: str = "full") -> Solution:
+    def _solve_with(self, solver: str, p: ca.DM, w0: ca.DM, stage: str = "full",
+                    lam: tuple[ca.DM, ca.DM] | None = None) -> Solution:
+        """The full OCP by ``solver`` from ``w0``; ``p`` = (x0, objective scaling), ``lam`` initial
+        multipliers.  ``solver`` ``"polish"`` is IPOPT with the warm-start options."""
         prob = self._full
         nlpsol = prob.solvers[solver]
-        p = ca.vertcat(p0, sigma)
+        lam_x0, lam_g0 = lam if lam is not None else (prob.lam_x0, prob.lam_g0)
         start = time.perf_counter()
-        out = nlpsol.call([w0, p, prob.lbx, prob.ubx, prob.lbg, prob.ubg, prob.lam_x0, prob.lam_g0])
+        out = nlpsol.call([w0, p, prob.lbx, prob.ubx, prob.lbg, prob.ubg, lam_x0, lam_g0])
         elapsed = time.perf_counter() - start
         stats = nlpsol.stats()
-        w = out[0].full().ravel()
-        cost = float(out[1]) / sigma
-        finite = bool(np.all(np.isfinite(w)) and np.isfinite(cost))
+        return self._full_solution("ipopt" if solver == "polish" else solver, np.array(out[0].nonzeros()),
+                                   out[1].nonzeros()[0] / p.nonzeros()[-1], stats, elapsed, stage)
+
+    def _full_solution(self, solver: str, w: np.ndarray, cost: float, stats: dict, elapsed: float,
+                       stage: str) -> Solution:
+        finite = bool(np.isfinite(w).all() and np.isfinite(cost))
         success = bool(stats.get("success", False)) and finite
         raw = stats.get("return_status", "unknown")
         status = "ok" if success else f"{solver}:{raw if finite else 'non_finite'}"
-        plant, n = self.plant, self.config.horizon
-        nx, nu, stride = plant.nx, plant.nu, self._stage
+        nx, nu, n, stride = self.plant.nx, self.plant.nu, self.config.horizon, self._stage
         body = w[: n * stride].reshape(n, stride)
-        states = np.concatenate([body[:, :nx], w[n * stride :][None]])
+        states = np.concatenate([body[:, :nx], w[None, n * stride :]])
         controls = body[:, nx : nx + nu]
-        control = np.clip(controls[0], plant.u_low, plant.u_high) if finite else np.full(nu, np.nan)
+        control = np.minimum(np.maximum(controls[0], self._u_low), self._u_high) if finite else np.full(nu, np.nan)
         return Solution(
             control=control, success=success, status=status,
-            iterations=int(stats.get("iter_count", -1)), solve_time_s=elapsed, cost=cost,
+            iterations=int(stats.get("iter_count", -1)), solve_time_s=elapsed, cost=float(cost),
             solver=solver, states=states, controls=controls, stage=stage,
         )
 
@@ -452,9 +628,9 @@ class MPCTeacher:
             nxt = solution.states[k + 1]
             parts += [solution.states[k], solution.controls[k], np.maximum(0, np.maximum(nxt - hi, lo - nxt))]
         parts.append(solution.states[-1])
-        w0, p0 = ca.DM(np.concatenate(parts)), ca.DM(x0)
-        sigma = float(self._sigma(w0, p0)) if solver == "fatrop" else 1.0
-        return self._solve_with(solver, p0, w0, sigma)
+        w0 = ca.DM(np.concatenate(parts))
+        sigma = float(self._sigma(w0, x0)) if solver == "fatrop" else 1.0
+        return self._solve_with(solver, ca.DM(np.append(x0, sigma)), w0)
 
     def cost(self, x0: Sequence[float], states: np.ndarray, controls: np.ndarray) -> float:
         """The full OCP's objective of a trajectory (slacks at their optimal values)."""
