@@ -307,6 +307,21 @@ def demo(
     console.print(f"report: {(out / 'report.html').resolve()}")
 
 
+@app.command()
+def bench(quick: bool = typer.Option(False, "--quick", help="Small sample counts (a smoke run of seconds).")) -> None:
+    """Run the benchmark suite (teacher vs do-mpc, policy vs MPC); tables print, JSON goes to benchmarks/results/."""
+    import subprocess
+
+    from ampc.reproduce import configs_dir
+
+    root = configs_dir().parent.parent
+    if not (root / "benchmarks" / "__main__.py").exists():
+        raise AmpcError("benchmarks/ not found: run ampc bench from a checkout of the ampc repository")
+    code = subprocess.call([sys.executable, "-m", "benchmarks", *(["--quick"] if quick else [])], cwd=root)
+    if code:
+        raise AmpcError(f"a benchmark failed (exit {code}); see its output above")
+
+
 def main() -> None:
     """Entry point: user mistakes print one line and exit non-zero, without a traceback."""
     try:
