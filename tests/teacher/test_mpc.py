@@ -217,3 +217,26 @@ def test_several_guesses_keep_the_cheapest(bicycle):
 def test_bad_mpc_settings(kwargs, message):
     with pytest.raises(AmpcError, match=message):
         MPCConfig(**kwargs)
+
+
+def test_bicycle_mpc_closed_loop_meets_the_success_criterion(bicycle, capsys):
+    """SPEC section 5's criterion: from 100 inside states at least 99 succeed; controls in bounds."""
+    from ampc.evaluate import episode_success
+    from ampc.evaluate.reference import mpc_reference
+
+    rng = np.random.default_rng(2024)
+    results = {}
+    executor = make_executor(2)
+    try:
+        for region in ("inside", "outside"):
+            states = sample_initial_states(bicycle, 100, region, rng)
+            run = mpc_reference(bicycle, MPCConfig(), states, 250, executor, cache=False)
+            assert np.all(np.abs(run.controls) <= 10.0)  # never beyond the hard bounds
+            assert np.all(np.abs(run.labels.controls) <= 10.0)
+            results[region] = episode_success(bicycle, run.states)
+    finally:
+        executor.close()
+    assert results["inside"].sum() >= 99, f"{results['inside'].sum()} of 100 inside episodes succeeded"
+    with capsys.disabled():
+        print(f"\nMPC success from 100 outside states: {results['outside'].mean():.2f}")
+    assert results["outside"].mean() >= 0.9  # the MPC still converges from outside (rate printed)
