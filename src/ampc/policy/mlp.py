@@ -125,9 +125,11 @@ class Policy(nn.Module):
         u = self.denormalise_controls(self.net(self.normalise_states(x)))
         return torch.minimum(torch.maximum(u, self.control_low), self.control_high)
 
-    @torch.no_grad()
     def act(self, states: np.ndarray) -> np.ndarray:
         """Controls for a batch of states, float64 in and out, within the control bounds.
+
+        The network has no mode-dependent layers, so this neither switches to eval mode nor
+        records gradients (inference mode): batch-1 calls cost little more than the arithmetic.
 
         :param states: ``(n, nx)`` (or one state ``(nx,)``, which gives ``(nu,)``).
         :raises DataError: when the last axis is not ``nx`` long.
@@ -138,16 +140,19 @@ class Policy(nn.Module):
         if batch.ndim != 2 or batch.shape[1] != self.spec.nx:
             raise DataError(f"policy expects states of shape (n, {self.spec.nx}), got {states.shape}")
         param = next(self.parameters())
-        was_training = self.training
-        self.eval()
-        try:
+        with torch.inference_mode():
             x = torch.as_tensor(batch, dtype=param.dtype, device=param.device)
             u = self(x).to("cpu", torch.float64).numpy()
-        finally:
-            self.train(was_training)
-        bounds = np.asarray(self.spec.control_bounds)
+        bounds = self._bounds64
         u = np.clip(u, bounds[:, 0], bounds[:, 1])
         return u[0] if single else u
+
+    @property
+    def _bounds64(self) -> np.ndarray:
+        cached = self.__dict__.get("_bounds_cache")
+        if cached is None:
+            cached = self.__dict__["_bounds_cache"] = np.asarray(self.spec.control_bounds, dtype=np.float64)
+        return cached
 
     def parameter_count(self) -> int:
         """Number of trainable weights."""
