@@ -111,9 +111,10 @@ def collect(
     console.print(f"wrote {counts['rows']} labelled states ({episodes} episodes x {steps} steps) to {out} "
                   f"in {elapsed:.1f} s; content hash {ds.content_hash[:16]}")
     if counts["failed"]:
-        table = ds.table()
-        status = table.column("solver_status").to_numpy(zero_copy_only=False)
-        vals, cnt = __import__("numpy").unique(status[status != "ok"], return_counts=True)
+        import numpy as np
+
+        status = ds.table().column("solver_status").to_numpy(zero_copy_only=False)
+        vals, cnt = np.unique(status[status != "ok"], return_counts=True)
         _failures_exit(counts["failed"], counts["rows"], dict(zip(vals, cnt.tolist())), allow_failures, str(out))
 
 
