@@ -274,7 +274,8 @@ def reproduce(
     out: Path = typer.Option(..., "--out", help="Directory for every experiment's run and the combined report."),
     scale: str = typer.Option("small", "--scale", help="small (minutes, for CI) or full (the report's sizes)."),
     seeds: int = typer.Option(3, "--seeds", min=1, help="DAgger seeds (mean and spread over them)."),
-    only: Optional[str] = typer.Option(None, "--only", help="Comma-separated experiment names to run (default: all)."),
+    only: Optional[str] = typer.Option(None, "--only", help="Comma-separated experiment names to run (default: all of the report's)."),
+    variants: bool = typer.Option(False, "--variants", help="Also run the variants beyond the report (configs/variants/)."),
     workers: Optional[int] = WORKERS, backend: str = BACKEND, address: Optional[str] = ADDRESS, quiet: bool = QUIET,
 ) -> None:
     """Run every experiment of the report (configs/report/) and write one report beside the report's numbers."""
@@ -282,7 +283,7 @@ def reproduce(
 
     if scale not in ("small", "full"):
         raise AmpcError(f"unknown scale {scale!r}: use small or full")
-    result = run_reproduce(out, scale=scale, seeds=seeds, only=only.split(",") if only else None,
+    result = run_reproduce(out, scale=scale, seeds=seeds, only=only.split(",") if only else None, variants=variants,
                            workers=workers, backend=backend, address=address, progress=not quiet)
     console.print(result["summary_table"])
     console.print(f"report: {result['report']}  ({result['seconds']:.0f} s)")

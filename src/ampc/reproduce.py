@@ -24,6 +24,8 @@ from ampc.experiment import run_experiment
 from ampc.parallel import make_executor
 
 ORDER = ("bc-400k", "bc-800k", "bc-1400k", "perturbed-800k", "perturbed-1400k", "dagger")
+#: Variants beyond the report (configs/variants/), run with ``--variants`` beside the report's own.
+VARIANTS = ("dagger-outside-20ep",)
 REPORT_CLAIMS = {
     "bc": "BC is near-perfect inside the bounds and fails outside them; more BC data does not fix that.",
     "perturbed": "Gaussian perturbation helps outside the bounds but oscillates and fails to converge.",
@@ -49,15 +51,16 @@ def small(config: ExperimentConfig) -> ExperimentConfig:
     )
 
 
-def experiments(scale: str, seeds: int, only: list[str] | None) -> list[ExperimentConfig]:
+def experiments(scale: str, seeds: int, only: list[str] | None, variants: bool = False) -> list[ExperimentConfig]:
     folder = configs_dir()
-    names = [n for n in ORDER if only is None or n in only]
-    unknown = set(only or []) - set(ORDER)
+    known = ORDER + VARIANTS
+    names = [n for n in known if (only is None and (variants or n in ORDER)) or (only is not None and n in only)]
+    unknown = set(only or []) - set(known)
     if unknown:
-        raise AmpcError(f"unknown experiment(s) {sorted(unknown)}: choose from {', '.join(ORDER)}")
+        raise AmpcError(f"unknown experiment(s) {sorted(unknown)}: choose from {', '.join(known)}")
     out = []
     for name in names:
-        cfg = load_config(folder / f"{name}.toml")
+        cfg = load_config((folder if name in ORDER else folder.parent / "variants") / f"{name}.toml")
         if scale == "small":
             cfg = small(cfg)
         if cfg.learner == "dagger":
@@ -75,7 +78,7 @@ def _stat(values: list) -> tuple[float | None, float | None]:
 
 
 def reproduce(out: str | Path, *, scale: str = "small", seeds: int = 3, only: list[str] | None = None,
-              workers: int | None = None, backend: str = "local", address: str | None = None,
+              variants: bool = False, workers: int | None = None, backend: str = "local", address: str | None = None,
               progress: bool = True) -> dict:
     """Run the experiments into ``out/<name>/`` and write ``out/report.html`` and ``out/summary.json``."""
     from rich.table import Table
@@ -87,7 +90,7 @@ def reproduce(out: str | Path, *, scale: str = "small", seeds: int = 3, only: li
     started = time.perf_counter()
     runs: dict[str, dict] = {}
     seconds: dict[str, float] = {}
-    configs = experiments(scale, seeds, only)
+    configs = experiments(scale, seeds, only, variants)
     with make_executor(workers, backend, address) as executor:
         for cfg in configs:
             t0 = time.perf_counter()
@@ -111,40 +114,35 @@ def reproduce(out: str | Path, *, scale: str = "small", seeds: int = 3, only: li
                       ["experiment", "labels", "MPC success in", "policy success in", "MPC success out",
                        "policy success out", "RMSE in", "RMSE out", "cost ratio in (median)", "wall s"], rows)
 
-    # ---- table: DAgger RMSE per iteration, mean and spread over seeds, beside Table 1
-    dagger_runs = {n: m for n, m in runs.items() if "dagger" in m}
-    iters = sorted({r["iteration"] for m in dagger_runs.values() for r in m["dagger"]})
-    by_iter = {i: {"in": [], "out": [], "succ_in": [], "succ_out": []} for i in iters}
-    for m in dagger_runs.values():
-        for r in m["dagger"]:
-            by_iter[r["iteration"]]["in"].append(r["rmse_inside"])
-            by_iter[r["iteration"]]["out"].append(r["rmse_outside"])
-            by_iter[r["iteration"]]["succ_in"].append(r["success_inside"])
-            by_iter[r["iteration"]]["succ_out"].append(r["success_outside"])
-    dagger_rows, dagger_summary = [], []
-    for i in iters:
-        (mi, si), (mo, so) = _stat(by_iter[i]["in"]), _stat(by_iter[i]["out"])
-        (ms_in, _), (ms_out, _) = _stat(by_iter[i]["succ_in"]), _stat(by_iter[i]["succ_out"])
-        dagger_rows.append([i, REPORT_TABLE1.get(i), fmt(mi), fmt(si), fmt(mo), fmt(so), fmt(ms_in), fmt(ms_out)])
-        dagger_summary.append({"iteration": i, "rmse_inside_mean": mi, "rmse_inside_sd": si, "rmse_outside_mean": mo,
-                               "rmse_outside_sd": so, "success_inside_mean": ms_in, "success_outside_mean": ms_out,
-                               "report": REPORT_TABLE1.get(i)})
-    dagger_table = (f"DAgger: RMSE on the policy's own states per iteration, mean and sd over {len(dagger_runs)} seed(s), "
-                    "beside the report's Table 1",
-                    ["iteration", "report RMSE", "RMSE in (mean)", "sd", "RMSE out (mean)", "sd",
-                     "success in", "success out"], dagger_rows)
+    # ---- tables: DAgger RMSE per iteration, mean and spread over seeds, beside Table 1
+    # (one table per DAgger experiment: the report's, then each variant)
+    groups: dict[str, dict[str, dict]] = {}
+    for name, m in runs.items():
+        if "dagger" in m:
+            groups.setdefault(name.rsplit("-seed", 1)[0], {})[name] = m
+    dagger_tables, dagger_groups = [], {}
+    for group, group_runs in groups.items():
+        rows_g, summary_g = _dagger_rows(group_runs)
+        dagger_groups[group] = summary_g
+        dagger_tables.append((f"{group}: RMSE on the policy's own states per iteration, mean and sd over "
+                              f"{len(group_runs)} seed(s), beside the report's Table 1",
+                              ["iteration", "report RMSE", "RMSE in (mean)", "sd", "RMSE out (mean)", "sd",
+                               "success in", "success out"], rows_g))
+    dagger_summary = dagger_groups.get("dagger", [])
 
     # ---- figures
     figures = []
     plots = out / "plots"
     plots.mkdir(exist_ok=True)
-    if dagger_runs:
+    for group, group_runs in groups.items():
+        iters = [r["iteration"] for r in dagger_groups[group]]
         series = {}
         for region, key in (("inside", "rmse_inside"), ("outside", "rmse_outside")):
             series[region] = np.array([[next((r[key] for r in m["dagger"] if r["iteration"] == i), np.nan)
-                                        for i in iters] for m in dagger_runs.values()], dtype=float)
-        plot_rmse_by_iteration(iters, series, plots / "dagger_rmse.png", reference=REPORT_TABLE1)
-        figures.append((plots / "dagger_rmse.png", "DAgger RMSE per iteration (mean and sd over seeds) and the report's Table 1"))
+                                        for i in iters] for m in group_runs.values()], dtype=float)
+        png = plots / ("dagger_rmse.png" if group == "dagger" else f"{group}_rmse.png")
+        plot_rmse_by_iteration(iters, series, png, reference=REPORT_TABLE1, title=f"{group}: RMSE per iteration")
+        figures.append((png, f"{group}: RMSE per iteration (mean and sd over seeds) and the report's Table 1"))
     for name in runs:
         for region in ("inside", "outside"):
             png = out / name / "plots" / f"states_{region}.png"
@@ -156,11 +154,12 @@ def reproduce(out: str | Path, *, scale: str = "small", seeds: int = 3, only: li
     total = round(time.perf_counter() - started, 1)
     claims_html = _claims_html(runs, dagger_summary)
     summary = {"scale": scale, "seeds": seeds, "seconds": seconds, "total_seconds": total,
-               "learners": {r[0]: dict(zip(learners_table[1][1:], r[1:])) for r in rows}, "dagger": dagger_summary}
+               "learners": {r[0]: dict(zip(learners_table[1][1:], r[1:])) for r in rows}, "dagger": dagger_summary,
+               "dagger_variants": {g: v for g, v in dagger_groups.items() if g != "dagger"}}
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     config_text = "\n".join(f"# {c.name}\n{c.to_toml()}" for c in configs)
     report = write_report(out, title=f"ampc reproduce --scale {scale}: the report's experiments",
-                          config_toml_text=config_text, metrics=[learners_table, dagger_table], figures=figures,
+                          config_toml_text=config_text, metrics=[learners_table, *dagger_tables], figures=figures,
                           extra_html=claims_html)
     table = Table(title=f"ampc reproduce --scale {scale} ({total:.0f} s)", title_justify="left")
     for col in learners_table[1]:
@@ -168,6 +167,24 @@ def reproduce(out: str | Path, *, scale: str = "small", seeds: int = 3, only: li
     for r in rows:
         table.add_row(*("-" if v is None else str(v) for v in r))
     return {"report": report, "summary": summary, "summary_table": table, "seconds": total}
+
+
+def _dagger_rows(group_runs: dict[str, dict]) -> tuple[list, list[dict]]:
+    """Per-iteration mean and sd over the seeds of one DAgger experiment."""
+    from ampc.evaluate import REPORT_TABLE1
+
+    fmt = lambda v: None if v is None else round(float(v), 4)  # noqa: E731
+    iters = sorted({r["iteration"] for m in group_runs.values() for r in m["dagger"]})
+    rows, summary = [], []
+    for i in iters:
+        at = [r for m in group_runs.values() for r in m["dagger"] if r["iteration"] == i]
+        (mi, si), (mo, so) = _stat([r["rmse_inside"] for r in at]), _stat([r["rmse_outside"] for r in at])
+        (ms_in, _), (ms_out, _) = _stat([r["success_inside"] for r in at]), _stat([r["success_outside"] for r in at])
+        rows.append([i, REPORT_TABLE1.get(i), fmt(mi), fmt(si), fmt(mo), fmt(so), fmt(ms_in), fmt(ms_out)])
+        summary.append({"iteration": i, "rmse_inside_mean": mi, "rmse_inside_sd": si, "rmse_outside_mean": mo,
+                        "rmse_outside_sd": so, "success_inside_mean": ms_in, "success_outside_mean": ms_out,
+                        "report": REPORT_TABLE1.get(i)})
+    return rows, summary
 
 
 def _claims_html(runs: dict, dagger_summary: list[dict]) -> str:
