@@ -8,9 +8,10 @@ it (see :func:`cached_teacher`).
 
 from __future__ import annotations
 
+import itertools
 import multiprocessing as mp
 import os
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any, Callable, Iterable, Iterator, Protocol
 
 from ampc.plants import Plant
@@ -36,6 +37,28 @@ class Executor(Protocol):
     def run(self, fn: Callable[[Any], Any], tasks: Iterable[Any]) -> Iterator[tuple[int, Any]]: ...
 
     def close(self) -> None: ...
+
+
+def run_bounded(
+    tasks: Iterable[Any], *, submit: Callable[[Any], Any], wait_any: Callable[[list], Iterable[Any]],
+    result: Callable[[Any, int], Any], max_in_flight: int, pending: dict,
+) -> Iterator[tuple[int, Any]]:
+    """Keep at most ``max_in_flight`` tasks submitted; yield ``(index, result)`` as each finishes.
+
+    Shared by the executors: ``submit(task)`` returns a handle, ``wait_any(handles)`` the handles
+    that are done (at least one), ``result(handle, index)`` the task's result.  ``pending``
+    (handle -> index) is the caller's, so that it can cancel what is left if it stops early.
+    """
+    it = enumerate(tasks)
+    for i, task in itertools.islice(it, max_in_flight):
+        pending[submit(task)] = i
+    while pending:
+        for handle in wait_any(list(pending)):
+            i = pending.pop(handle)
+            yield i, result(handle, i)
+            following = next(it, None)
+            if following is not None:
+                pending[submit(following[1])] = following[0]
 
 
 class _Closing:
@@ -80,23 +103,11 @@ class LocalExecutor(_Closing):
         self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_single_thread)
 
     def run(self, fn: Callable[[Any], Any], tasks: Iterable[Any]) -> Iterator[tuple[int, Any]]:
-        pending: dict[Future, int] = {}
-        it = enumerate(tasks)
-        exhausted = False
-        while True:
-            while not exhausted and len(pending) < self.max_in_flight:
-                try:
-                    i, task = next(it)
-                except StopIteration:
-                    exhausted = True
-                    break
-                pending[self._pool.submit(fn, task)] = i
-            if not pending:
-                return
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in done:
-                i = pending.pop(fut)
-                yield i, fut.result()
+        yield from run_bounded(
+            tasks, submit=lambda task: self._pool.submit(fn, task),
+            wait_any=lambda handles: wait(handles, return_when=FIRST_COMPLETED)[0],
+            result=lambda fut, i: fut.result(), max_in_flight=self.max_in_flight, pending={},
+        )
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)

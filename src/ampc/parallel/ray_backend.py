@@ -31,7 +31,7 @@ import socket
 from typing import Any, Callable, Iterable, Iterator
 
 from ampc.errors import AmpcError
-from ampc.parallel import _Closing, _single_thread
+from ampc.parallel import _Closing, _single_thread, run_bounded
 
 MAX_RETRIES = 3
 """How many times a task is run again when its worker process or node dies."""
@@ -133,23 +133,12 @@ class RayExecutor(_Closing):
         remote = self._remote.options(num_cpus=1, max_retries=self.max_retries, retry_exceptions=False,
                                       name=getattr(fn, "__name__", "ampc_task"))
         pending: dict[Any, int] = {}
-        it = enumerate(tasks)
-        exhausted = False
         try:
-            while True:
-                while not exhausted and len(pending) < self.max_in_flight:
-                    try:
-                        i, task = next(it)
-                    except StopIteration:
-                        exhausted = True
-                        break
-                    pending[remote.remote(fn, task)] = i
-                if not pending:
-                    return
-                ready, _ = ray.wait(list(pending), num_returns=1)
-                for ref in ready:
-                    i = pending.pop(ref)
-                    yield i, self._result(ref, i)
+            yield from run_bounded(
+                tasks, submit=lambda task: remote.remote(fn, task),
+                wait_any=lambda refs: ray.wait(refs, num_returns=1)[0],
+                result=self._result, max_in_flight=self.max_in_flight, pending=pending,
+            )
         finally:
             for ref in pending:  # stopped early (an error, ^C): don't leave work running on the cluster
                 try:
