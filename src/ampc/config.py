@@ -114,7 +114,7 @@ class DaggerSection(_Section):
     steps: int = Field(250, ge=1)
     beta: str = "first"
     retrain: Literal["finetune", "scratch"] = "finetune"
-    rollout_region: Literal["inside", "outside"] = "inside"
+    rollout_region: Literal["inside", "outside", "mixed"] = "inside"
     max_box_scale: float | None = None
     evaluate_every: int = Field(2, ge=1)
     d0_episodes: int = Field(200, ge=1)

@@ -69,6 +69,19 @@ def mixture(policy: Policy, plant: Plant, teacher: MPCConfig, beta: float, rng: 
     return act
 
 
+def rollout_starts(plant: Plant, n: int, region: str, rng: np.random.Generator) -> np.ndarray:
+    """Initial states of one iteration's rollouts.
+
+    ``inside`` and ``outside`` are :func:`ampc.data.sampling.sample_initial_states`'s regions;
+    ``mixed`` draws the first half of the episodes inside B and the rest outside it (in 1.5 x B),
+    so that the aggregate covers the states both kinds of start visit.
+    """
+    if region != "mixed":
+        return sample_initial_states(plant, n, region, rng)
+    inside = sample_initial_states(plant, (n + 1) // 2, "inside", rng)
+    return np.concatenate([inside, sample_initial_states(plant, n // 2, "outside", rng)])
+
+
 def _state(run_dir: Path) -> dict:
     path = run_dir / "state.json"
     return json.loads(path.read_text()) if path.exists() else {"finished": []}
@@ -97,7 +110,8 @@ def dagger(
     :param steps: steps per episode.
     :param beta: the beta schedule, ``beta(i)`` = probability of the MPC's control at iteration i.
     :param retrain: ``finetune`` (continue from pi_{i-1}) or ``scratch``.
-    :param rollout_region: where each iteration's initial states are drawn.
+    :param rollout_region: where each iteration's initial states are drawn: ``inside``,
+        ``outside`` or ``mixed`` (half and half; see :func:`rollout_starts`).
     :param validation_fraction: share of each iteration's episodes held out.
     :param max_box_scale: states beyond this multiple of the box are not labelled (``None``: all
         finite states are).
@@ -140,7 +154,7 @@ def dagger(
         else:
             # 2. roll out the beta-mixture of the MPC and the current policy
             rng = np.random.default_rng([seed, i])
-            x0 = sample_initial_states(plant, episodes_per_iteration, rollout_region, rng)
+            x0 = rollout_starts(plant, episodes_per_iteration, rollout_region, rng)
             run = rollout(mixture(policy, plant, teacher, beta(i), rng), plant, x0, steps)
             visited = run.visited()
             episode = np.repeat(np.arange(episodes_per_iteration), steps)
