@@ -112,6 +112,10 @@ def run_experiment(
 
         raise AmpcError(f"{out} holds a run with another configuration; choose another --out")
     atomic_write_text(config_path, config.to_toml())
+    if config.learner in ("bc", "perturbed") and (out / "metrics.json").exists() and (out / "policy").is_dir():
+        # finished in an earlier run with this very config (checked above): nothing to redo
+        load_policy(out / "policy")  # refuses a damaged policy
+        return json.loads((out / "metrics.json").read_text())
     data_root = Path(data_root) if data_root is not None else out / "data"
     plant = load_plant(config.plant)
     teacher = config.mpc.build()

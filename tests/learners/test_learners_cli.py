@@ -52,6 +52,11 @@ def test_bc_end_to_end(tmp_path, tiny_config, cli, bicycle):
     assert sidecar["training_data"]["content_hash"] == ds.content_hash
     policy = load_policy(run / "policy")
     assert np.all(np.abs(policy.act(states * 100)) <= 10.0 + 1e-6)
+    # rerunning a finished run with the same config redoes nothing (reproduce resumes this way)
+    stamp = (run / "train_log.csv").stat().st_mtime_ns
+    cli("train", "--config", tiny_config("bc"), "--out", run, "--quiet")
+    assert (run / "train_log.csv").stat().st_mtime_ns == stamp
+    assert json.loads((run / "metrics.json").read_text()) == m
 
 
 def test_perturbed_end_to_end(tmp_path, tiny_config, cli, bicycle):
