@@ -270,6 +270,19 @@ def evaluate(
 
 
 @app.command()
+def export(
+    policy: Path = typer.Option(..., "--policy", help="A run directory (with policy/) or a policy folder."),
+    format: str = typer.Option(..., "--format", help="onnx (policy.onnx + policy.json) or c (C99 source, header, example main.c, Makefile)."),
+    out: Path = typer.Option(..., "--out", help="Directory to write the exported files into (created if needed)."),
+) -> None:
+    """Export a trained policy for deployment: ONNX, or dependency-free C99 with an example and a Makefile."""
+    from ampc.export import export_policy
+
+    for path in export_policy(policy, out, format=format.lower()):
+        console.print(f"wrote {path} ({path.stat().st_size:,} bytes)")
+
+
+@app.command()
 def reproduce(
     out: Path = typer.Option(..., "--out", help="Directory for every experiment's run and the combined report."),
     scale: str = typer.Option("small", "--scale", help="small (minutes, for CI) or full (the report's sizes)."),

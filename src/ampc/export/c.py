@@ -1,0 +1,293 @@
+"""A policy as one dependency-free C99 source and header (``ampc_policy.c`` / ``ampc_policy.h``).
+
+The generated code evaluates exactly what :meth:`ampc.policy.Policy.forward` does, in float32::
+
+    x_n = (x - state_centre) / state_half           # the training box
+    h   = act(W_k^T h + b_k)  for each hidden layer  # relu, tanh or elu
+    z   = W_out^T h + b_out                          # normalised controls
+    u   = min(max(control_centre + control_half * z, control_low), control_high)
+
+Design choices, for a controller that runs in a loop on a small computer:
+
+* no dynamic allocation, no globals written, reentrant; the work arrays live on the stack (their
+  size is printed in the header);
+* weights are ``static const float`` arrays stored input-major (``w[j][i]`` multiplies input
+  ``j`` into output ``i``), so that each layer is a sequence of contiguous ``axpy`` updates that
+  gcc and clang vectorise without ``-ffast-math``;
+* after a ReLU the inputs that are exactly zero are skipped (compacted branch-free into an index
+  list first); a zero input adds nothing, so this is exact, and it roughly halves the work of the
+  wide hidden layers;
+* the inputs are taken eight at a time (the last group padded with zero inputs), so each output
+  accumulator is loaded and stored once per eight inputs rather than once per input; the
+  update is an out-of-line helper, because inlined, gcc -O3 fuses two groups' loops
+  (unroll-and-jam) into one it no longer vectorises;
+* ``<math.h>`` is included only for ``tanh`` (``tanhf``) and ``elu`` (``expm1f``).
+
+Float32 sums are formed in another order than PyTorch's, so outputs differ from the PyTorch
+policy by float32 rounding only (about ``1e-6`` of the control range).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+import ampc
+from ampc.errors import AmpcError
+
+#: How many inputs one pass over a layer's accumulators takes (at most).
+_GROUP = 8
+#: Per-activation C: the statement applied to ``h[i]``, and whether ``<math.h>`` is needed.
+_ACTIVATION_C = {
+    "relu": ("h{k}[i] = h{k}[i] < 0.0f ? 0.0f : h{k}[i];", False),
+    "tanh": ("h{k}[i] = tanhf(h{k}[i]);", True),
+    "elu": ("h{k}[i] = h{k}[i] > 0.0f ? h{k}[i] : expm1f(h{k}[i]);", True),
+}
+
+
+@dataclass(frozen=True)
+class CExport:
+    """The text of the generated C files.
+
+    :param header: contents of ``ampc_policy.h``.
+    :param source: contents of ``ampc_policy.c``.
+    :param needs_libm: whether the source calls ``<math.h>`` functions (link with ``-lm``).
+    :param stack_bytes: bytes of work arrays one call puts on the stack.
+    """
+
+    header: str
+    source: str
+    needs_libm: bool
+    stack_bytes: int
+
+
+@dataclass(frozen=True)
+class _Layer:
+    weight: np.ndarray  # (n_in, n_out), input-major
+    bias: np.ndarray  # (n_out,)
+
+
+def _floats(values: np.ndarray, per_line: int = 6, indent: str = "    ") -> str:
+    """C float literals that round-trip float32 exactly (9 significant digits), comma separated.
+
+    A 2-D array gives one brace-enclosed row per first index (``{...}, {...}``).
+    """
+    values = np.asarray(values, dtype=np.float32)
+    if not np.all(np.isfinite(values)):
+        raise AmpcError("the policy holds non-finite weights (inf or NaN): retrain it; it cannot be exported")
+    if values.ndim == 2:
+        inner = indent + "    "
+        return (",\n" + indent).join("{" + ("\n" + inner if len(row) > per_line else "")
+                                      + _floats(row, per_line, inner) + "}" for row in values)
+    text = [t if ("." in t or "e" in t) else t + ".0" for t in (f"{float(v):.9g}" for v in values.ravel())]
+    lines = [", ".join(t + "f" for t in text[i:i + per_line]) for i in range(0, len(text), per_line)]
+    return (",\n" + indent).join(lines)
+
+
+def _c_string(text: str) -> str:
+    """A C string literal for a name (printable ASCII only; quotes and backslashes escaped)."""
+    if not all(32 <= ord(c) < 127 for c in text):
+        raise AmpcError(f"name {text!r} has characters outside printable ASCII: rename it to export to C")
+    return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def _comment(text: str) -> str:
+    """Text safe inside a C block comment."""
+    return text.replace("*/", "* /")
+
+
+def _layers(state_dict: dict, n_layers: int) -> list[_Layer]:
+    linear = sorted({int(m.group(1)) for k in state_dict if (m := re.fullmatch(r"net\.(\d+)\.weight", k))})
+    if len(linear) != n_layers:
+        raise AmpcError(f"the policy has {len(linear)} linear layers, its spec says {n_layers}")
+    return [_Layer(weight=np.ascontiguousarray(state_dict[f"net.{i}.weight"].T, dtype=np.float32),
+                   bias=np.asarray(state_dict[f"net.{i}.bias"], dtype=np.float32)) for i in linear]
+
+
+def _group(n_in: int) -> int:
+    """How many inputs one accumulator pass takes for a layer with ``n_in`` inputs."""
+    return min(_GROUP, n_in)
+
+
+def _helper(group: int, n_out: int) -> list[str]:
+    """C of ``acc[0..n_out) += sum_g w[g][i] * x[g]``, one pass over the accumulators per group.
+
+    Kept out of line (``noinline`` under gcc/clang): inlined, gcc -O3 fuses the loops of two
+    consecutive groups (unroll-and-jam) into one it no longer vectorises, three times slower.
+    """
+    terms = " + ".join(f"w[{g}][i] * x[{g}]" for g in range(group))
+    return [
+        f"/* acc[i] += w[0][i] * x[0] + ... + w[{group - 1}][i] * x[{group - 1}] for i < {n_out} */",
+        f"static AMPC_NOINLINE void ampc_axpy{group}_{n_out}(float *restrict acc, "
+        f"const float *const *restrict w, const float *restrict x)",
+        "{",
+        "    int i;",
+        f"    for (i = 0; i < {n_out}; ++i)",
+        f"        acc[i] += {terms};",
+        "}",
+    ]
+
+
+def _dense(k: int, layer: _Layer, sparse_input: bool) -> list[str]:
+    """C statements: ``h{k+1} = W_k^T h{k} + b_k`` (no activation).
+
+    The inputs (all of them, or only the nonzero ones when ``sparse_input``) go to the helper in
+    groups; the last group is padded with zero inputs, which add exactly nothing.
+    """
+    n_in, n_out = layer.weight.shape
+    group = _group(n_in)
+    src, dst, w = f"h{k}", f"h{k + 1}", f"ampc_w{k}"
+    lines = [f"    /* layer {k}: {n_in} -> {n_out} */",
+             f"    for (i = 0; i < {n_out}; ++i) {dst}[i] = ampc_b{k}[i];"]
+    if sparse_input:
+        lines += ["    n = 0;  /* the nonzero inputs, compacted without branches; zeros add nothing */",
+                  f"    for (j = 0; j < {n_in}; ++j) {{ nz[n] = j; n += {src}[j] != 0.0f; }}"]
+        count, index = "n", "nz[j + g]"
+    else:
+        count, index = str(n_in), "j + g"
+    lines += [f"    for (j = 0; j < {count}; j += {group}) {{", f"        for (g = 0; g < {group}; ++g) {{"]
+    if sparse_input or n_in % group:
+        lines += [f"            const int in = j + g < {count};",
+                  f"            w[g] = {w}[in ? {index} : 0];",
+                  f"            x[g] = in ? {src}[{index}] : 0.0f;"]
+    else:
+        lines += [f"            w[g] = {w}[{index}];", f"            x[g] = {src}[{index}];"]
+    lines += [
+        "        }",
+        f"        ampc_axpy{group}_{n_out}({dst}, w, x);",
+        "    }",
+    ]
+    return lines
+
+
+def c_export(policy, *, units: tuple[Sequence[str], Sequence[str]] | None = None,
+             weights_sha256: str = "unknown", training_data: str | None = None) -> CExport:
+    """Generate the C header and source of ``policy``.
+
+    :param policy: an :class:`ampc.policy.Policy` (its float32 state dict is what is written).
+    :param units: ``(state_units, control_units)`` for the header comment; ``None``: unknown.
+    :param weights_sha256: sha256 of the ``policy.safetensors`` the weights came from (it goes
+        into the header comment and the ``AMPC_WEIGHTS_SHA256`` macro).
+    :param training_data: content hash of the training data set, for the header comment.
+    :returns: the files' text; write them with :func:`write_c`.
+    """
+    spec = policy.spec
+    state = {k: v.detach().to("cpu").float().numpy() for k, v in policy.state_dict().items()}
+    layers = _layers(state, len(spec.hidden) + 1)
+    act_stmt, needs_libm = _ACTIVATION_C[spec.activation]
+    widths = (spec.nx, *spec.hidden, spec.nu)
+    sunits, cunits = units if units is not None else (("?",) * spec.nx, ("?",) * spec.nu)
+    n_hidden = len(spec.hidden)
+    group = max(_group(n_in) for n_in in widths[:-1])
+    sparse = spec.activation == "relu" and n_hidden > 0
+    stack_bytes = 4 * sum(widths) + (4 * max(spec.hidden) if sparse else 0) + (8 + 4) * group
+
+    def rows(names, unit_list, box, what):
+        out = []
+        for i, (name, unit, (lo, hi)) in enumerate(zip(names, unit_list, box)):
+            out.append(f" *   [{i}] {_comment(name):<10} {_comment(unit):<8} {what} [{lo:g}, {hi:g}]")
+        return out
+
+    arch = "-".join(str(w) for w in widths)
+    header_comment = [
+        f"/* ampc_policy.h: a neural-network policy exported by ampc {ampc.__version__} (`ampc export --format c`).",
+        " * Generated file: regenerate it from the policy folder rather than editing it.",
+        " *",
+        f" * Plant: {_comment(spec.plant)}",
+        f" * Network: {arch}, {spec.activation} hidden layers, float32 ({policy.parameter_count():,} weights)",
+        f" * Weights: policy.safetensors sha256 {weights_sha256}",
+        *([f" * Training data: content hash {_comment(training_data)}"] if training_data else []),
+        " *",
+        " * Input state[AMPC_NX], physical units; states outside the training box are not clipped:",
+        *rows(spec.state_names, sunits, spec.state_box, "training box"),
+        " * Output control[AMPC_NU], saturated to the bounds:",
+        *rows(spec.control_names, cunits, spec.control_bounds, "bounds"),
+        " *",
+        " * u = min(max(c_u + h_u * mlp((x - c_x) / h_x), u_low), u_high), with c and h the centres",
+        " * and half-widths of the training box and of the control bounds.",
+        f" * No dynamic allocation, reentrant; one call uses {stack_bytes} bytes of stack for work arrays.",
+        f" * Link with {'-lm (tanhf / expm1f from <math.h>)' if needs_libm else 'nothing: the code needs no library'}.",
+        " */",
+    ]
+    header = "\n".join([
+        *header_comment,
+        "#ifndef AMPC_POLICY_H",
+        "#define AMPC_POLICY_H",
+        "",
+        "#ifdef __cplusplus",
+        'extern "C" {',
+        "#endif",
+        "",
+        f"#define AMPC_NX {spec.nx}  /* states (network inputs) */",
+        f"#define AMPC_NU {spec.nu}  /* controls (network outputs) */",
+        f'#define AMPC_WEIGHTS_SHA256 "{weights_sha256}"',
+        "",
+        "/* Names, in input / output order. */",
+        "extern const char *const ampc_state_names[AMPC_NX];",
+        "extern const char *const ampc_control_names[AMPC_NU];",
+        "/* The training box (low, high) per state and the control bounds (low, high) per control. */",
+        "extern const float ampc_state_box[AMPC_NX][2];",
+        "extern const float ampc_control_bounds[AMPC_NU][2];",
+        "",
+        "/* The control for one state: control = policy(state), within the control bounds.",
+        " * A NaN in state gives NaN controls. */",
+        "void ampc_policy(const float state[AMPC_NX], float control[AMPC_NU]);",
+        "",
+        "#ifdef __cplusplus",
+        "}",
+        "#endif",
+        "",
+        "#endif /* AMPC_POLICY_H */",
+        "",
+    ])
+
+    src = [f"/* ampc_policy.c: generated by ampc {ampc.__version__} from policy.safetensors sha256",
+           f" * {weights_sha256}; see ampc_policy.h. */",
+           '#include "ampc_policy.h"', ""]
+    if needs_libm:
+        src += ["#include <math.h>", ""]
+    src += [
+        "const char *const ampc_state_names[AMPC_NX] = {" + ", ".join(map(_c_string, spec.state_names)) + "};",
+        "const char *const ampc_control_names[AMPC_NU] = {" + ", ".join(map(_c_string, spec.control_names)) + "};",
+        "const float ampc_state_box[AMPC_NX][2] = {\n    " + _floats(np.asarray(spec.state_box), per_line=2) + "};",
+        "const float ampc_control_bounds[AMPC_NU][2] = {\n    "
+        + _floats(np.asarray(spec.control_bounds), per_line=2) + "};",
+        "",
+        "/* Normalisation and saturation, the float32 values PyTorch uses. */",
+    ]
+    for name in ("state_centre", "state_half"):
+        src.append(f"static const float ampc_{name}[{spec.nx}] = {{{_floats(state[name], per_line=8)}}};")
+    for name in ("control_centre", "control_half", "control_low", "control_high"):
+        src.append(f"static const float ampc_{name}[{spec.nu}] = {{{_floats(state[name], per_line=8)}}};")
+    src += ["", "#if defined(__GNUC__)", "#define AMPC_NOINLINE __attribute__((noinline))", "#else",
+            "#define AMPC_NOINLINE", "#endif"]
+    for key in dict.fromkeys((_group(l.weight.shape[0]), l.weight.shape[1]) for l in layers):
+        src += ["", *_helper(*key)]
+    for k, layer in enumerate(layers):
+        n_in, n_out = layer.weight.shape
+        src += ["", f"/* layer {k}: w[j][i] multiplies input j into output i ({n_in} x {n_out}, input-major). */",
+                f"static const float ampc_w{k}[{n_in}][{n_out}] = {{\n    {_floats(layer.weight)}}};",
+                f"static const float ampc_b{k}[{n_out}] = {{\n    {_floats(layer.bias)}}};"]
+
+    body = [f"    float h0[{spec.nx}];"]
+    body += [f"    float h{k + 1}[{w}];" for k, w in enumerate((*spec.hidden, spec.nu))]
+    if sparse:
+        body.append(f"    int nz[{max(spec.hidden)}], n;")
+    body += [f"    const float *w[{group}];", f"    float x[{group}];", "    int i, j, g;", "", "    /* normalise with the training box */",
+             f"    for (i = 0; i < {spec.nx}; ++i) h0[i] = (state[i] - ampc_state_centre[i]) / ampc_state_half[i];"]
+    for k, layer in enumerate(layers):
+        body += _dense(k, layer, sparse_input=sparse and k > 0)
+        if k < n_hidden:
+            body.append(f"    for (i = 0; i < {layer.weight.shape[1]}; ++i) {act_stmt.format(k=k + 1)}")
+    out = f"h{len(layers)}"
+    body += ["", "    /* back to physical units, saturated to the bounds (a NaN stays NaN) */",
+             f"    for (i = 0; i < {spec.nu}; ++i) {{",
+             f"        float u = ampc_control_centre[i] + ampc_control_half[i] * {out}[i];",
+             "        u = u < ampc_control_low[i] ? ampc_control_low[i] : u;",
+             "        control[i] = u > ampc_control_high[i] ? ampc_control_high[i] : u;",
+             "    }"]
+    src += ["", "void ampc_policy(const float state[AMPC_NX], float control[AMPC_NU])", "{", *body, "}", ""]
+    return CExport(header=header, source="\n".join(src), needs_libm=needs_libm, stack_bytes=stack_bytes)
