@@ -1,11 +1,16 @@
-"""``python -m benchmarks [--quick]``: every benchmark, one after the other (also ``ampc bench``)."""
+"""``python -m benchmarks [--quick]``: every benchmark, one after the other (also ``ampc bench``).
+
+Each runs in its own process with its defaults (or its ``--quick`` smoke mode).  The end-to-end
+benchmark runs ``ampc demo`` only: ``ampc reproduce --scale full`` takes ~20 minutes on two cores,
+so it runs only when asked (``python -m benchmarks.end_to_end --reproduce-full``).
+"""
 
 from __future__ import annotations
 
 import subprocess
 import sys
 
-SUITE = ("benchmarks.teacher", "benchmarks.policy")
+SUITE = ("benchmarks.teacher", "benchmarks.policy", "benchmarks.scaling", "benchmarks.peer", "benchmarks.end_to_end")
 
 
 def main(argv: list[str] | None = None) -> int:

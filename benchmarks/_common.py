@@ -121,3 +121,97 @@ def _jsonable(obj: Any) -> Any:
     if isinstance(obj, Path):
         return str(obj)
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+# ---------------------------------------------------------------------------- shared by the newer benchmarks
+class Run:
+    """One benchmark process: the load at its start, its wall time, and where its JSON goes.
+
+    :param name: the result's file stem (``results/<name>.json``).
+    :param results_dir: where the JSON is written.
+    """
+
+    def __init__(self, name: str, results_dir: Path = RESULTS_DIR) -> None:
+        import time
+
+        self.name, self.results_dir = name, results_dir
+        self.load_at_start = load_average()
+        self._started = time.perf_counter()
+
+    def finish(self, results: dict[str, Any], show: Any = None) -> Path:
+        """Add the run's wall time, machine info and command line to ``results``; write the JSON.
+
+        :param results: the benchmark's results (completed in place).
+        :param show: ``show(results)`` prints the tables, after the JSON is written.
+        """
+        import time
+
+        results["total_runtime_s"] = time.perf_counter() - self._started
+        results["machine"] = machine_info()
+        results["machine"]["load_average_at_start"] = self.load_at_start
+        results["command"] = command_line()
+        path = write_json(self.name, results, self.results_dir)
+        if show is not None:
+            show(results)
+        print(f"wrote {path}")
+        return path
+
+
+def parser(doc: str, quick_help: str) -> Any:
+    """An ``argparse`` parser described by ``doc``'s first paragraph, with ``--quick`` and ``--results-dir``.
+
+    :param doc: the benchmark module's docstring (``--help`` shows all of it).
+    :param quick_help: what ``--quick`` shrinks, for its help line.
+    """
+    import argparse
+
+    p = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help=quick_help)
+    p.add_argument("--results-dir", type=Path, default=RESULTS_DIR,
+                   help="folder of the JSON (default benchmarks/results)")
+    return p
+
+
+def console() -> Any:
+    """A Rich console at least 150 columns wide (tables stay readable in logs)."""
+    from rich.console import Console
+
+    return Console(width=max(Console().width, 150))
+
+
+def table(title: str, columns: Iterable[str], rows: Iterable[Iterable[Any]]) -> Any:
+    """A Rich table: the first column left-aligned, the others right-aligned, cells as ``str``."""
+    from rich.table import Table
+
+    out = Table(title=title, title_justify="left")
+    for i, col in enumerate(columns):
+        out.add_column(col, justify="left" if i == 0 else "right", no_wrap=i == 0)
+    for row in rows:
+        out.add_row(*("-" if v is None else str(v) for v in row))
+    return out
+
+
+def ms(seconds: float | None, digits: int = 2) -> str:
+    """Seconds as milliseconds with ``digits`` decimals (``-`` when missing or not finite)."""
+    import math
+
+    return "-" if seconds is None or not math.isfinite(seconds) else f"{1e3 * seconds:.{digits}f}"
+
+
+class scratch_cwd:
+    """``with scratch_cwd() as path:`` runs in a fresh temporary folder, removed afterwards.
+
+    Nothing that a solver or a peer library writes to the working directory lands in the tree.
+    """
+
+    def __enter__(self) -> Path:
+        import tempfile
+
+        self._cwd = os.getcwd()
+        self._tmp = tempfile.TemporaryDirectory(prefix="ampc-bench-")
+        os.chdir(self._tmp.name)
+        return Path(self._tmp.name)
+
+    def __exit__(self, *exc: object) -> None:
+        os.chdir(self._cwd)
+        self._tmp.cleanup()
