@@ -177,15 +177,18 @@ CONFIG = typer.Option(None, "--config", help="Experiment TOML file (see configs/
 DATA_ROOT = typer.Option(None, "--data-root", help="Folder of shared MPC data sets (default: RUN/data).")
 
 
+#: The command that runs an experiment of each learner.
+LEARNER_COMMANDS = {"bc": "train", "perturbed": "train", "dagger": "dagger", "falsify": "falsify"}
+
+
 def _load_experiment(config: Optional[Path], learner: Optional[str] = None):
     from ampc.config import ExperimentConfig, load_config
 
     cfg = load_config(config) if config is not None else ExperimentConfig()
     if learner is not None and cfg.learner != learner:
-        if config is not None and learner == "dagger":
-            raise AmpcError(f"{config} is a {cfg.learner!r} experiment; run it with `ampc train --config`")
-        if config is not None and cfg.learner == "dagger":
-            raise AmpcError(f"{config} is a DAgger experiment; run it with `ampc dagger --config`")
+        if config is not None:
+            raise AmpcError(f"{config} is a {cfg.learner!r} experiment; run it with "
+                            f"`ampc {LEARNER_COMMANDS[cfg.learner]} --config {config}`")
         cfg = cfg.with_updates(learner=learner)
     return cfg
 
@@ -214,8 +217,9 @@ def train(
     from ampc.experiment import run_experiment, train_on_dataset
 
     cfg = _load_experiment(config)
-    if cfg.learner == "dagger":
-        raise AmpcError(f"{config} is a DAgger experiment; run it with `ampc dagger --config {config}`")
+    if LEARNER_COMMANDS[cfg.learner] != "train":
+        raise AmpcError(f"{config} is a {cfg.learner!r} experiment; run it with "
+                        f"`ampc {LEARNER_COMMANDS[cfg.learner]} --config {config}`")
     if data is not None:
         metrics = train_on_dataset(cfg, data, out, workers=workers, backend=backend, address=address, progress=not quiet)
     else:
@@ -244,6 +248,33 @@ def dagger(
         table.add_row(str(r["iteration"]), str(r["labels"]), fmt(r["rmse_inside"]), fmt(r["rmse_outside"]),
                       fmt(r["success_inside"]), fmt(r["success_outside"]))
     console.print(table)
+    console.print(f"report: {out / 'report.html'}")
+
+
+@app.command()
+def falsify(
+    config: Optional[Path] = CONFIG,
+    out: Path = typer.Option(..., "--out", help="Run directory (resumed from the last finished round if it exists)."),
+    workers: Optional[int] = WORKERS, backend: str = BACKEND, address: Optional[str] = ADDRESS, quiet: bool = QUIET,
+) -> None:
+    """Counterexample-guided learning: D0, then rounds of falsify the policy, label the counterexamples, retrain."""
+    from ampc.experiment import run_experiment
+
+    cfg = _load_experiment(config, "falsify")
+    metrics = run_experiment(cfg, out, workers=workers, backend=backend, address=address, progress=not quiet)
+    table = Table(title="Counterexample-guided learning: counterexamples found per round", title_justify="left")
+    cols = {"round": "round", "counterexamples": "found", "by_gradient": "by gradient", "labels_added": "labels +",
+            "labels": "labels", "rmse_inside": "RMSE in", "rmse_outside": "RMSE out", "success_inside": "success in",
+            "success_outside": "success out"}
+    for head in cols.values():
+        table.add_column(head, justify="right")
+    fmt = lambda v: "-" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)  # noqa: E731
+    for r in metrics["falsify"]:
+        table.add_row(*(fmt(r[c]) for c in cols))
+    console.print(table)
+    stopped = metrics["run"]["stopped_at"]
+    console.print(f"stopped at round {stopped}: the falsifier found no counterexample" if stopped is not None
+                  else f"ran every round; the last policy (round {metrics['run']['last_round']}) is in {out / 'policy'}")
     console.print(f"report: {out / 'report.html'}")
 
 

@@ -3,7 +3,7 @@
 An experiment file (see ``configs/report/``) has top-level keys and one table per stage::
 
     name = "dagger"          # a label for reports
-    learner = "dagger"       # bc | perturbed | dagger
+    learner = "dagger"       # bc | perturbed | dagger | falsify
     plant = "bicycle"        # built-in name or module:factory
     seed = 0                 # seeds data, training and DAgger rollouts
 
@@ -11,6 +11,7 @@ An experiment file (see ``configs/report/``) has top-level keys and one table pe
     [data]       # MPC rollouts: BC's data set, DAgger's D0
     [perturb]    # perturbed BC
     [dagger]     # DAgger iterations
+    [falsify]    # the counterexample-guided learner (falsifier rounds)
     [policy]     # network architecture
     [train]      # the one trainer (ampc.learn.TrainConfig)
     [evaluation] # the one evaluator
@@ -128,6 +129,52 @@ class DaggerSection(_Section):
         return v
 
 
+class FalsifySection(_Section):
+    """The counterexample-guided learner (:mod:`ampc.learners.falsify`): D0, then rounds of
+    falsify, label the counterexample trajectories, aggregate, retrain.
+
+    :param rounds: rounds after D0, at most (the learner stops when a round finds nothing).
+    :param d0_episodes: MPC episodes of D0 (as DAgger's: 200); ``[data]`` gives their steps.
+    :param region: where the falsifier searches initial states (``inside`` or ``outside``).
+    :param budget: closed-loop rollouts the falsifier may spend per round.
+    :param steps: episode length of the search and of the labelled trajectories.
+    :param sample_fraction: share of the budget spent on random samples (the rest: gradient ascent).
+    :param top_k: near misses moved by gradient ascent.
+    :param step_size: gradient step, a fraction of the box half-width.
+    :param temperature: smoothing of the ascended failure measure (0: hard max).
+    :param margin: failure measure at which an ascended state stops moving.
+    :param max_counterexamples: counterexample trajectories labelled per round (a seeded random
+        subset when more are found): at most ``max_counterexamples * steps`` labels per round.
+    :param retrain: ``finetune`` (continue from the last policy) or ``scratch`` (fresh weights).
+    :param max_box_scale: trajectory states beyond this multiple of the box are not labelled
+        (``None``: every finite state is).
+    :param evaluate_every: evaluate the policy of every k-th round (and the last).
+    """
+
+    rounds: int = Field(10, ge=0)
+    d0_episodes: int = Field(200, ge=1)
+    region: Literal["inside", "outside"] = "inside"
+    budget: int = Field(2048, ge=1)
+    steps: int = Field(250, ge=1)
+    sample_fraction: float = Field(0.5, gt=0, le=1)
+    top_k: int = Field(32, ge=1)
+    step_size: float = Field(0.05, gt=0)
+    temperature: float = Field(0.01, ge=0)
+    margin: float = Field(0.05, ge=0)
+    max_counterexamples: int = Field(40, ge=1)
+    retrain: Literal["finetune", "scratch"] = "finetune"
+    max_box_scale: float | None = Field(1.5, gt=0)
+    evaluate_every: int = Field(2, ge=1)
+
+    def build(self):
+        """The falsifier's settings (:class:`ampc.learners.falsify.FalsifierSettings`)."""
+        from ampc.learners.falsify import FalsifierSettings
+
+        return FalsifierSettings(region=self.region, budget=self.budget, steps=self.steps,
+                                 sample_fraction=self.sample_fraction, top_k=self.top_k, step_size=self.step_size,
+                                 temperature=self.temperature, margin=self.margin)
+
+
 class PolicySection(_Section):
     """Network architecture (SPEC section 4)."""
 
@@ -170,13 +217,14 @@ class ExperimentConfig(_Section):
     """One experiment: a learner, its teacher, data, network, training and evaluation."""
 
     name: str = "experiment"
-    learner: Literal["bc", "perturbed", "dagger"] = "bc"
+    learner: Literal["bc", "perturbed", "dagger", "falsify"] = "bc"
     plant: str = "bicycle"
     seed: int = 0
     mpc: MPCSection = MPCSection()
     data: DataSection = DataSection()
     perturb: PerturbSection = PerturbSection()
     dagger: DaggerSection = DaggerSection()
+    falsify: FalsifySection = FalsifySection()
     policy: PolicySection = PolicySection()
     train: TrainSection = TrainSection()
     evaluation: EvaluationSection = EvaluationSection()

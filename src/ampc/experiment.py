@@ -126,6 +126,8 @@ def run_experiment(
     try:
         if config.learner == "dagger":
             return _run_dagger(config, out, plant, teacher, train_config, executor, progress, started)
+        if config.learner == "falsify":
+            return _run_falsify(config, out, plant, teacher, train_config, executor, progress, started)
         policy = new_policy_factory(plant, config)()
         rollouts = rollout_dataset(data_root, plant, config)
         common = dict(plant=plant, teacher=teacher, policy=policy, train_config=train_config,
@@ -179,15 +181,7 @@ def _run_dagger(config, out, plant, teacher, train_config, executor, progress, s
         seed=config.seed, chunk_episodes=config.data.chunk_episodes, executor=executor,
         on_iteration=on_iteration, progress=progress,
     )
-    # the final policy and its metrics at the top of the run directory
-    final = out / "iterations" / f"it{last:02d}"
-    if (out / "policy").exists():
-        shutil.rmtree(out / "policy")
-    shutil.copytree(final / "policy", out / "policy")
-    metrics = json.loads((final / "metrics.json").read_text())
-    (out / "plots").mkdir(exist_ok=True)
-    for png in (final / "plots").glob("*.png"):
-        shutil.copy(png, out / "plots" / png.name)
+    metrics = _publish_final(out, last)
     per_iter = dagger_table(out)
     metrics["dagger"] = per_iter
     metrics["run"] = {"seconds": round(time.perf_counter() - started, 1), "learner": "dagger", "labels": dataset.rows}
@@ -204,6 +198,84 @@ def _run_dagger(config, out, plant, teacher, train_config, executor, progress, s
     write_run_report(out, config, metrics, extra_tables=[table])
     load_policy(out / "policy")  # the copy is intact
     return metrics
+
+
+def _publish_final(out: Path, last: int) -> dict:
+    """Copy iteration ``last``'s policy and plots to the top of the run directory; its metrics."""
+    final = out / "iterations" / f"it{last:02d}"
+    if (out / "policy").exists():
+        shutil.rmtree(out / "policy")
+    shutil.copytree(final / "policy", out / "policy")
+    (out / "plots").mkdir(exist_ok=True)
+    for png in (final / "plots").glob("*.png"):
+        shutil.copy(png, out / "plots" / png.name)
+    return json.loads((final / "metrics.json").read_text())
+
+
+def _run_falsify(config, out, plant, teacher, train_config, executor, progress, started) -> dict:
+    from ampc.learners.falsify import counterexample_guided, last_round
+
+    fc = config.falsify
+    dataset = Dataset.create(out / "data", plant, config={"job": "falsify", "config": config.model_dump()})
+    it_dir = lambda i: out / "iterations" / f"it{i:02d}"  # noqa: E731
+
+    def evaluate_round(i: int, policy: Policy) -> None:
+        evaluate_policy(policy.act, plant, config, it_dir(i), executor=executor, title=f"{config.name} round {i}")
+
+    counterexample_guided(
+        plant=plant, teacher=teacher, dataset=dataset, new_policy=new_policy_factory(plant, config),
+        train_config=train_config, run_dir=out, falsifier=fc.build(), rounds=fc.rounds, d0_episodes=fc.d0_episodes,
+        d0_steps=config.data.steps, max_counterexamples=fc.max_counterexamples, retrain=fc.retrain,
+        validation_fraction=config.data.validation_fraction, max_box_scale=fc.max_box_scale, seed=config.seed,
+        chunk_episodes=config.data.chunk_episodes, executor=executor, progress=progress,
+        on_round=lambda i, policy, info: evaluate_round(i, policy) if i % fc.evaluate_every == 0 else None,
+    )
+    last = last_round(out)
+    # every k-th round and the last one that trained a policy (also those a resumed run skipped)
+    for i in sorted(json.loads((out / "state.json").read_text())["finished"]):
+        if (i % fc.evaluate_every == 0 or i == last) and not (it_dir(i) / "metrics.json").exists():
+            evaluate_round(i, load_policy(it_dir(i) / "policy"))
+    metrics = _publish_final(out, last)
+    per_round = falsify_table(out)
+    metrics["falsify"] = per_round
+    metrics["run"] = {"seconds": round(time.perf_counter() - started, 1), "learner": "falsify", "labels": dataset.rows,
+                      "last_round": last, "stopped_at": per_round[-1]["round"] if not per_round[-1]["trained"] else None}
+    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
+    _merge_train_logs(out, last)
+    write_run_report(out, config, metrics, extra_tables=[falsify_report_table(per_round)])
+    load_policy(out / "policy")  # the copy is intact
+    return metrics
+
+
+#: Columns of the per-round table of a counterexample-guided run (keys of :func:`falsify_table`'s rows).
+FALSIFY_COLUMNS = ("round", "counterexamples", "by_gradient", "candidates_tried", "labels_added", "labels",
+                   "rmse_inside", "rmse_outside", "success_inside", "success_outside")
+
+
+def falsify_table(run: Path) -> list[dict]:
+    """One row per round of a counterexample-guided run: what the falsifier found, and the policy after.
+
+    The round at which the falsifier found nothing (if any) is the last row, with ``trained`` false;
+    the metrics are ``None`` for rounds that were not evaluated.
+    """
+    state = json.loads((run / "state.json").read_text())
+    evaluated = {r["iteration"]: r for r in dagger_table(run)}
+    rows = []
+    for key in sorted(state.get("iterations", {}), key=int):
+        info, i = state["iterations"][key], int(key)
+        ev = evaluated.get(i, {})
+        rows.append({"round": i, "trained": i in state["finished"], "counterexamples": info.get("counterexamples", 0),
+                     "by_gradient": info.get("by_gradient", 0), "candidates_tried": info.get("candidates_tried", 0),
+                     "labels_added": info.get("labels_added", 0),
+                     "labels": info.get("train_size", 0) + info.get("validation_size", 0),
+                     **{k: ev.get(k) for k in ("rmse_inside", "rmse_outside", "success_inside", "success_outside")}})
+    return rows
+
+
+def falsify_report_table(rows: list[dict], caption: str | None = None) -> tuple:
+    """The per-round rows as a report table."""
+    return (caption or "Counterexample-guided learning: counterexamples found per round and the policy trained after",
+            [c.replace("_", " ") for c in FALSIFY_COLUMNS], [[r[c] for c in FALSIFY_COLUMNS] for r in rows])
 
 
 def dagger_table(run: Path) -> list[dict]:

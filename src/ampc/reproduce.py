@@ -5,7 +5,10 @@ The experiments are the files of ``configs/report/``.  ``--scale full`` runs the
 thing runs in minutes (CI), keeping the 4-512-512-2 network and the 10 DAgger iterations.
 DAgger runs once per seed; its RMSE per iteration is shown as mean and spread over seeds, beside
 the report's Table 1.  The BC and perturbed experiments share one data set of MPC rollouts
-(the 400k set is the first 1600 episodes of the 1400k one).
+(the 400k set is the first 1600 episodes of the 1400k one).  Among the variants
+(``configs/variants/``, run with ``--variants`` or ``--only``), the counterexample-guided learner
+(``falsify``) also runs once per seed, on the same evaluation states, with the counterexamples its
+falsifier found per round in a table.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from ampc.parallel import make_executor
 
 ORDER = ("bc-400k", "bc-800k", "bc-1400k", "perturbed-800k", "perturbed-1400k", "dagger")
 #: Variants beyond the report (configs/variants/), run with ``--variants`` beside the report's own.
-VARIANTS = ("dagger-outside-20ep",)
+VARIANTS = ("dagger-outside-20ep", "falsify")
 REPORT_CLAIMS = {
     "bc": "BC is near-perfect inside the bounds and fails outside them; more BC data does not fix that.",
     "perturbed": "Gaussian perturbation helps outside the bounds but oscillates and fails to converge.",
@@ -47,6 +50,8 @@ def small(config: ExperimentConfig) -> ExperimentConfig:
     return config.with_updates(
         data={"episodes": max(4, config.data.episodes // 100), "steps": 100, "chunk_episodes": 4},
         dagger={"d0_episodes": 20, "episodes_per_iteration": 4, "steps": 100},
+        # the falsifier: 64 rollouts a round, at most 4 counterexample trajectories (400 labels, as DAgger's 4 episodes)
+        falsify={"d0_episodes": 20, "budget": 64, "top_k": 8, "steps": 100, "max_counterexamples": 4},
         evaluation={"episodes_inside": 10, "episodes_outside": 10, "steps": 100, "timing_samples": 20},
     )
 
@@ -63,7 +68,7 @@ def experiments(scale: str, seeds: int, only: list[str] | None, variants: bool =
         cfg = load_config((folder if name in ORDER else folder.parent / "variants") / f"{name}.toml")
         if scale == "small":
             cfg = small(cfg)
-        if cfg.learner == "dagger":
+        if cfg.learner in ("dagger", "falsify"):
             out += [cfg.with_updates(name=f"{name}-seed{s}", seed=s) for s in range(seeds)]
         else:
             out.append(cfg)
@@ -130,6 +135,18 @@ def reproduce(out: str | Path, *, scale: str = "small", seeds: int = 3, only: li
                                "success in", "success out"], rows_g))
     dagger_summary = dagger_groups.get("dagger", [])
 
+    # ---- table: the falsifier learner's counterexamples per round, every seed
+    falsify_runs = {name: m["falsify"] for name, m in runs.items() if "falsify" in m}
+    falsify_tables = []
+    if falsify_runs:
+        from ampc.experiment import FALSIFY_COLUMNS
+
+        falsify_tables.append(("Counterexample-guided learning: counterexamples the falsifier found per round "
+                               "(0 ends the run) and the policy trained after it",
+                               ["experiment", *(c.replace("_", " ") for c in FALSIFY_COLUMNS)],
+                               [[name, *(fmt(r[c]) if isinstance(r[c], float) else r[c] for c in FALSIFY_COLUMNS)]
+                                for name, per_round in falsify_runs.items() for r in per_round]))
+
     # ---- figures
     figures = []
     plots = out / "plots"
@@ -146,7 +163,7 @@ def reproduce(out: str | Path, *, scale: str = "small", seeds: int = 3, only: li
     for name in runs:
         for region in ("inside", "outside"):
             png = out / name / "plots" / f"states_{region}.png"
-            if png.exists() and (not name.startswith("dagger") or name.endswith("seed0")):
+            if png.exists() and ("-seed" not in name or name.endswith("seed0")):
                 dest = plots / f"{name}-{region}.png"
                 shutil.copy(png, dest)
                 figures.append((dest, f"{name}: MPC vs network from an {region} initial state"))
@@ -155,12 +172,12 @@ def reproduce(out: str | Path, *, scale: str = "small", seeds: int = 3, only: li
     claims_html = _claims_html(runs, dagger_summary)
     summary = {"scale": scale, "seeds": seeds, "seconds": seconds, "total_seconds": total,
                "learners": {r[0]: dict(zip(learners_table[1][1:], r[1:])) for r in rows}, "dagger": dagger_summary,
-               "dagger_variants": {g: v for g, v in dagger_groups.items() if g != "dagger"}}
+               "dagger_variants": {g: v for g, v in dagger_groups.items() if g != "dagger"}, "falsify": falsify_runs}
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     config_text = "\n".join(f"# {c.name}\n{c.to_toml()}" for c in configs)
     report = write_report(out, title=f"ampc reproduce --scale {scale}: the report's experiments",
-                          config_toml_text=config_text, metrics=[learners_table, *dagger_tables], figures=figures,
-                          extra_html=claims_html)
+                          config_toml_text=config_text, metrics=[learners_table, *dagger_tables, *falsify_tables],
+                          figures=figures, extra_html=claims_html)
     table = Table(title=f"ampc reproduce --scale {scale} ({total:.0f} s)", title_justify="left")
     for col in learners_table[1]:
         table.add_column(col, justify="right")

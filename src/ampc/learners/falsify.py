@@ -1,0 +1,531 @@
+"""Falsification of a policy and a counterexample-guided learner (after Claviere, Dutta and
+Sankaranarayanan 2019: random sampling plus gradient ascent for closed-loop counterexamples, whose
+states the MPC labels for the next round).
+
+**The falsifier** (:func:`falsify`) searches initial states from which a policy fails SPEC
+section 5's success criterion (:func:`ampc.evaluate.episode_success`):
+
+1. sample initial states at random in the region (inside the box, or in the outside shell, as
+   :func:`ampc.data.sample_initial_states` does) and simulate each exactly in closed loop
+   (:func:`ampc.sim.rollout`); every failure is a counterexample;
+2. from the most promising successes (the highest :func:`failure_measure`: near misses), ascend
+   the measure by gradient steps on ``x0`` through the policy and the plant in PyTorch
+   (:mod:`ampc.plants.differentiable`), projecting back into the region after each step;
+3. confirm each ascended state with the exact simulation and the success criterion.
+
+For a controller that is not a ``torch.nn.Module`` (the MPC, a NumPy policy) there is no gradient:
+only steps 1 and 3 apply, and the whole budget goes to sampling.
+
+**The learner** (:func:`counterexample_guided`), written like DAgger (:mod:`ampc.learners.dagger`):
+
+1. round 0: ``d0_episodes`` MPC rollouts from inside the box: data set D0; train pi_0 on it;
+2. round i = 1..N: falsify pi_{i-1} within the budget; if nothing is found, stop;
+3. label every state along (up to ``max_counterexamples`` of) the counterexample trajectories
+   with the MPC (``source = "falsifier"``, ``iteration = i``);
+4. aggregate them into the one data set and retrain (fine-tune pi_{i-1}, or from scratch): pi_i.
+
+Every round's policy is kept under ``iterations/itNN/``; ``state.json`` records the finished rounds
+and, per round, what the falsifier found, so an interrupted run continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator, Sequence
+
+import numpy as np
+import pyarrow as pa
+import torch
+
+from ampc import jobs
+from ampc.data import Dataset, sample_initial_states
+from ampc.data.dataset import atomic_write_text
+from ampc.data.sampling import REGIONS
+from ampc.errors import AmpcError
+from ampc.evaluate.metrics import episode_success, target_half_widths
+from ampc.learn import TrainConfig
+from ampc.learners.common import fit, save, split_by_episode
+from ampc.learners.dagger import _state
+from ampc.parallel import Executor
+from ampc.plants import Plant
+from ampc.plants.differentiable import TorchPlantStep
+from ampc.policy import Policy, load_policy
+from ampc.sim import Controller, rollout
+from ampc.teacher import MPCConfig
+
+#: The box (relative to B) that an episode must not leave once in B (SPEC section 5).
+EXIT_SCALE = 1.05
+#: Measure given to a trajectory that is not finite (it fails whatever the rest says).
+NON_FINITE_MEASURE = 1e3
+_FLOOR = -1e3
+
+
+# ---------------------------------------------------------------------- the failure measure
+def _smooth_max(values: torch.Tensor, temperature: float, dim: int | tuple[int, ...]) -> torch.Tensor:
+    """``temperature * logsumexp(values / temperature)`` over ``dim``; the hard max at 0."""
+    if temperature <= 0:
+        return torch.amax(values, dim=dim)
+    return temperature * torch.logsumexp(values / temperature, dim=dim)
+
+
+def failure_measure(plant: Plant, states: torch.Tensor | np.ndarray, *, target_set: Sequence[float] | None = None,
+                    temperature: float = 0.0) -> torch.Tensor:
+    """How far a closed-loop trajectory is from failing SPEC section 5's criterion (> 0: it fails).
+
+    With ``z_t = (x_t - centre) / half_width`` (the state in box units, so ``max_i |z_t,i| <= 1`` is
+    "in B") and ``w`` the target set's half-widths, three log-ratios measure the three ways to fail:
+
+    * target: ``max_i log(|x_T,i| / w_i)`` -- positive when the final state is outside the target set;
+    * exit: ``max_{t >= t_in} max_i log(|z_t,i| / 1.05)`` -- positive when, after its first step
+      ``t_in`` in B, the state leaves 1.05 x B (for an inside start ``t_in = 0``);
+    * entry: ``min_t max_i log |z_t,i|`` -- positive when the state never enters B.
+
+    The measure is the largest of them; it is positive exactly when the episode fails the
+    criterion (a non-finite trajectory gets :data:`NON_FINITE_MEASURE`).  Log-ratios make the terms
+    comparable (a factor 2 outside the target set weighs as a factor 2 outside the box).  With
+    ``temperature`` > 0 every max (and the min) is the smooth ``temperature * logsumexp(./temperature)``
+    instead, whose gradient reaches every step and coordinate near the maximum; the target and
+    exit terms and their combination then exceed the hard value by at most
+    ``temperature * log(2 (T + 1) nx)``, and the entry term lies below it by at most
+    ``temperature * log((T + 1) nx)``.  ``t_in`` is found on the trajectory and held fixed (it is
+    piecewise constant in ``x0``).  Gradients flow to ``states`` when it is a tensor that has them.
+
+    :param plant: gives the box B.
+    :param states: ``(n, T + 1, nx)`` trajectories.
+    :param target_set: target half-widths (default: the plant's, as the evaluator uses).
+    :param temperature: smoothing of the max and min (0: exact max and min).
+    :returns: ``(n,)`` measures.
+    """
+    x = torch.as_tensor(states)
+    if not x.is_floating_point():
+        x = x.double()
+    dtype, device = x.dtype, x.device
+    centre = torch.as_tensor(plant.state_box.mean(axis=1), dtype=dtype, device=device)
+    half = torch.as_tensor((plant.state_box[:, 1] - plant.state_box[:, 0]) / 2, dtype=dtype, device=device)
+    w = torch.as_tensor(target_half_widths(plant, target_set), dtype=dtype, device=device)
+    finite = torch.isfinite(x).all(dim=-1).all(dim=-1)
+    x = torch.where(torch.isfinite(x), x, torch.zeros_like(x))
+    tiny = 1e-12
+    log_z = torch.log(torch.clamp(torch.abs((x - centre) / half), min=tiny))  # (n, T+1, nx)
+    target = _smooth_max(torch.log(torch.clamp(torch.abs(x[:, -1]) / w, min=tiny)), temperature, dim=-1)
+    box_norm = _smooth_max(log_z, temperature, dim=-1)  # (n, T+1): log of the box norm of x_t
+    with torch.no_grad():
+        inside = torch.amax(log_z, dim=-1) <= 0
+        after = torch.cummax(inside.to(torch.int8), dim=1).values.bool()
+    # steps before the first entry are left out of the exit term (a finite floor keeps the
+    # smooth max's gradient finite when the state never enters B)
+    floor = torch.full_like(log_z, _FLOOR)
+    exit_ = _smooth_max(torch.where(after[..., None], log_z - np.log(EXIT_SCALE), floor), temperature, dim=(1, 2))
+    entry = -_smooth_max(-box_norm, temperature, dim=1)
+    terms = torch.stack([target, torch.where(after.any(dim=1), exit_, entry)], dim=1)
+    measure = _smooth_max(terms, temperature, dim=1)
+    return torch.where(finite, measure, torch.full_like(measure, NON_FINITE_MEASURE))
+
+
+# ---------------------------------------------------------------------- rollouts
+def torch_rollout(policy: torch.nn.Module, step: TorchPlantStep, x0: torch.Tensor, steps: int) -> torch.Tensor:
+    """Closed loop of a torch policy and the torch plant: ``(n, nx)`` -> ``(n, steps + 1, nx)``.
+
+    The plant runs in the dtype of ``x0`` (float64 reproduces :meth:`Plant.step`), the policy in the
+    dtype of its weights; controls are saturated at the plant's bounds, as :func:`ampc.sim.rollout`
+    applies them.  Gradients flow from the trajectory to ``x0`` through both.
+    """
+    plant = step.plant
+    param = next(policy.parameters(), None)
+    pdtype, pdevice = (param.dtype, param.device) if param is not None else (x0.dtype, x0.device)
+    lo = torch.as_tensor(plant.u_low, dtype=x0.dtype, device=x0.device)
+    hi = torch.as_tensor(plant.u_high, dtype=x0.dtype, device=x0.device)
+    xs, x = [x0], x0
+    for _ in range(steps):
+        u = policy(x.to(device=pdevice, dtype=pdtype)).to(device=x0.device, dtype=x0.dtype).reshape(-1, plant.nu)
+        x = step(x, torch.clamp(u, lo, hi))
+        xs.append(x)
+    return torch.stack(xs, dim=1)
+
+
+def _exact_act(policy: Callable | torch.nn.Module) -> Controller:
+    """The controller that the exact simulation runs: ``policy.act`` or a no-grad forward."""
+    if hasattr(policy, "act") and callable(policy.act):
+        return policy.act
+    if isinstance(policy, torch.nn.Module):
+        param = next(policy.parameters(), None)
+        dtype = param.dtype if param is not None else torch.float64
+
+        def act(states: np.ndarray) -> np.ndarray:
+            with torch.no_grad():
+                return policy(torch.as_tensor(states, dtype=dtype)).double().numpy()
+
+        return act
+    if callable(policy):
+        return policy
+    raise AmpcError(f"cannot falsify a {type(policy).__name__}: pass a torch policy or a callable states -> controls")
+
+
+# ---------------------------------------------------------------------- region projection
+def project(plant: Plant, states: np.ndarray, region: str, *, outer_scale: float = 1.5) -> np.ndarray:
+    """The nearest states of ``region``: into B (``inside``) or into the shell 1.5 x B minus B.
+
+    For ``outside``, a state is clipped to ``outer_scale`` x B; if it is then in B, the coordinate
+    closest to B's boundary (in box units) is moved just past it.
+    """
+    centre = plant.state_box.mean(axis=1)
+    half = (plant.state_box[:, 1] - plant.state_box[:, 0]) / 2
+    z = (np.asarray(states, dtype=float) - centre) / half
+    if region == "inside":
+        z = np.clip(z, -1.0, 1.0)
+    else:
+        z = np.clip(z, -outer_scale, outer_scale)
+        inside = np.all(np.abs(z) <= 1.0, axis=1)
+        if inside.any():
+            zi = z[inside]
+            j = np.argmax(np.abs(zi), axis=1)
+            rows = np.arange(len(zi))
+            sign = np.where(zi[rows, j] >= 0, 1.0, -1.0)
+            zi[rows, j] = sign * (1.0 + 1e-6)
+            z[inside] = zi
+    return centre + z * half
+
+
+# ---------------------------------------------------------------------- the falsifier
+@dataclass(frozen=True)
+class Falsification:
+    """What :func:`falsify` found.
+
+    :ivar counterexamples: ``(m, nx)`` initial states from which the policy fails (confirmed by
+        the exact simulation and SPEC section 5's criterion), most severe first.
+    :ivar trajectories: ``(m, steps + 1, nx)`` their exact closed-loop trajectories.
+    :ivar measures: ``(m,)`` their failure measures (:func:`failure_measure`, hard max).
+    :ivar found_by: ``(m,)`` ``"sampling"`` or ``"gradient"``: which phase found each.
+    :ivar candidates_tried: initial states judged by the exact simulation.
+    :ivar budget: the budget given, in closed-loop rollouts (see :func:`falsify`).
+    :ivar budget_used: rollouts spent (at most ``budget``).
+    :ivar gradient_steps: gradient steps taken (0 for a controller without gradients).
+    :ivar region: ``inside`` or ``outside``.
+    :ivar steps: episode length.
+    """
+
+    counterexamples: np.ndarray
+    trajectories: np.ndarray
+    measures: np.ndarray
+    found_by: np.ndarray
+    candidates_tried: int
+    budget: int
+    budget_used: int
+    gradient_steps: int
+    region: str
+    steps: int
+
+    @property
+    def found(self) -> int:
+        """Number of counterexamples."""
+        return len(self.counterexamples)
+
+    def summary(self) -> dict:
+        """JSON-ready counts (for ``state.json`` and reports)."""
+        return {"counterexamples": self.found, "by_sampling": int(np.sum(self.found_by == "sampling")),
+                "by_gradient": int(np.sum(self.found_by == "gradient")), "candidates_tried": self.candidates_tried,
+                "budget": self.budget, "budget_used": self.budget_used, "gradient_steps": self.gradient_steps,
+                "region": self.region, "steps": self.steps}
+
+
+def _judge(act: Controller, plant: Plant, x0: np.ndarray, steps: int, target: np.ndarray,
+           batch: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact closed loop of ``x0``: trajectories, success (SPEC 5) and hard failure measure."""
+    trajs, ok = [], []
+    for a in range(0, len(x0), batch):
+        run = rollout(act, plant, x0[a : a + batch], steps)
+        trajs.append(run.states)
+        ok.append(episode_success(plant, run.states, target))
+    states = np.concatenate(trajs) if trajs else np.empty((0, steps + 1, plant.nx))
+    success = np.concatenate(ok) if ok else np.empty(0, dtype=bool)
+    measure = failure_measure(plant, states, target_set=target).numpy() if len(states) else np.empty(0)
+    return states, success, measure
+
+
+@contextmanager
+def _one_torch_thread() -> Iterator[None]:
+    """PyTorch on one thread: the falsifier's batches are small, and on a busy machine extra
+    threads spin-wait (a batch-8 512 x 512 layer measured ~50x slower with 2 threads than with 1)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def falsify(
+    policy: torch.nn.Module | Controller, plant: Plant, *, region: str = "inside", budget: int = 2048,
+    steps: int = 250, rng: np.random.Generator, sample_fraction: float = 0.5, top_k: int = 32,
+    step_size: float = 0.05, temperature: float = 0.01, margin: float = 0.05,
+    target_set: Sequence[float] | None = None, outer_scale: float = 1.5, batch: int = 4096,
+) -> Falsification:
+    """Search initial states of ``region`` from which ``policy`` fails in closed loop.
+
+    The budget counts closed-loop rollouts of ``steps`` steps, one per initial state simulated:
+    a random sample costs 1 (its exact simulation), a gradient step costs 1 per state it moves
+    (a PyTorch rollout, forward and backward), a confirmation costs 1.
+
+    1. Sampling: ``round(sample_fraction * budget)`` states (all of the budget for a controller
+       that is not a ``torch.nn.Module``) drawn uniformly in the region, simulated exactly and
+       judged by :func:`ampc.evaluate.episode_success`; the failures are counterexamples.
+    2. Gradient ascent (torch policies only): the ``top_k`` successful samples of highest
+       :func:`failure_measure` (near misses) take steps on ``x0`` in box units,
+       ``z <- z + step_size * g / max|g|`` with ``g`` the gradient of the smooth measure
+       (``temperature``) through :func:`torch_rollout`, each followed by :func:`project` into the
+       region.  A state stops moving once its exact measure exceeds ``margin``; each keeps the
+       point of highest measure it reached.  The steps use the budget left after reserving one
+       confirmation per state.
+    3. Confirmation: each moved state is simulated exactly and judged as in 1.
+
+    :param policy: a ``torch.nn.Module`` mapping ``(n, nx)`` tensors to ``(n, nu)`` controls (a
+        :class:`~ampc.policy.Policy`; its ``act`` is what the exact simulation runs), or any batch
+        controller ``states -> controls`` of :mod:`ampc.sim` (e.g. ``MPCTeacher.label``).
+    :param plant: the plant (the exact simulation and, translated, the PyTorch one).
+    :param region: ``inside`` (the box B) or ``outside`` (``outer_scale`` x B minus B).
+    :param budget: closed-loop rollouts to spend (see above).
+    :param steps: episode length T.
+    :param rng: draws the random samples (the caller owns the seed).
+    :param sample_fraction: share of the budget spent on random samples (torch policies).
+    :param top_k: states moved by gradient ascent.
+    :param step_size: gradient step, as a fraction of the box half-width, of the coordinate that
+        moves most.
+    :param temperature: smoothing of the ascended measure (see :func:`failure_measure`).
+    :param margin: measure beyond which an ascended state stops moving (a predicted failure).
+    :param target_set: target half-widths (default: the plant's).
+    :param outer_scale: size of the outer box of ``outside``, relative to B.
+    :param batch: states simulated exactly at once.
+    :raises AmpcError: on an unknown region or a budget below 1.
+    """
+    if region not in REGIONS:
+        raise AmpcError(f"unknown region {region!r}: use inside or outside")
+    if budget < 1 or steps < 1:
+        raise AmpcError(f"the falsifier needs a budget and steps of at least 1, got budget={budget}, steps={steps}")
+    if not 0 < sample_fraction <= 1:
+        raise AmpcError(f"sample_fraction must be in (0, 1], got {sample_fraction}")
+    with _one_torch_thread():
+        return _falsify(policy, plant, region=region, budget=budget, steps=steps, rng=rng,
+                        sample_fraction=sample_fraction, top_k=top_k, step_size=step_size, temperature=temperature,
+                        margin=margin, target=target_half_widths(plant, target_set), outer_scale=outer_scale,
+                        batch=batch)
+
+
+def _falsify(policy, plant, *, region, budget, steps, rng, sample_fraction, top_k, step_size, temperature, margin,
+             target, outer_scale, batch) -> Falsification:
+    act = _exact_act(policy)
+    differentiable = isinstance(policy, torch.nn.Module)
+    # 1. random samples, simulated exactly
+    n_samples = max(1, int(round(sample_fraction * budget))) if differentiable else budget
+    x_s = sample_initial_states(plant, n_samples, region, rng, outer_scale=outer_scale)
+    traj_s, ok_s, m_s = _judge(act, plant, x_s, steps, target, batch)
+    used = n_samples
+    found = [(x_s[~ok_s], traj_s[~ok_s], m_s[~ok_s], "sampling")]
+    tried = n_samples
+    n_steps = 0
+    # 2. gradient ascent from the near misses
+    left = budget - used
+    near = np.flatnonzero(ok_s)
+    k = min(top_k, len(near), left // 2)
+    if differentiable and k > 0:
+        start = x_s[near[np.argsort(-m_s[near], kind="stable")[:k]]]
+        best_x, best_m, n_steps, spent = _ascend(policy, plant, start, region, steps, target, budget=left - k,
+                                                 step_size=step_size, temperature=temperature, margin=margin,
+                                                 outer_scale=outer_scale)
+        used += spent
+        # 3. confirm the states that moved
+        moved = np.any(best_x != start, axis=1)
+        if moved.any():
+            traj_g, ok_g, m_g = _judge(act, plant, best_x[moved], steps, target, batch)
+            used += int(moved.sum())
+            tried += int(moved.sum())
+            found.append((best_x[moved][~ok_g], traj_g[~ok_g], m_g[~ok_g], "gradient"))
+    x = np.concatenate([f[0] for f in found])
+    traj = np.concatenate([f[1] for f in found])
+    meas = np.concatenate([f[2] for f in found])
+    by = np.concatenate([np.full(len(f[0]), f[3]) for f in found]).astype(str)
+    order = np.argsort(-meas, kind="stable")
+    return Falsification(counterexamples=x[order], trajectories=traj[order], measures=meas[order],
+                         found_by=by[order], candidates_tried=tried, budget=budget, budget_used=used,
+                         gradient_steps=n_steps, region=region, steps=steps)
+
+
+def _ascend(policy: torch.nn.Module, plant: Plant, start: np.ndarray, region: str, steps: int, target: np.ndarray,
+            *, budget: int, step_size: float, temperature: float, margin: float, outer_scale: float):
+    """Gradient ascent of the failure measure on ``start``; returns (best x0, best measure, steps, spent)."""
+    sim = TorchPlantStep(plant)
+    half = torch.as_tensor((plant.state_box[:, 1] - plant.state_box[:, 0]) / 2)
+    x = start.copy()
+    best_x, best_m = start.copy(), np.full(len(start), -np.inf)
+    active = np.ones(len(start), dtype=bool)
+    spent = n_steps = 0
+    while active.any() and spent + int(active.sum()) <= budget:
+        idx = np.flatnonzero(active)
+        x0 = torch.tensor(x[idx], dtype=torch.float64, requires_grad=True)
+        traj = torch_rollout(policy, sim, x0, steps)
+        soft = failure_measure(plant, traj, target_set=target, temperature=temperature)
+        (grad,) = torch.autograd.grad(soft.sum(), x0)
+        hard = failure_measure(plant, traj.detach(), target_set=target).numpy()
+        spent += len(idx)
+        n_steps += 1
+        better = hard > best_m[idx]
+        best_m[idx[better]] = hard[better]
+        best_x[idx[better]] = x[idx[better]]
+        active[idx[hard > margin]] = False  # predicted failure: stop moving, confirm it
+        g = torch.nan_to_num(grad * half, nan=0.0, posinf=0.0, neginf=0.0).numpy()  # d measure / d z
+        scale = np.max(np.abs(g), axis=1, keepdims=True)
+        move = active[idx] & (scale[:, 0] > 0)
+        z_step = np.where(move[:, None], step_size * g / np.where(scale > 0, scale, 1.0), 0.0)
+        moved_to = project(plant, x[idx] + z_step * half.numpy(), region, outer_scale=outer_scale)
+        still = np.max(np.abs(moved_to - x[idx]) / half.numpy(), axis=1) < 1e-9
+        active[idx[still]] = False  # no gradient, or held at the region's edge
+        x[idx] = moved_to
+    return best_x, best_m, n_steps, spent
+
+
+# ---------------------------------------------------------------------- the learner
+@dataclass(frozen=True)
+class FalsifierSettings:
+    """How each round of :func:`counterexample_guided` falsifies its policy (see :func:`falsify`).
+
+    :param region: where initial states are searched (``inside`` or ``outside``).
+    :param budget: closed-loop rollouts per round.
+    :param steps: episode length of the search (and of the labelled trajectories).
+    :param sample_fraction: share of the budget spent on random samples.
+    :param top_k: near misses moved by gradient ascent.
+    :param step_size: gradient step in box units.
+    :param temperature: smoothing of the ascended measure.
+    :param margin: measure at which an ascended state stops.
+    """
+
+    region: str = "inside"
+    budget: int = 2048
+    steps: int = 250
+    sample_fraction: float = 0.5
+    top_k: int = 32
+    step_size: float = 0.05
+    temperature: float = 0.01
+    margin: float = 0.05
+
+    def run(self, policy: torch.nn.Module | Controller, plant: Plant, rng: np.random.Generator) -> Falsification:
+        """:func:`falsify` with these settings."""
+        return falsify(policy, plant, region=self.region, budget=self.budget, steps=self.steps, rng=rng,
+                       sample_fraction=self.sample_fraction, top_k=self.top_k, step_size=self.step_size,
+                       temperature=self.temperature, margin=self.margin)
+
+
+def counterexample_guided(
+    *, plant: Plant, teacher: MPCConfig, dataset: Dataset, new_policy: Callable[[], Policy],
+    train_config: TrainConfig, run_dir: Path, falsifier: FalsifierSettings = FalsifierSettings(),
+    rounds: int = 10, d0_episodes: int = 200, d0_steps: int = 250, max_counterexamples: int = 40,
+    retrain: str = "finetune", validation_fraction: float = 0.2, max_box_scale: float | None = 1.5,
+    seed: int = 0, chunk_episodes: int = 20, executor: Executor | None = None,
+    on_round: Callable[[int, Policy, dict], None] | None = None, progress: bool = False,
+) -> Policy:
+    """Counterexample-guided learning; returns the last policy.  Policies go to ``run_dir/iterations/itNN/``.
+
+    :param plant: the plant.
+    :param teacher: the MPC's settings (labels every counterexample state).
+    :param dataset: the aggregated data set (D0 and every round's labelled states).
+    :param new_policy: makes a fresh, untrained policy (round 0; ``retrain="scratch"``).
+    :param train_config: the trainer's settings, used at every round.
+    :param run_dir: the run directory.
+    :param falsifier: the falsifier's settings, every round.
+    :param rounds: rounds after D0 (at most; the learner stops at the first round whose falsifier
+        finds nothing).
+    :param d0_episodes: MPC episodes of D0 (as DAgger's: 200 = 40k train + 10k validation).
+    :param d0_steps: steps per D0 episode.
+    :param max_counterexamples: counterexamples labelled per round (a seeded random subset when
+        more are found); each contributes the states of its trajectory.
+    :param retrain: ``finetune`` (continue from pi_{i-1}) or ``scratch``.
+    :param validation_fraction: share of each round's episodes held out.
+    :param max_box_scale: trajectory states beyond this multiple of the box are not labelled
+        (``None``: every finite state is).
+    :param seed: seeds D0, each round's falsifier (``default_rng([seed, i])``) and the subset.
+    :param chunk_episodes: episodes per chunk of D0.
+    :param executor: runs the MPC solves.
+    :param on_round: called as ``on_round(i, policy, info)`` after each new round that trained a
+        policy (evaluation, plots); not called again for rounds finished in an earlier run.
+    :param progress: show progress bars.
+    """
+    if retrain not in ("finetune", "scratch"):
+        raise AmpcError(f"unknown retrain mode {retrain!r}: use finetune or scratch")
+    run_dir = Path(run_dir)
+    state = _state(run_dir)
+    it_dir = lambda i: run_dir / "iterations" / f"it{i:02d}"  # noqa: E731
+    policy: Policy | None = None
+
+    def record(i: int, info: dict) -> None:
+        state.setdefault("iterations", {})[str(i)] = info
+        atomic_write_text(run_dir / "state.json", json.dumps(state, indent=2))
+
+    for i in range(rounds + 1):
+        if i in state["finished"]:
+            policy = load_policy(it_dir(i) / "policy")  # finished in an earlier run
+            continue
+        if state.get("stopped") is not None:
+            break  # an earlier run's falsifier found nothing at this round
+        info: dict = {"iteration": i, "counterexamples": 0, "labels_added": 0, "states_not_labelled": 0}
+        if i == 0:
+            # 1. D0: MPC rollouts; train pi_0
+            jobs.collect(plant, teacher, dataset, episodes=d0_episodes, steps=d0_steps, region="inside",
+                         seed=seed, executor=executor, chunk_episodes=chunk_episodes, progress=progress)
+            info["labels_added"] = dataset.rows
+            policy = new_policy()
+        else:
+            # 2. falsify the current policy
+            rng = np.random.default_rng([seed, i])
+            t0 = time.perf_counter()
+            result = falsifier.run(policy, plant, rng)
+            info.update(result.summary(), falsify_seconds=round(time.perf_counter() - t0, 2))
+            if result.found == 0:
+                state["stopped"] = i  # nothing found within the budget: the last policy stands
+                record(i, info)
+                break
+            pick = np.arange(result.found)
+            if result.found > max_counterexamples:
+                pick = np.sort(rng.choice(result.found, size=max_counterexamples, replace=False))
+            # 3. label the states along the counterexample trajectories
+            trajs = result.trajectories[pick, :-1]
+            visited = trajs.reshape(-1, plant.nx)
+            episode = np.repeat(np.arange(len(pick)), trajs.shape[1])
+            step = np.tile(np.arange(trajs.shape[1]), len(pick))
+            keep = np.all(np.isfinite(visited), axis=1)
+            if max_box_scale is not None:
+                keep &= plant.in_box(visited, scale=max_box_scale)
+            info.update(labelled_counterexamples=int(len(pick)), labels_added=int(keep.sum()),
+                        states_not_labelled=int((~keep).sum()))
+            # 4. aggregate into the one data set; retrain
+            jobs.label_into(plant, teacher, dataset, visited[keep], source="falsifier", seed=seed, iteration=i,
+                            key_prefix=f"falsifier-it{i:03d}", executor=executor, episode=episode[keep],
+                            step=step[keep], progress=progress)
+            if retrain == "scratch":
+                policy = new_policy()
+        table = dataset.table()
+        table = table.filter(pa.array(table.column("iteration").to_numpy() <= i))
+        split = split_by_episode(table, plant.state_names, plant.control_names, validation_fraction)
+        fitted = fit(policy, split, train_config, log_path=it_dir(i) / "train_log.csv", progress=progress)
+        info.update(train_size=split.sizes["train"], validation_size=split.sizes["validation"],
+                    train_loss=fitted.train_loss, val_loss=fitted.val_loss, seconds=fitted.seconds)
+        save(policy, it_dir(i) / "policy", dataset=dataset, result=fitted, extra={"falsify": info})
+        state["finished"] = sorted(set(state["finished"]) | {i})
+        record(i, info)
+        if on_round is not None:
+            on_round(i, policy, info)
+    assert policy is not None
+    return policy
+
+
+def last_round(run_dir: Path) -> int:
+    """The last round of a run directory that trained a policy."""
+    finished = _state(Path(run_dir))["finished"]
+    if not finished:
+        raise AmpcError(f"{run_dir} has no finished round")
+    return max(finished)
+
+
+__all__ = ["EXIT_SCALE", "Falsification", "FalsifierSettings", "counterexample_guided", "failure_measure",
+           "falsify", "last_round", "project", "torch_rollout"]
