@@ -287,16 +287,57 @@ def evaluate(
     episodes_outside: Optional[int] = typer.Option(None, "--episodes-outside", min=0, help="Evaluation episodes from outside the box."),
     steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Steps per evaluation episode."),
     seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the evaluation's initial states."),
+    fallback: bool = typer.Option(False, "--fallback", help="Also run the policy with the MPC as fallback (ampc.safety); its numbers go under policy_with_fallback."),
     workers: Optional[int] = WORKERS, backend: str = BACKEND, address: Optional[str] = ADDRESS,
 ) -> None:
     """Evaluate a policy in closed loop against the MPC (SPEC section 5) and write a report."""
     from ampc.experiment import evaluate_run
+    from ampc.safety import SafetyConfig
 
     overrides = {k: v for k, v in dict(episodes_inside=episodes_inside, episodes_outside=episodes_outside,
                                        steps=steps, seed=seed).items() if v is not None}
     metrics = evaluate_run(policy, out, config=config, evaluation=overrides, workers=workers, backend=backend,
-                           address=address)
+                           address=address, safety=SafetyConfig() if fallback else None)
     console.print(_summary_table(metrics, f"evaluation of {policy}"))
+    for region, fb in metrics.get("policy_with_fallback", {}).items():
+        console.print(f"{region}, with MPC fallback: success {fb['success_rate']:.4g}, fallback rate "
+                      f"{fb['fallback_rate']:.4g} of steps, {fb['episodes_with_fallback']} of {fb['episodes']} episodes")
+    console.print(f"report: {out / 'report.html'}")
+
+
+@app.command()
+def validate(
+    policy: str = typer.Option(..., "--policy", help="A run directory or policy folder, or `mpc` to validate the teacher itself."),
+    out: Path = typer.Option(..., "--out", help="Directory for validation.json, failing_states.parquet and report.html."),
+    samples: int = typer.Option(..., "--samples", help="Independent initial states (episodes) N."),
+    confidence: float = typer.Option(0.99, "--confidence", help="Confidence 1 - delta of the lower bounds, in (0, 1)."),
+    margin: float = typer.Option(0.01, "--margin", help="Hoeffding margin for samples_needed: N >= ln(1/delta) / (2 margin^2)."),
+    region: str = typer.Option("inside", "--region", help="Initial states: inside the training box, or outside it (in 1.5x the box)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the initial states (a stream no learner or evaluation uses)."),
+    steps: Optional[int] = typer.Option(None, "--steps", help="Steps per episode (default: the config's evaluation steps, 250)."),
+    fallback: bool = typer.Option(False, "--fallback", help="Validate the policy with the MPC as fallback (ampc.safety)."),
+    config: Optional[Path] = CONFIG,
+    workers: Optional[int] = WORKERS, backend: str = BACKEND, address: Optional[str] = ADDRESS, quiet: bool = QUIET,
+) -> None:
+    """Statistical validation: success rate from N random initial states, with Hoeffding and Clopper-Pearson lower bounds."""
+    from ampc.evaluate.validation import validate_run
+
+    r = validate_run(policy, out, samples=samples, confidence=confidence, region=region, seed=seed, margin=margin,
+                     fallback=fallback, steps=steps, config=config, workers=workers, backend=backend, address=address,
+                     progress=not quiet)
+    table = Table(title=f"validation of {policy} ({r['region']}, {r['steps']} steps)", title_justify="left")
+    table.add_column("quantity")
+    table.add_column("value", justify="right")
+    rows = [("samples", r["samples"]), ("successes", r["successes"]), ("success rate", f"{r['success_rate']:.4g}"),
+            ("confidence", f"{r['confidence']:g}"), ("Hoeffding lower bound", f"{r['hoeffding_lower_bound']:.4g}"),
+            ("Clopper-Pearson lower bound", f"{r['clopper_pearson_lower_bound']:.4g}"),
+            (f"samples needed for margin {r['margin']:g}", r["samples_needed"])]
+    if r.get("fallback"):
+        rows += [("MPC fallback rate (steps)", f"{r['fallback']['fallback_rate']:.4g}"),
+                 ("episodes with fallback", r["fallback"]["episodes_with_fallback"])]
+    for name, value in rows:
+        table.add_row(name, str(value))
+    console.print(table)
     console.print(f"report: {out / 'report.html'}")
 
 

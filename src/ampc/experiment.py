@@ -63,12 +63,16 @@ def new_policy_factory(plant: Plant, config: ExperimentConfig):
 
 
 def evaluate_policy(policy_act, plant: Plant, config: ExperimentConfig, out: Path, *, executor: Executor,
-                    title: str, plots: bool = True) -> dict:
-    """Evaluate with the one evaluator, write ``metrics.json`` and the state plots into ``out``."""
+                    title: str, plots: bool = True, safety=None) -> dict:
+    """Evaluate with the one evaluator, write ``metrics.json`` and the state plots into ``out``.
+
+    ``safety`` (a :class:`ampc.safety.SafetyConfig`) also evaluates the policy with the MPC as fallback.
+    """
     from ampc.evaluate import evaluate, json_ready, plot_state_comparison
 
     out.mkdir(parents=True, exist_ok=True)
-    ev = evaluate(policy_act, plant, config.mpc.build(), config.evaluation.build(executor.workers), executor=executor)
+    ev = evaluate(policy_act, plant, config.mpc.build(), config.evaluation.build(executor.workers), executor=executor,
+                  safety=safety)
     metrics = json_ready(dict(ev))
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
     if plots:
@@ -343,10 +347,16 @@ def train_on_dataset(config: ExperimentConfig, data: str | Path, out: str | Path
     return metrics
 
 
-def evaluate_run(policy_path: str | Path, out: str | Path, *, config: str | Path | None = None,
-                 evaluation: dict | None = None, workers: int | None = None, backend: str = "local",
-                 address: str | None = None) -> dict:
-    """Evaluate a saved policy (a run directory or a policy folder) into ``out``."""
+def load_run_policy(policy_path: str | Path, config: str | Path | None = None,
+                    evaluation: dict | None = None) -> tuple[Policy, Path, ExperimentConfig, Plant]:
+    """A saved policy and the experiment it belongs to.
+
+    :param policy_path: a run directory (with ``policy/`` and ``config.toml``) or a policy folder.
+    :param config: experiment TOML for the teacher and evaluation settings (default: the run's
+        ``config.toml``, else the defaults for the policy's plant).
+    :param evaluation: overrides of the config's ``[evaluation]`` section.
+    :returns: ``(policy, policy folder, config, plant)``.
+    """
     from ampc.config import load_config
     from ampc.errors import AmpcError
 
@@ -361,9 +371,21 @@ def evaluate_run(policy_path: str | Path, out: str | Path, *, config: str | Path
     plant = load_plant(cfg.plant)
     if tuple(plant.state_names) != tuple(policy.spec.state_names):
         raise AmpcError(f"the policy's states {policy.spec.state_names} are not plant {cfg.plant!r}'s {plant.state_names}")
+    return policy, policy_dir, cfg, plant
+
+
+def evaluate_run(policy_path: str | Path, out: str | Path, *, config: str | Path | None = None,
+                 evaluation: dict | None = None, workers: int | None = None, backend: str = "local",
+                 address: str | None = None, safety=None) -> dict:
+    """Evaluate a saved policy (a run directory or a policy folder) into ``out``.
+
+    ``safety`` (a :class:`ampc.safety.SafetyConfig`) also evaluates it with the MPC as fallback.
+    """
+    policy, _, cfg, plant = load_run_policy(policy_path, config, evaluation)
     out = Path(out)
     with make_executor(workers, backend, address) as executor:
-        metrics = evaluate_policy(policy.act, plant, cfg, out, executor=executor, title=f"{cfg.name} (evaluation)")
+        metrics = evaluate_policy(policy.act, plant, cfg, out, executor=executor, title=f"{cfg.name} (evaluation)",
+                                  safety=safety)
     atomic_write_text(out / "config.toml", cfg.to_toml())
     write_run_report(out, cfg, metrics)
     return metrics

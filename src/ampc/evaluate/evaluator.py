@@ -17,7 +17,8 @@ from ampc.evaluate.reference import label_states, mpc_reference
 from ampc.parallel import Executor, cached_teacher, make_executor
 from ampc.plants import Plant
 from ampc.sim import Rollout, rollout
-from ampc.teacher import MPCConfig, MPCTeacher
+from ampc.safety import SafetyConfig, SafetyMonitor, monitored_rollout
+from ampc.teacher import Labels, MPCConfig, MPCTeacher
 
 #: Pass this as ``policy_act`` to evaluate the MPC itself as the policy.
 MPC = "mpc"
@@ -27,8 +28,9 @@ PolicyAct = Union[Callable[[np.ndarray], np.ndarray], str]
 class Evaluation(dict):
     """The ``metrics.json`` dictionary, plus the trajectories behind it.
 
-    :ivar rollouts: ``rollouts[region]["mpc" | "policy"]``: the :class:`~ampc.sim.Rollout` of
-        every episode of that region (the policy's is the MPC's own when the MPC is evaluated).
+    :ivar rollouts: ``rollouts[region]["mpc" | "policy" | "policy_with_fallback"]``: the
+        :class:`~ampc.sim.Rollout` of every episode of that region (the policy's is the MPC's own
+        when the MPC is evaluated; ``policy_with_fallback`` only with a safety monitor).
     :ivar states: the initial states by region.
     """
 
@@ -43,7 +45,7 @@ class Evaluation(dict):
         return dict(self)
 
     def episode(self, region: str, source: str, index: int = 0) -> np.ndarray:
-        """The ``(T + 1, nx)`` trajectory of one episode; ``source`` is ``mpc`` or ``policy``."""
+        """The ``(T + 1, nx)`` trajectory of one episode; ``source`` is a key of ``rollouts[region]``."""
         return self.rollouts[region][source].states[index]
 
 
@@ -76,6 +78,26 @@ def _mpc_region(plant: Plant, ref: Rollout, target: np.ndarray, teacher: MPCTeac
     }
 
 
+def _closed_loop(plant: Plant, ref: Rollout, pol: Rollout, target: np.ndarray, teacher: MPCTeacher,
+                 scale: float) -> dict:
+    """Closed-loop metrics of a controller's rollout ``pol`` beside the MPC's ``ref``."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cost_ratio = (closed_loop_cost(pol.states, pol.controls, teacher.q, teacher.r)
+                      / closed_loop_cost(ref.states, ref.controls, teacher.q, teacher.r))
+    both = np.all(np.isfinite(pol.states), axis=(1, 2)) & np.all(np.isfinite(ref.states), axis=(1, 2))
+    with np.errstate(over="ignore", invalid="ignore"):
+        sq = (pol.states[both] - ref.states[both]) ** 2
+        srmse = np.sqrt(sq.mean(axis=(0, 1))) if both.any() else np.full(plant.nx, np.nan)
+    return {
+        "success_rate": float(np.mean(episode_success(plant, pol.states, target))),
+        "mpc_success_rate": float(np.mean(episode_success(plant, ref.states, target))),
+        "state_rmse": dict(zip(plant.state_names, map(float, srmse))),
+        "cost_ratio": {**summary(cost_ratio), "non_finite": int(np.sum(~np.isfinite(cost_ratio)))},
+        "episodes": pol.episodes,
+        "diverged_rate": float(np.mean(diverged(plant, pol.states, scale).any(axis=1))),
+    }
+
+
 def _policy_region(
     plant: Plant, mpc_config: MPCConfig, ref: Rollout, pol: Rollout, policy_act: PolicyAct,
     executor: Executor, config: EvaluationConfig, target: np.ndarray, teacher: MPCTeacher,
@@ -100,23 +122,10 @@ def _policy_region(
     ref_states, u_ref = ref.visited(), ref.controls.reshape(-1, nu)
     u_at_ref = u_ref if is_mpc else _policy_on(policy_act, plant, ref_states)
     ok_ref = ref.labels.success & np.all(np.isfinite(u_at_ref), axis=1)
-    # Closed-loop comparison.
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cost_ratio = (closed_loop_cost(pol.states, pol.controls, teacher.q, teacher.r)
-                      / closed_loop_cost(ref.states, ref.controls, teacher.q, teacher.r))
-    both = np.all(np.isfinite(pol.states), axis=(1, 2)) & np.all(np.isfinite(ref.states), axis=(1, 2))
-    with np.errstate(over="ignore", invalid="ignore"):
-        sq = (pol.states[both] - ref.states[both]) ** 2
-        srmse = np.sqrt(sq.mean(axis=(0, 1))) if both.any() else np.full(plant.nx, np.nan)
     return {
         "rmse_policy_states": control_rmse(u_mpc, u_nn),
         "rmse_expert_states": control_rmse(u_ref[ok_ref], u_at_ref[ok_ref]),
-        "success_rate": float(np.mean(episode_success(plant, pol.states, target))),
-        "mpc_success_rate": float(np.mean(episode_success(plant, ref.states, target))),
-        "state_rmse": dict(zip(plant.state_names, map(float, srmse))),
-        "cost_ratio": {**summary(cost_ratio), "non_finite": int(np.sum(~np.isfinite(cost_ratio)))},
-        "episodes": pol.episodes,
-        "diverged_rate": float(np.mean(diverged(plant, pol.states, config.diverged_scale).any(axis=1))),
+        **_closed_loop(plant, ref, pol, target, teacher, config.diverged_scale),
         "states_visited": int(len(visited)),
         "states_excluded_diverged": int(far.sum()),
         "states_non_finite_control": int(bad_u.sum()),
@@ -124,6 +133,15 @@ def _policy_region(
         "rmse_policy_states_without_worst_1pct": control_rmse(u_mpc[keep], u_nn[keep]),
         "control_error": summary(err, (("median", 50), ("p99", 99))),
     }
+
+
+def fallback_labeller(plant: Plant, mpc_config: MPCConfig, executor: Executor) -> Callable[[np.ndarray], Labels]:
+    """MPC labels of a safety monitor's fallback rows, split over the executor's workers."""
+    def label(states: np.ndarray) -> Labels:
+        chunk = max(1, -(-len(states) // max(1, executor.workers)))
+        return label_states(plant, mpc_config, states, executor, chunk=chunk)
+
+    return label
 
 
 def _latency(fn: Callable[[np.ndarray], object], states: np.ndarray, warmup: int = 3) -> np.ndarray:
@@ -137,7 +155,8 @@ def _latency(fn: Callable[[np.ndarray], object], states: np.ndarray, warmup: int
     return times
 
 
-def _timing(policy_act: PolicyAct, teacher: MPCTeacher, refs: Sequence[Rollout], config: EvaluationConfig) -> dict:
+def _timing(policy_act: PolicyAct, teacher: MPCTeacher, refs: Sequence[Rollout], config: EvaluationConfig,
+            safety: SafetyConfig | None = None) -> dict:
     pool = np.concatenate([r.visited() for r in refs])
     pool = pool[np.all(np.isfinite(pool), axis=1)]
     n = min(config.timing_samples, len(pool))
@@ -149,7 +168,11 @@ def _timing(policy_act: PolicyAct, teacher: MPCTeacher, refs: Sequence[Rollout],
     mpc_t = _latency(teacher.solve, states)
     pol_t = mpc_t if isinstance(policy_act, str) else _latency(lambda x: policy_act(x[None, :]), states)
     mpc_s, pol_s = summary(mpc_t), summary(pol_t)
-    return {"mpc": mpc_s, "policy": pol_s, "speedup_median": mpc_s["median"] / pol_s["median"], "samples": n}
+    out = {"mpc": mpc_s, "policy": pol_s, "speedup_median": mpc_s["median"] / pol_s["median"], "samples": n}
+    if safety is not None:  # the checks' overhead, and MPC solves where they fail (in this process)
+        monitor = SafetyMonitor(policy=policy_act, teacher=teacher, config=safety)
+        out["policy_with_fallback"] = summary(_latency(lambda x: monitor.act(x[None, :]), states))
+    return out
 
 
 def evaluate(
@@ -164,6 +187,7 @@ def evaluate(
     simulator: Plant | None = None,
     target_set: Sequence[float] | None = None,
     states: dict[str, np.ndarray] | None = None,
+    safety: SafetyConfig | None = None,
 ) -> Evaluation:
     """Evaluate a policy against the MPC from the same initial states.
 
@@ -179,19 +203,33 @@ def evaluate(
     :param simulator: the simulated plant for a model mismatch.
     :param target_set: target half-widths; default the plant's ``target_set``.
     :param states: initial states by region, instead of :func:`evaluation_states`.
+    :param safety: also run the policy under a :class:`~ampc.safety.SafetyMonitor` with these
+        settings (the MPC solves the flagged states on ``executor``): the closed-loop metrics of
+        the monitored policy, its ``fallback_rate`` (fallback steps / steps),
+        ``episodes_with_fallback`` and the rate of each check's failures go to
+        ``metrics["policy_with_fallback"][region]``, its rollout to
+        ``rollouts[region]["policy_with_fallback"]``, its batch-1 latency to
+        ``time_per_step_s["policy_with_fallback"]`` and the settings to ``metrics["safety"]``;
+        the plain policy's numbers are unchanged.
     :returns: an :class:`Evaluation`: the ``metrics.json`` dict with ``.rollouts``.
     """
     from ampc.errors import AmpcError
 
     if isinstance(policy_act, str) and policy_act != MPC:
         raise AmpcError(f"unknown policy {policy_act!r}: pass a callable or 'mpc'")
+    if safety is not None and isinstance(policy_act, str):
+        raise AmpcError("the MPC fallback wraps a policy; the MPC itself needs none (drop the fallback)")
     config = config or EvaluationConfig()
     states = states if states is not None else evaluation_states(plant, config)
     target = target_half_widths(plant, target_set)
     teacher = cached_teacher(plant, mpc_config)
     own = executor is None
     executor = executor or make_executor(config.workers)
-    mpc_m, pol_m, rollouts = {}, {}, {}
+    mpc_m, pol_m, fb_m, rollouts = {}, {}, {}, {}
+    monitor = None
+    if safety is not None:
+        monitor = SafetyMonitor(policy=policy_act, teacher=teacher, config=safety,
+                                label=fallback_labeller(plant, mpc_config, executor))
     try:
         for region, x0 in states.items():
             ref = mpc_reference(plant, mpc_config, x0, config.steps, executor, cache=reference_cache,
@@ -202,10 +240,15 @@ def evaluate(
             mpc_m[region] = _mpc_region(plant, ref, target, teacher, config.diverged_scale)
             pol_m[region] = _policy_region(plant, mpc_config, ref, pol, policy_act, executor, config,
                                            target, teacher)
+            if monitor is not None:
+                run = monitored_rollout(monitor, x0, config.steps, simulator=simulator)
+                rollouts[region]["policy_with_fallback"] = run.rollout
+                fb_m[region] = {**_closed_loop(plant, ref, run.rollout, target, teacher, config.diverged_scale),
+                                **run.summary()}
     finally:
         if own:
             executor.close()
-    timing = _timing(policy_act, teacher, [r["mpc"] for r in rollouts.values()], config)
+    timing = _timing(policy_act, teacher, [r["mpc"] for r in rollouts.values()], config, safety)
     metrics = {
         "plant": plant.name,
         "evaluation": {
@@ -219,4 +262,7 @@ def evaluate(
         "time_per_step_s": timing,
         "mpc_config": dataclasses.asdict(mpc_config),
     }
+    if monitor is not None:
+        metrics["policy_with_fallback"] = fb_m
+        metrics["safety"] = safety.to_dict()
     return Evaluation(json_ready(metrics), rollouts, states)

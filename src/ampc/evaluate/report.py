@@ -85,11 +85,25 @@ def metrics_tables(metrics: dict) -> list[Table]:
          [[r, pol(r, "cost_ratio", "median"), pol(r, "cost_ratio", "p95"),
            pol(r, "cost_ratio", "non_finite")] for r in regions]),
     ]
+    fb_regions = [r for r in ("inside", "outside") if r in metrics.get("policy_with_fallback", {})]
+    if fb_regions:
+        fb = lambda r, *k: _get(metrics, "policy_with_fallback", r, *k)  # noqa: E731
+        reasons = list(fb(fb_regions[0], "fallback_reasons") or {})
+        tables.insert(1, (
+            "Policy with the MPC as fallback (safety monitor): success, and how often the MPC acted",
+            ["region", "episodes", "MPC", "policy", "with fallback", "fallback rate (steps)",
+             "episodes with fallback", "cost ratio (median)"] + [f"failed {n}" for n in reasons],
+            [[r, fb(r, "episodes"), _get(metrics, "mpc", r, "success_rate"), pol(r, "success_rate"),
+              fb(r, "success_rate"), fb(r, "fallback_rate"), fb(r, "episodes_with_fallback"),
+              fb(r, "cost_ratio", "median")] + [fb(r, "fallback_reasons", n) for n in reasons]
+             for r in fb_regions]))
     t = metrics.get("time_per_step_s", {})
     tables.append(("Time per control step, batch 1 [s]", ["controller", "median", "p95"],
                    [["MPC", _get(t, "mpc", "median"), _get(t, "mpc", "p95")],
-                    ["policy", _get(t, "policy", "median"), _get(t, "policy", "p95")],
-                    ["speedup (median)", t.get("speedup_median"), None]]))
+                    ["policy", _get(t, "policy", "median"), _get(t, "policy", "p95")]]
+                   + ([["policy with fallback", _get(t, "policy_with_fallback", "median"),
+                        _get(t, "policy_with_fallback", "p95")]] if "policy_with_fallback" in t else [])
+                   + [["speedup (median)", t.get("speedup_median"), None]]))
     return tables
 
 

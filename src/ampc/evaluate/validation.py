@@ -1,0 +1,490 @@
+"""Statistical validation of a closed loop from random initial states (Hertneck et al. 2018).
+
+The closed loop (a policy, the policy with the MPC as fallback, or the MPC itself) is simulated
+for SPEC section 5's number of steps from ``N`` independent initial states drawn uniformly from a
+region, and each episode is judged by the evaluator's own success criterion
+(:func:`ampc.evaluate.metrics.episode_success`).  With ``k`` successes, ``p_hat = k / N`` and
+``delta = 1 - confidence``:
+
+* Hoeffding's inequality gives, with probability at least ``1 - delta`` over the draw of the
+  samples, ``p >= p_hat - sqrt(ln(1 / delta) / (2 N))`` (:func:`hoeffding_lower_bound`), where
+  ``p`` is the probability that an initial state drawn from the same distribution leads to a
+  successful episode.  For the bound to be at most ``margin`` below ``p_hat``,
+  ``N >= ln(1 / delta) / (2 margin^2)`` samples are needed (:func:`samples_needed`).
+* The exact one-sided Clopper-Pearson bound ``Beta^{-1}(delta; k, N - k + 1)`` (0 for ``k = 0``)
+  holds at the same confidence and is never looser (:func:`clopper_pearson_lower_bound`).
+
+What this does and does not say.  The bound is about the simulated closed loop (the plant model,
+or ``simulator`` for a mismatch) from the sampling distribution (uniform in the region), for the
+given number of steps; it says nothing about states outside the region, another distribution, or
+the real plant.  It requires the samples to be independent of the policy: they come from a random
+stream (:data:`VALIDATION_STREAM`) that no learner or evaluation draws from, so the same seed
+does not reproduce a training or evaluation state.  It is a statement about a rate, not a
+guarantee for any one initial state: the failing states found are written out to be examined.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable, Sequence, Union
+
+import numpy as np
+
+import ampc
+from ampc.data.sampling import REGIONS, sample_initial_states
+from ampc.errors import AmpcError
+from ampc.evaluate.evaluator import MPC, fallback_labeller
+from ampc.evaluate.metrics import episode_success, json_ready, target_half_widths
+from ampc.evaluate.reference import _rollout_task
+from ampc.jobs import progress_bar
+from ampc.parallel import Executor, cached_teacher, make_executor
+from ampc.plants import Plant
+from ampc.safety import SafetyConfig, SafetyMonitor, monitored_rollout
+from ampc.sim import Rollout, rollout
+from ampc.teacher import MPCConfig
+
+#: Second entry of the seed sequence ``[seed, VALIDATION_STREAM + region index]`` of the initial
+#: states ("vali" in ASCII): learners and evaluations draw from ``[seed]`` and ``[seed, small i]``.
+VALIDATION_STREAM = 0x76616C69
+
+#: Why an episode failed, in the order they are tested (see :func:`failure_reasons`).
+FAILURE_REASONS: tuple[str, ...] = ("non_finite", "never_entered_box", "left_box", "not_in_target")
+
+Controller = Union[Callable[[np.ndarray], np.ndarray], str]
+
+
+# ---------------------------------------------------------------------- the bounds
+def _delta(confidence: float) -> float:
+    if not (isinstance(confidence, (int, float)) and 0.0 < confidence < 1.0):
+        raise AmpcError(f"confidence must lie strictly between 0 and 1 (e.g. 0.99), got {confidence}")
+    return 1.0 - float(confidence)
+
+
+def _counts(successes: int, samples: int) -> None:
+    if samples < 1:
+        raise AmpcError(f"samples must be at least 1, got {samples}")
+    if not 0 <= successes <= samples:
+        raise AmpcError(f"successes must lie between 0 and samples ({samples}), got {successes}")
+
+
+def hoeffding_lower_bound(successes: int, samples: int, confidence: float) -> float:
+    """One-sided Hoeffding lower bound on the success probability.
+
+    :param successes: successful episodes ``k``.
+    :param samples: episodes ``N`` (independent initial states).
+    :param confidence: ``1 - delta``, in (0, 1).
+    :returns: ``k / N - sqrt(ln(1 / delta) / (2 N))``, clipped at 0 (a negative bound says
+        nothing more than 0).
+    """
+    _counts(successes, samples)
+    delta = _delta(confidence)
+    return max(0.0, successes / samples - math.sqrt(math.log(1.0 / delta) / (2.0 * samples)))
+
+
+def clopper_pearson_lower_bound(successes: int, samples: int, confidence: float) -> float:
+    """Exact one-sided Clopper-Pearson lower bound on the success probability.
+
+    :param successes: successful episodes ``k``.
+    :param samples: episodes ``N``.
+    :param confidence: ``1 - delta``, in (0, 1).
+    :returns: ``scipy.stats.beta.ppf(delta, k, N - k + 1)``, and 0 for ``k = 0``.
+    """
+    from scipy.stats import beta
+
+    _counts(successes, samples)
+    delta = _delta(confidence)
+    if successes == 0:
+        return 0.0
+    return float(beta.ppf(delta, successes, samples - successes + 1))
+
+
+def samples_needed(margin: float, confidence: float) -> int:
+    """Samples for the Hoeffding bound to lie at most ``margin`` below the observed rate.
+
+    :param margin: the gap ``sqrt(ln(1 / delta) / (2 N))`` to reach, in (0, 1).
+    :param confidence: ``1 - delta``, in (0, 1).
+    :returns: the least ``N`` with ``N >= ln(1 / delta) / (2 margin^2)``.
+    """
+    delta = _delta(confidence)
+    if not (isinstance(margin, (int, float)) and 0.0 < margin < 1.0):
+        raise AmpcError(f"margin must lie strictly between 0 and 1 (e.g. 0.01), got {margin}")
+    return math.ceil(math.log(1.0 / delta) / (2.0 * margin**2) - 1e-9)
+
+
+# ---------------------------------------------------------------------- episodes
+def validation_states(plant: Plant, samples: int, region: str, seed: int, *, outer_scale: float = 1.5) -> np.ndarray:
+    """``samples`` independent initial states of ``region`` from the validation stream.
+
+    Drawn by :func:`ampc.data.sampling.sample_initial_states` with
+    ``np.random.default_rng([seed, VALIDATION_STREAM + region index])``; a larger ``samples``
+    extends, not reshuffles, the states of a smaller one.
+    """
+    if region not in REGIONS:
+        raise AmpcError(f"unknown region {region!r}: use inside or outside")
+    if samples < 1:
+        raise AmpcError(f"samples must be at least 1, got {samples}")
+    rng = np.random.default_rng([int(seed), VALIDATION_STREAM + REGIONS.index(region)])
+    return sample_initial_states(plant, samples, region, rng, outer_scale=outer_scale)
+
+
+def failure_reasons(plant: Plant, states: np.ndarray, target_set: Sequence[float] | None = None) -> np.ndarray:
+    """Why each episode fails SPEC section 5's criterion (``""`` where it succeeds).
+
+    Found with the evaluator's :func:`~ampc.evaluate.metrics.episode_success`, relaxing one
+    condition at a time: ``non_finite`` (the trajectory is not finite), ``never_entered_box``
+    (its state never enters the training box B), ``left_box`` (it leaves 1.05 x B after entering
+    B), ``not_in_target`` (it stays, but its final state is outside the target set).
+
+    :param plant: the plant.
+    :param states: ``(n, T + 1, nx)`` trajectories.
+    :param target_set: target half-widths (default the plant's).
+    :returns: ``(n,)`` strings.
+    """
+    x = np.asarray(states, dtype=float)
+    target = target_half_widths(plant, target_set)
+    anywhere = np.full(plant.nx, np.inf)
+    ok = episode_success(plant, x, target)
+    finite = np.all(np.isfinite(x), axis=(1, 2))
+    entered = episode_success(plant, x, anywhere, exit_scale=np.inf)
+    stays = episode_success(plant, x, anywhere)
+    out = np.full(len(x), "not_in_target", dtype=object)
+    out[~stays] = "left_box"
+    out[~entered] = "never_entered_box"
+    out[~finite] = "non_finite"
+    out[ok] = ""
+    return out
+
+
+@dataclass(frozen=True)
+class Validation:
+    """The outcome of :func:`validate`; the bounds are derived from the counts.
+
+    :ivar plant: the plant's name.
+    :ivar region: ``inside`` or ``outside``.
+    :ivar seed: seed of the initial states.
+    :ivar steps: control steps per episode.
+    :ivar confidence: ``1 - delta`` of the bounds.
+    :ivar margin: the margin of :attr:`samples_needed`.
+    :ivar initial_states: ``(N, nx)``.
+    :ivar success: ``(N,)`` per episode.
+    :ivar reasons: ``(N,)`` failure reason (``""`` where it succeeded), see :func:`failure_reasons`.
+    :ivar final_states: ``(N, nx)`` the state after the last step.
+    :ivar fallback_steps: ``(N,)`` steps at which the MPC acted, with a safety monitor; else ``None``.
+    :ivar fallback: the monitor's summary (``fallback_rate``, ``episodes_with_fallback``, ...) and
+        settings, or ``None``.
+    :ivar mpc_label_failures: MPC solves that did not converge (of the MPC's episodes, or of the
+        fallback), or ``None`` for a policy alone.
+    :ivar seconds: wall-clock time of the closed loops.
+    """
+
+    plant: str
+    region: str
+    seed: int
+    steps: int
+    confidence: float
+    margin: float
+    initial_states: np.ndarray
+    success: np.ndarray
+    reasons: np.ndarray
+    final_states: np.ndarray
+    fallback_steps: np.ndarray | None
+    fallback: dict | None
+    mpc_label_failures: int | None
+    seconds: float
+
+    @property
+    def samples(self) -> int:
+        return int(len(self.success))
+
+    @property
+    def successes(self) -> int:
+        return int(np.sum(self.success))
+
+    @property
+    def success_rate(self) -> float:
+        return self.successes / self.samples
+
+    @property
+    def hoeffding_lower_bound(self) -> float:
+        return hoeffding_lower_bound(self.successes, self.samples, self.confidence)
+
+    @property
+    def clopper_pearson_lower_bound(self) -> float:
+        return clopper_pearson_lower_bound(self.successes, self.samples, self.confidence)
+
+    @property
+    def samples_needed(self) -> int:
+        return samples_needed(self.margin, self.confidence)
+
+    def failures_by_reason(self) -> dict[str, int]:
+        """Failing episodes per reason of :data:`FAILURE_REASONS`."""
+        return {r: int(np.sum(self.reasons == r)) for r in FAILURE_REASONS}
+
+    def to_dict(self) -> dict:
+        """The numbers of ``validation.json`` (without the caller's provenance)."""
+        return json_ready({
+            "samples": self.samples, "successes": self.successes, "success_rate": self.success_rate,
+            "confidence": self.confidence, "delta": 1.0 - self.confidence,
+            "hoeffding_lower_bound": self.hoeffding_lower_bound,
+            "clopper_pearson_lower_bound": self.clopper_pearson_lower_bound,
+            "margin": self.margin, "samples_needed": self.samples_needed,
+            "hoeffding_margin": math.sqrt(math.log(1.0 / (1.0 - self.confidence)) / (2.0 * self.samples)),
+            "region": self.region, "seed": self.seed, "steps": self.steps, "plant": self.plant,
+            "failures": self.failures_by_reason(), "fallback": self.fallback,
+            "mpc_label_failures": self.mpc_label_failures, "seconds": round(self.seconds, 2),
+        })
+
+    def failing_table(self, state_names: Sequence[str]):
+        """The failing episodes as an Arrow table: ``episode``, the initial state, ``reason``,
+        ``final_<state>`` and, with a monitor, ``fallback_steps``."""
+        import pyarrow as pa
+
+        bad = np.flatnonzero(~np.asarray(self.success, dtype=bool))
+        cols = {"episode": pa.array(bad, type=pa.int64())}
+        for j, name in enumerate(state_names):
+            cols[name] = pa.array(self.initial_states[bad, j], type=pa.float64())
+        cols["reason"] = pa.array([str(r) for r in self.reasons[bad]], type=pa.string())
+        for j, name in enumerate(state_names):
+            cols[f"final_{name}"] = pa.array(self.final_states[bad, j], type=pa.float64())
+        if self.fallback_steps is not None:
+            cols["fallback_steps"] = pa.array(self.fallback_steps[bad], type=pa.int64())
+        return pa.table(cols)
+
+
+def validate(
+    controller: Controller,
+    plant: Plant,
+    mpc_config: MPCConfig,
+    *,
+    samples: int,
+    confidence: float = 0.99,
+    region: str = "inside",
+    seed: int = 0,
+    steps: int = 250,
+    margin: float = 0.01,
+    safety: SafetyConfig | None = None,
+    executor: Executor | None = None,
+    outer_scale: float = 1.5,
+    target_set: Sequence[float] | None = None,
+    simulator: Plant | None = None,
+    chunk_episodes: int | None = None,
+    progress: bool = False,
+) -> Validation:
+    """Simulate ``samples`` closed-loop episodes from independent initial states and count successes.
+
+    :param controller: a batch policy ``(n, nx) -> (n, nu)``, or ``"mpc"`` for the teacher itself.
+    :param plant: the plant (the MPC's model; also simulated unless ``simulator``).
+    :param mpc_config: the teacher (the fallback, or the controller for ``"mpc"``).
+    :param samples: number of episodes ``N`` (at least 1).
+    :param confidence: ``1 - delta`` of the bounds, in (0, 1).
+    :param region: where the initial states are drawn (``inside`` or ``outside``, SPEC section 3).
+    :param seed: seed of the initial states (see :func:`validation_states`).
+    :param steps: control steps per episode (SPEC section 5: 250).
+    :param margin: the margin for :attr:`Validation.samples_needed`.
+    :param safety: run the policy under a :class:`~ampc.safety.SafetyMonitor` with these settings.
+    :param executor: runs MPC solves (episodes of the MPC, fallback solves); default one process
+        per core, closed after.
+    :param outer_scale: size of the outer box of ``outside`` starts, relative to B.
+    :param target_set: target half-widths (default the plant's).
+    :param simulator: the simulated plant, for a model mismatch.
+    :param chunk_episodes: episodes simulated together (the unit of progress); default 500 for a
+        policy and enough chunks to keep every worker busy for the MPC.
+    :param progress: show a Rich progress bar.
+    """
+    is_mpc = isinstance(controller, str)
+    if is_mpc and controller != MPC:
+        raise AmpcError(f"unknown controller {controller!r}: pass a policy or 'mpc'")
+    if is_mpc and safety is not None:
+        raise AmpcError("the MPC fallback wraps a policy; the MPC itself needs none (drop --fallback)")
+    _delta(confidence)
+    samples_needed(margin, confidence)
+    if steps < 1:
+        raise AmpcError(f"steps must be at least 1, got {steps}")
+    if chunk_episodes is not None and chunk_episodes < 1:
+        raise AmpcError(f"chunk_episodes must be at least 1, got {chunk_episodes}")
+    x0 = validation_states(plant, samples, region, seed, outer_scale=outer_scale)
+    target = target_half_widths(plant, target_set)
+    own = executor is None
+    executor = executor or make_executor()
+    teacher = cached_teacher(plant, mpc_config)
+    monitor = None if safety is None else SafetyMonitor(
+        policy=controller, teacher=teacher, config=safety, label=fallback_labeller(plant, mpc_config, executor))
+    size = chunk_episodes or (max(1, min(50, -(-samples // (4 * max(1, executor.workers))))) if is_mpc else 500)
+    parts = [slice(i, min(i + size, samples)) for i in range(0, samples, size)]
+    success = np.zeros(samples, dtype=bool)
+    reasons = np.full(samples, "", dtype=object)
+    final = np.empty((samples, plant.nx))
+    fb_steps = None if monitor is None else np.zeros(samples, dtype=np.int64)
+    fb_reasons, label_failures = {}, 0
+
+    def record(s: slice, ro: Rollout) -> None:
+        success[s] = episode_success(plant, ro.states, target)
+        reasons[s] = failure_reasons(plant, ro.states, target)
+        final[s] = ro.states[:, -1]
+
+    started = time.perf_counter()
+    try:
+        with progress_bar(progress, f"validate {'mpc' if is_mpc else 'policy'} ({region})", samples) as advance:
+            if is_mpc:
+                tasks = [(plant, mpc_config, x0[s], steps, simulator) for s in parts]
+                for i, ro in executor.run(_rollout_task, tasks):
+                    record(parts[i], ro)
+                    label_failures += int(np.sum(~ro.labels.success))
+                    advance(parts[i].stop - parts[i].start)
+            else:
+                for s in parts:
+                    if monitor is None:
+                        ro = rollout(controller, plant, x0[s], steps, simulator=simulator)
+                    else:
+                        run = monitored_rollout(monitor, x0[s], steps, simulator=simulator)
+                        ro = run.rollout
+                        fb_steps[s] = run.fallback.sum(axis=1)
+                        for r, m in run.reasons.items():
+                            fb_reasons[r] = fb_reasons.get(r, 0) + int(m.sum())
+                        label_failures += run.mpc_failures
+                    record(s, ro)
+                    advance(s.stop - s.start)
+    finally:
+        if own:
+            executor.close()
+    seconds = time.perf_counter() - started
+    fallback = None
+    if monitor is not None:
+        total = samples * steps
+        fallback = {"fallback_rate": float(fb_steps.sum()) / total,
+                    "episodes_with_fallback": int(np.sum(fb_steps > 0)),
+                    "fallback_reasons": {r: n / total for r, n in fb_reasons.items()},
+                    "safety": safety.to_dict()}
+    return Validation(plant=plant.name, region=region, seed=int(seed), steps=int(steps),
+                      confidence=float(confidence), margin=float(margin), initial_states=x0, success=success,
+                      reasons=reasons, final_states=final, fallback_steps=fb_steps, fallback=fallback,
+                      mpc_label_failures=label_failures if is_mpc or monitor is not None else None, seconds=seconds)
+
+
+# ---------------------------------------------------------------------- files
+def validation_tables(result: dict, failing: list[list[object]], state_names: Sequence[str]) -> list:
+    """The report's tables of one ``validation.json`` dict and the first failing episodes."""
+    tables = [
+        ("Closed-loop success from independent initial states (SPEC section 5 criterion)",
+         ["region", "samples", "successes", "success rate", "confidence", "Hoeffding lower bound",
+          "Clopper-Pearson lower bound"],
+         [[result["region"], result["samples"], result["successes"], result["success_rate"], result["confidence"],
+           result["hoeffding_lower_bound"], result["clopper_pearson_lower_bound"]]]),
+        (f"Samples for a Hoeffding margin of {result['margin']:g} at this confidence",
+         ["margin", "samples needed", "samples run", "margin reached"],
+         [[result["margin"], result["samples_needed"], result["samples"], result["hoeffding_margin"]]]),
+        ("Failing episodes by reason", ["reason", "episodes"], [[r, n] for r, n in result["failures"].items()]),
+    ]
+    fb = result.get("fallback")
+    if fb:
+        tables.append(("Policy with the MPC as fallback (safety monitor)",
+                       ["fallback rate (steps)", "episodes with fallback", "MPC label failures"]
+                       + [f"failed {r}" for r in fb["fallback_reasons"]],
+                       [[fb["fallback_rate"], fb["episodes_with_fallback"], result["mpc_label_failures"]]
+                        + list(fb["fallback_reasons"].values())]))
+    if failing:
+        tables.append((f"First {len(failing)} failing initial states (all in failing_states.parquet)",
+                       ["episode", *state_names, "reason"], failing))
+    return tables
+
+
+def write_validation(validation: Validation, out: str | Path, *, state_names: Sequence[str], provenance: dict,
+                     config_toml_text: str, title: str) -> dict:
+    """Write ``validation.json``, ``failing_states.parquet`` and ``report.html`` into ``out``.
+
+    :param validation: the result of :func:`validate`.
+    :param out: the directory (created if needed).
+    :param state_names: the plant's state names (column names).
+    :param provenance: merged into ``validation.json`` (e.g. ``policy`` path and sha256, ``mpc``).
+    :param config_toml_text: the configuration shown in the report.
+    :param title: the report's title.
+    :returns: the ``validation.json`` dict.
+    """
+    from ampc.data.dataset import atomic_write_text
+    from ampc.evaluate.report import write_report
+    from ampc.statesio import write_parquet
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    result = {**validation.to_dict(), **json_ready(provenance)}
+    atomic_write_text(out / "validation.json", json.dumps(result, indent=2))
+    table = validation.failing_table(state_names)
+    write_parquet(table, out / "failing_states.parquet")
+    first = table.slice(0, 20).to_pylist()
+    failing = [[row["episode"], *(row[n] for n in state_names), row["reason"]] for row in first]
+    bound = result["hoeffding_lower_bound"]
+    note = ("<p>With confidence {c:g}, the probability that an initial state drawn uniformly from the "
+            "<b>{r}</b> region leads to a successful episode of {t} steps is at least {b:.4g} (Hoeffding; "
+            "Clopper-Pearson: {cp:.4g}). The bound concerns the simulated closed loop and this sampling "
+            "distribution only.</p>").format(c=result["confidence"], r=result["region"], t=result["steps"],
+                                             b=bound, cp=result["clopper_pearson_lower_bound"])
+    write_report(out, title=title, config_toml_text=config_toml_text,
+                 metrics=validation_tables(result, failing, state_names), figures=[], extra_html=note)
+    return result
+
+
+def validate_run(
+    policy: str | Path, out: str | Path, *, samples: int, confidence: float = 0.99, region: str = "inside",
+    seed: int = 0, margin: float = 0.01, fallback: bool = False, steps: int | None = None,
+    config: str | Path | None = None, workers: int | None = None, backend: str = "local",
+    address: str | None = None, progress: bool = False,
+) -> dict:
+    """Validate a saved policy (or the MPC) and write the validation files into ``out``.
+
+    :param policy: a run directory or policy folder, or ``"mpc"`` for the teacher itself.
+    :param out: output directory (``validation.json``, ``failing_states.parquet``, ``report.html``).
+    :param samples: number of independent initial states.
+    :param confidence: ``1 - delta`` of the bounds.
+    :param region: ``inside`` or ``outside``.
+    :param seed: seed of the initial states.
+    :param margin: margin for ``samples_needed``.
+    :param fallback: validate the policy with the MPC as fallback (default :class:`SafetyConfig`).
+    :param steps: steps per episode (default the config's evaluation steps, SPEC section 5: 250).
+    :param config: experiment TOML for the teacher (default the run's ``config.toml``).
+    :param workers: processes for MPC solves (default every core).
+    :param backend: ``local`` or ``ray``.
+    :param address: Ray cluster address.
+    :param progress: show a Rich progress bar.
+    :returns: the ``validation.json`` dict.
+    """
+    # Cheap checks first, before torch is imported, a policy loaded or a worker started.
+    _delta(confidence)
+    samples_needed(margin, confidence)
+    if samples < 1:
+        raise AmpcError(f"samples must be at least 1, got {samples}")
+    if region not in REGIONS:
+        raise AmpcError(f"unknown region {region!r}: use inside or outside")
+    if steps is not None and steps < 1:
+        raise AmpcError(f"steps must be at least 1, got {steps}")
+    if str(policy) == MPC and fallback:
+        raise AmpcError("the MPC fallback wraps a policy; the MPC itself needs none (drop --fallback)")
+    from ampc.config import ExperimentConfig, load_config
+    from ampc.experiment import load_run_policy
+    from ampc.plants import load_plant
+    from ampc.policy import sha256_file
+    from ampc.policy.io import WEIGHTS_FILE
+
+    if str(policy) == MPC:
+        cfg = load_config(config) if config is not None else ExperimentConfig()
+        plant, controller = load_plant(cfg.plant), MPC
+        policy_info = {"path": MPC, "sha256": None}
+    else:
+        net, policy_dir, cfg, plant = load_run_policy(policy, config)
+        controller = net.act
+        policy_info = {"path": str(Path(policy_dir).resolve()), "sha256": sha256_file(Path(policy_dir) / WEIGHTS_FILE),
+                       "sha256_of": WEIGHTS_FILE}
+    mpc_config = cfg.mpc.build()
+    with make_executor(workers, backend, address) as executor:
+        result = validate(controller, plant, mpc_config, samples=samples, confidence=confidence, region=region,
+                          seed=seed, steps=steps if steps is not None else cfg.evaluation.steps, margin=margin,
+                          safety=SafetyConfig() if fallback else None, executor=executor, progress=progress)
+    provenance = {"policy": policy_info, "mpc_config": asdict(mpc_config), "ampc": ampc.__version__,
+                  "experiment": cfg.name}
+    what = "the MPC" if str(policy) == MPC else f"{cfg.name}{' with MPC fallback' if fallback else ''}"
+    return write_validation(result, out, state_names=plant.state_names, provenance=provenance,
+                            config_toml_text=cfg.to_toml(), title=f"ampc: statistical validation of {what}")
+

@@ -1,0 +1,330 @@
+"""A safety monitor: run a policy, hand control to the MPC teacher where a check fails.
+
+After Hose et al. (2023), an approximate MPC is checked online and a fallback takes over where
+the check fails.  Here the policy proposes a control ``u = policy(x)`` (saturated at the control
+bounds) and :class:`SafetyMonitor` applies three checks to every row of a batch; a row that fails
+any of them is solved by the MPC teacher instead (only those rows: the others keep the policy's
+control).  With ``F`` the MPC's own prediction model (the plant's discrete map) and B the
+training box:
+
+``region``
+    The state must lie in the region the policy was validated on: by default the training box
+    B scaled by ``region_scale`` (1.0), or an explicit ``region_box``.  Outside it nothing is
+    known about the network (it saw only states of its training data), so the MPC acts.
+``next_state``
+    One step of look-ahead: ``F(x, u)`` must lie in ``next_state_scale`` x B (1.05 x B, the box
+    that SPEC section 5's success criterion forbids leaving).  A non-finite control fails.
+``progress``
+    ``V(x) = x' P x``, with ``P`` the teacher's terminal weight (the Riccati solution of the
+    linearisation at the origin), must fall by a share of the MPC's stage cost
+    ``l(x, u) = x' Q x + u' R u``, or the step must end in the terminal ellipsoid
+    ``Omega = {V <= c}``: ``V(F(x, u)) <= max(V(x) - progress_rate * l(x, u), c)``.  ``c`` is the
+    largest level with ``Omega`` inside the target set T (the plant's ``target_set``), so once in
+    ``Omega`` a policy may hold the state anywhere in it (a network's small offset at the origin is
+    no fault) but not take it out.
+
+What the checks do and do not give.  ``region`` and ``next_state`` keep the state, one step at a
+time, in 1.05 x B under the model, but say nothing of convergence: a policy that outputs zeros
+would wander along the edge of the box for ever, the MPC pushing it back in one step at a time.
+``progress`` is what makes the monitored loop converge: every step the policy is allowed to take
+outside ``Omega`` lowers ``V`` by at least ``progress_rate`` times the stage cost, so the state
+reaches ``Omega`` (inside T) in finitely many policy steps and no policy step leaves it --
+*provided* the MPC's own steps do not raise ``V`` either, and the prediction model is the plant.
+``V`` is a Lyapunov function of the linearised LQR loop near the origin only; farther out
+nothing guarantees that the MPC lowers it (measured on the bicycle: along 20 MPC episodes from
+inside it never rose), and the MPC's steps are never checked.  A one-step check also acts late:
+a state one step from the edge of 1.05 x B with momentum outward may be past saving, for the
+MPC's state bounds are soft (measured with the full-size DAgger policy on 200 inside starts of
+``default_rng(5)``: success 0.945 alone, 0.97 monitored, 0.985 for the MPC; 0.98 with
+``next_state_scale=0.95``).  None of the checks is a proof of
+safety: they are one-step tests on a model, the fallback is the MPC (whose own closed loop is
+validated only statistically, see :mod:`ampc.evaluate.validation`), and a model mismatch is not
+covered.
+
+The monitor is stateless apart from its counters: the decision at a state depends only on the
+state (and the deterministic policy and teacher), so a batch of episodes can be stepped at once.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Callable, Mapping
+
+import numpy as np
+
+from ampc.errors import AmpcError
+from ampc.plants import Plant
+from ampc.sim import Rollout, rollout
+from ampc.teacher import Labels, MPCTeacher
+
+#: The checks, in the order they are reported.
+REASONS: tuple[str, ...] = ("region", "next_state", "progress")
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Settings of the :class:`SafetyMonitor`'s checks (see the module docstring).
+
+    :param region_scale: the validated region is this multiple of the training box B (about its
+        centre); ignored when ``region_box`` is given.
+    :param region_box: the validated region as ``((low, high), ...)``, one pair per state,
+        instead of a scaled B (e.g. the box a statistical validation covered).
+    :param next_state_scale: the predicted next state must lie in this multiple of B; ``None``
+        turns the ``next_state`` check off.
+    :param progress_rate: ``rho`` of the ``progress`` check,
+        ``V(x+) <= max(V(x) - rho * l(x, u), c)`` (0 asks only that ``V`` does not rise outside
+        the terminal ellipsoid); ``None`` turns the check off.
+    """
+
+    region_scale: float = 1.0
+    region_box: tuple[tuple[float, float], ...] | None = None
+    next_state_scale: float | None = 1.05
+    progress_rate: float | None = 0.5
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.region_scale) and self.region_scale > 0):
+            raise AmpcError(f"region_scale must be a positive number, got {self.region_scale}")
+        if self.region_box is not None:
+            box = np.asarray(self.region_box, dtype=float)
+            if box.ndim != 2 or box.shape[1] != 2 or not np.all(box[:, 0] < box[:, 1]):
+                raise AmpcError("region_box must be one (low, high) pair per state with low < high")
+            object.__setattr__(self, "region_box", tuple((float(lo), float(hi)) for lo, hi in box))
+        if self.next_state_scale is not None and not self.next_state_scale > 0:
+            raise AmpcError(f"next_state_scale must be positive (or None: off), got {self.next_state_scale}")
+        if self.progress_rate is not None and not self.progress_rate >= 0:
+            raise AmpcError(f"progress_rate must be >= 0 (or None: off), got {self.progress_rate}")
+
+    def validated_box(self, plant: Plant) -> np.ndarray:
+        """The validated region as an ``(nx, 2)`` array of lower and upper corners."""
+        if self.region_box is not None:
+            box = np.asarray(self.region_box, dtype=float)
+            if box.shape != (plant.nx, 2):
+                raise AmpcError(f"region_box has {len(box)} pairs; plant {plant.name!r} has {plant.nx} states")
+            return box
+        centre = plant.state_box.mean(axis=1)
+        half = (plant.state_box[:, 1] - plant.state_box[:, 0]) / 2 * self.region_scale
+        return np.column_stack([centre - half, centre + half])
+
+    def to_dict(self) -> dict:
+        """The settings as a JSON-ready dict."""
+        d = asdict(self)
+        d["region_box"] = None if self.region_box is None else [list(p) for p in self.region_box]
+        return d
+
+
+@dataclass(frozen=True)
+class SafetyCounters:
+    """What a monitor did since it was made or :meth:`SafetyMonitor.reset`.
+
+    :ivar calls: batches decided.
+    :ivar steps: states decided (rows of all batches).
+    :ivar fallbacks: states at which the MPC acted.
+    :ivar by_reason: states that failed each check (a state may fail several).
+    :ivar mpc_failures: fallback solves that did not converge (their control is still applied).
+    """
+
+    calls: int
+    steps: int
+    fallbacks: int
+    by_reason: Mapping[str, int]
+    mpc_failures: int
+
+    @property
+    def fallback_rate(self) -> float:
+        """``fallbacks / steps`` (NaN before the first step)."""
+        return self.fallbacks / self.steps if self.steps else float("nan")
+
+
+@dataclass(frozen=True)
+class SafetyDecision:
+    """The monitor's decision on one batch of ``n`` states.
+
+    :ivar controls: ``(n, nu)`` the controls to apply.
+    :ivar policy_controls: ``(n, nu)`` what the policy proposed (saturated at the bounds).
+    :ivar fallback: ``(n,)`` where the MPC acted.
+    :ivar reasons: per check of :data:`REASONS`, ``(n,)`` where it failed.
+    :ivar labels: the MPC's labels of the fallback rows, in row order (``None`` if there were none).
+    """
+
+    controls: np.ndarray
+    policy_controls: np.ndarray
+    fallback: np.ndarray
+    reasons: Mapping[str, np.ndarray]
+    labels: Labels | None
+
+
+class SafetyMonitor:
+    """A policy with the MPC as a fallback; a batch controller for :func:`ampc.sim.rollout`.
+
+    :param policy: the batch controller ``(n, nx) -> (n, nu)`` to monitor (e.g. ``Policy.act``).
+    :param teacher: the MPC: its plant is the model of the ``next_state`` and ``progress``
+        checks, its ``P``, ``q``, ``r`` give ``V`` and ``l``, and it solves the fallback rows.
+    :param config: the checks' settings (default :class:`SafetyConfig`).
+    :param label: solves the MPC at the fallback rows ``(m, nx) -> Labels``, e.g. in parallel;
+        default ``teacher.label`` in this process.  It must be the same MPC as ``teacher``.
+    :ivar terminal_level: ``c``, the level of the terminal ellipsoid ``{x' P x <= c}`` of the
+        ``progress`` check: the largest inside the target set.
+    """
+
+    def __init__(
+        self, *, policy: Callable[[np.ndarray], np.ndarray], teacher: MPCTeacher,
+        config: SafetyConfig | None = None, label: Callable[[np.ndarray], Labels] | None = None,
+    ) -> None:
+        if not callable(policy):
+            raise AmpcError("the safety monitor needs a callable policy (states -> controls)")
+        self.policy = policy
+        self.teacher = teacher
+        self.plant: Plant = teacher.plant
+        self.config = config or SafetyConfig()
+        self._label = label or teacher.label
+        box = self.config.validated_box(self.plant)
+        self._region_centre, self._region_half = box.mean(axis=1), (box[:, 1] - box[:, 0]) / 2
+        self._p = np.asarray(teacher.P, dtype=float)
+        self._q, self._r = np.asarray(teacher.q, dtype=float), np.asarray(teacher.r, dtype=float)
+        # The largest level c with {x : x' P x <= c} inside the target set: on that ellipsoid
+        # max |x_i| = sqrt(c (P^-1)_ii).
+        target = np.asarray(self.plant.target_set, dtype=float)
+        self.terminal_level = float(np.min(target**2 / np.diag(np.linalg.inv(self._p))))
+        self.reset()
+
+    # ------------------------------------------------------------------ checks
+    def check(self, states: np.ndarray, controls: np.ndarray) -> dict[str, np.ndarray]:
+        """Which rows fail each check, for proposed ``controls`` at ``states`` (no counting).
+
+        :param states: ``(n, nx)`` states.
+        :param controls: ``(n, nu)`` proposed controls (used as given: saturate them first).
+        :returns: ``{reason: (n,) bool}`` for every check of :data:`REASONS`; a check that is
+            off never fails.
+        """
+        x = np.atleast_2d(np.asarray(states, dtype=float))
+        u = np.atleast_2d(np.asarray(controls, dtype=float))
+        plant, cfg = self.plant, self.config
+        off = np.zeros(len(x), dtype=bool)
+        with np.errstate(invalid="ignore", over="ignore"):
+            out = {"region": ~np.all(np.abs(x - self._region_centre) <= self._region_half, axis=1)}
+            finite_u = np.all(np.isfinite(u), axis=1)
+            x_next = plant.step(x, np.nan_to_num(u)) if len(x) else x
+            if cfg.next_state_scale is None:
+                out["next_state"] = off
+            else:
+                out["next_state"] = ~(finite_u & plant.in_box(x_next, cfg.next_state_scale))
+            if cfg.progress_rate is None:
+                out["progress"] = off
+            else:
+                v, v_next = _quadratic(x, self._p), _quadratic(x_next, self._p)
+                stage = _quadratic(x, self._q) + _quadratic(u, self._r)
+                bound = np.maximum(v - cfg.progress_rate * stage, self.terminal_level)
+                out["progress"] = ~(finite_u & (v_next <= bound))
+        return out
+
+    def decide(self, states: np.ndarray) -> SafetyDecision:
+        """Ask the policy, check its controls, solve the MPC at the rows that fail; count.
+
+        :param states: ``(n, nx)`` states.
+        """
+        x = np.atleast_2d(np.asarray(states, dtype=float))
+        if x.ndim != 2 or x.shape[1] != self.plant.nx:
+            raise AmpcError(f"the safety monitor expects states of shape (n, {self.plant.nx}), got {np.shape(states)}")
+        plant = self.plant
+        u_pol = np.asarray(self.policy(x), dtype=float).reshape(len(x), plant.nu)
+        u_pol = np.clip(u_pol, plant.u_low, plant.u_high)
+        reasons = self.check(x, u_pol)
+        fallback = np.logical_or.reduce([reasons[r] for r in REASONS])
+        controls = u_pol.copy()
+        labels = None
+        if fallback.any():
+            labels = self._label(x[fallback])
+            controls[fallback] = np.clip(labels.controls, plant.u_low, plant.u_high)
+            self._mpc_failures += int(np.sum(~np.asarray(labels.success, dtype=bool)))
+        self._calls += 1
+        self._steps += len(x)
+        self._fallbacks += int(fallback.sum())
+        for r in REASONS:
+            self._by_reason[r] += int(reasons[r].sum())
+        return SafetyDecision(controls=controls, policy_controls=u_pol, fallback=fallback, reasons=reasons,
+                              labels=labels)
+
+    def act(self, states: np.ndarray) -> np.ndarray:
+        """The controls to apply at ``states`` (``(n, nx)``, or one state ``(nx,)``)."""
+        single = np.ndim(states) == 1
+        u = self.decide(states).controls
+        return u[0] if single else u
+
+    __call__ = act
+
+    # ------------------------------------------------------------------ counters
+    @property
+    def counters(self) -> SafetyCounters:
+        """A snapshot of the counters."""
+        return SafetyCounters(calls=self._calls, steps=self._steps, fallbacks=self._fallbacks,
+                              by_reason=dict(self._by_reason), mpc_failures=self._mpc_failures)
+
+    def reset(self) -> None:
+        """Set every counter to zero."""
+        self._calls = self._steps = self._fallbacks = self._mpc_failures = 0
+        self._by_reason = {r: 0 for r in REASONS}
+
+
+@dataclass(frozen=True)
+class MonitoredRollout:
+    """A closed loop under a :class:`SafetyMonitor`, with where the MPC acted.
+
+    :ivar rollout: the trajectories (``controls`` are the applied ones).
+    :ivar fallback: ``(episodes, T)`` where the MPC acted.
+    :ivar reasons: per check of :data:`REASONS`, ``(episodes, T)`` where it failed.
+    :ivar mpc_failures: fallback solves that did not converge.
+    """
+
+    rollout: Rollout
+    fallback: np.ndarray
+    reasons: Mapping[str, np.ndarray]
+    mpc_failures: int
+
+    def summary(self) -> dict:
+        """``fallback_rate`` (fallback steps / steps), ``episodes_with_fallback`` (a count),
+        ``fallback_reasons`` (per check: failing steps / steps) and ``mpc_label_failures``."""
+        fb = self.fallback
+        rate = lambda m: float(m.mean()) if m.size else float("nan")  # noqa: E731
+        return {"fallback_rate": rate(fb), "episodes_with_fallback": int(fb.any(axis=1).sum()),
+                "fallback_reasons": {r: rate(self.reasons[r]) for r in REASONS},
+                "mpc_label_failures": int(self.mpc_failures)}
+
+
+def monitored_rollout(
+    monitor: SafetyMonitor, initial_states: np.ndarray, steps: int, *, simulator: Plant | None = None,
+) -> MonitoredRollout:
+    """:func:`ampc.sim.rollout` of ``monitor``, recording its decision at every step.
+
+    :param monitor: the monitored policy (its counters go on counting).
+    :param initial_states: ``(n, nx)`` initial states.
+    :param steps: control steps per episode.
+    :param simulator: the simulated plant, if not the monitor's model (a model mismatch).
+    """
+    decisions: list[SafetyDecision] = []
+    before = monitor.counters.mpc_failures
+
+    def controller(x: np.ndarray) -> np.ndarray:
+        decisions.append(monitor.decide(x))
+        return decisions[-1].controls
+
+    ro = rollout(controller, monitor.plant, initial_states, steps, simulator=simulator)
+    n = ro.episodes
+
+    def stacked(get: Callable[[SafetyDecision], np.ndarray]) -> np.ndarray:
+        return np.stack([get(d) for d in decisions], axis=1) if decisions else np.zeros((n, 0), dtype=bool)
+
+    return MonitoredRollout(
+        rollout=ro, fallback=stacked(lambda d: d.fallback),
+        reasons={r: stacked(lambda d, r=r: d.reasons[r]) for r in REASONS},
+        mpc_failures=monitor.counters.mpc_failures - before,
+    )
+
+
+def _quadratic(z: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Row-wise ``z' W z``."""
+    return np.einsum("ni,ij,nj->n", z, w, z)
+
+
+__all__ = ["REASONS", "MonitoredRollout", "SafetyConfig", "SafetyCounters", "SafetyDecision", "SafetyMonitor",
+           "monitored_rollout"]

@@ -1,0 +1,220 @@
+"""Statistical validation: the bounds against hand-worked and tabulated values, the episodes
+against the evaluator's success criterion, and `ampc validate` end to end."""
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from ampc.errors import AmpcError
+from ampc.evaluate import EvaluationConfig, clipped_lqr_act, evaluation_states
+from ampc.evaluate.reference import mpc_reference
+from ampc.evaluate.validation import (
+    FAILURE_REASONS, clopper_pearson_lower_bound, failure_reasons, hoeffding_lower_bound, samples_needed,
+    validate, validation_states,
+)
+from ampc.parallel import SerialExecutor, cached_teacher
+from ampc.safety import SafetyConfig
+from ampc.teacher import MPCConfig
+
+STEPS = 100  # enough for the MPC to reach the target set from inside
+
+
+# ---------------------------------------------------------------------- the bounds
+def test_hoeffding_hand_worked():
+    # k = 95, N = 100, confidence 0.99: delta = 0.01, ln(1/delta) = ln 100 = 4.605170;
+    # / (2 N) = 0.02302585; sqrt = 0.1517427; bound = 0.95 - 0.1517427 = 0.7982573.
+    assert hoeffding_lower_bound(95, 100, 0.99) == pytest.approx(0.7982573, abs=1e-7)
+    # k = N = 20, confidence 0.99: 1 - sqrt(4.605170 / 40) = 1 - 0.3393070 = 0.6606930.
+    assert hoeffding_lower_bound(20, 20, 0.99) == pytest.approx(0.6606930, abs=1e-7)
+    # k = 1, N = 10: 0.1 - sqrt(4.605170 / 20) = 0.1 - 0.4799 < 0: clipped to 0.
+    assert hoeffding_lower_bound(1, 10, 0.99) == 0.0
+
+
+def test_clopper_pearson_known_values():
+    # 5 of 10: the exact two-sided 90% interval is (0.2224, 0.7776), so 0.2224 is the one-sided 95% bound.
+    assert clopper_pearson_lower_bound(5, 10, 0.95) == pytest.approx(0.22244, abs=1e-5)
+    # k = N: the bound solves p^N = delta, p = delta^(1/N) (20 of 20 at 99%: 0.01^(1/20) = 0.794328).
+    assert clopper_pearson_lower_bound(20, 20, 0.99) == pytest.approx(0.01 ** (1 / 20), rel=1e-9)
+    assert clopper_pearson_lower_bound(0, 10, 0.99) == 0.0
+    for k in range(0, 101, 5):  # never looser than Hoeffding
+        assert clopper_pearson_lower_bound(k, 100, 0.99) >= hoeffding_lower_bound(k, 100, 0.99) - 1e-12
+
+
+def test_samples_needed():
+    # ln(100) / (2 * 0.01^2) = 4.605170 / 0.0002 = 23025.85 -> 23026.
+    assert samples_needed(0.01, 0.99) == 23026
+    n = samples_needed(0.05, 0.95)  # ln(20) / 0.005 = 599.15 -> 600
+    assert n == 600
+    gap = lambda n: math.sqrt(math.log(20) / (2 * n))  # noqa: E731
+    assert gap(n) <= 0.05 < gap(n - 1)
+
+
+@pytest.mark.parametrize("call, message", [
+    (lambda: hoeffding_lower_bound(5, 10, 1.0), "confidence"),
+    (lambda: hoeffding_lower_bound(5, 10, 0.0), "confidence"),
+    (lambda: clopper_pearson_lower_bound(5, 0, 0.9), "samples"),
+    (lambda: clopper_pearson_lower_bound(11, 10, 0.9), "successes"),
+    (lambda: samples_needed(0.0, 0.9), "margin"),
+])
+def test_bad_bound_inputs(call, message):
+    with pytest.raises(AmpcError, match=message):
+        call()
+
+
+# ---------------------------------------------------------------------- states and episodes
+def test_validation_states(bicycle):
+    inside = validation_states(bicycle, 50, "inside", 0)
+    outside = validation_states(bicycle, 50, "outside", 0)
+    assert bicycle.in_box(inside).all() and not bicycle.in_box(outside).any()
+    assert bicycle.in_box(outside, 1.5).all()
+    np.testing.assert_array_equal(inside, validation_states(bicycle, 50, "inside", 0))
+    np.testing.assert_array_equal(inside[:20], validation_states(bicycle, 20, "inside", 0))
+    assert not np.allclose(inside, validation_states(bicycle, 50, "inside", 1))
+    # not the evaluation's states, nor a learner's default_rng(seed) ones
+    ev = evaluation_states(bicycle, EvaluationConfig(episodes_inside=50, episodes_outside=0))["inside"]
+    learner = bicycle.state_box.mean(axis=1) + np.random.default_rng(0).uniform(-1, 1, (50, 4)) * [2, 2, 1, 1]
+    assert not np.isin(inside, ev).any() and not np.isin(inside, learner).any()
+    with pytest.raises(AmpcError, match="region"):
+        validation_states(bicycle, 5, "middle", 0)
+
+
+def test_failure_reasons(bicycle):
+    t = np.linspace(1, 0, 11)[:, None]
+    good = t * np.array([1.0, 1.0, 0.5, 0.5])  # from inside B to the origin
+    nan = good.copy()
+    nan[5, 0] = np.nan
+    never = np.tile([3.0, 0.0, 0.0, 0.0], (11, 1))  # stays outside B
+    leaves = good.copy()
+    leaves[4] = [2.2, 0.0, 0.0, 0.0]  # 1.1 x B after entering B
+    stuck = np.tile([0.5, 0.0, 0.0, 0.0], (11, 1))  # in B, never in the target set
+    reasons = failure_reasons(bicycle, np.stack([good, nan, never, leaves, stuck]))
+    assert list(reasons) == ["", "non_finite", "never_entered_box", "left_box", "not_in_target"]
+    assert set(reasons[1:]) == set(FAILURE_REASONS)
+
+
+# ---------------------------------------------------------------------- validate()
+@pytest.fixture(scope="module")
+def mpc_runs(bicycle):
+    return {seed: validate("mpc", bicycle, MPCConfig(), samples=20, seed=seed, steps=STEPS,
+                           executor=SerialExecutor()) for seed in (0, 1)}
+
+
+def test_validate_the_mpc(bicycle, mpc_runs):
+    ok = mpc_runs[1]
+    assert (ok.samples, ok.successes, ok.success_rate) == (20, 20, 1.0)
+    assert ok.hoeffding_lower_bound == pytest.approx(1 - math.sqrt(math.log(100) / 40))
+    assert ok.clopper_pearson_lower_bound == pytest.approx(0.01 ** (1 / 20))
+    d = ok.to_dict()
+    json.dumps(d, allow_nan=False)
+    assert d["samples_needed"] == 23026 and d["failures"] == {r: 0 for r in FAILURE_REASONS}
+    assert d["fallback"] is None and d["region"] == "inside" and d["steps"] == STEPS
+    assert d["mpc_label_failures"] == 0
+
+
+def test_validate_matches_an_independent_closed_loop(bicycle, mpc_runs):
+    """Seed 0 has one MPC failure (the MPC's state bounds are soft): the same episodes simulated
+    by the evaluator's reference code fail in the same place, for the reason given."""
+    run = mpc_runs[0]
+    assert run.successes == 19 and list(run.reasons[~run.success]) == ["left_box"]
+    ref = mpc_reference(bicycle, MPCConfig(), run.initial_states, STEPS, SerialExecutor(), cache=False)
+    from ampc.evaluate import episode_success
+
+    np.testing.assert_array_equal(episode_success(bicycle, ref.states), run.success)
+    bad = np.flatnonzero(~run.success)[0]
+    assert not bicycle.in_box(ref.states[bad], 1.05).all()  # it does leave 1.05 x B
+    np.testing.assert_allclose(ref.states[:, -1], run.final_states)
+    table = run.failing_table(bicycle.state_names)
+    assert table.num_rows == 1 and table.column("episode").to_pylist() == [bad]
+    assert table.column("reason").to_pylist() == ["left_box"]
+    np.testing.assert_array_equal(table.column("y").to_numpy(), run.initial_states[[bad], 0])
+
+
+def test_validate_a_policy_with_and_without_fallback(bicycle):
+    teacher = cached_teacher(bicycle, MPCConfig())
+    lqr = clipped_lqr_act(teacher)
+    kw = dict(samples=20, seed=0, steps=STEPS, executor=SerialExecutor(), chunk_episodes=7)
+    plain = validate(lqr, bicycle, MPCConfig(), **kw)
+    safe = validate(lqr, bicycle, MPCConfig(), safety=SafetyConfig(), **kw)
+    assert plain.success_rate < 1.0 and plain.fallback_steps is None and plain.mpc_label_failures is None
+    assert safe.mpc_label_failures == 0
+    assert safe.success_rate > plain.success_rate
+    assert 0 < safe.fallback["fallback_rate"] < 0.05 and safe.fallback["episodes_with_fallback"] >= 1
+    assert safe.fallback["episodes_with_fallback"] == int(np.sum(safe.fallback_steps > 0))
+    assert safe.fallback["fallback_rate"] == pytest.approx(safe.fallback_steps.sum() / (20 * STEPS))
+    np.testing.assert_array_equal(plain.initial_states, safe.initial_states)
+    # chunking does not change the outcome
+    whole = validate(lqr, bicycle, MPCConfig(), **{**kw, "chunk_episodes": None})
+    np.testing.assert_array_equal(whole.success, plain.success)
+
+
+def test_validate_refuses(bicycle):
+    with pytest.raises(AmpcError, match="needs none"):
+        validate("mpc", bicycle, MPCConfig(), samples=2, safety=SafetyConfig())
+    with pytest.raises(AmpcError, match="samples"):
+        validate("mpc", bicycle, MPCConfig(), samples=0)
+    with pytest.raises(AmpcError, match="confidence"):
+        validate("mpc", bicycle, MPCConfig(), samples=2, confidence=1.0)
+    with pytest.raises(AmpcError, match="unknown controller"):
+        validate("lqr", bicycle, MPCConfig(), samples=2)
+
+
+# ---------------------------------------------------------------------- the CLI
+def ampc(*args):
+    proc = subprocess.run([sys.executable, "-m", "ampc.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=300)
+    return proc.returncode, proc.stdout, proc.stderr
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--samples", "0"], "samples must be at least 1"),
+    (["--samples", "5", "--confidence", "1.5"], "confidence"),
+    (["--samples", "5", "--confidence", "0"], "confidence"),
+    (["--samples", "5", "--region", "middle"], "unknown region"),
+    (["--samples", "5", "--fallback"], "needs none"),
+    (["--samples", "5", "--margin", "2"], "margin"),
+])
+def test_cli_bad_inputs(tmp_path, args, message):
+    rc, _, err = ampc("validate", "--policy", "mpc", "--out", tmp_path / "v", *args)
+    assert rc == 2, err
+    lines = [line for line in err.strip().splitlines() if line.strip()]
+    assert "Traceback" not in err and len(lines) == 1 and lines[0].startswith("error:"), err
+    assert message in lines[0]
+    assert not (tmp_path / "v").exists()
+
+
+def test_cli_validates_a_saved_policy(tmp_path, bicycle):
+    """An untrained network (a broken policy) fails alone and succeeds with the MPC as fallback;
+    the plain run goes through the library's validate_run, the monitored one through the CLI."""
+    from ampc.evaluate.validation import validate_run
+    from ampc.policy import Policy, read_sidecar, save_policy
+
+    save_policy(Policy.from_plant(bicycle, hidden=(16, 16), seed=3), tmp_path / "pol")
+    common = dict(samples=8, steps=STEPS, seed=1)  # the MPC succeeds from seed 1's starts
+    validate_run(tmp_path / "pol", tmp_path / "plain", workers=1, **common)
+    rc, stdout, err = ampc("validate", "--policy", tmp_path / "pol", "--samples", 8, "--steps", STEPS, "--seed", 1,
+                           "--workers", 1, "--quiet", "--out", tmp_path / "safe", "--fallback")
+    assert rc == 0, err
+    assert "Hoeffding lower bound" in stdout and "MPC fallback rate" in stdout
+    for name in ("plain", "safe"):
+        out = tmp_path / name
+        v = json.loads((out / "validation.json").read_text())
+        assert v["samples"] == 8 and v["steps"] == STEPS and v["plant"] == "bicycle" and v["seed"] == 1
+        assert v["policy"]["sha256"] == read_sidecar(tmp_path / "pol")["weights"]["sha256"]
+        assert v["hoeffding_lower_bound"] == pytest.approx(
+            hoeffding_lower_bound(v["successes"], 8, 0.99)) and v["confidence"] == 0.99
+        failing = pq.read_table(out / "failing_states.parquet")
+        assert failing.num_rows == 8 - v["successes"]
+        assert set(failing.column("reason").to_pylist()) <= set(FAILURE_REASONS)
+        assert sum(v["failures"].values()) == failing.num_rows
+        html = (out / "report.html").read_text()
+        assert "Clopper-Pearson" in html and f"{v['hoeffding_lower_bound']:.4g}" in html
+        if name == "safe":
+            assert v["successes"] == 8 and v["fallback"]["fallback_rate"] > 0.05
+            assert "fallback_steps" in failing.column_names and "safety monitor" in html
+        else:
+            assert v["successes"] < 8 and v["fallback"] is None and failing.num_rows > 0
