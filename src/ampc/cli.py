@@ -396,7 +396,7 @@ def demo(
 
 @app.command()
 def bench(quick: bool = typer.Option(False, "--quick", help="Small sample counts (a smoke run of seconds).")) -> None:
-    """Run the benchmark suite (teacher vs do-mpc, policy vs MPC); tables print, JSON goes to benchmarks/results/."""
+    """Run the benchmark suite (teacher vs do-mpc, policy vs MPC, scaling, do-mpc's approximate MPC, end to end); tables print, JSON goes to benchmarks/results/."""
     import subprocess
 
     from ampc.reproduce import configs_dir

@@ -26,6 +26,7 @@ from pathlib import Path
 from ampc.config import ExperimentConfig
 from ampc.data import Dataset
 from ampc.data.dataset import atomic_write_text
+from ampc.errors import AmpcError
 from ampc.parallel import Executor, make_executor
 from ampc.plants import Plant, load_plant
 from ampc.policy import Policy, load_policy
@@ -99,6 +100,19 @@ def write_run_report(run: Path, config: ExperimentConfig, metrics: dict, extra_t
                         config_toml_text=config.to_toml(), metrics=tables, figures=_figures(run))
 
 
+def _same_config(path: Path, config: ExperimentConfig) -> bool:
+    """Whether the run's ``config.toml`` is ``config``: compared as parsed configs, so that a run
+    written before a section or key with a default was added still matches (and resumes)."""
+    from ampc.config import load_config
+
+    if path.read_text() == config.to_toml():
+        return True
+    try:
+        return load_config(path) == config
+    except AmpcError:
+        return False
+
+
 def run_experiment(
     config: ExperimentConfig, out: str | Path, *, data_root: str | Path | None = None,
     executor: Executor | None = None, workers: int | None = None, backend: str = "local",
@@ -111,9 +125,7 @@ def run_experiment(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     config_path = out / "config.toml"
-    if config_path.exists() and config_path.read_text() != config.to_toml():
-        from ampc.errors import AmpcError
-
+    if config_path.exists() and not _same_config(config_path, config):
         raise AmpcError(f"{out} holds a run with another configuration; choose another --out")
     atomic_write_text(config_path, config.to_toml())
     if config.learner in ("bc", "perturbed") and (out / "metrics.json").exists() and (out / "policy").is_dir():

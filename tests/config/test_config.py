@@ -70,3 +70,19 @@ def test_toml_defaults_are_the_library_defaults():
     ev = cfg.evaluation.build()
     assert (ev.episodes_inside, ev.episodes_outside, ev.steps, ev.seed) == (
         EvaluationConfig().episodes_inside, EvaluationConfig().episodes_outside, EvaluationConfig().steps, EvaluationConfig().seed)
+
+
+def test_a_run_written_before_a_defaulted_section_existed_still_matches(tmp_path):
+    """Resuming compares parsed configs: a config.toml without a section that now has defaults
+    (e.g. one written before [falsify] existed) is the same run; a changed value is not."""
+    from ampc.config import parse_config
+    from ampc.experiment import _same_config
+
+    config = parse_config({"name": "x", "learner": "bc", "plant": "bicycle", "train": {"epochs": 3}})
+    old = tmp_path / "config.toml"
+    old.write_text('name = "x"\nlearner = "bc"\nplant = "bicycle"\n\n[train]\nepochs = 3\n')
+    assert _same_config(old, config)
+    old.write_text('name = "x"\nlearner = "bc"\nplant = "bicycle"\n\n[train]\nepochs = 4\n')
+    assert not _same_config(old, config)
+    old.write_text("not toml [")
+    assert not _same_config(old, config)
