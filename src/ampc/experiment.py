@@ -29,7 +29,7 @@ from ampc.data.dataset import atomic_write_text
 from ampc.errors import AmpcError
 from ampc.parallel import Executor, make_executor
 from ampc.plants import Plant, load_plant
-from ampc.policy import Policy, load_policy
+from ampc.policy import Policy, load_policy, numpy_runtime
 
 
 def _short_hash(obj: object) -> str:
@@ -72,8 +72,11 @@ def evaluate_policy(policy_act, plant: Plant, config: ExperimentConfig, out: Pat
     from ampc.evaluate import evaluate, json_ready, plot_state_comparison
 
     out.mkdir(parents=True, exist_ok=True)
+    # time the deployment runtime of a PyTorch policy's weights (what a controller loop runs)
+    owner = getattr(policy_act, "__self__", None)
+    timing_act = numpy_runtime(owner).act if isinstance(owner, Policy) else None
     ev = evaluate(policy_act, plant, config.mpc.build(), config.evaluation.build(executor.workers), executor=executor,
-                  safety=safety)
+                  safety=safety, timing_act=timing_act)
     metrics = json_ready(dict(ev))
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
     if plots:

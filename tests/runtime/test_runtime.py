@@ -53,3 +53,16 @@ def test_tampered_weights_are_refused(saved, tmp_path):
     (copy / "policy.safetensors").write_bytes(bytes(data))
     with pytest.raises(ValueError, match="sha256"):
         runtime.load(copy, "numpy")
+
+
+def test_numpy_runtime_of_an_in_memory_policy_matches_torch():
+    """numpy_runtime (what the evaluator times) computes what Policy.act computes."""
+    import torch
+
+    from ampc.plants import load_plant
+    from ampc.policy import Policy, numpy_runtime
+
+    torch.manual_seed(0)
+    policy = Policy.from_plant(load_plant("bicycle"), hidden=(32, 32))
+    x = np.random.default_rng(0).uniform(-4, 4, size=(500, 4))
+    np.testing.assert_allclose(numpy_runtime(policy).act(x), policy.act(x), atol=1e-5)

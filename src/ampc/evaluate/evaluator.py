@@ -156,7 +156,7 @@ def _latency(fn: Callable[[np.ndarray], object], states: np.ndarray, warmup: int
 
 
 def _timing(policy_act: PolicyAct, teacher: MPCTeacher, refs: Sequence[Rollout], config: EvaluationConfig,
-            safety: SafetyConfig | None = None) -> dict:
+            safety: SafetyConfig | None = None, timing_act: PolicyAct | None = None) -> dict:
     pool = np.concatenate([r.visited() for r in refs])
     pool = pool[np.all(np.isfinite(pool), axis=1)]
     n = min(config.timing_samples, len(pool))
@@ -166,7 +166,8 @@ def _timing(policy_act: PolicyAct, teacher: MPCTeacher, refs: Sequence[Rollout],
     pick = np.random.default_rng([config.seed, 2]).choice(len(pool), size=n, replace=False)
     states = pool[pick]
     mpc_t = _latency(teacher.solve, states)
-    pol_t = mpc_t if isinstance(policy_act, str) else _latency(lambda x: policy_act(x[None, :]), states)
+    timed = timing_act if timing_act is not None else policy_act
+    pol_t = mpc_t if isinstance(policy_act, str) else _latency(lambda x: timed(x[None, :]), states)
     mpc_s, pol_s = summary(mpc_t), summary(pol_t)
     out = {"mpc": mpc_s, "policy": pol_s, "speedup_median": mpc_s["median"] / pol_s["median"], "samples": n}
     if safety is not None:  # the checks' overhead, and MPC solves where they fail (in this process)
@@ -188,6 +189,7 @@ def evaluate(
     target_set: Sequence[float] | None = None,
     states: dict[str, np.ndarray] | None = None,
     safety: SafetyConfig | None = None,
+    timing_act: PolicyAct | None = None,
 ) -> Evaluation:
     """Evaluate a policy against the MPC from the same initial states.
 
@@ -211,6 +213,10 @@ def evaluate(
         ``rollouts[region]["policy_with_fallback"]``, its batch-1 latency to
         ``time_per_step_s["policy_with_fallback"]`` and the settings to ``metrics["safety"]``;
         the plain policy's numbers are unchanged.
+    :param timing_act: the batch-1 controller whose latency is ``time_per_step_s["policy"]``
+        (default ``policy_act``): pass the deployment runtime of the same weights (e.g.
+        :func:`ampc.policy.numpy_runtime`) so that the speed-up is the one a user gets, not the
+        PyTorch call overhead.
     :returns: an :class:`Evaluation`: the ``metrics.json`` dict with ``.rollouts``.
     """
     from ampc.errors import AmpcError
@@ -248,7 +254,7 @@ def evaluate(
     finally:
         if own:
             executor.close()
-    timing = _timing(policy_act, teacher, [r["mpc"] for r in rollouts.values()], config, safety)
+    timing = _timing(policy_act, teacher, [r["mpc"] for r in rollouts.values()], config, safety, timing_act)
     metrics = {
         "plant": plant.name,
         "evaluation": {

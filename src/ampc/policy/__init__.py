@@ -7,7 +7,7 @@ states with the plant's box and saturates the controls to its bounds; ``save_pol
 
 from __future__ import annotations
 
-from ampc.policy.io import export_onnx, load_policy, read_sidecar, save_policy, sha256_file
+from ampc.policy.io import export_onnx, load_policy, numpy_runtime, read_sidecar, save_policy, sha256_file
 from ampc.policy.mlp import Policy
 from ampc.policy.spec import ACTIVATIONS, PolicySpec
 
@@ -17,6 +17,7 @@ __all__ = [
     "PolicySpec",
     "export_onnx",
     "load_policy",
+    "numpy_runtime",
     "read_sidecar",
     "save_policy",
     "sha256_file",

@@ -174,3 +174,13 @@ def load_policy(directory: str | Path) -> Policy:
                             f"{SIDECAR_FILE}")
     policy.load_state_dict({k: v.to(wanted[k].dtype) for k, v in tensors.items()})
     return policy.eval()
+
+
+def numpy_runtime(policy: Policy):
+    """The deployment runtime (:class:`ampc.runtime.NumpyPolicy`) of ``policy``'s current weights,
+    without writing files: the same float32 arithmetic as ``policy.act``, without PyTorch's
+    per-call overhead (what a user's controller loop pays)."""
+    from ampc.runtime import NumpyPolicy
+
+    tensors = {k: v.detach().cpu().numpy() for k, v in policy.state_dict().items()}
+    return NumpyPolicy({"spec": policy.spec.to_dict()}, tensors)
