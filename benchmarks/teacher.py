@@ -26,8 +26,11 @@ therefore more trustworthy than the absolute times on a shared machine.
   :mod:`ampc.teacher.mpc`), with the problem's functions compiled to C and cached on disk
   (``jit=None``: when a C compiler is found);
 * ``fatrop-vm``         -- the default with ``jit=False`` (CasADi's virtual machine, same labels);
-* ``fatrop-nopresolve`` -- the default with ``presolve=False`` (fatrop on the full OCP, then polish
-  or fallback);
+* ``fatrop-nopresolve`` -- the default with ``presolve=False`` (fatrop on the full OCP, then refine,
+  polish or fallback);
+* ``fatrop-norefine``   -- the default with ``refine=False``: fatrop on the full OCP to
+  ``fatrop_tol``, then polish or fallback -- the teacher before the refine step (step 3 of
+  :mod:`ampc.teacher.mpc`) existed, so that one run compares before and after on the same states;
 * ``sqpmethod``         -- ``MPCConfig(solver="sqpmethod")`` (SQP with qrqp; IPOPT fallback).
 
 For each state, ``teacher.solve(x)`` is called once (ampc never warm-starts: every solve starts
@@ -36,7 +39,8 @@ fallback included) as median / p95 / max; the wall time of the whole ``solve()``
 solve, unpacking: the per-step cost a controller pays); failures (``success`` False, after the
 fallback); fallbacks (labels produced by another solver than the configured one: IPOPT's
 polish or fallback); the steps that produced the labels (``Solution.stage``: unbounded /
-presolve / full / polish / fallback); mean iterations; the build time of the teacher
+presolve / full / refine / polish / fallback), with the median and p95 of the ``solve()`` wall
+time of each; mean iterations; the build time of the teacher
 (``MPCTeacher(...)``: the C compiler's few seconds the first time a problem is compiled, then a
 load from the cache -- the benchmark reports whichever happened); and the agreement of the
 first control with the IPOPT configuration at the same state (max |du|, number of states with
@@ -44,12 +48,24 @@ first control with the IPOPT configuration at the same state (max |du|, number o
 which tells a different local minimum from a discretisation difference).  One untimed warm-up
 solve precedes each measurement.
 
+**1b. Random states** (``--random N``, default 500 each): the same measurement of the
+``--random-solvers`` configurations on ``N`` states drawn uniformly inside the box and ``N``
+outside it (``sample_initial_states(plant, N, region, default_rng(seed + 10))`` for ``inside``,
+``seed + 11`` for ``outside``), each state solved by every configuration in turn (the order
+rotated state by state).  Random states are harder than closed-loop ones: about a quarter of the
+inside ones and most outside ones have active state bounds, so the full OCP decides their label.
+The tables add ``vs before``: each configuration's p95 and mean ``solve()`` wall time over those
+of ``fatrop-norefine``.
+
 **2. Labels per second** of the default teacher (``--label-solver``) on ``--label-states``
 random inside states (seed + 1), split into chunks of ``--chunk`` states and labelled through
 ``ampc.parallel.make_executor(workers)`` for each ``--workers`` count.  The task function is
 module level and calls ``cached_teacher(plant, config).label(chunk)``.  The time is end to end:
 pool start-up and each worker's teacher build included.  Larger worker counts run first so that
-no worker inherits a teacher built by the main process.
+no worker inherits a teacher built by the main process.  Also reported: the *steady* rate, labels
+over the busiest worker's time inside ``label`` (pool start-up and teacher builds excluded: the
+rate of a long labelling job), and the summed teacher build time.  ``--label-regions outside``
+labels random outside states as well.
 
 **3. do-mpc 5.1.2 on the same OCP** (optional dependency: ``pip install do-mpc==5.1.2``).  The
 bicycle's continuous dynamics (ampc's own symbolic ``plant.xdot``), do-mpc's default
@@ -128,10 +144,14 @@ CONFIGS: dict[str, MPCConfig] = {
     "fatrop": MPCConfig(solver="fatrop"),
     "fatrop-vm": MPCConfig(solver="fatrop", jit=False),
     "fatrop-nopresolve": MPCConfig(solver="fatrop", presolve=False),
+    "fatrop-norefine": MPCConfig(solver="fatrop", refine=False),
     "sqpmethod": MPCConfig(solver="sqpmethod"),
 }
 REFERENCE = "ipopt"
 BASELINE = "fatrop"  # denominator of the do-mpc ratios
+BEFORE = "fatrop-norefine"  # the teacher before the refine step: denominator of "vs before"
+RANDOM_SOLVERS = ("ipopt", "fatrop", "fatrop-norefine")
+STAGES = ("unbounded", "presolve", "full", "refine", "polish", "fallback")
 DOMPC_VARIANTS = ("warm", "cold", "warm-expand", "warm-rk4")
 AGREE_TOL = 1e-6  # SPEC section 2: solvers must agree with IPOPT to 1e-6 on the first control
 WORST = 5  # worst-disagreement states kept in the JSON
@@ -343,10 +363,16 @@ def measure(benches: list[Any], states: np.ndarray) -> dict[str, Run]:
 
 # ---------------------------------------------------------------------------- 2. labels/s
 def _label_chunk(task: tuple[str, MPCConfig, np.ndarray]) -> dict[str, float]:
-    """Worker task: label one chunk with this process's cached teacher; return its counts."""
+    """Worker task: label one chunk with this process's cached teacher; return its counts, its
+    process id, and the wall times of getting the teacher (a build on a worker's first task) and
+    of labelling."""
     plant_name, config, chunk = task
-    labels = cached_teacher(load_plant(plant_name), config).label(chunk)
+    start = time.perf_counter()
+    teacher = cached_teacher(load_plant(plant_name), config)
+    built = time.perf_counter()
+    labels = teacher.label(chunk)
     return {
+        "pid": os.getpid(), "teacher_s": built - start, "label_s": time.perf_counter() - built,
         "states": len(labels),
         "failures": int((~labels.success).sum()),
         "fallbacks": int((labels.solver != config.solver).sum()),
@@ -355,10 +381,12 @@ def _label_chunk(task: tuple[str, MPCConfig, np.ndarray]) -> dict[str, float]:
     }
 
 
-def labels_per_second(config: MPCConfig, n_states: int, chunk: int, workers: int, seed: int) -> dict:
-    """Label ``n_states`` random inside states through ``make_executor(workers)``, end to end."""
+def labels_per_second(config: MPCConfig, n_states: int, chunk: int, workers: int, seed: int,
+                      region: str = "inside") -> dict:
+    """Label ``n_states`` random ``region`` states through ``make_executor(workers)``, end to end;
+    also the steady rate (labels over the busiest worker's time inside ``label``)."""
     plant = load_plant(PLANT)
-    states = sample_initial_states(plant, n_states, "inside", np.random.default_rng(seed))
+    states = sample_initial_states(plant, n_states, region, np.random.default_rng(seed))
     tasks = [(PLANT, config, states[i : i + chunk]) for i in range(0, n_states, chunk)]
     start = time.perf_counter()
     executor = make_executor(workers)
@@ -367,11 +395,17 @@ def labels_per_second(config: MPCConfig, n_states: int, chunk: int, workers: int
     finally:
         executor.close()
     elapsed = time.perf_counter() - start
-    total = {k: sum(r[k] for r in results) for k in results[0]} if results else {}
+    counts = ("states", "failures", "fallbacks", "iterations", "solve_time_s", "teacher_s")
+    total = {k: sum(r[k] for r in results) for k in counts} if results else {}
+    busy: dict[int, float] = {}
+    for r in results:
+        busy[r["pid"]] = busy.get(r["pid"], 0.0) + r["label_s"]
     done = total.get("states", 0)
     return {
-        "workers": workers, "states": done, "chunks": len(tasks), "chunk": chunk,
+        "workers": workers, "region": region, "states": done, "chunks": len(tasks), "chunk": chunk,
         "elapsed_s": elapsed, "labels_per_s": done / elapsed,
+        "steady_labels_per_s": done / max(busy.values()) if busy else float("nan"),
+        "teacher_build_s": total.get("teacher_s", 0.0),
         "failures": total.get("failures", 0), "fallbacks": total.get("fallbacks", 0),
         "mean_iterations": total.get("iterations", 0) / max(done, 1),
         "summed_solve_time_s": total.get("solve_time_s", 0.0),
@@ -393,6 +427,7 @@ def summarise_run(run: Run, ref: Run | None, solver_name: str | None, steps: int
         "mean_iterations": float(iterations[iterations >= 0].mean()),
         "statuses": dict(Counter(status.tolist())),
         "stages": dict(Counter(run.column("stage", object).tolist())),
+        "by_stage": stage_summary(run),
     }
     if solver_name is not None:
         out["fallbacks"] = int((solver != solver_name).sum())
@@ -421,8 +456,56 @@ def summarise_run(run: Run, ref: Run | None, solver_name: str | None, steps: int
     return out
 
 
+def stage_summary(run: Run) -> dict[str, dict]:
+    """Per step of ``Solution.stage``: how many labels, and their ``solve()`` wall time."""
+    stage, wall = run.column("stage", object), run.column("step_wall_s", float)
+    return {name: summarise(wall[stage == name]) for name in STAGES if (stage == name).any()}
+
+
 def _ms(v: float) -> str:
     return f"{1e3 * v:.2f}" if np.isfinite(v) else "-"
+
+
+def _solve_table(console: Any, title: str, runs: dict[str, dict], base: dict | None, before: dict | None) -> None:
+    """One table of per-solve times (rows: configurations), and one of their stage mixes."""
+    from rich.table import Table
+
+    table = Table(title=title, title_justify="left")
+    cols = ["config", "build s", "solve med ms", "p95", "max", "step med ms", "step p95", "step mean",
+            "fail", "fallb.", "presolved", "mean it", "max|du| vs ipopt", f">{AGREE_TOL:g}", "step / fatrop"]
+    if before is not None:
+        cols += ["p95 vs before", "mean vs before"]
+    for col in cols:
+        table.add_column(col, justify="left" if col == "config" else "right", no_wrap=col == "config")
+    for name, r in runs.items():
+        vs = r.get("vs_ipopt")
+        ratio = r["step_wall_s"]["median"] / base["step_wall_s"]["median"] if base else float("nan")
+        row = [
+            name, f"{r['build_time_s']:.2f}",
+            _ms(r["solve_time_s"]["median"]), _ms(r["solve_time_s"]["p95"]), _ms(r["solve_time_s"]["max"]),
+            _ms(r["step_wall_s"]["median"]), _ms(r["step_wall_s"]["p95"]), _ms(r["step_wall_s"]["mean"]),
+            str(r["failures"]), str(r.get("fallbacks", "-")),
+            str(sum(v for k, v in r.get("stages", {}).items() if k in ("unbounded", "presolve")) if r.get("stages") else "-"),
+            f"{r['mean_iterations']:.1f}",
+            f"{vs['max_abs_du']:.1e}" if vs else "(ref)", str(vs[f"n_above_{AGREE_TOL:g}"]) if vs else "-",
+            f"{ratio:.2f}",
+        ]
+        if before is not None:
+            row += [f"{r['step_wall_s'][k] / before['step_wall_s'][k]:.2f}" for k in ("p95", "mean")]
+        table.add_row(*row)
+    console.print(table)
+    mix = Table(title=f"{title}: labels by step (Solution.stage): count, step med / p95 ms", title_justify="left")
+    mix.add_column("config", no_wrap=True)
+    for stage in STAGES:
+        mix.add_column(stage, justify="right")
+    for name, r in runs.items():
+        by = r.get("by_stage") or {}
+        if not by:
+            continue
+        mix.add_row(name, *(f"{by[st]['n']}: {_ms(by[st]['median'])} / {_ms(by[st]['p95'])}" if st in by else "-"
+                            for st in STAGES))
+    if mix.row_count:
+        console.print(mix)
 
 
 def print_tables(results: dict, n_states: int) -> None:
@@ -430,46 +513,35 @@ def print_tables(results: dict, n_states: int) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    console = Console(width=max(Console().width, 150))
+    console = Console(width=max(Console().width, 170))
     runs = {**results["ampc"], **results.get("dompc", {})}
-    base = results["ampc"].get(BASELINE)
-    table = Table(title=f"MPC per-solve time on {n_states} closed-loop states (bicycle, N={results['horizon']}, "
-                  "1 thread)", title_justify="left")
-    for col in ("config", "build s", "solve med ms", "p95", "max", "step med ms", "step p95",
-                "fail", "fallb.", "presolved", "mean it", f"max|du| vs ipopt", f">{AGREE_TOL:g}", "step / fatrop"):
-        table.add_column(col, justify="left" if col == "config" else "right", no_wrap=col == "config")
-    for name, r in runs.items():
-        vs = r.get("vs_ipopt")
-        ratio = r["step_wall_s"]["median"] / base["step_wall_s"]["median"] if base else float("nan")
-        table.add_row(
-            name, f"{r['build_time_s']:.2f}",
-            _ms(r["solve_time_s"]["median"]), _ms(r["solve_time_s"]["p95"]), _ms(r["solve_time_s"]["max"]),
-            _ms(r["step_wall_s"]["median"]), _ms(r["step_wall_s"]["p95"]),
-            str(r["failures"]), str(r.get("fallbacks", "-")),
-            str(sum(v for k, v in r.get("stages", {}).items() if k in ("unbounded", "presolve")) if r.get("stages") else "-"),
-            f"{r['mean_iterations']:.1f}",
-            f"{vs['max_abs_du']:.1e}" if vs else "(ref)", str(vs[f"n_above_{AGREE_TOL:g}"]) if vs else "-",
-            f"{ratio:.2f}",
-        )
-    console.print(table)
+    _solve_table(console, f"MPC per-solve time on {n_states} closed-loop states (bicycle, N={results['horizon']}, "
+                 "1 thread)", runs, results["ampc"].get(BASELINE), results["ampc"].get(BEFORE))
+    for region, block in results.get("random", {}).items():
+        _solve_table(console, f"MPC per-solve time on {block['states']['n']} random {region} states (1 thread)",
+                     block["ampc"], block["ampc"].get(BASELINE), block["ampc"].get(BEFORE))
     console.print("solve = the solver's own time (ampc Solution.solve_time_s, do-mpc IPOPT t_wall_total); "
                   "step = wall time of teacher.solve(x) / mpc.make_step(x); presolved = labels from the "
-                  "reduced OCPs of step 1 of ampc.teacher.mpc (no bounds / no state bounds).")
+                  "reduced OCPs of step 1 of ampc.teacher.mpc (no bounds / no state bounds); before = "
+                  f"{BEFORE} (the teacher without the refine step).")
 
     if results.get("labels"):
         lt = Table(title=f"Labels per second ({results['labels_config']}, end to end)", title_justify="left")
-        for col in ("workers", "states", "elapsed s", "labels/s", "failures", "fallbacks", "mean it",
-                    "vs 1 worker", "mean solve ms"):
+        for col in ("region", "workers", "states", "elapsed s", "labels/s", "steady labels/s", "builds s",
+                    "failures", "fallbacks", "mean it", "vs 1 worker", "mean solve ms"):
             lt.add_column(col, justify="right")
         for row in results["labels"]:
-            lt.add_row(str(row["workers"]), str(row["states"]), f"{row['elapsed_s']:.2f}",
-                       f"{row['labels_per_s']:.1f}", str(row["failures"]), str(row["fallbacks"]),
+            lt.add_row(row.get("region", "inside"), str(row["workers"]), str(row["states"]), f"{row['elapsed_s']:.2f}",
+                       f"{row['labels_per_s']:.1f}", f"{row['steady_labels_per_s']:.1f}",
+                       f"{row['teacher_build_s']:.2f}", str(row["failures"]), str(row["fallbacks"]),
                        f"{row['mean_iterations']:.1f}",
                        f"{row.get('speedup_vs_1', float('nan')):.2f}",
                        _ms(row["summed_solve_time_s"] / max(row["states"], 1)))
         console.print(lt)
         console.print("mean solve = summed Solution.solve_time_s / labels, inside the workers: if it grows "
-                      "with the worker count, the cores are shared with other work.")
+                      "with the worker count, the cores are shared with other work.  steady = labels over the "
+                      "busiest worker's time in label() (pool start-up and teacher builds excluded); builds = "
+                      "summed time of the workers' cached_teacher() calls.")
     for name, ratio in results.get("dompc_ratios", {}).items():
         console.print(f"{name} / ampc-fatrop (medians): make_step/solve() wall {ratio['step_wall']:.2f}x, "
                       f"IPOPT t_wall_total/solve_time_s {ratio['solve_time']:.2f}x")
@@ -491,14 +563,23 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--workers", type=int, nargs="*", default=[1, 2], help="worker counts for labels/s (default 1 2)")
     p.add_argument("--label-solver", choices=list(CONFIGS), default="fatrop",
                    help="configuration labelled for labels/s (default fatrop)")
+    p.add_argument("--label-regions", nargs="+", choices=("inside", "outside"), default=["inside"],
+                   help="regions of the random states labelled for labels/s (default inside)")
+    p.add_argument("--random", type=int, default=500,
+                   help="random inside and outside states timed per configuration (default 500 each; 0: none)")
+    p.add_argument("--random-solvers", nargs="+", choices=list(CONFIGS), default=list(RANDOM_SOLVERS),
+                   help=f"configurations timed on the random states (default {' '.join(RANDOM_SOLVERS)})")
     p.add_argument("--quick", action="store_true",
                    help="smoke run: 2 episodes x 10 steps, 200 label states; writes teacher-quick.json")
     p.add_argument("--output", type=Path, default=None, help="JSON path (default benchmarks/results/teacher.json)")
     args = p.parse_args(argv)
     if args.quick:
         args.episodes, args.steps, args.label_states, args.chunk = 2, 10, 200, 50
+        args.random = min(args.random, 40)
     if REFERENCE not in args.solvers:
         args.solvers.insert(0, REFERENCE)
+    if REFERENCE not in args.random_solvers:
+        args.random_solvers.insert(0, REFERENCE)
     return args
 
 
@@ -557,22 +638,42 @@ def run_benchmark(args: argparse.Namespace, plant: Plant) -> dict:
             "warm_start": "do-mpc default (previous solution as the primal guess); "
                           "reset to x0 / u=0 at each episode start",
         }
+    if args.random > 0:
+        results["random"] = random_states_benchmark(args, plant, benches)
     benches.clear()  # free the solvers before forking workers
     gc.collect()
 
     results["labels_config"] = args.label_solver
     results["labels"] = []
-    for workers in sorted(set(args.workers), reverse=True):
-        print(f"[labels] {workers} worker(s): {args.label_states} states ...", flush=True)
-        results["labels"].append(
-            labels_per_second(CONFIGS[args.label_solver], args.label_states, args.chunk, workers,
-                              args.seed + 1))
-    results["labels"].sort(key=lambda r: r["workers"])
-    one = next((r for r in results["labels"] if r["workers"] == 1), None)
+    for r, region in enumerate(args.label_regions):
+        for workers in sorted(set(args.workers), reverse=True):
+            print(f"[labels] {workers} worker(s): {args.label_states} {region} states ...", flush=True)
+            results["labels"].append(
+                labels_per_second(CONFIGS[args.label_solver], args.label_states, args.chunk, workers,
+                                  args.seed + 1 + 2 * r, region))
+    results["labels"].sort(key=lambda row: (row["region"], row["workers"]))
     for row in results["labels"]:
+        one = next((o for o in results["labels"] if o["workers"] == 1 and o["region"] == row["region"]), None)
         if one:
             row["speedup_vs_1"] = row["labels_per_s"] / one["labels_per_s"]
     return results
+
+
+def random_states_benchmark(args: argparse.Namespace, plant: Plant, benches: list[Any]) -> dict:
+    """Part 1b: the ``--random-solvers`` configurations on random inside and outside states."""
+    by_name = {b.name: b for b in benches}
+    chosen = [by_name.get(name) or AmpcBench(name, plant, CONFIGS[name]) for name in args.random_solvers]
+    out = {}
+    for offset, region in ((10, "inside"), (11, "outside")):
+        states = sample_initial_states(plant, args.random, region, np.random.default_rng(args.seed + offset))
+        print(f"[measure] {len(chosen)} configurations x {args.random} random {region} states", flush=True)
+        runs = measure(chosen, states[:, None, :])  # one-step "episodes": the order rotates per state
+        ref = runs[REFERENCE]
+        out[region] = {
+            "states": {"n": args.random, "region": region, "seed": args.seed + offset},
+            "ampc": {name: summarise_run(runs[name], ref, CONFIGS[name].solver, 1) for name in args.random_solvers},
+        }
+    return out
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -121,9 +121,10 @@ def test_presolved_labels_are_local_minima_of_the_full_ocp(bicycle):
 
 
 def test_polished_labels_equal_ipopt(bicycle):
-    """Where fatrop stalls near a solution of the full OCP (step 3), IPOPT warm-started from its
-    point reaches IPOPT's own answer from the guess."""
-    teacher = MPCTeacher(bicycle)
+    """Where fatrop stalls near a solution of the full OCP (step 4), IPOPT warm-started from its
+    point reaches IPOPT's own answer from the guess.  (Without the refine step, which otherwise
+    finishes most of these states before fatrop stalls.)"""
+    teacher = MPCTeacher(bicycle, MPCConfig(refine=False))
     ref_teacher = MPCTeacher(bicycle, MPCConfig(solver="ipopt", fallback=None))
     states = sample_initial_states(bicycle, 30, "outside", np.random.default_rng(8))
     sols = [teacher.solve(x) for x in states]
@@ -132,6 +133,49 @@ def test_polished_labels_equal_ipopt(bicycle):
     for i in polished:
         assert sols[i].success and sols[i].solver == "ipopt"
         np.testing.assert_allclose(sols[i].control, ref_teacher.solve(states[i]).control, atol=1e-6)
+
+
+def test_refined_labels_are_local_minima_of_the_full_ocp(bicycle):
+    """Step 3 (the refine OCP from fatrop's point at refine_tol) gives a local minimum of the full
+    OCP: IPOPT on the full OCP, started there with a small barrier parameter, stays there at the
+    same cost; and its label is the one fatrop reaches on the full OCP to fatrop_tol (without
+    refine) where that converges.  (IPOPT restarted with its default mu_init = 0.1 leaves some of
+    these minima for other ones, on state 17 here a cheaper one: those are the labels IPOPT itself
+    gives from the guess too.)"""
+    teacher = MPCTeacher(bicycle)
+    unrefined = MPCTeacher(bicycle, MPCConfig(refine=False))
+    ref_teacher = MPCTeacher(bicycle, MPCConfig(solver="ipopt", fallback=None))
+    states = np.concatenate([sample_initial_states(bicycle, 20, region, np.random.default_rng(6))
+                             for region in ("inside", "outside")])
+    sols = [teacher.solve(x) for x in states]
+    refined = [i for i, s in enumerate(sols) if s.stage == "refine"]
+    assert len(refined) >= 15
+    compared = 0
+    for i in refined:
+        sol = sols[i]
+        assert sol.success and sol.solver == "fatrop" and sol.iterations > 0
+        np.testing.assert_allclose(sol.states[1], bicycle.step(sol.states[:1], sol.controls[:1])[0], atol=1e-7)
+        again = ref_teacher.resolve_from(states[i], sol, mu_init=1e-6)
+        assert again.success
+        np.testing.assert_allclose(again.control, sol.control, atol=1e-6)
+        np.testing.assert_allclose(again.cost, sol.cost, rtol=1e-6, atol=1e-3)
+        old = unrefined.solve(states[i])
+        if old.stage == "full":
+            np.testing.assert_allclose(sol.control, old.control, atol=1e-6)
+            compared += 1
+    assert compared >= 5
+
+
+def test_refine_settings_change_the_path_not_the_label(bicycle):
+    """Without the refine step (or with fatrop's path cut short by refine_max_iter) the labels are
+    those of the full OCP solved to fatrop_tol: the same to 1e-6 on these states."""
+    states = sample_initial_states(bicycle, 30, "inside", np.random.default_rng(9))
+    default = MPCTeacher(bicycle).label(states)
+    short = MPCTeacher(bicycle, MPCConfig(refine_max_iter=3)).label(states)
+    unrefined = MPCTeacher(bicycle, MPCConfig(refine=False)).label(states)
+    for labels in (short, unrefined):
+        assert labels.success.all()
+        np.testing.assert_allclose(labels.controls, default.controls, atol=1e-6)
 
 
 def test_labels_are_a_function_of_the_state_alone(bicycle):
@@ -195,6 +239,38 @@ def test_compile_cache_is_shared_atomic_and_keyed_by_source(tmp_path, monkeypatc
     assert other is not None and str(other) != lib
 
 
+@pytest.mark.skipif(teacher_jit.find_compiler() is None, reason="no C compiler")
+def test_compile_cached_generates_the_sources_only_on_a_miss(tmp_path, monkeypatch):
+    monkeypatch.setenv("AMPC_CACHE_DIR", str(tmp_path))
+    calls = []
+
+    def sources():
+        calls.append(1)
+        return [_SOURCE]
+
+    first = teacher_jit.compile_cached("test", ["key-a"], sources)
+    again = teacher_jit.compile_cached("test", ["key-a"], sources)
+    other = teacher_jit.compile_cached("test", ["key-b"], sources)
+    assert first is not None and first == again and other is not None and other != first
+    assert len(calls) == 2  # the hit did not generate them
+
+
+@pytest.mark.skipif(teacher_jit.find_compiler() is None, reason="no C compiler")
+def test_a_cached_teacher_loads_without_generating_code(bicycle, monkeypatch):
+    config = MPCConfig(horizon=8)
+    built = MPCTeacher(bicycle, config)  # compiles, or loads what an earlier run compiled
+
+    def no_codegen(*args, **kwargs):
+        raise AssertionError("a cached problem must not be generated again")
+
+    monkeypatch.setattr(teacher_jit, "nlp_source", no_codegen)
+    monkeypatch.setattr(teacher_jit, "function_source", no_codegen)
+    loaded = MPCTeacher(bicycle, config)
+    assert built.compiled and loaded.compiled and loaded.libraries == built.libraries
+    x = [0.5, -0.5, 0.2, 0.1]
+    np.testing.assert_array_equal(loaded.solve(x).control, built.solve(x).control)
+
+
 def test_no_compiler_falls_back_to_the_virtual_machine(bicycle, monkeypatch):
     monkeypatch.setattr(teacher_jit, "find_compiler", lambda: None)
     teacher = MPCTeacher(bicycle, MPCConfig(horizon=5))
@@ -213,6 +289,7 @@ def test_several_guesses_keep_the_cheapest(bicycle):
 @pytest.mark.parametrize("kwargs, message", [
     ({"solver": "cplex"}, "unknown solver"), ({"horizon": 0}, "horizon"), ({"guesses": ("warm",)}, "initial guess"),
     ({"fatrop_tol": 0.0}, "tolerance"), ({"fatrop_max_iter": 0}, "iteration"),
+    ({"refine_tol": -1e-4}, "refine_tol"), ({"refine_max_iter": 0}, "iteration"),
 ])
 def test_bad_mpc_settings(kwargs, message):
     with pytest.raises(AmpcError, match=message):

@@ -9,8 +9,11 @@ process or any other (forked workers, later runs), load the library in milliseco
 
 * Cache directory: ``$AMPC_CACHE_DIR/teacher`` when that variable is set, else
   ``~/.cache/ampc/teacher``.
-* Key: SHA-256 of the generated C source (which encodes the whole problem: dynamics, horizon,
-  weights, bounds), the CasADi version, the compiler command and flags, and the platform.
+* Key: SHA-256 of a description of the functions -- the generated C source
+  (:func:`compile_functions`), or what the source is generated from (:func:`compile_cached`:
+  CasADi's serialization of the NLP and the solver options, cheaper to compute than the source,
+  which is then generated only when the library is not in the cache) -- with the CasADi version,
+  the compiler command and flags, and the platform.
 * Writes are atomic (compiled to a temporary name in the cache directory, then renamed) and
   guarded by a lock file, so concurrent processes compile a problem once.
 * Compiler: ``$CC`` if set, else ``cc`` or ``gcc`` on the ``PATH``.  Without one (or if
@@ -31,7 +34,7 @@ import tempfile
 import warnings
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Callable, Iterator, Sequence
 
 import casadi as ca
 
@@ -77,21 +80,35 @@ def _locked(path: Path) -> Iterator[None]:
 
 
 def compile_functions(tag: str, sources: Sequence[str]) -> Path | None:
-    """Compile C ``sources`` into one cached shared library; its path, or ``None`` on failure.
+    """Compile C ``sources`` into one cached shared library keyed by the sources; its path, or
+    ``None`` on failure.
 
     :param tag: a readable prefix of the library's file name (e.g. the plant's name).
     :param sources: C translation units (CasADi-generated code; helpers are ``static``).
     """
+    return compile_cached(tag, sources, lambda: sources)
+
+
+def compile_cached(tag: str, key: Sequence[str], sources: Callable[[], Sequence[str]]) -> Path | None:
+    """The cached shared library named by ``key``, compiled from ``sources()`` if it is not in the
+    cache yet; its path, or ``None`` on failure.
+
+    :param tag: a readable prefix of the library's file name (e.g. the plant's name).
+    :param key: strings that determine the sources completely (e.g. the serialized functions and
+        the options they are generated with); hashed with the CasADi version, the compiler and
+        its flags, and the platform.
+    :param sources: returns the C translation units; called only on a cache miss.
+    """
     cc = find_compiler()
     if cc is None:
         return None
-    key = hashlib.sha256()
-    for part in (ca.__version__, cc, " ".join(CFLAGS), sys.platform, platform.machine(), *sources):
-        key.update(part.encode())
-        key.update(b"\0")
+    digest = hashlib.sha256()
+    for part in (ca.__version__, cc, " ".join(CFLAGS), sys.platform, platform.machine(), *key):
+        digest.update(part.encode())
+        digest.update(b"\0")
     directory = cache_dir()
     safe_tag = "".join(c if c.isalnum() else "_" for c in tag)[:40]
-    lib = directory / f"{safe_tag}_{key.hexdigest()[:24]}.so"
+    lib = directory / f"{safe_tag}_{digest.hexdigest()[:24]}.so"
     if lib.is_file():
         return lib
     try:
@@ -101,7 +118,7 @@ def compile_functions(tag: str, sources: Sequence[str]) -> Path | None:
                 return lib
             with tempfile.TemporaryDirectory(dir=directory, prefix=".build-") as build:
                 files = []
-                for i, source in enumerate(sources):
+                for i, source in enumerate(sources()):
                     path = Path(build) / f"{safe_tag}_{i}.c"
                     path.write_text(source)
                     files.append(str(path))

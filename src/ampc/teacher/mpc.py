@@ -42,25 +42,52 @@ From a guess the label is the first success of these steps (``MPCConfig`` defaul
    For fatrop the guess is first moved into the interior of the variable bounds and the objective
    multiplied by ``min(1, 100 / max|grad J|)`` at that point -- exactly what IPOPT does to a starting
    point by default (``bound_push``, ``bound_frac``, gradient-based ``nlp_scaling_method``) -- so
-   that fatrop starts where IPOPT starts and more often reaches IPOPT's local minimum.
-3. ``"polish"`` -- only with fatrop (``polish=True``): if fatrop stops at an "acceptable" point
-   (its KKT error stayed below 1e-6 but above ``fatrop_tol`` for 3 iterations: its factorisation
-   ran out of precision near the solution), IPOPT finishes from that point and fatrop's
-   multipliers (a warm start with IPOPT's warm-start options; ~2 iterations) to IPOPT's tolerance.
-   The point is within ~1e-4 of a local minimum, and the polish converges to that one.
-4. ``"fallback"`` -- if that fails too, ``fallback`` (IPOPT by default) solves the full OCP from
+   that fatrop starts where IPOPT starts, takes IPOPT's iterates, and reaches IPOPT's local
+   minimum.  With fatrop and ``refine=True`` (default) it first stops at ``refine_tol`` (1e-3) and
+   step 3 finishes: near a solution fatrop's Riccati factorisation loses precision where a state
+   sits at its bound with a zero slack -- two active constraints at a tiny barrier parameter --
+   and it often stalls there (on ~1 in 30 random inside states and ~1 in 2 outside ones: those
+   labels then took IPOPT's polish, 5 ms, or its fallback, 15-25 ms; the refine step takes ~0.5
+   ms, about what fatrop's last iterations take where it does converge).  Only if it does not
+   get to ``refine_tol``
+   within ``refine_max_iter`` iterations does it solve the full OCP again to ``fatrop_tol``, as
+   without refine: a longer path is one where fatrop's inertia corrections or line searches
+   departed from IPOPT's, and then the local minimum it reaches is more often another one.
+3. ``"refine"`` -- only with fatrop and ``refine=True``, from fatrop's point at ``refine_tol`` (or
+   where it stalled, see step 4).  That point tells which constraints are active: a coordinate of
+   ``x_k`` (k = 1..N) is *violated* where its slack exceeds the slack's bound multiplier (or
+   ``REFINE_SLACK``) and ``x_k`` is outside the box, otherwise *held* by its bound.  fatrop solves the *refine OCP* from there:
+   states and controls only (no slacks), the held coordinates' bounds as hard inequalities, the
+   violated ones' penalty ``rho2 * s^2 + rho1 * s`` with ``s`` the violation (and no bound).  Its
+   solution is the label if it is a KKT point of the full OCP: each violated coordinate ends
+   outside its bound, and each held one's multiplier is at most ``rho1`` (then its slack is zero
+   and the slack's multiplier, ``rho1`` minus that one, is non-negative).  Where the test fails the
+   offending coordinates switch sides and the refine OCP is solved again (at most
+   ``REFINE_ROUNDS`` times).  IPOPT and fatrop relax every bound by ``BOUND_RELAX * max(1, |b|)``;
+   the refine OCP places the bounds and the violations where that puts them in the full OCP (see
+   ``_build``): its first controls then differ from IPOPT's by ~1e-9 (median; ~1e-7 with the
+   bounds where the box is).  Held bounds are not a
+   degenerate pair of constraints, so fatrop converges in ~5 iterations, each cheaper than one on
+   the full OCP (2 controls per stage instead of 6).
+4. ``"polish"`` -- only with fatrop (``polish=True``): if fatrop stalled at an "acceptable" point of
+   the full OCP (its KKT error stayed below 1e-6 but above ``fatrop_tol`` for 3 iterations: its
+   factorisation ran out of precision near the solution) and the refine step from there failed
+   (or is off), or the refine step from the point at ``refine_tol`` failed, IPOPT finishes from
+   fatrop's point and multipliers (a warm start with IPOPT's warm-start options) to IPOPT's
+   tolerance: it converges to the local minimum near that point.
+5. ``"fallback"`` -- if that fails too, ``fallback`` (IPOPT by default) solves the full OCP from
    the guess itself.
 
-Tolerances.  IPOPT (and sqpmethod) use ``tol`` (default 1e-10).  fatrop uses ``fatrop_tol``
-(default 1e-9 on its scaled KKT conditions; SPEC asks for 1e-8) and at most
-``min(max_iter, fatrop_max_iter)`` iterations: its Riccati factorisation loses precision when
-state bounds are active at a tiny barrier parameter, so at 1e-10 it would stall on many more of
-the states that reach step 2, and past 50 iterations it seldom converges, while IPOPT from the
-same guess does.  How the first controls compare with IPOPT's is measured by
-``benchmarks/teacher.py`` and tested in ``tests/teacher``: they agree to 1e-6 except on ~0.3% of
-random inside states, where the two solvers reach different local minima or IPOPT's own answer
-moves by more than 1e-6 between its tolerances 1e-9 and 1e-10 (IPOPT started with
-``mu_init=0.05`` instead of 0.1 reaches a different local minimum about as often).
+Tolerances.  IPOPT (and sqpmethod) use ``tol`` (default 1e-10), and so does fatrop on the refine
+OCP (step 3), which is well conditioned.  Elsewhere fatrop uses ``fatrop_tol`` (default 1e-9 on its
+scaled KKT conditions; SPEC asks for 1e-8; at 1e-10 it would stall more often on the full OCP)
+and at most ``min(max_iter, fatrop_max_iter)`` iterations: past 50 it seldom converges, while
+IPOPT from the same guess does.  How the first
+controls compare with IPOPT's is measured by ``benchmarks/teacher.py`` and tested in
+``tests/teacher``: they agree to 1e-6 except on ~0.5% of random states, where the two solvers
+reach different local minima or IPOPT's own answer moves by more than 1e-6 between its
+tolerances 1e-9 and 1e-10 (IPOPT started with ``mu_init=0.05`` instead of 0.1 reaches a
+different local minimum about as often).
 
 With several guesses, each is solved and the successful solution of lowest cost is kept (ties go
 to the earlier guess).  The problem is non-convex, so this choice is part of the teacher's
@@ -101,6 +128,23 @@ PRESOLVE_FATROP_OPTIONS: dict = {"mu_init": 1e-3, "mu_superlinear_decrease_power
 FULL_FATROP_OPTIONS: dict = {"acceptable_iter": 3}
 #: fatrop's return flag for "stopped at an acceptable point" (fatrop::IpSolverReturnFlag).
 FATROP_ACCEPTABLE = 2
+#: IPOPT's and fatrop's ``bound_relax_factor``: both solvers relax every bound ``b`` by
+#: ``BOUND_RELAX * max(1, |b|)``, so their solutions sit that far outside active bounds.  The
+#: refine step (step 3) reproduces this, so that its first controls equal theirs to ~1e-9 rather
+#: than ~1e-7 (medians on random states).
+BOUND_RELAX = 1e-8
+#: fatrop options of the refine step (step 3): it starts within ``refine_tol`` of a solution, so a
+#: small initial barrier parameter and a start barely moved off its bounds (~5 iterations; with
+#: fatrop's default push of 1e-2, ~6.5; ``mu_init`` 1e-3 or 1e-7 take as many as 1e-5).
+REFINE_FATROP_OPTIONS: dict = {"mu_init": 1e-5, "bound_push": 1e-6, "bound_frac": 1e-6}
+#: At most this many refine solves per label: after each one whose active set was wrong (a
+#: coordinate assumed violated that ends inside, or one held at its bound whose multiplier exceeds
+#: the penalty ``slack_linear``), those coordinates switch sides and it solves again.
+REFINE_ROUNDS = 3
+#: A slack larger than this at fatrop's point at ``refine_tol`` counts as a violation even where
+#: its bound multiplier is larger still: there a held coordinate's slack is ~mu / multiplier, far
+#: below it, while a small violation's multiplier need not have shrunk yet.
+REFINE_SLACK = 1e-3
 #: IPOPT options of the polish (step 3): start at the given primal-dual point, barely moved.
 POLISH_IPOPT_OPTIONS: dict = {
     "warm_start_init_point": "yes", "mu_init": 1e-9, "warm_start_bound_push": 1e-9,
@@ -120,7 +164,7 @@ class MPCConfig:
     :param slack_linear: weight of the slack itself (an exact L1 penalty).
     :param solver: ``fatrop`` (default, structure-exploiting interior point), ``ipopt``
         (the reference) or ``sqpmethod`` (SQP with the qrqp QP solver).
-    :param tol: KKT tolerance of IPOPT and sqpmethod (default 1e-10).
+    :param tol: KKT tolerance of IPOPT, sqpmethod and fatrop's refine step (default 1e-10).
     :param max_iter: iteration limit of one solve (default 200).
     :param guesses: deterministic initial guesses, tried in order; lowest cost is kept.
     :param jit: compile the problem's functions to C, cached on disk (:mod:`ampc.teacher.jit`):
@@ -135,8 +179,25 @@ class MPCConfig:
     :param presolve: with fatrop, first solve the OCP without any bounds, then without the state
         bounds, and keep a solution whose constraints are inactive (step 1 of the module
         docstring; default True).
-    :param polish: with fatrop, when it stalls at an acceptable point of the full OCP, finish
-        with IPOPT started from that point and its multipliers (step 3; default True).
+    :param polish: with fatrop, when it stalls at an acceptable point of the full OCP (or, with
+        ``refine``, when the refine step fails), finish with IPOPT started from that point and its
+        multipliers (step 4; default True).
+    :param refine: with fatrop, stop the full OCP at ``refine_tol`` and finish with the refine step
+        (step 3 of the module docstring; default True).  ``False`` is the teacher as it was before
+        the refine step: the full OCP to ``fatrop_tol``, then polish or fallback (the same labels
+        to 1e-6 on all but ~1 in 2,500 random states, where IPOPT's own answer moves by 1e-5
+        between its tolerances; slower where fatrop stalls).
+    :param refine_tol: fatrop's KKT tolerance on the full OCP before the refine step (default 1e-3:
+        close enough to tell which bounds are active; 1e-4 takes about one more iteration and, as
+        fewer paths get there within ``refine_max_iter``, sends more states to the fallback).
+    :param refine_max_iter: fatrop's iteration limit on the full OCP before the refine step
+        (default 15; it needs ~10 on most states).  If it does not reach ``refine_tol`` by then, the
+        full OCP is solved again to ``fatrop_tol`` as without refine (then polish, fallback).  A
+        longer path is one where fatrop's inertia corrections or line searches departed from
+        IPOPT's; the local minimum it then reaches is a different one more often (all the
+        differences from the labels without refine found on 2,500 random states came from paths of
+        19 or more iterations), and without refine fatrop would stall there and leave the label to
+        IPOPT.
     """
 
     horizon: int = 20
@@ -154,6 +215,9 @@ class MPCConfig:
     fatrop_max_iter: int = 50
     presolve: bool = True
     polish: bool = True
+    refine: bool = True
+    refine_tol: float = 1e-3
+    refine_max_iter: int = 15
 
     def __post_init__(self) -> None:
         from ampc.errors import AmpcError
@@ -167,9 +231,9 @@ class MPCConfig:
         bad = [g for g in self.guesses if g not in GUESSES]
         if bad or not self.guesses:
             raise AmpcError(f"unknown initial guess(es) {bad}: use some of {', '.join(GUESSES)}")
-        if not (self.tol > 0 and self.fatrop_tol > 0):
-            raise AmpcError("tolerances must be positive")
-        if self.max_iter < 1 or self.fatrop_max_iter < 1:
+        if not (self.tol > 0 and self.fatrop_tol > 0 and self.refine_tol > 0):
+            raise AmpcError("tolerances must be positive (tol, fatrop_tol, refine_tol)")
+        if self.max_iter < 1 or self.fatrop_max_iter < 1 or self.refine_max_iter < 1:
             raise AmpcError("iteration limits must be at least 1")
         object.__setattr__(self, "guesses", tuple(self.guesses))
         for name in ("q", "r"):
@@ -183,7 +247,7 @@ class Solution:
     """One MPC solve: the first control, how the solve went, and the predicted trajectory.
 
     ``stage`` is the step of the module docstring that produced it: ``"unbounded"``,
-    ``"presolve"``, ``"full"``, ``"polish"`` or ``"fallback"``.
+    ``"presolve"``, ``"full"``, ``"refine"``, ``"polish"`` or ``"fallback"``.
     """
 
     control: np.ndarray
@@ -313,6 +377,12 @@ class MPCTeacher:
         # The full OCP: stages (x_k, u_k, s_{k+1}), then x_N.
         w, lbw, ubw, g, lbg, ubg, equality = [], [], [], [], [], [], []
         w1, lbw1, ubw1, g1 = [], [], [], []  # the bounds-free OCP: stages (x_k, u_k), then x_N
+        # The refine OCP (step 3): the bounds-free OCP's variables, the state bounds as inequalities
+        # on F(x_k, u_k) (their bounds are inputs), and the penalty on the coordinates that the
+        # masks say violate their bound (then that bound is dropped: lbg/ubg infinite).
+        mask_high, mask_low = ca.SX.sym("mask_high", n * nx), ca.SX.sym("mask_low", n * nx)
+        g2, equality2, penalty = [], [], 0
+        high_r, low_r = hi + BOUND_RELAX * np.maximum(1, np.abs(hi)), lo - BOUND_RELAX * np.maximum(1, np.abs(lo))
         cost = cost1 = 0
         for k in range(n):
             w += [xs[k], us[k], ss[k]]
@@ -323,12 +393,19 @@ class MPCTeacher:
             ubw1 += [inf, plant.u_high]
             x_next = f(xs[k], us[k])
             if k == 0:
-                g.append(xs[0] - x0), g1.append(xs[0] - x0)
+                g.append(xs[0] - x0), g1.append(xs[0] - x0), g2.append(xs[0] - x0)
                 lbg.append(np.zeros(nx)), ubg.append(np.zeros(nx))
                 equality += [True] * nx
-            g.append(xs[k + 1] - x_next), g1.append(xs[k + 1] - x_next)
+                equality2 += [True] * nx
+            g.append(xs[k + 1] - x_next), g1.append(xs[k + 1] - x_next), g2.append(xs[k + 1] - x_next)
             lbg.append(np.zeros(nx)), ubg.append(np.zeros(nx))
             equality += [True] * nx
+            g2.append(x_next)
+            equality2 += [True] * nx + [False] * nx
+            # the slack the full OCP would have on a violated coordinate (relaxed like its bounds)
+            above, below = x_next - ca.DM(high_r), ca.DM(low_r) - x_next
+            penalty += (ca.dot(mask_high[k * nx:(k + 1) * nx], cfg.slack_quadratic * above ** 2 + cfg.slack_linear * above)
+                        + ca.dot(mask_low[k * nx:(k + 1) * nx], cfg.slack_quadratic * below ** 2 + cfg.slack_linear * below))
             g.append(x_next - ss[k])
             lbg.append(-inf), ubg.append(hi)
             equality += [False] * nx
@@ -351,6 +428,20 @@ class MPCTeacher:
         ng1 = nlp1["g"].numel()
         self._bounds_free = _Problem(nlp1, np.concatenate(lbw1), np.concatenate(ubw1),
                                      np.zeros(ng1), np.zeros(ng1), [True] * ng1)
+        self._refine = cfg.refine and cfg.solver == "fatrop"
+        self._refined = None
+        if self._refine:
+            p2 = ca.vertcat(x0, sigma, mask_high, mask_low)
+            nlp2 = {"x": w1v, "p": p2, "f": sigma * (cost1 + penalty), "g": ca.vertcat(*g2)}
+            ng2 = nlp2["g"].numel()
+            self._refined = _Problem(nlp2, np.concatenate(lbw1), np.concatenate(ubw1),
+                                     np.zeros(ng2), np.zeros(ng2), equality2)
+            self._r_ineq = np.flatnonzero(~np.array(equality2))
+            # the kink of a coordinate held at its bound: where IPOPT puts it on the full OCP (its
+            # relaxed bound on x - s, with s at its own relaxed bound -BOUND_RELAX), given that
+            # fatrop relaxes the refine problem's bound once more
+            self._r_low_t, self._r_high_t = np.tile(lo + BOUND_RELAX, n), np.tile(hi - BOUND_RELAX, n)
+            self._r_low_v, self._r_high_v = np.tile(low_r, n), np.tile(high_r, n)
         self._stage = 2 * nx + nu
         self._low, self._high = np.array(lo, dtype=float), np.array(hi, dtype=float)
         self._u_low, self._u_high = np.array(plant.u_low, dtype=float), np.array(plant.u_high, dtype=float)
@@ -364,6 +455,9 @@ class MPCTeacher:
                                   [ca.fmin(1, SCALING_MAX_GRADIENT / ca.mmax(ca.fabs(grad)))])
         self._guess = {name: self._guess_function(name) for name in cfg.guesses}
         guesses = [f for pair in self._guess.values() for f in pair]
+        if self._refine:
+            self._refine_start = self._refine_start_function(cost1 + penalty, w1v, p2)
+            guesses.append(self._refine_start)
 
         # Main solver (compiled when jit allows) and fallback (CasADi's VM: seldom used).
         self.compiled = False
@@ -371,9 +465,10 @@ class MPCTeacher:
         if use_jit:
             self.compiled = self._build_compiled(cfg.solver, guesses)
         if not self.compiled:
-            self._full.solvers[cfg.solver] = self._nlpsol(self._full, cfg.solver)
-            if self._presolve:
-                self._bounds_free.solvers[cfg.solver] = self._nlpsol(self._bounds_free, cfg.solver)
+            for problem in self._main_problems():
+                problem.solvers[cfg.solver] = self._nlpsol(problem, cfg.solver)
+            if self._refine:
+                self._loose = self._nlpsol(self._full, cfg.solver, kind="loose")
         if cfg.fallback is not None and cfg.fallback != cfg.solver:
             self._full.solvers[cfg.fallback] = self._nlpsol(self._full, cfg.fallback)
         self._polish = cfg.polish and cfg.solver == "fatrop"
@@ -381,13 +476,26 @@ class MPCTeacher:
             self._full.solvers["polish"] = self._nlpsol(self._full, "polish")
         self._buffers()
 
-    def _nlpsol(self, problem: _Problem, solver: str, library: str | None = None) -> ca.Function:
-        name = f"mpc_{solver}_{'free' if problem is self._bounds_free else 'full'}"
+    def _main_problems(self) -> list[_Problem]:
+        """The NLPs the main solver solves: the full OCP, then the presolve's and refine's."""
+        return ([self._full] + ([self._bounds_free] if self._presolve else [])
+                + ([self._refined] if self._refine else []))
+
+    def _kind(self, problem: _Problem) -> str:
+        """``full``, ``free`` or ``refine``: which of the NLPs ``problem`` is."""
+        return {id(self._full): "full", id(self._bounds_free): "free"}.get(id(problem), "refine")
+
+    def _nlpsol(self, problem: _Problem, solver: str, library: str | None = None,
+                kind: str | None = None) -> ca.Function:
+        """``solver`` on ``problem`` (from its compiled ``library`` if given); ``kind`` as in
+        :meth:`_solver_options` (default: the problem's own)."""
+        kind = kind or self._kind(problem)
+        name = f"mpc_{solver}_{kind}"
         if solver == "polish":
             opts = self._solver_options("ipopt", problem.equality)
             opts["ipopt"].update(POLISH_IPOPT_OPTIONS)
             return ca.nlpsol(name, "ipopt", problem.nlp, opts)
-        opts = self._solver_options(solver, problem.equality, problem is self._bounds_free)
+        opts = self._solver_options(solver, problem.equality, kind)
         if library is None:
             return ca.nlpsol(name, solver, problem.nlp, opts)
         opts.pop("expand", None)
@@ -398,12 +506,21 @@ class MPCTeacher:
 
         One library per NLP and one for the guesses, so that teachers differing only in their
         guesses share the (larger) NLP libraries."""
-        problems = [self._full] + ([self._bounds_free] if self._presolve else [])
-        sources = [[_jit.nlp_source(self._nlpsol(problem, solver))] for problem in problems]
-        sources.append([_jit.function_source(guesses, "guesses")])
+        problems = self._main_problems()
+        # Each library is keyed by what its C source is generated from (the serialized NLP or
+        # functions, and the nlpsol options), so a cached one loads without generating the source.
+        jobs = []
+        for problem in problems:
+            nlp = problem.nlp
+            oracle = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
+            options = self._solver_options(solver, problem.equality, self._kind(problem))
+            jobs.append((["nlp", solver, repr(options), oracle.serialize()],
+                         lambda problem=problem: [_jit.nlp_source(self._nlpsol(problem, solver))]))
+        jobs.append((["functions", *(g.serialize() for g in guesses)],
+                     lambda: [_jit.function_source(guesses, "guesses")]))
         tag = f"{self.plant.name}_{solver}"
-        with ThreadPoolExecutor(len(sources)) as pool:  # the compilers run in parallel
-            libraries = list(pool.map(lambda s: _jit.compile_functions(tag, s), sources))
+        with ThreadPoolExecutor(len(jobs)) as pool:  # the compilers run in parallel
+            libraries = list(pool.map(lambda job: _jit.compile_cached(tag, *job), jobs))
         if any(lib is None for lib in libraries):
             if self.config.jit:
                 warnings.warn("ampc: jit=True but the MPC functions could not be compiled", stacklevel=4)
@@ -418,20 +535,32 @@ class MPCTeacher:
             return False
         for problem, nlpsol in zip(problems, loaded):
             problem.solvers[solver] = nlpsol
+        if self._refine:
+            self._loose = self._nlpsol(self._full, solver, str(libraries[0]), kind="loose")
+            self._refine_start = ca.external(self._refine_start.name(), str(libraries[-1]))
         self._guess = guess
         self.libraries = libraries
         return True
 
-    def _solver_options(self, solver: str, equality: list[bool], bounds_free: bool = False) -> dict:
+    def _solver_options(self, solver: str, equality: list[bool], kind: str = "full") -> dict:
+        """nlpsol options of ``solver`` on the ``kind`` of NLP: ``full`` (to ``fatrop_tol``),
+        ``loose`` (the full OCP to ``refine_tol``, step 2 before the refine), ``free`` (step 1) or
+        ``refine`` (step 3)."""
         cfg = self.config
         opts: dict = {"print_time": False, "expand": True}
         if solver == "ipopt":
             opts["ipopt"] = {"print_level": 0, "sb": "yes", "tol": cfg.tol, "max_iter": cfg.max_iter}
         elif solver == "fatrop":
             opts.update(structure_detection="auto", equality=equality)
-            opts["fatrop"] = {"print_level": 0, "tol": cfg.fatrop_tol,
-                              "max_iter": min(cfg.max_iter, cfg.fatrop_max_iter),
-                              **(PRESOLVE_FATROP_OPTIONS if bounds_free else FULL_FATROP_OPTIONS)}
+            loose = kind == "loose"
+            # the refine OCP is well conditioned: fatrop gets to IPOPT's tolerance there (at 1e-9
+            # the first control of an ill-conditioned state can still move by ~1e-5)
+            tol = {"loose": cfg.refine_tol, "refine": cfg.tol}.get(kind, cfg.fatrop_tol)
+            opts["fatrop"] = {"print_level": 0, "tol": tol,
+                              "max_iter": min(cfg.max_iter, cfg.fatrop_max_iter,
+                                              cfg.refine_max_iter if loose else cfg.fatrop_max_iter),
+                              **{"free": PRESOLVE_FATROP_OPTIONS, "refine": REFINE_FATROP_OPTIONS}.get(
+                                  kind, FULL_FATROP_OPTIONS)}
         else:  # sqpmethod + qrqp
             opts.update(
                 qpsol="qrqp",
@@ -489,12 +618,47 @@ class MPCTeacher:
         full = ca.Function(f"guess_{name}_full", [x0], [w0_main, ca.vertcat(x0, sigma), w0, ca.vertcat(x0, 1)])
         return free, full
 
+    def _refine_start_function(self, cost: ca.SX, w1: ca.SX, p2: ca.SX) -> ca.Function:
+        """``refine_start(w, lam_x, x0) -> (w_r, p_r)``: the refine problem's start and parameters
+        from a point ``w`` of the full OCP and its bound multipliers ``lam_x``.
+
+        ``w_r``: the states and controls of ``w``, moved off the control bounds by fatrop's push
+        of the refine step.  ``p_r`` = (x0, sigma, mask_high, mask_low): a coordinate of x_k
+        (k = 1..N) counts as violated where the slack of ``w`` is larger than its bound multiplier
+        (the usual interior-point test of which of the two is zero at the solution) or than
+        ``REFINE_SLACK``, and ``x_k`` is beyond the box; sigma is IPOPT's objective scaling at
+        ``w_r``.
+        """
+        plant, n = self.plant, self.config.horizon
+        nx, nu, stride = plant.nx, plant.nu, self._stage
+        w = ca.SX.sym("w", self._full.lbx.numel())
+        lam = ca.SX.sym("lam_x", self._full.lbx.numel())
+        x0 = ca.SX.sym("x0", nx)
+        parts, high, low = [], [], []
+        for k in range(n):
+            parts += [w[k * stride:k * stride + nx + nu]]
+            slack = w[k * stride + nx + nu:(k + 1) * stride]
+            x_next = w[(k + 1) * stride:(k + 1) * stride + nx]
+            violated = (slack > ca.fabs(lam[k * stride + nx + nu:(k + 1) * stride])) + (slack > REFINE_SLACK) > 0
+            high.append(violated * (x_next > ca.DM(plant.state_high)))
+            low.append(violated * (x_next < ca.DM(plant.state_low)))
+        parts.append(w[n * stride:])
+        # moved off the control bounds as fatrop will move its own slacks (REFINE_FATROP_OPTIONS)
+        lo_p, hi_p = _pushed_bounds(self._bounds_free.lbx.full().ravel(), self._bounds_free.ubx.full().ravel(),
+                                    REFINE_FATROP_OPTIONS["bound_push"], REFINE_FATROP_OPTIONS["bound_frac"])
+        w_r = ca.fmin(ca.fmax(ca.vertcat(*parts), lo_p), hi_p)
+        masks = ca.vertcat(*high, *low)
+        grad = ca.Function("refine_grad", [w1, p2], [ca.gradient(cost, w1)])
+        scale = ca.fmin(1, SCALING_MAX_GRADIENT / ca.mmax(ca.fabs(grad(w_r, ca.vertcat(x0, 1, masks)))))
+        return ca.Function("refine_start", [w, lam, x0], [w_r, ca.vertcat(x0, scale, masks)])
+
     # ------------------------------------------------------------------ solving
     def _buffers(self) -> None:
-        """FunctionBuffers of the guesses and of fatrop's two NLPs: one evaluation from Python
+        """FunctionBuffers of the guesses and of fatrop's NLPs: one evaluation from Python
         costs ~10 us less than a ``Function.call`` with DMs, and the stats come with it."""
         self._gbuf = {name: (_Buffered(free), _Buffered(full)) for name, (free, full) in self._guess.items()}
         self._main = _Buffered(self._full.solvers[self.config.solver], self._full.bounds())
+        self._lmain = _Buffered(self._loose, self._full.bounds()) if self._refine else None
         self._pre = self._unb = None
         if self._presolve:
             fatrop, bounds = self._bounds_free.solvers[self.config.solver], self._bounds_free.bounds()
@@ -502,6 +666,9 @@ class MPCTeacher:
             # the same NLP with infinite control bounds: no inequality at all (step 1a)
             self._unb = _Buffered(fatrop, bounds[:2] + [np.full_like(bounds[2], -np.inf),
                                                         np.full_like(bounds[3], np.inf)] + bounds[4:])
+        if self._refine:
+            self._ref = _Buffered(self._refined.solvers[self.config.solver], self._refined.bounds())
+            self._ref_start = _Buffered(self._refine_start)
 
     def _solve_from(self, x0: np.ndarray, guess: str) -> Solution:
         cfg = self.config
@@ -522,27 +689,108 @@ class MPCTeacher:
                 attempts.append(first)
         full.args[0][:] = x0
         w0_main, p, w0, p1 = full()
-        main = self._main
-        main.args[0][:], main.args[1][:] = w0_main, p
-        start = time.perf_counter()
-        main()
-        elapsed = time.perf_counter() - start
-        stats = main.buf.stats()
-        sol = self._full_solution(cfg.solver, main.res[0].copy(), main.res[1][0] / p[-1], stats, elapsed, "full")
-        attempts.append(sol)
-        if not sol.success and self._polish and stats["fatrop"]["return_flag"] == FATROP_ACCEPTABLE:
-            # fatrop's multipliers are those of the objective scaled by sigma; IPOPT's of the unscaled one
-            lam = (ca.DM(main.res[3] / p[-1]), ca.DM(main.res[4] / p[-1]))
-            again = self._solve_with("polish", ca.DM(p1), ca.DM(main.res[0]), stage="polish", lam=lam)
-            attempts.append(again)
-            if again.success:
-                sol = again
+        sol = self._solve_main(x0, w0_main, p, attempts)
         if not sol.success and cfg.fallback in self._full.solvers and cfg.fallback != cfg.solver:
             again = self._solve_with(cfg.fallback, ca.DM(p1), ca.DM(w0), stage="fallback")
             attempts.append(again)
             if again.success:
                 sol = again
         return self._merged(sol, attempts) if len(attempts) > 1 else sol
+
+    def _solve_main(self, x0: np.ndarray, w_start: np.ndarray, p: np.ndarray, attempts: list[Solution]) -> Solution:
+        """Steps 2-4 of the module docstring from ``w_start`` (``p`` = (x0, sigma)): the main
+        solver on the full OCP, then (fatrop) the refine step or the polish.  Every solve is
+        appended to ``attempts``; returns the label, or the main solver's failed solution."""
+        if self._refine:
+            loose, _ = self._run_main(self._lmain, w_start, p)
+            if loose.success:  # within refine_tol, after at most refine_max_iter iterations
+                loose = Solution(**{**loose.__dict__, "success": False, "status": f"{self.config.solver}:not_refined"})
+                attempts.append(loose)
+                finished = self._finish_from(x0, self._lmain, p, attempts)
+                return finished if finished is not None else loose
+            # A longer path is one where fatrop's inertia corrections or line searches departed
+            # from IPOPT's: the full OCP to fatrop_tol decides, as without refine (where fatrop
+            # often stalls on such paths and leaves the label to IPOPT).
+            attempts.append(loose)
+        sol, stats = self._run_main(self._main, w_start, p)
+        attempts.append(sol)
+        if (not sol.success and (self._polish or self._refine)
+                and stats["fatrop"]["return_flag"] == FATROP_ACCEPTABLE):  # stalled near a solution
+            finished = self._finish_from(x0, self._main, p, attempts)
+            if finished is not None:
+                return finished
+        return sol
+
+    def _finish_from(self, x0: np.ndarray, buf: _Buffered, p: np.ndarray, attempts: list[Solution]) -> Solution | None:
+        """Steps 3-4 from the point of the fatrop solve ``buf``: the refine step, else the polish.
+        The label, or ``None`` if both failed (each solve is appended to ``attempts``)."""
+        if self._refine:
+            refined = self._solve_refine(x0, buf.res[0], buf.res[3])
+            attempts.append(refined)
+            if refined.success:
+                return refined
+        return self._polish_from(x0, buf, p, attempts)
+
+    def _run_main(self, buf: _Buffered, w_start: np.ndarray, p: np.ndarray) -> tuple[Solution, dict]:
+        """The main solver ``buf`` on the full OCP from ``w_start``; its Solution and stats."""
+        buf.args[0][:], buf.args[1][:] = w_start, p
+        start = time.perf_counter()
+        buf()
+        elapsed = time.perf_counter() - start
+        stats = buf.buf.stats()
+        return self._full_solution(self.config.solver, buf.res[0].copy(), buf.res[1][0] / p[-1], stats,
+                                   elapsed, "full"), stats
+
+    def _polish_from(self, x0: np.ndarray, buf: _Buffered, p: np.ndarray, attempts: list[Solution]) -> Solution | None:
+        """Step 4: IPOPT from the point and multipliers of the fatrop solve ``buf``; the label, or
+        ``None`` if it failed too (it is appended to ``attempts`` either way)."""
+        if not self._polish:
+            return None
+        # fatrop's multipliers are those of the objective scaled by sigma; IPOPT's of the unscaled one
+        lam = (ca.DM(buf.res[3] / p[-1]), ca.DM(buf.res[4] / p[-1]))
+        again = self._solve_with("polish", ca.DM(np.append(x0, 1.0)), ca.DM(buf.res[0]), stage="polish", lam=lam)
+        attempts.append(again)
+        return again if again.success else None
+
+    def _solve_refine(self, x0: np.ndarray, w: np.ndarray, lam_x: np.ndarray) -> Solution:
+        """Step 3: the refine OCP from the full OCP's point ``w`` (bound multipliers ``lam_x``).
+
+        Success only if the result is a KKT point of the full OCP: every coordinate taken as
+        violated ends beyond its (relaxed) bound, and every other coordinate's bound multiplier is
+        at most ``slack_linear`` (then the slack is zero, its own multiplier ``slack_linear`` minus
+        that one).  Otherwise the coordinates that broke the test switch sides and it solves again,
+        at most ``REFINE_ROUNDS`` times.
+        """
+        cfg, nx = self.config, self.plant.nx
+        begin = self._ref_start
+        begin.args[0][:], begin.args[1][:], begin.args[2][:] = w, lam_x, x0
+        w_r, p_r = begin()
+        ref = self._ref
+        ref.args[0][:], ref.args[1][:] = w_r, p_r
+        sigma, m = p_r[nx], len(self._r_low_t)
+        high, low = p_r[nx + 1:nx + 1 + m] > 0.5, p_r[nx + 1 + m:] > 0.5
+        lbg, ubg = ref.args[4], ref.args[5]
+        elapsed, iterations, success = 0.0, 0, False
+        for _ in range(REFINE_ROUNDS):
+            lbg[self._r_ineq] = np.where(low, -np.inf, self._r_low_t)
+            ubg[self._r_ineq] = np.where(high, np.inf, self._r_high_t)
+            ref.args[1][nx + 1:] = np.concatenate([high, low])
+            start = time.perf_counter()
+            ref()
+            elapsed += time.perf_counter() - start
+            stats = ref.buf.stats()
+            iterations += stats["iter_count"]
+            if not stats["success"]:
+                break
+            later, lam = ref.res[0][self._later], ref.res[4][self._r_ineq] / sigma
+            wrong_high, wrong_low = high & ~(later >= self._r_high_v), low & ~(later <= self._r_low_v)
+            over_high, over_low = lam > cfg.slack_linear, lam < -cfg.slack_linear
+            if not (wrong_high.any() or wrong_low.any() or over_high.any() or over_low.any()):
+                success = bool(np.isfinite(ref.res[0]).all())
+                break
+            high, low = (high & ~wrong_high) | over_high, (low & ~wrong_low) | over_low
+        return self._reduced_solution(ref.res[0].copy(), float(ref.res[1][0] / sigma), success, "refine",
+                                      iterations, elapsed)
 
     @staticmethod
     def _merged(sol: Solution, earlier: list[Solution]) -> Solution:
@@ -564,27 +812,34 @@ class MPCTeacher:
         stats = pre.buf.stats()
         w = pre.res[0].copy()
         cost = float(pre.res[1][0])
-        nx, n, stride = self.plant.nx, self.config.horizon, self.plant.nx + self.plant.nu
-        body = w[: n * stride].reshape(n, stride)
-        states = np.concatenate([body[:, :nx], w[None, n * stride :]])
         # x_1..x_N in the box; NaN fails the comparison, so a non-finite trajectory never passes
         later = w[self._later]
         success = stats["success"] and cost == cost and bool(((later >= self._low_t) & (later <= self._high_t)).all())
+        nx, n = self.plant.nx, self.config.horizon
         if unbounded and success:
-            u = body[:, nx:]
+            u = w[: n * (nx + self.plant.nu)].reshape(n, -1)[:, nx:]
             success = bool(((u > self._u_low) & (u < self._u_high)).all())
-        stage = "unbounded" if unbounded else "presolve"
+        return self._reduced_solution(w, cost, success, "unbounded" if unbounded else "presolve",
+                                      stats["iter_count"], elapsed)
+
+    def _reduced_solution(self, w: np.ndarray, cost: float, success: bool, stage: str, iterations: int,
+                          elapsed: float) -> Solution:
+        """The Solution of a point ``w`` of the reduced problems (stages (x_k, u_k), then x_N)."""
+        nx, n, stride = self.plant.nx, self.config.horizon, self.plant.nx + self.plant.nu
+        body = w[: n * stride].reshape(n, stride)
+        states = np.concatenate([body[:, :nx], w[None, n * stride :]])
         return Solution(
             control=np.minimum(np.maximum(body[0, nx:], self._u_low), self._u_high), success=success,
             status="ok" if success else f"{self.config.solver}:{stage}",
-            iterations=stats["iter_count"], solve_time_s=elapsed, cost=cost,
+            iterations=int(iterations), solve_time_s=elapsed, cost=cost,
             solver=self.config.solver, states=states, controls=body[:, nx:], stage=stage,
         )
 
     def _solve_with(self, solver: str, p: ca.DM, w0: ca.DM, stage: str = "full",
                     lam: tuple[ca.DM, ca.DM] | None = None) -> Solution:
         """The full OCP by ``solver`` from ``w0``; ``p`` = (x0, objective scaling), ``lam`` initial
-        multipliers.  ``solver`` ``"polish"`` is IPOPT with the warm-start options."""
+        multipliers.  ``solver`` ``"polish"`` is IPOPT with the warm-start options, ``"ipopt_mu_*"``
+        IPOPT with a small ``mu_init`` (:meth:`resolve_from`)."""
         prob = self._full
         nlpsol = prob.solvers[solver]
         lam_x0, lam_g0 = lam if lam is not None else (prob.lam_x0, prob.lam_g0)
@@ -592,7 +847,8 @@ class MPCTeacher:
         out = nlpsol.call([w0, p, prob.lbx, prob.ubx, prob.lbg, prob.ubg, lam_x0, lam_g0])
         elapsed = time.perf_counter() - start
         stats = nlpsol.stats()
-        return self._full_solution("ipopt" if solver == "polish" else solver, np.array(out[0].nonzeros()),
+        name = "ipopt" if solver == "polish" or solver.startswith("ipopt_") else solver
+        return self._full_solution(name, np.array(out[0].nonzeros()),
                                    out[1].nonzeros()[0] / p.nonzeros()[-1], stats, elapsed, stage)
 
     def _full_solution(self, solver: str, w: np.ndarray, cost: float, stats: dict, elapsed: float,
@@ -612,35 +868,56 @@ class MPCTeacher:
             solver=solver, states=states, controls=controls, stage=stage,
         )
 
-    def resolve_from(self, x0: Sequence[float], solution: Solution, *, solver: str | None = None) -> Solution:
+    def resolve_from(self, x0: Sequence[float], solution: Solution, *, solver: str | None = None,
+                     mu_init: float | None = None) -> Solution:
         """Solve the full OCP again from another solution's trajectory (a local-optimum check).
 
         Not used for labels (those start from deterministic guesses only); used by tests and
         diagnostics to show that two different labels are two different local minima.
+
+        :param solver: the solver (default: the main one, with its steps 2-4).
+        :param mu_init: IPOPT's initial barrier parameter, its start barely moved off the bounds
+            (``bound_push`` = ``bound_frac`` = 1e-9).  By default IPOPT starts as from a guess
+            (``mu_init`` 0.1, push 1e-2), which can carry it from a shallow local minimum into
+            another one; 1e-6 makes the restart a check that the solution is a local minimum.
         """
+        from ampc.errors import AmpcError
+
         x0 = np.asarray(x0, dtype=float).reshape(self.plant.nx)
         solver = solver or self.config.solver
+        if mu_init is not None:
+            if solver != "ipopt" or not mu_init > 0:
+                raise AmpcError(f"mu_init applies to solver='ipopt' only and must be positive, got {solver!r}, {mu_init}")
+            name = f"ipopt_mu_{mu_init!r}"
+            if name not in self._full.solvers:
+                opts = self._solver_options("ipopt", self._full.equality)
+                opts["ipopt"].update(mu_init=mu_init, bound_push=1e-9, bound_frac=1e-9)
+                self._full.solvers[name] = ca.nlpsol("mpc_ipopt_restart", "ipopt", self._full.nlp, opts)
+            w0 = self._full_vector(solution.states, solution.controls)
+            return self._solve_with(name, ca.DM(np.append(x0, 1.0)), ca.DM(w0))
         if solver not in self._full.solvers:
             self._full.solvers[solver] = self._nlpsol(self._full, solver)
-        lo, hi = self.plant.state_low, self.plant.state_high
-        parts = []
-        for k in range(self.config.horizon):
-            nxt = solution.states[k + 1]
-            parts += [solution.states[k], solution.controls[k], np.maximum(0, np.maximum(nxt - hi, lo - nxt))]
-        parts.append(solution.states[-1])
-        w0 = ca.DM(np.concatenate(parts))
+        w0 = self._full_vector(solution.states, solution.controls)
         sigma = float(self._sigma(w0, x0)) if solver == "fatrop" else 1.0
-        return self._solve_with(solver, ca.DM(np.append(x0, sigma)), w0)
+        if solver == self.config.solver and self._refine:  # the main solver's steps 2-4
+            attempts: list[Solution] = []
+            sol = self._solve_main(x0, w0, np.append(x0, sigma), attempts)
+            return self._merged(sol, attempts)
+        return self._solve_with(solver, ca.DM(np.append(x0, sigma)), ca.DM(w0))
 
-    def cost(self, x0: Sequence[float], states: np.ndarray, controls: np.ndarray) -> float:
-        """The full OCP's objective of a trajectory (slacks at their optimal values)."""
+    def _full_vector(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+        """The full OCP's decision vector of a trajectory, slacks at their optimal values."""
         lo, hi = self.plant.state_low, self.plant.state_high
         parts = []
         for k in range(self.config.horizon):
             nxt = states[k + 1]
             parts += [states[k], controls[k], np.maximum(0, np.maximum(nxt - hi, lo - nxt))]
         parts.append(states[-1])
-        return float(self._cost(np.concatenate(parts), np.asarray(x0, dtype=float)))
+        return np.concatenate(parts)
+
+    def cost(self, x0: Sequence[float], states: np.ndarray, controls: np.ndarray) -> float:
+        """The full OCP's objective of a trajectory (slacks at their optimal values)."""
+        return float(self._cost(self._full_vector(states, controls), np.asarray(x0, dtype=float)))
 
     def solve(self, x0: Sequence[float]) -> Solution:
         """Solve the MPC from ``x0`` from every configured guess; keep the cheapest success."""
