@@ -103,6 +103,26 @@ def write_run_report(run: Path, config: ExperimentConfig, metrics: dict, extra_t
                         config_toml_text=config.to_toml(), metrics=tables, figures=_figures(run))
 
 
+def _run_data_config(path: Path, job: str, config: ExperimentConfig) -> dict:
+    """The config recorded in a run's own data set: ``config`` itself, or the one already recorded
+    in ``path`` when it is the same experiment (parsed, with defaults; the name aside), so that a
+    data set written before a defaulted key existed, or under another run name, resumes."""
+    from ampc.config import parse_config
+
+    wanted = {"job": job, "config": config.model_dump()}
+    manifest = path / "manifest.json"
+    if manifest.is_file():
+        recorded = json.loads(manifest.read_text()).get("config") or {}
+        try:
+            same = (recorded.get("job") == job
+                    and parse_config(recorded["config"]).model_copy(update={"name": config.name}) == config)
+        except (AmpcError, KeyError, TypeError, AttributeError):
+            same = False
+        if same:
+            return recorded
+    return wanted
+
+
 def _same_config(path: Path, config: ExperimentConfig) -> bool:
     """Whether the run's ``config.toml`` is ``config``: compared as parsed configs, so that a run
     written before a section or key with a default was added still matches (and resumes)."""
@@ -182,7 +202,7 @@ def _run_dagger(config, out, plant, teacher, train_config, executor, progress, s
     from ampc.learners.dagger import beta_schedule, dagger
 
     dc = config.dagger
-    dataset = Dataset.create(out / "data", plant, config={"job": "dagger", "config": config.model_dump()})
+    dataset = Dataset.create(out / "data", plant, config=_run_data_config(out / "data", "dagger", config))
     last = dc.iterations
 
     def on_iteration(i: int, policy: Policy, info: dict) -> None:
@@ -235,7 +255,7 @@ def _run_falsify(config, out, plant, teacher, train_config, executor, progress, 
     from ampc.learners.falsify import counterexample_guided, last_round
 
     fc = config.falsify
-    dataset = Dataset.create(out / "data", plant, config={"job": "falsify", "config": config.model_dump()})
+    dataset = Dataset.create(out / "data", plant, config=_run_data_config(out / "data", "falsify", config))
     it_dir = lambda i: out / "iterations" / f"it{i:02d}"  # noqa: E731
 
     def evaluate_round(i: int, policy: Policy) -> None:

@@ -86,3 +86,20 @@ def test_a_run_written_before_a_defaulted_section_existed_still_matches(tmp_path
     assert not _same_config(old, config)
     old.write_text("not toml [")
     assert not _same_config(old, config)
+
+
+def test_a_run_data_set_recorded_before_a_defaulted_key_or_under_another_name_resumes(tmp_path):
+    import json
+
+    from ampc.config import parse_config
+    from ampc.experiment import _run_data_config
+
+    config = parse_config({"name": "new-name", "learner": "dagger", "plant": "bicycle"})
+    old = config.model_dump()
+    old["name"] = "old-name"
+    del old["falsify"]  # as written before the [falsify] section existed
+    (tmp_path / "manifest.json").write_text(json.dumps({"config": {"job": "dagger", "config": old}}))
+    assert _run_data_config(tmp_path, "dagger", config) == {"job": "dagger", "config": old}
+    other = config.model_copy(update={"seed": 5})
+    assert _run_data_config(tmp_path, "dagger", other) == {"job": "dagger", "config": other.model_dump()}
+    assert _run_data_config(tmp_path, "falsify", config)["job"] == "falsify"
