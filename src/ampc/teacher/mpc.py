@@ -184,9 +184,8 @@ class MPCConfig:
         multipliers (step 4; default True).
     :param refine: with fatrop, stop the full OCP at ``refine_tol`` and finish with the refine step
         (step 3 of the module docstring; default True).  ``False`` is the teacher as it was before
-        the refine step: the full OCP to ``fatrop_tol``, then polish or fallback (the same labels
-        to 1e-6 on all but ~1 in 2,500 random states, where IPOPT's own answer moves by 1e-5
-        between its tolerances; slower where fatrop stalls).
+        the refine step: the full OCP to ``fatrop_tol``, then polish or fallback (the same first
+        controls to 1e-6 on 3,500 random inside and outside states; slower where fatrop stalls).
     :param refine_tol: fatrop's KKT tolerance on the full OCP before the refine step (default 1e-3:
         close enough to tell which bounds are active; 1e-4 takes about one more iteration and, as
         fewer paths get there within ``refine_max_iter``, sends more states to the fallback).
@@ -194,10 +193,10 @@ class MPCConfig:
         (default 15; it needs ~10 on most states).  If it does not reach ``refine_tol`` by then, the
         full OCP is solved again to ``fatrop_tol`` as without refine (then polish, fallback).  A
         longer path is one where fatrop's inertia corrections or line searches departed from
-        IPOPT's; the local minimum it then reaches is a different one more often (all the
-        differences from the labels without refine found on 2,500 random states came from paths of
-        19 or more iterations), and without refine fatrop would stall there and leave the label to
-        IPOPT.
+        IPOPT's; the local minimum it then reaches is a different one more often (without this
+        limit, the 4 of 2,700 random states whose labels differed from those without refine, by
+        other local minima, had paths of 19 or more iterations), and without refine fatrop often
+        stalls there and leaves the label to IPOPT.
     """
 
     horizon: int = 20
