@@ -123,6 +123,24 @@ def _run_data_config(path: Path, job: str, config: ExperimentConfig) -> dict:
     return wanted
 
 
+WALL_TIME = "wall_time.json"
+
+
+def add_wall_time(run: Path, seconds: float) -> None:
+    """Add one invocation's wall time to ``run/wall_time.json`` (a resumed run's total is the sum
+    over its invocations, so a rerun that only resumes does not pass for the run's cost)."""
+    path = Path(run) / WALL_TIME
+    record = json.loads(path.read_text()) if path.is_file() else {"seconds": 0.0, "invocations": 0}
+    record = {"seconds": round(record["seconds"] + seconds, 1), "invocations": record["invocations"] + 1}
+    atomic_write_text(path, json.dumps(record))
+
+
+def wall_time(run: Path) -> float | None:
+    """The run's total wall time over its invocations (``None`` if it never recorded one)."""
+    path = Path(run) / WALL_TIME
+    return json.loads(path.read_text())["seconds"] if path.is_file() else None
+
+
 def _same_config(path: Path, config: ExperimentConfig) -> bool:
     """Whether the run's ``config.toml`` is ``config``: compared as parsed configs, so that a run
     written before a section or key with a default was added still matches (and resumes)."""
@@ -195,6 +213,7 @@ def run_experiment(
     finally:
         if own_executor:
             executor.close()
+        add_wall_time(out, time.perf_counter() - started)
 
 
 def _run_dagger(config, out, plant, teacher, train_config, executor, progress, started) -> dict:

@@ -23,7 +23,7 @@ import numpy as np
 from ampc.config import ExperimentConfig, load_config
 from ampc.data.dataset import atomic_write_text
 from ampc.errors import AmpcError
-from ampc.experiment import run_experiment
+from ampc.experiment import run_experiment, wall_time
 from ampc.parallel import make_executor
 
 ORDER = ("bc-400k", "bc-800k", "bc-1400k", "perturbed-800k", "perturbed-1400k", "dagger")
@@ -101,7 +101,8 @@ def reproduce(out: str | Path, *, scale: str = "small", seeds: int = 3, only: li
             t0 = time.perf_counter()
             runs[cfg.name] = run_experiment(cfg, out / cfg.name, data_root=out / "data", executor=executor,
                                             progress=progress)
-            seconds[cfg.name] = round(time.perf_counter() - t0, 1)
+            # the run's own total over its invocations (a resumed run is not free)
+            seconds[cfg.name] = wall_time(out / cfg.name) or round(time.perf_counter() - t0, 1)
             atomic_write_text(out / "summary.json", json.dumps({"scale": scale, "seconds": seconds}, indent=2))
 
     # ---- table: every learner beside the MPC on the same evaluation states

@@ -57,6 +57,8 @@ def test_bc_end_to_end(tmp_path, tiny_config, cli, bicycle):
     cli("train", "--config", tiny_config("bc"), "--out", run, "--quiet")
     assert (run / "train_log.csv").stat().st_mtime_ns == stamp
     assert json.loads((run / "metrics.json").read_text()) == m
+    timing = json.loads((run / "wall_time.json").read_text())
+    assert timing["invocations"] == 1 and timing["seconds"] > 0  # the no-op rerun adds nothing
 
 
 def test_perturbed_end_to_end(tmp_path, tiny_config, cli, bicycle):
