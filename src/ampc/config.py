@@ -54,6 +54,9 @@ class MPCSection(_Section):
     fatrop_max_iter: int = Field(50, ge=1)
     presolve: bool = True
     polish: bool = True
+    refine: bool = True
+    refine_tol: float = Field(1e-3, gt=0)
+    refine_max_iter: int = Field(15, ge=1)
 
     def build(self):
         from ampc.teacher import MPCConfig
