@@ -204,7 +204,7 @@ def run_experiment(
 
         save(policy, out / "policy", dataset=trained_on, result=result)
         metrics = evaluate_policy(policy.act, plant, config, out, executor=executor, title=config.name)
-        metrics["run"] = {"seconds": round(time.perf_counter() - started, 1), "learner": config.learner,
+        metrics["run"] = {"seconds": round((wall_time(out) or 0.0) + time.perf_counter() - started, 1), "learner": config.learner,
                           "train_loss": result.train_loss, "val_loss": result.val_loss,
                           "labels": trained_on.rows}
         atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
@@ -242,7 +242,7 @@ def _run_dagger(config, out, plant, teacher, train_config, executor, progress, s
     metrics = _publish_final(out, last)
     per_iter = dagger_table(out)
     metrics["dagger"] = per_iter
-    metrics["run"] = {"seconds": round(time.perf_counter() - started, 1), "learner": "dagger", "labels": dataset.rows}
+    metrics["run"] = {"seconds": round((wall_time(out) or 0.0) + time.perf_counter() - started, 1), "learner": "dagger", "labels": dataset.rows}
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
     its = [r["iteration"] for r in per_iter]
     plot_rmse_by_iteration(its, {"inside": [r["rmse_inside"] for r in per_iter],
@@ -296,7 +296,7 @@ def _run_falsify(config, out, plant, teacher, train_config, executor, progress, 
     metrics = _publish_final(out, last)
     per_round = falsify_table(out)
     metrics["falsify"] = per_round
-    metrics["run"] = {"seconds": round(time.perf_counter() - started, 1), "learner": "falsify", "labels": dataset.rows,
+    metrics["run"] = {"seconds": round((wall_time(out) or 0.0) + time.perf_counter() - started, 1), "learner": "falsify", "labels": dataset.rows,
                       "last_round": last, "stopped_at": per_round[-1]["round"] if not per_round[-1]["trained"] else None}
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
     _merge_train_logs(out, last)

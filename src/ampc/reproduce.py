@@ -98,11 +98,10 @@ def reproduce(out: str | Path, *, scale: str = "small", seeds: int = 3, only: li
     configs = experiments(scale, seeds, only, variants)
     with make_executor(workers, backend, address) as executor:
         for cfg in configs:
-            t0 = time.perf_counter()
             runs[cfg.name] = run_experiment(cfg, out / cfg.name, data_root=out / "data", executor=executor,
                                             progress=progress)
             # the run's own total over its invocations (a resumed run is not free)
-            seconds[cfg.name] = wall_time(out / cfg.name) or round(time.perf_counter() - t0, 1)
+            seconds[cfg.name] = wall_time(out / cfg.name)  # None: a run from before wall_time.json
             atomic_write_text(out / "summary.json", json.dumps({"scale": scale, "seconds": seconds}, indent=2))
 
     # ---- table: every learner beside the MPC on the same evaluation states
