@@ -229,6 +229,17 @@ def train(
     console.print(f"report: {out / 'report.html'}")
 
 
+def _rows_table(title: str, rows: list[dict], columns: dict[str, str]) -> Table:
+    """A per-iteration (or per-round) table: ``columns`` maps row keys to headers."""
+    table = Table(title=title, title_justify="left")
+    for head in columns.values():
+        table.add_column(head, justify="right")
+    fmt = lambda v: "-" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)  # noqa: E731
+    for r in rows:
+        table.add_row(*(fmt(r[c]) for c in columns))
+    return table
+
+
 @app.command()
 def dagger(
     config: Optional[Path] = CONFIG,
@@ -240,14 +251,9 @@ def dagger(
 
     cfg = _load_experiment(config, "dagger")
     metrics = run_experiment(cfg, out, workers=workers, backend=backend, address=address, progress=not quiet)
-    table = Table(title="DAgger: control RMSE on the policy's own states", title_justify="left")
-    for col in ("iteration", "labels", "RMSE inside", "RMSE outside", "success inside", "success outside"):
-        table.add_column(col, justify="right")
-    fmt = lambda v: "-" if v is None else f"{v:.4g}"  # noqa: E731
-    for r in metrics["dagger"]:
-        table.add_row(str(r["iteration"]), str(r["labels"]), fmt(r["rmse_inside"]), fmt(r["rmse_outside"]),
-                      fmt(r["success_inside"]), fmt(r["success_outside"]))
-    console.print(table)
+    console.print(_rows_table("DAgger: control RMSE on the policy's own states", metrics["dagger"], {
+        "iteration": "iteration", "labels": "labels", "rmse_inside": "RMSE inside", "rmse_outside": "RMSE outside",
+        "success_inside": "success inside", "success_outside": "success outside"}))
     console.print(f"report: {out / 'report.html'}")
 
 
@@ -262,16 +268,10 @@ def falsify(
 
     cfg = _load_experiment(config, "falsify")
     metrics = run_experiment(cfg, out, workers=workers, backend=backend, address=address, progress=not quiet)
-    table = Table(title="Counterexample-guided learning: counterexamples found per round", title_justify="left")
-    cols = {"round": "round", "counterexamples": "found", "by_gradient": "by gradient", "labels_added": "labels +",
-            "labels": "labels", "rmse_inside": "RMSE in", "rmse_outside": "RMSE out", "success_inside": "success in",
-            "success_outside": "success out"}
-    for head in cols.values():
-        table.add_column(head, justify="right")
-    fmt = lambda v: "-" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)  # noqa: E731
-    for r in metrics["falsify"]:
-        table.add_row(*(fmt(r[c]) for c in cols))
-    console.print(table)
+    console.print(_rows_table("Counterexample-guided learning: counterexamples found per round", metrics["falsify"], {
+        "round": "round", "counterexamples": "found", "by_gradient": "by gradient", "labels_added": "labels +",
+        "labels": "labels", "rmse_inside": "RMSE in", "rmse_outside": "RMSE out", "success_inside": "success in",
+        "success_outside": "success out"}))
     stopped = metrics["run"]["stopped_at"]
     console.print(f"stopped at round {stopped}: the falsifier found no counterexample" if stopped is not None
                   else f"ran every round; the last policy (round {metrics['run']['last_round']}) is in {out / 'policy'}")

@@ -415,7 +415,9 @@ def load_run_policy(policy_path: str | Path, config: str | Path | None = None,
     from ampc.errors import AmpcError
 
     policy_path = Path(policy_path)
-    policy_dir = policy_path / "policy" if (policy_path / "policy" / "policy.json").exists() else policy_path
+    from ampc.export import resolve_policy_dir
+
+    policy_dir = resolve_policy_dir(policy_path)
     policy = load_policy(policy_dir)
     if config is None and (policy_path / "config.toml").exists():
         config = policy_path / "config.toml"
