@@ -195,13 +195,17 @@ def _load_experiment(config: Optional[Path], learner: Optional[str] = None):
 
 def _summary_table(metrics: dict, title: str) -> Table:
     table = Table(title=title, title_justify="left")
-    for col in ("region", "MPC success", "policy success", "RMSE (policy states)", "RMSE (MPC states)", "cost ratio (median)"):
+    for col in ("region", "MPC success", "policy success", "success bound", "RMSE (policy states)",
+                "RMSE (MPC states)", "cost ratio (median)"):
         table.add_column(col, justify="right")
     for region, pol in metrics.get("policy", {}).items():
         fmt = lambda v: "-" if v is None else f"{v:.4g}"  # noqa: E731
         table.add_row(region, fmt(metrics["mpc"][region]["success_rate"]), fmt(pol["success_rate"]),
+                      fmt(pol.get("success_upper_bound")),
                       fmt(pol["rmse_policy_states"]), fmt(pol["rmse_expert_states"]),
                       fmt((pol.get("cost_ratio") or {}).get("median")))
+    table.caption = ("success bound: share of starts that some control sequence holds in 1.05 x B "
+                     "(no controller succeeds more often; '-': not checked, e.g. outside starts)")
     return table
 
 

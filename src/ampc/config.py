@@ -209,6 +209,8 @@ class EvaluationSection(_Section):
     steps: int = Field(250, ge=1)
     seed: int = 0
     timing_samples: int = Field(200, ge=1)
+    holdable_horizon: int = Field(60, ge=0)
+    holdable_random_guesses: int = Field(24, ge=0)
 
     def build(self, workers: int | None = None):
         from ampc.evaluate import EvaluationConfig

@@ -24,6 +24,11 @@ class EvaluationConfig:
     :param diverged_scale: a state outside this multiple of B (or non-finite) counts as
         diverged and is not labelled.
     :param outer_scale: size of the outer box for ``outside`` starts, relative to B.
+    :param holdable_horizon: steps of the minimum-excursion problem that checks, for each region
+        whose starts lie in B, whether a start whose MPC episode failed could be held in 1.05 x B
+        by any controller (:mod:`ampc.evaluate.holdable`); 0 skips the check.
+    :param holdable_random_guesses: random control sequences that start that problem besides
+        the MPC's and the LQR law's trajectories.
     """
 
     episodes_inside: int = 200
@@ -35,6 +40,8 @@ class EvaluationConfig:
     label_chunk: int = 500
     diverged_scale: float = 10.0
     outer_scale: float = 1.5
+    holdable_horizon: int = 60
+    holdable_random_guesses: int = 24
 
     def __post_init__(self) -> None:
         from ampc.errors import AmpcError
@@ -47,6 +54,8 @@ class EvaluationConfig:
             raise AmpcError(f"steps must be at least 1, got {self.steps}")
         if self.timing_samples < 0 or self.label_chunk < 1:
             raise AmpcError("timing_samples must be >= 0 and label_chunk >= 1")
+        if self.holdable_horizon < 0 or self.holdable_random_guesses < 0:
+            raise AmpcError("holdable_horizon and holdable_random_guesses must be >= 0 (0 skips)")
 
     def episodes(self, region: str) -> int:
         """Number of episodes of ``region`` (``inside`` or ``outside``)."""

@@ -13,6 +13,7 @@ from ampc.evaluate.config import EvaluationConfig, evaluation_states
 from ampc.evaluate.metrics import (
     closed_loop_cost, control_rmse, diverged, episode_success, json_ready, summary, target_half_widths,
 )
+from ampc.evaluate.holdable import check_starts
 from ampc.evaluate.reference import label_states, mpc_reference
 from ampc.parallel import Executor, cached_teacher, make_executor
 from ampc.plants import Plant
@@ -135,6 +136,25 @@ def _policy_region(
     }
 
 
+def _holdable(plant: Plant, runs: dict[str, Rollout], target: np.ndarray, teacher: MPCTeacher,
+              config: EvaluationConfig, mpc_m: dict, pol_m: dict, fb_m: dict | None) -> None:
+    """Which starts any controller could hold (:mod:`ampc.evaluate.holdable`), and each
+    controller's success rate on those: the MPC's failures are told apart as the plant's or its own."""
+    ref = runs["mpc"]
+    mpc_ok = episode_success(plant, ref.states, target)
+    check = check_starts(plant, ref.states, ref.controls, mpc_ok, gain=np.array(teacher.K),
+                         horizon=config.holdable_horizon, random_guesses=config.holdable_random_guesses,
+                         seed=config.seed)
+    holdable = np.array(check.pop("holdable"), dtype=bool)
+    mpc_m["holdable"] = check
+    rate = lambda ro: float(np.mean(episode_success(plant, ro.states, target)[holdable])) if holdable.any() else None  # noqa: E731
+    mpc_m["success_rate_holdable"] = rate(ref)
+    pol_m["success_rate_holdable"] = rate(runs["policy"])
+    pol_m["success_upper_bound"] = check["success_upper_bound"]
+    if fb_m is not None:
+        fb_m["success_rate_holdable"] = rate(runs["policy_with_fallback"])
+
+
 def fallback_labeller(plant: Plant, mpc_config: MPCConfig, executor: Executor) -> Callable[[np.ndarray], Labels]:
     """MPC labels of a safety monitor's fallback rows, split over the executor's workers."""
     def label(states: np.ndarray) -> Labels:
@@ -251,6 +271,9 @@ def evaluate(
                 rollouts[region]["policy_with_fallback"] = run.rollout
                 fb_m[region] = {**_closed_loop(plant, ref, run.rollout, target, teacher, config.diverged_scale),
                                 **run.summary()}
+            if config.holdable_horizon > 0 and len(x0) and np.all(plant.in_box(x0)):
+                _holdable(simulator or plant, rollouts[region], target, teacher, config,
+                          mpc_m[region], pol_m[region], fb_m.get(region))
     finally:
         if own:
             executor.close()

@@ -70,10 +70,15 @@ def metrics_tables(metrics: dict) -> list[Table]:
     pol = lambda r, *k: _get(metrics, "policy", r, *k)  # noqa: E731
     names = list(_get(metrics, "policy", regions[0], "state_rmse") or {}) if regions else []
     tables: list[Table] = [
-        ("Success rate (policy beside the MPC on the same initial states)",
-         ["region", "episodes", "MPC", "policy", "policy diverged"],
+        ("Success rate (policy beside the MPC on the same initial states; 'upper bound': the share "
+         "of starts from which some control sequence stays in 1.05 x B, which no controller can beat; "
+         "'on holdable': the rate over those starts; '-' where not checked)",
+         ["region", "episodes", "MPC", "policy", "policy diverged", "upper bound", "MPC on holdable",
+          "policy on holdable"],
          [[r, pol(r, "episodes"), _get(metrics, "mpc", r, "success_rate"), pol(r, "success_rate"),
-           pol(r, "diverged_rate")] for r in regions]),
+           pol(r, "diverged_rate"), pol(r, "success_upper_bound"),
+           _get(metrics, "mpc", r, "success_rate_holdable"), pol(r, "success_rate_holdable")]
+          for r in regions]),
         ("Control RMSE (report's formula) and state RMSE against the MPC trajectory",
          ["region", "rmse_policy_states", "rmse_expert_states", "without worst 1%"]
          + [f"state_rmse {n}" for n in names],
