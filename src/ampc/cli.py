@@ -320,6 +320,7 @@ def validate(
     seed: int = typer.Option(0, "--seed", help="Seed of the initial states (a stream no learner or evaluation uses)."),
     steps: Optional[int] = typer.Option(None, "--steps", help="Steps per episode (default: the config's evaluation steps, 250)."),
     fallback: bool = typer.Option(False, "--fallback", help="Validate the policy with the MPC as fallback (ampc.safety)."),
+    holdable_horizon: Optional[int] = typer.Option(None, "--holdable-horizon", help="Steps of the check whether any controller could hold a failing inside start in 1.05x the box (default: the config's, 60; 0 skips)."),
     config: Optional[Path] = CONFIG,
     workers: Optional[int] = WORKERS, backend: str = BACKEND, address: Optional[str] = ADDRESS, quiet: bool = QUIET,
 ) -> None:
@@ -328,7 +329,7 @@ def validate(
 
     r = validate_run(policy, out, samples=samples, confidence=confidence, region=region, seed=seed, margin=margin,
                      fallback=fallback, steps=steps, config=config, workers=workers, backend=backend, address=address,
-                     progress=not quiet)
+                     progress=not quiet, holdable_horizon=holdable_horizon)
     table = Table(title=f"validation of {policy} ({r['region']}, {r['steps']} steps)", title_justify="left")
     table.add_column("quantity")
     table.add_column("value", justify="right")
@@ -336,6 +337,10 @@ def validate(
             ("confidence", f"{r['confidence']:g}"), ("Hoeffding lower bound", f"{r['hoeffding_lower_bound']:.4g}"),
             ("Clopper-Pearson lower bound", f"{r['clopper_pearson_lower_bound']:.4g}"),
             (f"samples needed for margin {r['margin']:g}", r["samples_needed"])]
+    if r.get("success_upper_bound") is not None:
+        rows += [("starts no controller can hold", r["unholdable"]),
+                 ("success upper bound (any controller)", f"{r['success_upper_bound']:.4g}"),
+                 ("success rate on holdable starts", f"{r['success_rate_holdable']:.4g}")]
     if r.get("fallback"):
         rows += [("MPC fallback rate (steps)", f"{r['fallback']['fallback_rate']:.4g}"),
                  ("episodes with fallback", r["fallback"]["episodes_with_fallback"])]

@@ -218,3 +218,42 @@ def test_cli_validates_a_saved_policy(tmp_path, bicycle):
             assert "fallback_steps" in failing.column_names and "safety monitor" in html
         else:
             assert v["successes"] < 8 and v["fallback"] is None and failing.num_rows > 0
+
+
+def _braking_bound(x0, horizon, dt=0.1, a=10.0, half=2.0):
+    """The double integrator's smallest position excursion over k = 1..H: no admissible control
+    keeps p_k below p0 + v0 t - a t^2 / 2 (or above p0 + v0 t + a t^2 / 2), and full braking
+    then holding attains it."""
+    t = dt * np.arange(1, horizon + 1)
+    worst = [max(np.max(p + v * t - a * t ** 2 / 2), -np.min(p + v * t + a * t ** 2 / 2)) / half
+             for p, v in ((x0[0], x0[1]), (x0[2], x0[3]))]
+    return max(worst)
+
+
+def test_validation_finds_the_starts_no_controller_holds():
+    """A zero policy on the double integrator fails every start; the check tells which of them
+    any controller would fail too, exactly as the braking bound says."""
+    import dataclasses
+
+    from ampc.plants import make_double_integrator
+
+    # |a| <= 2 instead of 10, so that a good share of the box's starts overshoot it
+    di = dataclasses.replace(make_double_integrator(), control_bounds=[[-2.0, 2.0], [-2.0, 2.0]])
+    horizon = 15
+    v = validate(lambda x: np.zeros((len(x), 2)), di, MPCConfig(), samples=40, seed=4, steps=30,
+                 executor=SerialExecutor(), holdable_horizon=horizon, holdable_random_guesses=2)
+    assert v.successes == 0
+    bound = np.array([_braking_bound(x, horizon, a=2.0) for x in v.initial_states])
+    assert np.any(bound > 1.1) and np.any(bound < 1.0)  # both kinds occur in the sample
+    clear = np.abs(bound - 1.05) > 1e-6
+    np.testing.assert_array_equal(v.holdable[clear], bound[clear] <= 1.05)
+    unheld = ~v.holdable
+    np.testing.assert_allclose(v.excursion[unheld], bound[unheld], atol=1e-6)
+    d = v.to_dict()
+    assert d["unholdable"] == int(unheld.sum()) and d["success_upper_bound"] == pytest.approx(1 - unheld.mean())
+    assert d["success_rate_holdable"] == 0.0
+    table = v.failing_table(di.state_names)
+    assert table.column("holdable").to_pylist() == v.holdable.tolist()
+    outside = validate(lambda x: np.zeros((len(x), 2)), di, MPCConfig(), samples=5, seed=4, steps=30,
+                       region="outside", executor=SerialExecutor())
+    assert outside.holdable is None and outside.to_dict()["success_upper_bound"] is None

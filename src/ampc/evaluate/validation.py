@@ -38,6 +38,7 @@ import ampc
 from ampc.data.sampling import REGIONS, sample_initial_states
 from ampc.errors import AmpcError
 from ampc.evaluate.evaluator import MPC, fallback_labeller
+from ampc.evaluate.holdable import check_starts
 from ampc.evaluate.metrics import episode_success, json_ready, target_half_widths
 from ampc.evaluate.reference import _rollout_task
 from ampc.jobs import progress_bar
@@ -179,6 +180,10 @@ class Validation:
     :ivar mpc_label_failures: MPC solves that did not converge (of the MPC's episodes, or of the
         fallback), or ``None`` for a policy alone.
     :ivar seconds: wall-clock time of the closed loops.
+    :ivar holdable: ``(N,)`` whether some control sequence holds the start in 1.05 x B (True where
+        the episode succeeded; :mod:`ampc.evaluate.holdable` for the failing ones), or ``None``
+        where not checked (outside starts, or ``holdable_horizon=0``).
+    :ivar excursion: ``(N,)`` the excursion found from each failing start (NaN elsewhere), or ``None``.
     """
 
     plant: str
@@ -195,6 +200,8 @@ class Validation:
     fallback: dict | None
     mpc_label_failures: int | None
     seconds: float
+    holdable: np.ndarray | None = None
+    excursion: np.ndarray | None = None
 
     @property
     def samples(self) -> int:
@@ -236,7 +243,15 @@ class Validation:
             "region": self.region, "seed": self.seed, "steps": self.steps, "plant": self.plant,
             "failures": self.failures_by_reason(), "fallback": self.fallback,
             "mpc_label_failures": self.mpc_label_failures, "seconds": round(self.seconds, 2),
+            **self._holdable_dict(),
         })
+
+    def _holdable_dict(self) -> dict:
+        if self.holdable is None:
+            return {"unholdable": None, "success_upper_bound": None, "success_rate_holdable": None}
+        held = np.asarray(self.holdable, dtype=bool)
+        return {"unholdable": int(np.sum(~held)), "success_upper_bound": float(np.mean(held)),
+                "success_rate_holdable": float(np.sum(self.success & held) / held.sum()) if held.any() else None}
 
     def failing_table(self, state_names: Sequence[str]):
         """The failing episodes as an Arrow table: ``episode``, the initial state, ``reason``,
@@ -252,6 +267,9 @@ class Validation:
             cols[f"final_{name}"] = pa.array(self.final_states[bad, j], type=pa.float64())
         if self.fallback_steps is not None:
             cols["fallback_steps"] = pa.array(self.fallback_steps[bad], type=pa.int64())
+        if self.holdable is not None:
+            cols["holdable"] = pa.array(np.asarray(self.holdable, dtype=bool)[bad], type=pa.bool_())
+            cols["excursion"] = pa.array(np.asarray(self.excursion, dtype=float)[bad], type=pa.float64())
         return pa.table(cols)
 
 
@@ -273,6 +291,8 @@ def validate(
     simulator: Plant | None = None,
     chunk_episodes: int | None = None,
     progress: bool = False,
+    holdable_horizon: int = 60,
+    holdable_random_guesses: int = 24,
 ) -> Validation:
     """Simulate ``samples`` closed-loop episodes from independent initial states and count successes.
 
@@ -294,6 +314,10 @@ def validate(
     :param chunk_episodes: episodes simulated together (the unit of progress); default 500 for a
         policy and enough chunks to keep every worker busy for the MPC.
     :param progress: show a Rich progress bar.
+    :param holdable_horizon: for ``inside`` starts, check from each failing start whether any
+        control sequence holds it in 1.05 x B over this many steps (:mod:`ampc.evaluate.holdable`):
+        the starts that none holds bound the success rate of every controller; 0 skips the check.
+    :param holdable_random_guesses: random control sequences that start that check.
     """
     is_mpc = isinstance(controller, str)
     if is_mpc and controller != MPC:
@@ -320,11 +344,21 @@ def validate(
     final = np.empty((samples, plant.nx))
     fb_steps = None if monitor is None else np.zeros(samples, dtype=np.int64)
     fb_reasons, label_failures = {}, 0
+    check = holdable_horizon > 0 and bool(np.all(plant.in_box(x0)))
+    holdable = np.ones(samples, dtype=bool) if check else None
+    excursion = np.full(samples, np.nan) if check else None
+    sim = simulator or plant
 
     def record(s: slice, ro: Rollout) -> None:
         success[s] = episode_success(plant, ro.states, target)
         reasons[s] = failure_reasons(plant, ro.states, target)
         final[s] = ro.states[:, -1]
+        if check:
+            found = check_starts(sim, ro.states, ro.controls, success[s], gain=np.array(teacher.K),
+                                 horizon=holdable_horizon, random_guesses=holdable_random_guesses, seed=seed)
+            holdable[s] = found["holdable"]
+            idx = np.arange(s.start, s.stop)[found["checked"]]
+            excursion[idx] = found["excursion"]
 
     started = time.perf_counter()
     try:
@@ -362,7 +396,8 @@ def validate(
     return Validation(plant=plant.name, region=region, seed=int(seed), steps=int(steps),
                       confidence=float(confidence), margin=float(margin), initial_states=x0, success=success,
                       reasons=reasons, final_states=final, fallback_steps=fb_steps, fallback=fallback,
-                      mpc_label_failures=label_failures if is_mpc or monitor is not None else None, seconds=seconds)
+                      mpc_label_failures=label_failures if is_mpc or monitor is not None else None, seconds=seconds,
+                      holdable=holdable, excursion=excursion)
 
 
 # ---------------------------------------------------------------------- files
@@ -379,6 +414,11 @@ def validation_tables(result: dict, failing: list[list[object]], state_names: Se
          [[result["margin"], result["samples_needed"], result["samples"], result["hoeffding_margin"]]]),
         ("Failing episodes by reason", ["reason", "episodes"], [[r, n] for r, n in result["failures"].items()]),
     ]
+    if result.get("success_upper_bound") is not None:
+        tables.insert(1, ("Starts that no controller can hold in 1.05 x B (minimum-excursion check of each "
+                          "failing start): every controller's success rate is at most the upper bound",
+                          ["unholdable starts", "success upper bound", "success rate on holdable starts"],
+                          [[result["unholdable"], result["success_upper_bound"], result["success_rate_holdable"]]]))
     fb = result.get("fallback")
     if fb:
         tables.append(("Policy with the MPC as fallback (safety monitor)",
@@ -388,7 +428,8 @@ def validation_tables(result: dict, failing: list[list[object]], state_names: Se
                         + list(fb["fallback_reasons"].values())]))
     if failing:
         tables.append((f"First {len(failing)} failing initial states (all in failing_states.parquet)",
-                       ["episode", *state_names, "reason"], failing))
+                       ["episode", *state_names, "reason"] + (["holdable", "excursion"] if len(failing[0]) > len(state_names) + 2 else []),
+                       failing))
     return tables
 
 
@@ -415,13 +456,20 @@ def write_validation(validation: Validation, out: str | Path, *, state_names: Se
     table = validation.failing_table(state_names)
     write_parquet(table, out / "failing_states.parquet")
     first = table.slice(0, 20).to_pylist()
-    failing = [[row["episode"], *(row[n] for n in state_names), row["reason"]] for row in first]
+    failing = [[row["episode"], *(row[n] for n in state_names), row["reason"]]
+               + ([row["holdable"], row["excursion"]] if "holdable" in row else []) for row in first]
     bound = result["hoeffding_lower_bound"]
+    held = ""
+    if result.get("success_upper_bound") is not None:
+        held = (" Of the failing starts, {u} cannot be held in 1.05 x the box by any control sequence found "
+                "(minimum-excursion check), so no controller exceeds a success rate of {ub:.4g} on these "
+                "starts; on the others this controller succeeds at {sh:.4g}.").format(
+                    u=result["unholdable"], ub=result["success_upper_bound"], sh=result["success_rate_holdable"])
     note = ("<p>With confidence {c:g}, the probability that an initial state drawn uniformly from the "
             "<b>{r}</b> region leads to a successful episode of {t} steps is at least {b:.4g} (Hoeffding; "
             "Clopper-Pearson: {cp:.4g}). The bound concerns the simulated closed loop and this sampling "
-            "distribution only.</p>").format(c=result["confidence"], r=result["region"], t=result["steps"],
-                                             b=bound, cp=result["clopper_pearson_lower_bound"])
+            "distribution only.{h}</p>").format(c=result["confidence"], r=result["region"], t=result["steps"],
+                                                b=bound, cp=result["clopper_pearson_lower_bound"], h=held)
     write_report(out, title=title, config_toml_text=config_toml_text,
                  metrics=validation_tables(result, failing, state_names), figures=[], extra_html=note)
     return result
@@ -431,7 +479,7 @@ def validate_run(
     policy: str | Path, out: str | Path, *, samples: int, confidence: float = 0.99, region: str = "inside",
     seed: int = 0, margin: float = 0.01, fallback: bool = False, steps: int | None = None,
     config: str | Path | None = None, workers: int | None = None, backend: str = "local",
-    address: str | None = None, progress: bool = False,
+    address: str | None = None, progress: bool = False, holdable_horizon: int | None = None,
 ) -> dict:
     """Validate a saved policy (or the MPC) and write the validation files into ``out``.
 
@@ -449,6 +497,8 @@ def validate_run(
     :param backend: ``local`` or ``ray``.
     :param address: Ray cluster address.
     :param progress: show a Rich progress bar.
+    :param holdable_horizon: steps of the check of failing inside starts (0 skips it; default the
+        config's ``[evaluation] holdable_horizon``, see :func:`validate`).
     :returns: the ``validation.json`` dict.
     """
     # Cheap checks first, before torch is imported, a policy loaded or a worker started.
@@ -460,6 +510,8 @@ def validate_run(
         raise AmpcError(f"unknown region {region!r}: use inside or outside")
     if steps is not None and steps < 1:
         raise AmpcError(f"steps must be at least 1, got {steps}")
+    if holdable_horizon is not None and holdable_horizon < 0:
+        raise AmpcError(f"holdable horizon must be >= 0 (0 skips the check), got {holdable_horizon}")
     if str(policy) == MPC and fallback:
         raise AmpcError("the MPC fallback wraps a policy; the MPC itself needs none (drop --fallback)")
     from ampc.config import ExperimentConfig, load_config
@@ -481,7 +533,10 @@ def validate_run(
     with make_executor(workers, backend, address) as executor:
         result = validate(controller, plant, mpc_config, samples=samples, confidence=confidence, region=region,
                           seed=seed, steps=steps if steps is not None else cfg.evaluation.steps, margin=margin,
-                          safety=SafetyConfig() if fallback else None, executor=executor, progress=progress)
+                          safety=SafetyConfig() if fallback else None, executor=executor, progress=progress,
+                          holdable_horizon=(cfg.evaluation.holdable_horizon if holdable_horizon is None
+                                            else holdable_horizon),
+                          holdable_random_guesses=cfg.evaluation.holdable_random_guesses)
     provenance = {"policy": policy_info, "mpc_config": asdict(mpc_config), "ampc": ampc.__version__,
                   "experiment": cfg.name}
     what = "the MPC" if str(policy) == MPC else f"{cfg.name}{' with MPC fallback' if fallback else ''}"
