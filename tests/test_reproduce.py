@@ -24,3 +24,9 @@ def test_reproduce_small_writes_one_report_with_table1(tmp_path):
     # every learner was evaluated on the same initial states as the MPC
     mpc_success = {name: row["MPC success in"] for name, row in summary["learners"].items()}
     assert len(set(mpc_success.values())) == 1
+    # the ceiling of every success rate inside: no controller, the MPC included, exceeds it
+    for name, row in summary["learners"].items():
+        assert row["MPC success in"] <= row["bound in"] <= 1.0
+        assert row["policy success in"] <= row["bound in"]
+    assert set(summary["success_upper_bound_inside"]) == set(summary["learners"])
+    assert "no controller" in html

@@ -88,7 +88,8 @@ def reproduce(out: str | Path, *, scale: str = "small", seeds: int = 3, only: li
     """Run the experiments into ``out/<name>/`` and write ``out/report.html`` and ``out/summary.json``."""
     from rich.table import Table
 
-    from ampc.evaluate import REPORT_TABLE1, plot_rmse_by_iteration, write_report
+    from ampc.evaluate import REPORT_TABLE1, plot_rmse_by_iteration, success_upper_bound, write_report
+    from ampc.plants import load_plant
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -103,20 +104,32 @@ def reproduce(out: str | Path, *, scale: str = "small", seeds: int = 3, only: li
             # the run's own total over its invocations (a resumed run is not free)
             seconds[cfg.name] = wall_time(out / cfg.name)  # None: a run from before wall_time.json
             atomic_write_text(out / "summary.json", json.dumps({"scale": scale, "seconds": seconds}, indent=2))
+        # ---- the inside starts no controller can hold: the ceiling of every success rate inside
+        # (one check per teacher and evaluation; runs evaluated before the check existed lack it)
+        bounds: dict[str, dict] = {}
+        for cfg in configs:
+            key = repr((cfg.plant, cfg.mpc, cfg.evaluation))
+            if key not in bounds and cfg.evaluation.episodes_inside > 0:
+                bounds[key] = success_upper_bound(load_plant(cfg.plant), cfg.mpc.build(),
+                                                  cfg.evaluation.build(workers), executor=executor)
+    bound_of = {cfg.name: bounds.get(repr((cfg.plant, cfg.mpc, cfg.evaluation))) for cfg in configs}
 
     # ---- table: every learner beside the MPC on the same evaluation states
     rows = []
     fmt = lambda v: None if v is None else round(float(v), 4)  # noqa: E731
     for name, m in runs.items():
         pol, mpc = m["policy"], m["mpc"]
-        rows.append([name, m["run"].get("labels"),
+        bound = (bound_of.get(name) or {}).get("success_upper_bound")
+        rows.append([name, m["run"].get("labels"), fmt(bound),
                      fmt(mpc.get("inside", {}).get("success_rate")), fmt(pol.get("inside", {}).get("success_rate")),
                      fmt(mpc.get("outside", {}).get("success_rate")), fmt(pol.get("outside", {}).get("success_rate")),
                      fmt(pol.get("inside", {}).get("rmse_policy_states")), fmt(pol.get("outside", {}).get("rmse_policy_states")),
                      fmt((pol.get("inside", {}).get("cost_ratio") or {}).get("median")),
                      seconds[name]])
-    learners_table = ("Every learner beside the MPC, on the same evaluation states",
-                      ["experiment", "labels", "MPC success in", "policy success in", "MPC success out",
+    learners_table = ("Every learner beside the MPC, on the same evaluation states ('bound in': the share "
+                      "of inside starts that some control sequence holds in 1.05 x B; no controller's success "
+                      "rate inside can exceed it)",
+                      ["experiment", "labels", "bound in", "MPC success in", "policy success in", "MPC success out",
                        "policy success out", "RMSE in", "RMSE out", "cost ratio in (median)", "wall s"], rows)
 
     # ---- tables: DAgger RMSE per iteration, mean and spread over seeds, beside Table 1
@@ -172,7 +185,8 @@ def reproduce(out: str | Path, *, scale: str = "small", seeds: int = 3, only: li
     claims_html = _claims_html(runs, dagger_summary)
     summary = {"scale": scale, "seeds": seeds, "seconds": seconds, "total_seconds": total,
                "learners": {r[0]: dict(zip(learners_table[1][1:], r[1:])) for r in rows}, "dagger": dagger_summary,
-               "dagger_variants": {g: v for g, v in dagger_groups.items() if g != "dagger"}, "falsify": falsify_runs}
+               "dagger_variants": {g: v for g, v in dagger_groups.items() if g != "dagger"}, "falsify": falsify_runs,
+               "success_upper_bound_inside": bound_of}
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     config_text = "\n".join(f"# {c.name}\n{c.to_toml()}" for c in configs)
     report = write_report(out, title=f"ampc reproduce --scale {scale}: the report's experiments",

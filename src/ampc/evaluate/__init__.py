@@ -6,7 +6,7 @@ policy from the same seeded initial states and returns the ``metrics.json`` dict
 """
 
 from ampc.evaluate.config import EvaluationConfig, evaluation_states
-from ampc.evaluate.evaluator import MPC, Evaluation, clipped_lqr_act, evaluate
+from ampc.evaluate.evaluator import MPC, Evaluation, clipped_lqr_act, evaluate, success_upper_bound
 from ampc.evaluate.metrics import (
     closed_loop_cost, control_rmse, diverged, episode_success, json_ready, summary, target_half_widths,
 )
@@ -21,5 +21,6 @@ __all__ = [
     "clipped_lqr_act", "control_rmse", "default_cache_dir", "diverged", "episode_success",
     "evaluate", "evaluation_states", "json_ready", "label_states", "load_rollout",
     "metrics_tables", "mpc_reference", "plot_rmse_by_iteration", "plot_state_comparison",
-    "reference_key", "save_rollout", "summary", "table_html", "target_half_widths", "write_report",
+    "reference_key", "save_rollout", "success_upper_bound", "summary", "table_html", "target_half_widths",
+    "write_report",
 ]

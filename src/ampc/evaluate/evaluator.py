@@ -155,6 +155,38 @@ def _holdable(plant: Plant, runs: dict[str, Rollout], target: np.ndarray, teache
         fb_m["success_rate_holdable"] = rate(runs["policy_with_fallback"])
 
 
+def success_upper_bound(
+    plant: Plant, mpc_config: MPCConfig, config: EvaluationConfig | None = None, *, region: str = "inside",
+    executor: Executor | None = None, cache_dir: str | Path | None = None, simulator: Plant | None = None,
+    target_set: Sequence[float] | None = None,
+) -> dict:
+    """The share of an evaluation's starts (of a region inside B) that some controller could hold.
+
+    The MPC's reference from those starts (from the cache when it was computed before) shows the
+    holdable ones; each start it fails is checked with :func:`ampc.evaluate.holdable.check_starts`.
+    No controller succeeds on more of these starts than ``success_upper_bound``.
+
+    :returns: the check's dict (``unholdable``, ``checked``, ``excursion``, ``success_upper_bound``,
+        settings) with ``mpc_success_rate`` and ``episodes``.
+    """
+    config = config or EvaluationConfig()
+    x0 = evaluation_states(plant, config)[region]
+    own = executor is None
+    executor = executor or make_executor(config.workers)
+    try:
+        ref = mpc_reference(plant, mpc_config, x0, config.steps, executor, cache_dir=cache_dir, simulator=simulator)
+    finally:
+        if own:
+            executor.close()
+    sim = simulator or plant
+    ok = episode_success(sim, ref.states, target_half_widths(plant, target_set))
+    check = check_starts(sim, ref.states, ref.controls, ok, gain=np.array(cached_teacher(plant, mpc_config).K),
+                         horizon=config.holdable_horizon or 60, random_guesses=config.holdable_random_guesses,
+                         seed=config.seed)
+    check.pop("holdable")
+    return {**check, "mpc_success_rate": float(np.mean(ok)), "episodes": int(len(ok))}
+
+
 def fallback_labeller(plant: Plant, mpc_config: MPCConfig, executor: Executor) -> Callable[[np.ndarray], Labels]:
     """MPC labels of a safety monitor's fallback rows, split over the executor's workers."""
     def label(states: np.ndarray) -> Labels:
