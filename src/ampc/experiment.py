@@ -63,18 +63,20 @@ def new_policy_factory(plant: Plant, config: ExperimentConfig):
     return make
 
 
-def evaluate_policy(policy_act, plant: Plant, config: ExperimentConfig, out: Path, *, executor: Executor,
+def evaluate_policy(policy, plant: Plant, config: ExperimentConfig, out: Path, *, executor: Executor,
                     title: str, plots: bool = True, safety=None) -> dict:
     """Evaluate with the one evaluator, write ``metrics.json`` and the state plots into ``out``.
 
+    ``policy`` is a :class:`~ampc.policy.Policy` (its batch-1 latency is timed on the NumPy
+    runtime of its weights, what a controller loop runs), a batch controller, or ``"mpc"``.
     ``safety`` (a :class:`ampc.safety.SafetyConfig`) also evaluates the policy with the MPC as fallback.
     """
     from ampc.evaluate import evaluate, json_ready, plot_state_comparison
 
     out.mkdir(parents=True, exist_ok=True)
-    # time the deployment runtime of a PyTorch policy's weights (what a controller loop runs)
-    owner = getattr(policy_act, "__self__", None)
-    timing_act = numpy_runtime(owner).act if isinstance(owner, Policy) else None
+    policy_act, timing_act = policy, None
+    if isinstance(policy, Policy):
+        policy_act, timing_act = policy.act, numpy_runtime(policy).act
     ev = evaluate(policy_act, plant, config.mpc.build(), config.evaluation.build(executor.workers), executor=executor,
                   safety=safety, timing_act=timing_act)
     metrics = json_ready(dict(ev))
@@ -203,7 +205,7 @@ def run_experiment(
         from ampc.learners.common import save
 
         save(policy, out / "policy", dataset=trained_on, result=result)
-        metrics = evaluate_policy(policy.act, plant, config, out, executor=executor, title=config.name)
+        metrics = evaluate_policy(policy, plant, config, out, executor=executor, title=config.name)
         metrics["run"] = {"seconds": round((wall_time(out) or 0.0) + time.perf_counter() - started, 1), "learner": config.learner,
                           "train_loss": result.train_loss, "val_loss": result.val_loss,
                           "labels": trained_on.rows}
@@ -227,7 +229,7 @@ def _run_dagger(config, out, plant, teacher, train_config, executor, progress, s
     def on_iteration(i: int, policy: Policy, info: dict) -> None:
         if i % dc.evaluate_every == 0 or i == last:
             it = out / "iterations" / f"it{i:02d}"
-            evaluate_policy(policy.act, plant, config, it, executor=executor, title=f"{config.name} iteration {i}",
+            evaluate_policy(policy, plant, config, it, executor=executor, title=f"{config.name} iteration {i}",
                             plots=i in (0, last // 2, last))
 
     policy = dagger(
@@ -278,7 +280,7 @@ def _run_falsify(config, out, plant, teacher, train_config, executor, progress, 
     it_dir = lambda i: out / "iterations" / f"it{i:02d}"  # noqa: E731
 
     def evaluate_round(i: int, policy: Policy) -> None:
-        evaluate_policy(policy.act, plant, config, it_dir(i), executor=executor, title=f"{config.name} round {i}")
+        evaluate_policy(policy, plant, config, it_dir(i), executor=executor, title=f"{config.name} round {i}")
 
     counterexample_guided(
         plant=plant, teacher=teacher, dataset=dataset, new_policy=new_policy_factory(plant, config),
@@ -393,7 +395,7 @@ def train_on_dataset(config: ExperimentConfig, data: str | Path, out: str | Path
     result = fit(policy, split, config.train.build(config.seed), log_path=out / "train_log.csv", progress=progress)
     save(policy, out / "policy", dataset=dataset, result=result)
     with make_executor(workers, backend, address) as executor:
-        metrics = evaluate_policy(policy.act, plant, config, out, executor=executor, title=config.name)
+        metrics = evaluate_policy(policy, plant, config, out, executor=executor, title=config.name)
     metrics["run"] = {"learner": "bc", "train_loss": result.train_loss, "val_loss": result.val_loss,
                       "labels": dataset.rows, "data": str(data)}
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
@@ -440,7 +442,7 @@ def evaluate_run(policy_path: str | Path, out: str | Path, *, config: str | Path
     policy, _, cfg, plant = load_run_policy(policy_path, config, evaluation)
     out = Path(out)
     with make_executor(workers, backend, address) as executor:
-        metrics = evaluate_policy(policy.act, plant, cfg, out, executor=executor, title=f"{cfg.name} (evaluation)",
+        metrics = evaluate_policy(policy, plant, cfg, out, executor=executor, title=f"{cfg.name} (evaluation)",
                                   safety=safety)
     atomic_write_text(out / "config.toml", cfg.to_toml())
     write_run_report(out, cfg, metrics)
