@@ -28,7 +28,7 @@ from ampc.parallel import make_executor
 
 ORDER = ("bc-400k", "bc-800k", "bc-1400k", "perturbed-800k", "perturbed-1400k", "dagger")
 #: Variants beyond the report (configs/variants/), run with ``--variants`` beside the report's own.
-VARIANTS = ("dagger-outside-20ep", "dagger-mixed-short", "dagger-mixed-short-2guess", "falsify")
+VARIANTS = ("dagger-outside-20ep", "dagger-mixed-short", "falsify")
 REPORT_CLAIMS = {
     "bc": "BC is near-perfect inside the bounds and fails outside them; more BC data does not fix that.",
     "perturbed": "Gaussian perturbation helps outside the bounds but oscillates and fails to converge.",
