@@ -213,6 +213,21 @@ def _compile_in_child(queue):
 
 
 @pytest.mark.skipif(teacher_jit.find_compiler() is None, reason="no C compiler")
+def test_compiled_ipopt_fallback_and_polish_give_identical_labels(bicycle):
+    """IPOPT's fallback and polish evaluate the full OCP's functions from a compiled library too:
+    the same numbers as CasADi's virtual machine, bit for bit (on states that need both)."""
+    states = sample_initial_states(bicycle, 20, "outside", np.random.default_rng(41))
+    compiled, interpreted = MPCTeacher(bicycle), MPCTeacher(bicycle, MPCConfig(jit=False))
+    assert compiled._ipopt_library in map(str, compiled.libraries) and interpreted._ipopt_library is None
+    a, b = [compiled.solve(x) for x in states], [interpreted.solve(x) for x in states]
+    assert {"fallback", "polish"} <= {s.stage for s in a}
+    for sa, sb in zip(a, b):
+        assert sa.stage == sb.stage and sa.iterations == sb.iterations and sa.solver == sb.solver
+        np.testing.assert_array_equal(sa.control, sb.control)
+        np.testing.assert_array_equal(sa.states, sb.states)
+
+
+@pytest.mark.skipif(teacher_jit.find_compiler() is None, reason="no C compiler")
 def test_compile_cache_is_shared_atomic_and_keyed_by_source(tmp_path, monkeypatch):
     monkeypatch.setenv("AMPC_CACHE_DIR", str(tmp_path))
     ctx = mp.get_context("fork")

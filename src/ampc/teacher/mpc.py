@@ -458,8 +458,12 @@ class MPCTeacher:
             self._refine_start = self._refine_start_function(cost1 + penalty, w1v, p2)
             guesses.append(self._refine_start)
 
-        # Main solver (compiled when jit allows) and fallback (CasADi's VM: seldom used).
+        # Main solver and IPOPT's fallback and polish (compiled when jit allows: IPOPT's ~45
+        # iterations of a fallback take ~16% less time with the compiled functions, same numbers);
+        # a sqpmethod fallback runs on CasADi's VM.
+        self._polish = cfg.polish and cfg.solver == "fatrop"
         self.compiled = False
+        self._ipopt_library: str | None = None
         use_jit = cfg.jit is not False and (_jit.find_compiler() is not None or cfg.jit)
         if use_jit:
             self.compiled = self._build_compiled(cfg.solver, guesses)
@@ -469,10 +473,10 @@ class MPCTeacher:
             if self._refine:
                 self._loose = self._nlpsol(self._full, cfg.solver, kind="loose")
         if cfg.fallback is not None and cfg.fallback != cfg.solver:
-            self._full.solvers[cfg.fallback] = self._nlpsol(self._full, cfg.fallback)
-        self._polish = cfg.polish and cfg.solver == "fatrop"
+            library = self._ipopt_library if cfg.fallback == "ipopt" else None
+            self._full.solvers[cfg.fallback] = self._nlpsol(self._full, cfg.fallback, library)
         if self._polish:
-            self._full.solvers["polish"] = self._nlpsol(self._full, "polish")
+            self._full.solvers["polish"] = self._nlpsol(self._full, "polish", self._ipopt_library)
         self._buffers()
 
     def _main_problems(self) -> list[_Problem]:
@@ -493,18 +497,20 @@ class MPCTeacher:
         if solver == "polish":
             opts = self._solver_options("ipopt", problem.equality)
             opts["ipopt"].update(POLISH_IPOPT_OPTIONS)
-            return ca.nlpsol(name, "ipopt", problem.nlp, opts)
-        opts = self._solver_options(solver, problem.equality, kind)
+            solver = "ipopt"
+        else:
+            opts = self._solver_options(solver, problem.equality, kind)
         if library is None:
             return ca.nlpsol(name, solver, problem.nlp, opts)
         opts.pop("expand", None)
         return ca.nlpsol(name, solver, library, opts)
 
     def _build_compiled(self, solver: str, guesses: list[ca.Function]) -> bool:
-        """Compile the main solver's NLP functions and the guesses once, cached on disk.
+        """Compile the main solver's NLP functions, IPOPT's on the full OCP (for the fallback and
+        the polish) and the guesses once, cached on disk.
 
-        One library per NLP and one for the guesses, so that teachers differing only in their
-        guesses share the (larger) NLP libraries."""
+        One library per NLP and solver and one for the guesses, so that teachers differing only in
+        their guesses share the (larger) NLP libraries."""
         problems = self._main_problems()
         # Each library is keyed by what its C source is generated from (the serialized NLP or
         # functions, and the nlpsol options), so a cached one loads without generating the source.
@@ -515,6 +521,16 @@ class MPCTeacher:
             options = self._solver_options(solver, problem.equality, self._kind(problem))
             jobs.append((["nlp", solver, repr(options), oracle.serialize()],
                          lambda problem=problem: [_jit.nlp_source(self._nlpsol(problem, solver))]))
+        # IPOPT's functions of the full OCP, for the fallback and the polish (one library for both:
+        # the functions do not depend on IPOPT's own options, the "ipopt" dict)
+        cfg = self.config
+        ipopt = solver != "ipopt" and (cfg.fallback == "ipopt" or self._polish)
+        if ipopt:
+            nlp = self._full.nlp
+            oracle = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
+            options = {k: v for k, v in self._solver_options("ipopt", self._full.equality).items() if k != "ipopt"}
+            jobs.append((["nlp", "ipopt", repr(options), oracle.serialize()],
+                         lambda: [_jit.nlp_source(self._nlpsol(self._full, "ipopt"))]))
         jobs.append((["functions", *(g.serialize() for g in guesses)],
                      lambda: [_jit.function_source(guesses, "guesses")]))
         tag = f"{self.plant.name}_{solver}"
@@ -537,6 +553,8 @@ class MPCTeacher:
         if self._refine:
             self._loose = self._nlpsol(self._full, solver, str(libraries[0]), kind="loose")
             self._refine_start = ca.external(self._refine_start.name(), str(libraries[-1]))
+        if ipopt:
+            self._ipopt_library = str(libraries[-2])
         self._guess = guess
         self.libraries = libraries
         return True
