@@ -188,7 +188,9 @@ class MPCConfig:
         controls to 1e-6 on 3,500 random inside and outside states; slower where fatrop stalls).
     :param refine_tol: fatrop's KKT tolerance on the full OCP before the refine step (default 1e-3:
         close enough to tell which bounds are active; 1e-4 takes about one more iteration and, as
-        fewer paths get there within ``refine_max_iter``, sends more states to the fallback).
+        fewer paths get there within ``refine_max_iter``, sends more states to the fallback; 1e-2
+        saves ~0.5 iterations and a few fallbacks but moved 2 of 6,200 random labels, by 5.8 and
+        8.1, to other local minima).
     :param refine_max_iter: fatrop's iteration limit on the full OCP before the refine step
         (default 15; it needs ~10 on most states).  If it does not reach ``refine_tol`` by then, the
         full OCP is solved again to ``fatrop_tol`` as without refine (then polish, fallback).  A
@@ -196,7 +198,12 @@ class MPCConfig:
         IPOPT's; the local minimum it then reaches is a different one more often (without this
         limit, the 4 of 2,700 random states whose labels differed from those without refine, by
         other local minima, had paths of 19 or more iterations), and without refine fatrop often
-        stalls there and leaves the label to IPOPT.
+        stalls there and leaves the label to IPOPT.  Raising it to ``fatrop_max_iter`` (50; the
+        second solve then skipped, as it would take the same path) would cut the fallbacks on
+        random outside states from 56 to 19 per 1,000, but measured against 15 it moved 9 of 6,200
+        random labels (0.15%; by 6e-4 to 8): states whose full OCP fatrop does not finish, so that
+        the label is IPOPT's fallback, while the longer path does reach ``refine_tol`` -- near
+        another local minimum.
     """
 
     horizon: int = 20
