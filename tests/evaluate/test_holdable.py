@@ -98,3 +98,17 @@ def test_evaluator_reports_the_upper_bound(di, tmp_path):
                                                             holdable_horizon=0),
                    states=starts, cache_dir=tmp_path)
     assert "holdable" not in off["mpc"]["inside"] and "success_upper_bound" not in off["policy"]["inside"]
+
+
+def test_success_upper_bound_of_the_bicycle_evaluation(tmp_path):
+    """The first 30 of the default inside evaluation starts hold start 23, which no controller keeps
+    in 1.05 x B: the ceiling is 29 / 30 and the MPC stays at or under it."""
+    from ampc.evaluate import success_upper_bound
+
+    cfg = EvaluationConfig(episodes_inside=30, episodes_outside=0, steps=60, workers=1, holdable_random_guesses=8)
+    first = evaluation_states(make_bicycle(), cfg)["inside"]
+    np.testing.assert_array_equal(first, evaluation_states(make_bicycle(), EvaluationConfig())["inside"][:30])
+    out = success_upper_bound(make_bicycle(), MPCConfig(), cfg, cache_dir=tmp_path)
+    assert out["unholdable"] == [23] and 23 in out["checked"]
+    assert out["success_upper_bound"] == pytest.approx(29 / 30)
+    assert out["mpc_success_rate"] <= out["success_upper_bound"] and out["episodes"] == 30
