@@ -128,19 +128,30 @@ def _run_data_config(path: Path, job: str, config: ExperimentConfig) -> dict:
 WALL_TIME = "wall_time.json"
 
 
-def add_wall_time(run: Path, seconds: float) -> None:
+def add_wall_time(run: Path, seconds: float, *, new_run: bool = True) -> None:
     """Add one invocation's wall time to ``run/wall_time.json`` (a resumed run's total is the sum
-    over its invocations, so a rerun that only resumes does not pass for the run's cost)."""
+    over its invocations, so a rerun that only resumes does not pass for the run's cost).
+
+    ``new_run`` says whether this invocation began the run.  A run resumed without a
+    ``wall_time.json`` (begun before runs recorded it) gets a record marked ``"complete": false``:
+    its earlier invocations' time is unknown."""
     path = Path(run) / WALL_TIME
-    record = json.loads(path.read_text()) if path.is_file() else {"seconds": 0.0, "invocations": 0}
-    record = {"seconds": round(record["seconds"] + seconds, 1), "invocations": record["invocations"] + 1}
+    if path.is_file():
+        record = json.loads(path.read_text())
+    else:
+        record = {"seconds": 0.0, "invocations": 0, "complete": bool(new_run)}
+    record = {**record, "seconds": round(record["seconds"] + seconds, 1), "invocations": record["invocations"] + 1}
     atomic_write_text(path, json.dumps(record))
 
 
 def wall_time(run: Path) -> float | None:
-    """The run's total wall time over its invocations (``None`` if it never recorded one)."""
+    """The run's total wall time over its invocations (``None`` if it never recorded one, or if
+    its record is incomplete: the run began before it recorded wall times)."""
     path = Path(run) / WALL_TIME
-    return json.loads(path.read_text())["seconds"] if path.is_file() else None
+    if not path.is_file():
+        return None
+    record = json.loads(path.read_text())
+    return record["seconds"] if record.get("complete", True) else None
 
 
 def _same_config(path: Path, config: ExperimentConfig) -> bool:
@@ -168,6 +179,7 @@ def run_experiment(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     config_path = out / "config.toml"
+    new_run = not config_path.exists()
     if config_path.exists() and not _same_config(config_path, config):
         raise AmpcError(f"{out} holds a run with another configuration; choose another --out")
     atomic_write_text(config_path, config.to_toml())
@@ -215,7 +227,7 @@ def run_experiment(
     finally:
         if own_executor:
             executor.close()
-        add_wall_time(out, time.perf_counter() - started)
+        add_wall_time(out, time.perf_counter() - started, new_run=new_run)
 
 
 def _run_dagger(config, out, plant, teacher, train_config, executor, progress, started) -> dict:
