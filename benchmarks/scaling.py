@@ -313,7 +313,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = parser(__doc__, "smoke run: 200 + 200 states, horizons 10 20, 20 states each; writes scaling-quick.json")
     p.add_argument("--states", type=int, default=3000, help="states per set for labels/s (default 3000)")
     p.add_argument("--steps", type=int, default=250, help="steps per closed-loop episode (default 250)")
-    p.add_argument("--chunk", type=int, default=100, help="states per labelling task (default 100)")
+    p.add_argument("--chunk", type=int, default=500,
+                   help="states per labelling task (default 500, the chunk of ampc's label jobs and of the evaluator)")
     p.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="local worker counts (default 1 2)")
     p.add_argument("--ray-workers", type=int, default=2, help="CPUs of the local Ray instance (default 2)")
     p.add_argument("--no-ray", dest="ray_workers", action="store_const", const=0, help="skip the Ray backend")

@@ -91,7 +91,7 @@ def collect(
 
 def label_states(
     plant: Plant, mpc_config: MPCConfig, states: np.ndarray, *, executor: Executor | None = None,
-    chunk_size: int = 200, progress: bool = False, description: str = "label",
+    chunk_size: int = 500, progress: bool = False, description: str = "label",
 ) -> Labels:
     """Labels of ``states`` in their order, computed in chunks on the executor (nothing written)."""
     executor = executor or SerialExecutor()
