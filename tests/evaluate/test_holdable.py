@@ -94,6 +94,12 @@ def test_evaluator_reports_the_upper_bound(di, tmp_path):
     assert pol["success_upper_bound"] == pytest.approx(2 / 3)
     assert mpc["success_rate_holdable"] == 1.0
     assert pol["success_rate_holdable"] == 0.0  # zero control never reaches the target
+    assert pol["failed_holdable_episodes"] == [1, 2] and mpc["failed_holdable_episodes"] == []
+    from ampc.evaluate import metrics_tables
+
+    caption, header, rows = metrics_tables(ev.metrics)[0]
+    cells = dict(zip(header, rows[0]))
+    assert cells["upper bound"] == pytest.approx(2 / 3) and cells["policy's failures on holdable starts"] == "1, 2"
     off = evaluate(zeros, di, MPCConfig(), EvaluationConfig(steps=40, workers=1, timing_samples=2,
                                                             holdable_horizon=0),
                    states=starts, cache_dir=tmp_path)

@@ -147,12 +147,17 @@ def _holdable(plant: Plant, runs: dict[str, Rollout], target: np.ndarray, teache
                          seed=config.seed)
     holdable = np.array(check.pop("holdable"), dtype=bool)
     mpc_m["holdable"] = check
-    rate = lambda ro: float(np.mean(episode_success(plant, ro.states, target)[holdable])) if holdable.any() else None  # noqa: E731
-    mpc_m["success_rate_holdable"] = rate(ref)
-    pol_m["success_rate_holdable"] = rate(runs["policy"])
+    def record(m: dict, ro: Rollout) -> None:
+        ok = episode_success(plant, ro.states, target)
+        m["success_rate_holdable"] = float(np.mean(ok[holdable])) if holdable.any() else None
+        # the controller's own failures: starts some control sequence holds (indices into the region)
+        m["failed_holdable_episodes"] = [int(i) for i in np.flatnonzero(holdable & ~ok)]
+
+    record(mpc_m, ref)
+    record(pol_m, runs["policy"])
     pol_m["success_upper_bound"] = check["success_upper_bound"]
     if fb_m is not None:
-        fb_m["success_rate_holdable"] = rate(runs["policy_with_fallback"])
+        record(fb_m, runs["policy_with_fallback"])
 
 
 def success_upper_bound(

@@ -64,6 +64,14 @@ def _get(d: dict, *keys: str) -> object:
     return d
 
 
+def _episodes(indices: list | None, shown: int = 10) -> str | None:
+    """A short list of episode indices for a table cell (``None`` where not checked)."""
+    if indices is None:
+        return None
+    head = ", ".join(str(i) for i in indices[:shown])
+    return head + (f" (+{len(indices) - shown} more)" if len(indices) > shown else "") if indices else "none"
+
+
 def metrics_tables(metrics: dict) -> list[Table]:
     """The standard tables of one ``metrics.json``: success, RMSEs, cost ratio and timing."""
     regions = [r for r in ("inside", "outside") if r in metrics.get("policy", {})]
@@ -74,10 +82,11 @@ def metrics_tables(metrics: dict) -> list[Table]:
          "of starts from which some control sequence stays in 1.05 x B, which no controller can beat; "
          "'on holdable': the rate over those starts; '-' where not checked)",
          ["region", "episodes", "MPC", "policy", "policy diverged", "upper bound", "MPC on holdable",
-          "policy on holdable"],
+          "policy on holdable", "policy's failures on holdable starts"],
          [[r, pol(r, "episodes"), _get(metrics, "mpc", r, "success_rate"), pol(r, "success_rate"),
            pol(r, "diverged_rate"), pol(r, "success_upper_bound"),
-           _get(metrics, "mpc", r, "success_rate_holdable"), pol(r, "success_rate_holdable")]
+           _get(metrics, "mpc", r, "success_rate_holdable"), pol(r, "success_rate_holdable"),
+           _episodes(pol(r, "failed_holdable_episodes"))]
           for r in regions]),
         ("Control RMSE (report's formula) and state RMSE against the MPC trajectory",
          ["region", "rmse_policy_states", "rmse_expert_states", "without worst 1%"]
