@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ampc.data.sampling import REGIONS, sample_initial_states
+from ampc.evaluate.holdable import DEFAULT_HORIZON, DEFAULT_RANDOM_GUESSES
 from ampc.plants import Plant
 
 
@@ -40,8 +41,8 @@ class EvaluationConfig:
     label_chunk: int = 500
     diverged_scale: float = 10.0
     outer_scale: float = 1.5
-    holdable_horizon: int = 60
-    holdable_random_guesses: int = 24
+    holdable_horizon: int = DEFAULT_HORIZON
+    holdable_random_guesses: int = DEFAULT_RANDOM_GUESSES
 
     def __post_init__(self) -> None:
         from ampc.errors import AmpcError

@@ -13,8 +13,8 @@ from ampc.evaluate.config import EvaluationConfig, evaluation_states
 from ampc.evaluate.metrics import (
     closed_loop_cost, control_rmse, diverged, episode_success, json_ready, summary, target_half_widths,
 )
-from ampc.evaluate.holdable import check_starts
-from ampc.evaluate.reference import label_states, mpc_reference
+from ampc.evaluate.holdable import DEFAULT_HORIZON, check_starts
+from ampc.evaluate.reference import label_states, mpc_reference, reference_key
 from ampc.parallel import Executor, cached_teacher, make_executor
 from ampc.plants import Plant
 from ampc.sim import Rollout, rollout
@@ -136,24 +136,43 @@ def _policy_region(
     }
 
 
-def _holdable(plant: Plant, runs: dict[str, Rollout], target: np.ndarray, teacher: MPCTeacher,
-              config: EvaluationConfig, mpc_m: dict, pol_m: dict, fb_m: dict | None) -> None:
+#: Results of :func:`_reference_holdable` in this process, by reference and check settings: the
+#: check depends only on the MPC reference, which every evaluation of a DAgger run (and reproduce's
+#: learner table) shares, so it is solved once per process, not once per evaluated policy.
+_HOLDABLE: dict[tuple, tuple[dict, np.ndarray]] = {}
+
+
+def _reference_holdable(plant: Plant, mpc_config: MPCConfig, x0: np.ndarray, ref: Rollout, target: np.ndarray,
+                        config: EvaluationConfig, simulator: Plant | None) -> tuple[dict, np.ndarray]:
+    """:func:`ampc.evaluate.holdable.check_starts` on the MPC reference ``ref`` from ``x0``: the
+    check's dict (without its mask) and the ``(n,)`` holdable mask."""
+    key = (reference_key(plant, mpc_config, x0, config.steps, simulator), target.tobytes(),
+           config.holdable_horizon or DEFAULT_HORIZON, config.holdable_random_guesses, config.seed)
+    if key not in _HOLDABLE:
+        sim = simulator or plant
+        ok = episode_success(sim, ref.states, target)
+        check = check_starts(sim, ref.states, ref.controls, ok, gain=np.array(cached_teacher(plant, mpc_config).K),
+                             horizon=key[2], random_guesses=config.holdable_random_guesses, seed=config.seed)
+        _HOLDABLE[key] = (check, np.array(check.pop("holdable"), dtype=bool))
+    check, holdable = _HOLDABLE[key]
+    return dict(check), holdable.copy()
+
+
+def _holdable(plant: Plant, mpc_config: MPCConfig, x0: np.ndarray, runs: dict[str, Rollout], target: np.ndarray,
+              config: EvaluationConfig, simulator: Plant | None, mpc_m: dict, pol_m: dict, fb_m: dict | None) -> None:
     """Which starts any controller could hold (:mod:`ampc.evaluate.holdable`), and each
     controller's success rate on those: the MPC's failures are told apart as the plant's or its own."""
-    ref = runs["mpc"]
-    mpc_ok = episode_success(plant, ref.states, target)
-    check = check_starts(plant, ref.states, ref.controls, mpc_ok, gain=np.array(teacher.K),
-                         horizon=config.holdable_horizon, random_guesses=config.holdable_random_guesses,
-                         seed=config.seed)
-    holdable = np.array(check.pop("holdable"), dtype=bool)
+    check, holdable = _reference_holdable(plant, mpc_config, x0, runs["mpc"], target, config, simulator)
     mpc_m["holdable"] = check
+    sim = simulator or plant
+
     def record(m: dict, ro: Rollout) -> None:
-        ok = episode_success(plant, ro.states, target)
+        ok = episode_success(sim, ro.states, target)
         m["success_rate_holdable"] = float(np.mean(ok[holdable])) if holdable.any() else None
         # the controller's own failures: starts some control sequence holds (indices into the region)
         m["failed_holdable_episodes"] = [int(i) for i in np.flatnonzero(holdable & ~ok)]
 
-    record(mpc_m, ref)
+    record(mpc_m, runs["mpc"])
     record(pol_m, runs["policy"])
     pol_m["success_upper_bound"] = check["success_upper_bound"]
     if fb_m is not None:
@@ -183,12 +202,9 @@ def success_upper_bound(
     finally:
         if own:
             executor.close()
-    sim = simulator or plant
-    ok = episode_success(sim, ref.states, target_half_widths(plant, target_set))
-    check = check_starts(sim, ref.states, ref.controls, ok, gain=np.array(cached_teacher(plant, mpc_config).K),
-                         horizon=config.holdable_horizon or 60, random_guesses=config.holdable_random_guesses,
-                         seed=config.seed)
-    check.pop("holdable")
+    target = target_half_widths(plant, target_set)
+    check, _ = _reference_holdable(plant, mpc_config, x0, ref, target, config, simulator)
+    ok = episode_success(simulator or plant, ref.states, target)
     return {**check, "mpc_success_rate": float(np.mean(ok)), "episodes": int(len(ok))}
 
 
@@ -309,7 +325,7 @@ def evaluate(
                 fb_m[region] = {**_closed_loop(plant, ref, run.rollout, target, teacher, config.diverged_scale),
                                 **run.summary()}
             if config.holdable_horizon > 0 and len(x0) and np.all(plant.in_box(x0)):
-                _holdable(simulator or plant, rollouts[region], target, teacher, config,
+                _holdable(plant, mpc_config, x0, rollouts[region], target, config, simulator,
                           mpc_m[region], pol_m[region], fb_m.get(region))
     finally:
         if own:

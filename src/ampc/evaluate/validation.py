@@ -38,7 +38,7 @@ import ampc
 from ampc.data.sampling import REGIONS, sample_initial_states
 from ampc.errors import AmpcError
 from ampc.evaluate.evaluator import MPC, fallback_labeller
-from ampc.evaluate.holdable import check_starts
+from ampc.evaluate.holdable import DEFAULT_HORIZON, DEFAULT_RANDOM_GUESSES, check_starts
 from ampc.evaluate.metrics import episode_success, json_ready, target_half_widths
 from ampc.evaluate.reference import _rollout_task
 from ampc.jobs import progress_bar
@@ -291,8 +291,8 @@ def validate(
     simulator: Plant | None = None,
     chunk_episodes: int | None = None,
     progress: bool = False,
-    holdable_horizon: int = 60,
-    holdable_random_guesses: int = 24,
+    holdable_horizon: int = DEFAULT_HORIZON,
+    holdable_random_guesses: int = DEFAULT_RANDOM_GUESSES,
 ) -> Validation:
     """Simulate ``samples`` closed-loop episodes from independent initial states and count successes.
 
