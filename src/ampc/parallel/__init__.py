@@ -21,7 +21,7 @@ _TEACHERS: dict[tuple, MPCTeacher] = {}
 
 
 def cached_teacher(plant: Plant, config: MPCConfig) -> MPCTeacher:
-    """This process's teacher for ``(plant, config)``, built on first use."""
+    """Deprecated shim (removed by the pipeline's move to Teacher objects)."""
     key = (plant.name, repr(plant.describe()), getattr(plant.dynamics, "__qualname__", ""), repr(config))
     teacher = _TEACHERS.get(key)
     if teacher is None:

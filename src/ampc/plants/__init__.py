@@ -7,7 +7,6 @@ imports ``mypkg.mymodule`` and calls ``make_plant()`` (or takes the attribute if
 
 from __future__ import annotations
 
-import importlib
 from typing import Callable
 
 from ampc.errors import PlantError
@@ -34,19 +33,40 @@ def load_plant(ref: str) -> Plant:
             f"unknown plant {ref!r}: use one of {', '.join(sorted(BUILTIN))} "
             "or an import path like mypkg.mymodule:make_plant"
         )
-    module_name, _, attr = ref.partition(":")
-    try:
-        module = importlib.import_module(module_name)
-    except Exception as exc:  # ImportError, or an error inside the user's module
-        raise PlantError(f"cannot import plant module {module_name!r}: {exc}") from None
-    try:
-        obj = getattr(module, attr)
-    except AttributeError:
-        raise PlantError(f"module {module_name!r} has no attribute {attr!r}") from None
-    plant = obj() if callable(obj) and not isinstance(obj, Plant) else obj
+    from ampc.imports import call_factory, import_object
+
+    obj = import_object(ref, what="plant", error=PlantError)
+    plant = obj if isinstance(obj, Plant) else call_factory(ref, obj, what="plant", error=PlantError)
     if not isinstance(plant, Plant):
         raise PlantError(f"{ref} gave a {type(plant).__name__}, not an ampc.plants.Plant")
+    return check_plant(plant, ref)
+
+
+def check_plant(plant: Plant, ref: str | None = None) -> Plant:
+    """``plant`` if its dynamics build and can be sent to worker processes; else one PlantError line.
+
+    Builds the discrete map once (an error inside the dynamics, such as a parameter name that
+    ``params`` lacks, surfaces here rather than in a worker) and pickles the plant (a lambda or
+    a function defined inside another cannot be sent to a worker).
+    """
+    import pickle
+
+    where = f"plant {plant.name!r}" + (f" ({ref})" if ref else "")
+    try:
+        plant.discrete
+    except KeyError as exc:
+        raise PlantError(f"{where}: its dynamics use parameter {exc} that its params {sorted(plant.params)} "
+                         "lack; add it to params or fix the name") from None
+    except Exception as exc:
+        raise PlantError(f"{where}: its dynamics do not build: {type(exc).__name__}: {exc}") from None
+    if plant.discrete.size1_out(0) != plant.nx:
+        raise PlantError(f"{where}: its dynamics return {plant.discrete.size1_out(0)} values for {plant.nx} states")
+    try:
+        pickle.dumps(plant)
+    except Exception as exc:
+        raise PlantError(f"{where}: its dynamics cannot be sent to worker processes ({type(exc).__name__}: "
+                         f"{exc}); define them as a module-level function, not a lambda or a nested function") from None
     return plant
 
 
-__all__ = ["BUILTIN", "Plant", "load_plant", "make_bicycle", "make_double_integrator", "rk4"]
+__all__ = ["BUILTIN", "Plant", "check_plant", "load_plant", "make_bicycle", "make_double_integrator", "rk4"]

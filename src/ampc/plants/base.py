@@ -61,6 +61,10 @@ class Plant:
     :param target_set: per-state half-widths of the target set around the origin that an
         episode must end in to succeed (SPEC section 5); ``None``: 5% of the box half-width.
     :param description: one line shown by ``ampc plants``.
+    :param discrete_dynamics: ``F(x, u, params) -> x_next`` in CasADi symbolics, when the plant
+        is given in discrete time; it replaces the RK4 map of ``dynamics`` (which then serves
+        only :meth:`xdot`).  A plant augmented with its previous control
+        (:meth:`with_previous_control`) is one.
     """
 
     name: str
@@ -78,6 +82,7 @@ class Plant:
     cost_r: tuple[float, ...] | None = None
     target_set: tuple[float, ...] | None = None
     description: str = ""
+    discrete_dynamics: Callable[[ca.SX, ca.SX, Mapping[str, float]], object] | None = None
 
     def __post_init__(self) -> None:
         box = np.asarray(self.state_box, dtype=float)
@@ -160,7 +165,10 @@ class Plant:
         """``F(x, u) -> x_next``: RK4 with zero-order hold, the MPC's prediction model."""
         x = ca.SX.sym("x", self.nx)
         u = ca.SX.sym("u", self.nu)
-        xn = rk4(self.xdot, x, u, self.dt, self.substeps)
+        if self.discrete_dynamics is not None:
+            xn = ca.vertcat(*ca.vertsplit(ca.vertcat(self.discrete_dynamics(x, u, self.params))))
+        else:
+            xn = rk4(self.xdot, x, u, self.dt, self.substeps)
         return ca.Function("F", [x, u], [xn], ["x", "u"], ["x_next"])
 
     @cached_property
@@ -202,6 +210,35 @@ class Plant:
             self, params=new_params, substeps=self.substeps if substeps is None else substeps
         )
 
+    def with_previous_control(self) -> "Plant":
+        """This plant with its previous control as more states (an input-rate term's ``u_{-1}``).
+
+        States ``(x, u_prev)``, named ``<control>_prev`` with the controls' units and bounds as
+        their box; the discrete map is ``(F(x, u), u)``.  The target set leaves ``u_prev`` free.
+        """
+        if self.discrete_dynamics is not None and isinstance(self.discrete_dynamics, PreviousControl):
+            return self
+        prev = tuple(f"{c}_prev" for c in self.control_names)
+        clash = set(prev) & set(self.state_names)
+        if clash:
+            from ampc.errors import PlantError
+
+            raise PlantError(f"plant {self.name!r} already has states named {sorted(clash)}")
+        half = (self.control_bounds[:, 1] - self.control_bounds[:, 0]) / 2
+        return dataclasses.replace(
+            self, state_names=self.state_names + prev, state_units=self.state_units + self.control_units,
+            state_box=np.vstack([self.state_box, self.control_bounds]),
+            dynamics=PreviousControl(self, continuous=True), discrete_dynamics=PreviousControl(self),
+            cost_q=None if self.cost_q is None else tuple(self.cost_q) + (0.0,) * self.nu,
+            target_set=tuple(self.target_set) + tuple(float(h) * 2 for h in half),
+        )
+
+    @property
+    def base_nx(self) -> int:
+        """States of the physical plant (without an augmentation's previous controls)."""
+        aug = self.discrete_dynamics
+        return aug.plant.nx if isinstance(aug, PreviousControl) else self.nx
+
     def __getstate__(self) -> dict:
         # Drop cached CasADi functions: they are rebuilt on first use in the other process.
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -227,3 +264,23 @@ class Plant:
             "substeps": self.substeps,
             "params": dict(self.params),
         }
+
+
+class PreviousControl:
+    """The dynamics of a plant augmented with its previous control (picklable, unlike a lambda).
+
+    Discrete (default): ``(x, u_prev), u -> (F(x, u), u)``.  ``continuous=True``: ``(f(x, u), 0)``,
+    only for :meth:`Plant.xdot`; the augmented plant's map is the discrete one.
+    """
+
+    def __init__(self, plant: Plant, *, continuous: bool = False) -> None:
+        self.plant, self.continuous = plant, continuous
+        inner = getattr(plant.dynamics, "__qualname__", "")
+        #: identifies the dynamics in cache keys
+        self.name = f"PreviousControl[{'continuous' if continuous else 'discrete'}]({inner})"
+
+    def __call__(self, x: object, u: object, params: Mapping[str, float]) -> object:
+        nx = self.plant.nx
+        if self.continuous:
+            return ca.vertcat(self.plant.xdot(x[:nx], u), ca.DM.zeros(self.plant.nu))
+        return ca.vertcat(self.plant.discrete(x[:nx], u), u)

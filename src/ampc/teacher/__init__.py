@@ -1,5 +1,14 @@
-"""The teacher: a nonlinear MPC whose first control labels a state."""
+"""Teachers: the Teacher protocol, ampc's MPC on an OCP, a user's do-mpc MPC, any callable.
 
-from ampc.teacher.mpc import GUESSES, SOLVERS, Labels, MPCConfig, MPCTeacher, Solution, lqr
+See :mod:`ampc.teacher.base` for the protocol and :mod:`ampc.teacher.mpc` for ampc's MPC.
+"""
 
-__all__ = ["GUESSES", "SOLVERS", "Labels", "MPCConfig", "MPCTeacher", "Solution", "lqr"]
+from ampc.teacher.base import (
+    CallableTeacher, Labels, SharedTeacher, Teacher, TeacherError, cached_teacher, check_teacher, load_teacher,
+    lqr_gain, stage_cost,
+)
+from ampc.teacher.mpc import GUESSES, SOLVERS, MPCConfig, MPCTeacher, Solution, lqr
+
+__all__ = ["GUESSES", "SOLVERS", "CallableTeacher", "Labels", "MPCConfig", "MPCTeacher", "SharedTeacher", "Solution",
+           "Teacher", "TeacherError", "cached_teacher", "check_teacher", "load_teacher", "lqr", "lqr_gain",
+           "stage_cost"]

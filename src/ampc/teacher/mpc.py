@@ -100,6 +100,7 @@ the same expressions.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
@@ -110,8 +111,10 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
+from ampc.ocp import OCP
 from ampc.plants import Plant
 from ampc.teacher import jit as _jit
+from ampc.teacher.base import Labels, SharedTeacher, TeacherError
 
 SolverName = Literal["fatrop", "ipopt", "sqpmethod"]
 SOLVERS: tuple[str, ...] = ("fatrop", "ipopt", "sqpmethod")
@@ -225,6 +228,11 @@ class MPCConfig:
     refine_tol: float = 1e-3
     refine_max_iter: int = 15
 
+    def default_ocp(self, plant: Plant) -> OCP:
+        """SPEC section 2's OCP of ``plant`` with this config's horizon, weights and slack penalty."""
+        return OCP(plant, horizon=self.horizon, Q=self.q, R=self.r, slack_quadratic=self.slack_quadratic,
+                   slack_linear=self.slack_linear)
+
     def __post_init__(self) -> None:
         from ampc.errors import AmpcError
 
@@ -266,26 +274,6 @@ class Solution:
     states: np.ndarray = field(repr=False)
     controls: np.ndarray = field(repr=False)
     stage: str = "full"
-
-
-@dataclass(frozen=True)
-class Labels:
-    """Labels of a batch of states, one row per state, in the order given."""
-
-    controls: np.ndarray  # (n, nu)
-    success: np.ndarray  # (n,) bool
-    status: np.ndarray  # (n,) str: "ok" or "<solver>:<raw status>"
-    iterations: np.ndarray  # (n,) int
-    solve_time_s: np.ndarray  # (n,) float
-    cost: np.ndarray  # (n,) float
-    solver: np.ndarray  # (n,) str: the solver that produced the label
-
-    def __len__(self) -> int:
-        return len(self.controls)
-
-    @staticmethod
-    def concatenate(parts: Sequence["Labels"]) -> "Labels":
-        return Labels(*(np.concatenate([getattr(p, f) for p in parts]) for f in Labels.__dataclass_fields__))
 
 
 def _pushed_bounds(lbx: np.ndarray, ubx: np.ndarray, push: float = 1e-2, frac: float = 1e-2,
@@ -347,25 +335,44 @@ class _Problem:
         return [None, None] + [np.array(b.nonzeros()) for b in (self.lbx, self.ubx, self.lbg, self.ubg)]
 
 
-class MPCTeacher:
-    """The MPC as a teacher: ``label(states)`` and ``solve(x0)``.
+class MPCTeacher(SharedTeacher):
+    """ampc's MPC on an OCP as a teacher: ``label(states)`` and ``solve(x0)``.
 
-    :param plant: the plant whose discrete map is the prediction model.
-    :param config: MPC settings; defaults per SPEC section 2.
+    :param problem: the OCP (:class:`ampc.ocp.OCP`), or a plant for SPEC section 2's OCP of it
+        (built by :meth:`MPCConfig.default_ocp`).
+    :param config: how it is solved; defaults per SPEC section 2.
     """
 
-    def __init__(self, plant: Plant, config: MPCConfig | None = None) -> None:
-        self.plant = plant
+    def __init__(self, problem: OCP | Plant, config: MPCConfig | None = None) -> None:
         self.config = config = config or MPCConfig()
-        nx, nu = plant.nx, plant.nu
-        self.q = np.diag(config.q if config.q is not None else (plant.cost_q or (1.0,) * nx))
-        self.r = np.diag(config.r if config.r is not None else (plant.cost_r or (1.0,) * nu))
-        if self.q.shape != (nx, nx) or self.r.shape != (nu, nu):
-            from ampc.errors import AmpcError
-
-            raise AmpcError(f"q needs {nx} entries and r needs {nu} for plant {plant.name!r}")
-        self.K, self.P = lqr(plant, self.q, self.r)
+        self._recipe = ((problem, config), {})
+        ocp = problem if isinstance(problem, OCP) else config.default_ocp(problem)
+        if not ocp.is_standard or ocp.stage_cost is not None or ocp.terminal_cost is not None:
+            raise TeacherError("this OCP is not of SPEC section 2's form; the general solve path is not built yet")
+        self.ocp = ocp
+        self.plant = plant = ocp.plant
+        self.name = f"mpc-{config.solver}"
+        # the OCP is the truth for what is optimised
+        self.config = config = dataclasses.replace(config, horizon=ocp.horizon, slack_quadratic=ocp.slack_quadratic,
+                                                   slack_linear=ocp.slack_linear)
+        self.q, self.r, self.P = ocp.Q, ocp.R, ocp.P
+        self.K = ocp.lqr_gain
         self._build()
+
+    def fingerprint(self) -> str:
+        """Digest of the OCP and the solver settings: equal fingerprints, equal label maps."""
+        import hashlib
+
+        cfg = dataclasses.replace(self.config, jit=None)  # compiled or not, the same numbers
+        return hashlib.sha256(f"{self.ocp.fingerprint}|{cfg!r}".encode()).hexdigest()
+
+    def describe(self) -> dict:
+        return {"kind": "mpc", "name": self.name, "ocp": self.ocp.describe(),
+                "solver": dataclasses.asdict(self.config)}
+
+    def closed_loop_cost(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+        """Closed-loop cost per episode under the OCP's stage cost."""
+        return self.ocp.closed_loop_cost(states, controls)
 
     # ------------------------------------------------------------------ problem
     def _build(self) -> None:
@@ -959,8 +966,10 @@ class MPCTeacher:
         assert best is not None
         return Solution(**{**best.__dict__, "solve_time_s": total_time, "iterations": total_iter})
 
-    def label(self, states: np.ndarray) -> Labels:
+    def label(self, states: np.ndarray, params: np.ndarray | None = None) -> Labels:
         """Label each row of ``states`` (n, nx) with the MPC's first control (sequentially)."""
+        if params is not None and np.size(params):
+            raise TeacherError("this OCP declares no parameters, but params were given")
         states = np.atleast_2d(np.asarray(states, dtype=float))
         sols = [self.solve(x) for x in states]
         return Labels(

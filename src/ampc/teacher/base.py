@@ -1,0 +1,254 @@
+"""The Teacher protocol: what every learner, the evaluator and the safety monitor see of an MPC.
+
+A teacher labels states (and, for a parametric OCP, their parameters) with the MPC's first
+control and the solver's record::
+
+    labels = teacher.label(states, params=None)      # -> Labels, one row per state
+
+and names the plant whose states it labels (``teacher.plant``: the simulation plant).  Three
+kinds ship with ampc: ampc's own MPC on an :class:`ampc.ocp.OCP` (:class:`ampc.teacher.MPCTeacher`),
+a user's do-mpc MPC (:func:`ampc.teacher.from_do_mpc`), and any Python callable
+(:class:`CallableTeacher`).
+
+**Workers.**  A teacher is sent to worker processes by pickling it.  Teachers that are costly to
+build (an MPC compiles and sets up solvers) derive from :class:`SharedTeacher`: they pickle as
+their recipe (the arguments they were built from) and their fingerprint, and a process builds
+each fingerprint once (:func:`cached_teacher`), so a worker that receives the same teacher with
+every chunk of work builds it on the first chunk only.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from typing import Any, Callable, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+from ampc.errors import AmpcError
+from ampc.plants import Plant
+
+
+class TeacherError(AmpcError):
+    """A teacher that cannot be built, loaded or called as the protocol says."""
+
+
+@dataclass(frozen=True)
+class Labels:
+    """Labels of a batch of states, one row per state, in the order given.
+
+    :ivar controls: ``(n, nu)`` first controls.
+    :ivar success: ``(n,)`` whether the solve succeeded (failed rows are kept, marked).
+    :ivar status: ``(n,)`` ``"ok"`` or ``"<solver>:<raw status>"``.
+    :ivar iterations: ``(n,)`` solver iterations (``-1``: unknown).
+    :ivar solve_time_s: ``(n,)`` seconds per label.
+    :ivar cost: ``(n,)`` the OCP's objective at the solution (``nan``: unknown).
+    :ivar solver: ``(n,)`` which solver (and, after a colon, which stage) produced the label.
+    """
+
+    controls: np.ndarray
+    success: np.ndarray
+    status: np.ndarray
+    iterations: np.ndarray
+    solve_time_s: np.ndarray
+    cost: np.ndarray
+    solver: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.controls)
+
+    @staticmethod
+    def concatenate(parts: Sequence["Labels"]) -> "Labels":
+        return Labels(*(np.concatenate([getattr(p, f) for p in parts]) for f in Labels.__dataclass_fields__))
+
+    @staticmethod
+    def empty(nu: int) -> "Labels":
+        return Labels(np.empty((0, nu)), np.empty(0, bool), np.empty(0, object), np.empty(0, np.int64),
+                      np.empty(0), np.empty(0), np.empty(0, object))
+
+    def take(self, index: np.ndarray) -> "Labels":
+        """The rows ``index`` (an index array or a boolean mask)."""
+        return Labels(*(getattr(self, f)[index] for f in Labels.__dataclass_fields__))
+
+
+@runtime_checkable
+class Teacher(Protocol):
+    """What ampc asks of an MPC.
+
+    :ivar plant: the plant whose states the teacher labels (the model the MPC predicts with,
+        and the plant the closed loop simulates unless a mismatch is asked for).
+    :ivar name: a short name for reports.
+    """
+
+    plant: Plant
+    name: str
+
+    def label(self, states: np.ndarray, params: np.ndarray | None = None) -> Labels:
+        """Labels of ``states`` ``(n, nx)`` (with ``params`` ``(n, np)`` for a parametric OCP)."""
+        ...
+
+    def fingerprint(self) -> str:
+        """A digest that changes whenever the label map may change (caches and data sets key on it)."""
+        ...
+
+    def describe(self) -> dict:
+        """A JSON-ready description (for manifests and run records)."""
+        ...
+
+
+def stage_cost(teacher: Teacher, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+    """Closed-loop cost per episode under the teacher's stage cost (``(n, T+1, nx)``, ``(n, T, nu)``).
+
+    Teachers built on an :class:`ampc.ocp.OCP` use its ``l(x, u, p)``; others may define
+    ``closed_loop_cost``; else ``x'x + u'u`` (a cost ratio against the MPC is still meaningful).
+    """
+    fn = getattr(teacher, "closed_loop_cost", None)
+    if fn is not None:
+        return fn(states, controls)
+    t = controls.shape[1]
+    with np.errstate(all="ignore"):
+        return (np.sum(states[:, :t] ** 2, axis=(1, 2)) + np.sum(controls ** 2, axis=(1, 2)))
+
+
+def lqr_gain(teacher: Teacher) -> np.ndarray:
+    """The gain ``K`` of a linear baseline ``u = clip(-K x)``: the teacher's own if it has one,
+    else the LQR of the plant's linearisation at the origin with its default weights."""
+    gain = getattr(teacher, "K", None)
+    if gain is not None:
+        return np.asarray(gain, dtype=float)
+    from ampc.ocp import OCP
+
+    return OCP(teacher.plant).lqr_gain
+
+
+# ---------------------------------------------------------------------- one build per process
+_TEACHERS: dict[str, Any] = {}
+
+
+def _rebuild(cls: type, recipe: tuple, kwargs: dict, key: str) -> Any:
+    """Unpickle a :class:`SharedTeacher`: this process's instance for ``key``, built on first use."""
+    teacher = _TEACHERS.get(key)
+    if teacher is None:
+        teacher = _TEACHERS[key] = cls(*recipe, **kwargs)
+    return teacher
+
+
+class SharedTeacher:
+    """A teacher that pickles as its recipe and is built once per process and fingerprint.
+
+    Subclasses set ``self._recipe = (args, kwargs)`` in ``__init__`` (what rebuilds them) and
+    implement :meth:`fingerprint`.
+    """
+
+    _recipe: tuple[tuple, dict]
+
+    def __reduce__(self):
+        args, kwargs = self._recipe
+        key = self.fingerprint()
+        _TEACHERS.setdefault(key, self)
+        return _rebuild, (type(self), args, kwargs, key)
+
+
+def cached_teacher(teacher: Teacher) -> Teacher:
+    """This process's instance of ``teacher`` (itself, registered for later lookups)."""
+    return _TEACHERS.setdefault(teacher.fingerprint(), teacher) if isinstance(teacher, SharedTeacher) else teacher
+
+
+# ---------------------------------------------------------------------- a callable as teacher
+class CallableTeacher:
+    """Any Python function as a teacher: ``fn(states) -> controls`` (or ``fn(states, params)``).
+
+    The function may also return :class:`Labels` (with its own solver record).  Otherwise every
+    row with finite controls counts as a success, with status ``"ok"`` and solver ``name``.
+
+    :param plant: the plant whose states ``fn`` takes.
+    :param fn: the labelling function; a module-level function (or a picklable object), so
+        that it can be sent to worker processes.
+    :param name: a name for reports and the ``solver`` column.
+    :param version: a string that changes when ``fn``'s behaviour does (part of the
+        fingerprint, so caches and data sets of an older ``fn`` are not reused).
+    """
+
+    def __init__(self, plant: Plant, fn: Callable[..., Any], *, name: str | None = None, version: str = "1",
+                 parametric: bool = False) -> None:
+        if not callable(fn):
+            raise TeacherError(f"a CallableTeacher needs a callable, got a {type(fn).__name__}")
+        self.plant, self.fn, self.version, self.parametric = plant, fn, version, parametric
+        self.name = name or getattr(fn, "__name__", type(fn).__name__)
+
+    def label(self, states: np.ndarray, params: np.ndarray | None = None) -> Labels:
+        import time
+
+        states = np.atleast_2d(np.asarray(states, dtype=float)).reshape(-1, self.plant.nx)
+        n, nu = len(states), self.plant.nu
+        start = time.perf_counter()
+        try:
+            out = self.fn(states, params) if self.parametric else self.fn(states)
+        except AmpcError:
+            raise
+        except Exception as exc:
+            raise TeacherError(f"teacher {self.name!r} raised {type(exc).__name__}: {exc}") from None
+        elapsed = (time.perf_counter() - start) / max(n, 1)
+        if isinstance(out, Labels):
+            if len(out) != n:
+                raise TeacherError(f"teacher {self.name!r} returned {len(out)} labels for {n} states")
+            return out
+        try:
+            u = np.asarray(out, dtype=float).reshape(n, nu)
+        except (TypeError, ValueError):
+            raise TeacherError(f"teacher {self.name!r} returned {type(out).__name__} of shape "
+                               f"{np.shape(out)}; it must return controls of shape ({n}, {nu}) or Labels") from None
+        ok = np.all(np.isfinite(u), axis=1)
+        return Labels(controls=np.clip(u, self.plant.u_low, self.plant.u_high), success=ok,
+                      status=np.where(ok, "ok", f"{self.name}:non_finite").astype(object),
+                      iterations=np.full(n, -1, dtype=np.int64), solve_time_s=np.full(n, elapsed),
+                      cost=np.full(n, np.nan), solver=np.full(n, self.name, dtype=object))
+
+    def act(self, states: np.ndarray) -> np.ndarray:
+        return self.label(states).controls
+
+    def fingerprint(self) -> str:
+        fn = self.fn
+        ident = f"{getattr(fn, '__module__', '')}.{getattr(fn, '__qualname__', type(fn).__qualname__)}"
+        return hashlib.sha256(repr((self.plant.describe(), self.plant.discrete.serialize(), ident,
+                                    self.version)).encode()).hexdigest()
+
+    def describe(self) -> dict:
+        fn = self.fn
+        return {"kind": "callable", "name": self.name, "plant": self.plant.name, "version": self.version,
+                "function": f"{getattr(fn, '__module__', '')}:{getattr(fn, '__qualname__', type(fn).__qualname__)}"}
+
+
+# ---------------------------------------------------------------------- by import path
+def check_teacher(teacher: object, ref: str = "teacher") -> Teacher:
+    """``teacher`` if it satisfies the protocol and can be sent to workers; else one line."""
+    import pickle
+
+    missing = [a for a in ("plant", "label", "fingerprint", "describe") if not hasattr(teacher, a)]
+    if missing:
+        raise TeacherError(f"{ref} gave a {type(teacher).__name__}, not a Teacher (it lacks {', '.join(missing)}); "
+                           "return an ampc.teacher.MPCTeacher, CallableTeacher or from_do_mpc(...)")
+    if not isinstance(teacher.plant, Plant):
+        raise TeacherError(f"{ref}: the teacher's plant is a {type(teacher.plant).__name__}, not an ampc.plants.Plant")
+    from ampc.plants import check_plant
+
+    check_plant(teacher.plant, ref)
+    try:
+        pickle.dumps(teacher)
+    except Exception as exc:
+        raise TeacherError(f"{ref}: the teacher cannot be sent to worker processes ({type(exc).__name__}: {exc}); "
+                           "use module-level functions, not lambdas or nested functions") from None
+    return teacher  # type: ignore[return-value]
+
+
+def load_teacher(ref: str) -> Teacher:
+    """A teacher from an import path ``module.path:function`` (the function returns a Teacher).
+
+    The module is imported with the current directory on ``sys.path``; every failure is one line.
+    """
+    from ampc.imports import call_factory, import_object
+
+    obj = import_object(ref, what="teacher", error=TeacherError)
+    teacher = obj if hasattr(obj, "label") and not isinstance(obj, type) else call_factory(
+        ref, obj, what="teacher", error=TeacherError)
+    return check_teacher(teacher, ref)
