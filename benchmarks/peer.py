@@ -18,7 +18,7 @@ The pipelines (each with the same budget of ``--labels`` MPC labels, rounded up 
   batch 256, cosine learning rate) on ampc's default ``Policy`` (4-512-512-2 ReLU, normalisation
   and saturation inside).  Teacher: ``MPCConfig()`` (fatrop with presolve, IPOPT polish/fallback).
 * **ampc uniform** -- the same teacher, trainer and network on *do-mpc's kind of data*: uniform
-  random states inside the training box labelled by ``jobs.label_states`` (one core), 20% held
+  random states inside the training box labelled by ``ampc.teacher.batch.label_states`` (one core), 20% held
   out at random.  It separates the effect of the data distribution from that of the tools.
 * **do-mpc** -- do-mpc 5.1.2's ``do_mpc.approximateMPC`` as documented: the MPC of
   ``benchmarks/teacher.py`` (:func:`benchmarks.teacher.build_dompc`: the same OCP, orthogonal
@@ -96,10 +96,11 @@ from ampc.data import Dataset, sample_initial_states  # noqa: E402
 from ampc.evaluate import EvaluationConfig, evaluate  # noqa: E402
 from ampc.learn import TrainConfig, train  # noqa: E402
 from ampc.learners.common import fit, split_by_episode  # noqa: E402
-from ampc.parallel import SerialExecutor, cached_teacher, make_executor  # noqa: E402
+from ampc.parallel import SerialExecutor, make_executor  # noqa: E402
 from ampc.plants import Plant, load_plant  # noqa: E402
 from ampc.policy import Policy  # noqa: E402
-from ampc.teacher import MPCConfig  # noqa: E402
+from ampc.teacher import MPCConfig, MPCTeacher  # noqa: E402
+from ampc.teacher.batch import label_states  # noqa: E402
 from benchmarks._common import Run, console, ms, parser, scratch_cwd, table  # noqa: E402
 
 PLANT = "bicycle"
@@ -131,14 +132,14 @@ def ampc_pipelines(plant: Plant, config: MPCConfig, args: argparse.Namespace, sc
     train(Policy.from_plant(plant, seed=args.seed), warm, np.zeros((16, plant.nu)),
           TrainConfig(epochs=1, validation_fraction=0.0), progress=False)
     t0 = time.perf_counter()
-    cached_teacher(plant, config)
+    MPCTeacher.shared(plant, config)
     build = time.perf_counter() - t0
     serial = SerialExecutor()
 
     # ampc BC: collect, split by episode, fit (behaviour_cloning's steps)
     ds = Dataset.create(scratch / "ampc-rollouts", plant, config={"job": "peer-benchmark"})
     t0 = time.perf_counter()
-    jobs.collect(plant, config, ds, episodes=args.episodes, steps=args.steps, region="inside", seed=args.seed,
+    jobs.collect(MPCTeacher.shared(plant, config), ds, episodes=args.episodes, steps=args.steps, region="inside", seed=args.seed,
                  executor=serial, chunk_episodes=max(1, args.episodes // 4))
     sampling = time.perf_counter() - t0
     tab = ds.table()
@@ -165,7 +166,7 @@ def ampc_pipelines(plant: Plant, config: MPCConfig, args: argparse.Namespace, sc
     # ampc uniform: the same teacher and trainer on uniform box states (do-mpc's sampling plan)
     states = sample_initial_states(plant, args.budget, "inside", np.random.default_rng(args.seed))
     t0 = time.perf_counter()
-    labels = jobs.label_states(plant, config, states, executor=serial, chunk_size=500)
+    labels = label_states(MPCTeacher.shared(plant, config), states, executor=serial, chunk_size=500)
     sampling = time.perf_counter() - t0
     policy = Policy.from_plant(plant, seed=args.seed)
     t0 = time.perf_counter()
@@ -174,7 +175,7 @@ def ampc_pipelines(plant: Plant, config: MPCConfig, args: argparse.Namespace, sc
     n_train = int(round(labels.success.sum() * (1 - tcfg.validation_fraction)))
     out["ampc uniform"] = {
         "policy": policy,
-        "sampling": {"how": f"jobs.label_states: {args.budget} uniform inside states", "requested": args.budget,
+        "sampling": {"how": f"label_states: {args.budget} uniform inside states", "requested": args.budget,
                      "labels": len(labels), "failures": int((~labels.success).sum()), "build_s": 0.0,
                      "sampling_s": sampling, "labels_per_s": len(labels) / sampling,
                      "mean_solve_s": float(labels.solve_time_s.mean())},

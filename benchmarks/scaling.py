@@ -28,9 +28,9 @@ backend ``make_executor(w, "ray")``, which starts a local Ray instance with ``w`
 127.0.0.1 in a private temporary directory and stops it on ``close``):
 
 * **start-up**: ``make_executor`` plus a warm-up of ``2 * w`` one-state tasks, each of which builds
-  the worker's teacher (``cached_teacher``: loading its compiled C functions from the on-disk cache,
+  the worker's teacher (``MPCTeacher.shared``: loading its compiled C functions from the on-disk cache,
   warm by then) -- the fixed cost a job pays before its first label;
-* **steady state**: ``ampc.jobs.label_states(plant, config, states, executor=ex,
+* **steady state**: ``ampc.teacher.batch.label_states(MPCTeacher.shared(plant, config), states, executor=ex,
   chunk_size=--chunk)`` on each set, timed from call to return (chunks are shipped to the workers
   and the labels shipped back and concatenated: the overhead a real job sees);
 * **end to end**: start-up plus both sets.
@@ -75,9 +75,9 @@ from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from ampc import jobs  # noqa: E402
+from ampc.teacher.batch import label_states  # noqa: E402
 from ampc.data.sampling import sample_initial_states  # noqa: E402
-from ampc.parallel import cached_teacher, make_executor  # noqa: E402
+from ampc.parallel import make_executor  # noqa: E402
 from ampc.plants import Plant, load_plant  # noqa: E402
 from ampc.sim import rollout  # noqa: E402
 from ampc.teacher import Labels, MPCConfig, MPCTeacher  # noqa: E402
@@ -94,14 +94,14 @@ def _episodes(task: tuple[str, MPCConfig, np.ndarray, int]) -> tuple[np.ndarray,
     """Worker task: closed-loop rollouts; returns the visited states and the controls applied."""
     plant_name, config, x0, steps = task
     plant = load_plant(plant_name)
-    run = rollout(cached_teacher(plant, config).label, plant, x0, steps)
+    run = rollout(MPCTeacher.shared(plant, config).label, plant, x0, steps)
     return run.visited(), run.controls.reshape(-1, plant.nu)
 
 
 def _warm_up(task: tuple[str, MPCConfig, np.ndarray]) -> int:
     """Worker task: build this worker's teacher and label one state; returns the worker's pid."""
     plant_name, config, state = task
-    cached_teacher(load_plant(plant_name), config).label(state[None, :])
+    MPCTeacher.shared(load_plant(plant_name), config).label(state[None, :])
     return os.getpid()
 
 
@@ -138,7 +138,7 @@ def measure_executor(plant: Plant, config: MPCConfig, states: dict[str, np.ndarr
         labels: dict[str, Labels] = {}
         for name in SETS:
             t1 = time.perf_counter()
-            lab = jobs.label_states(plant, config, states[name], executor=ex, chunk_size=chunk)
+            lab = label_states(MPCTeacher.shared(plant, config), states[name], executor=ex, chunk_size=chunk)
             elapsed = time.perf_counter() - t1
             labels[name] = lab
             row["sets"][name] = {

@@ -60,7 +60,7 @@ of ``fatrop-norefine``.
 **2. Labels per second** of the default teacher (``--label-solver``) on ``--label-states``
 random inside states (seed + 1), split into chunks of ``--chunk`` states and labelled through
 ``ampc.parallel.make_executor(workers)`` for each ``--workers`` count.  The task function is
-module level and calls ``cached_teacher(plant, config).label(chunk)``.  The time is end to end:
+module level and calls ``MPCTeacher.shared(plant, config).label(chunk)``.  The time is end to end:
 pool start-up and each worker's teacher build included.  Larger worker counts run first so that
 no worker inherits a teacher built by the main process.  Also reported: the *steady* rate, labels
 over the busiest worker's time inside ``label`` (pool start-up and teacher builds excluded: the
@@ -128,7 +128,7 @@ from typing import Any  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ampc.data.sampling import sample_initial_states  # noqa: E402
-from ampc.parallel import cached_teacher, make_executor  # noqa: E402
+from ampc.parallel import make_executor  # noqa: E402
 from ampc.plants import Plant, load_plant  # noqa: E402
 from ampc.sim import rollout  # noqa: E402
 from ampc.teacher import MPCConfig, MPCTeacher, lqr  # noqa: E402
@@ -368,7 +368,7 @@ def _label_chunk(task: tuple[str, MPCConfig, np.ndarray]) -> dict[str, float]:
     of labelling."""
     plant_name, config, chunk = task
     start = time.perf_counter()
-    teacher = cached_teacher(load_plant(plant_name), config)
+    teacher = MPCTeacher.shared(load_plant(plant_name), config)
     built = time.perf_counter()
     labels = teacher.label(chunk)
     return {
@@ -541,7 +541,7 @@ def print_tables(results: dict, n_states: int) -> None:
         console.print("mean solve = summed Solution.solve_time_s / labels, inside the workers: if it grows "
                       "with the worker count, the cores are shared with other work.  steady = labels over the "
                       "busiest worker's time in label() (pool start-up and teacher builds excluded); builds = "
-                      "summed time of the workers' cached_teacher() calls.")
+                      "summed time of the workers' MPCTeacher.shared() calls.")
     for name, ratio in results.get("dompc_ratios", {}).items():
         console.print(f"{name} / ampc-fatrop (medians): make_step/solve() wall {ratio['step_wall']:.2f}x, "
                       f"IPOPT t_wall_total/solve_time_s {ratio['solve_time']:.2f}x")

@@ -22,18 +22,55 @@ console = Console()
 err_console = Console(stderr=True)
 
 # ---------------------------------------------------------------------- shared options
-PLANT = typer.Option("bicycle", "--plant", help="Built-in plant name (see `ampc plants`) or an import path module:factory.")
-SOLVER = typer.Option("fatrop", "--solver", help="NLP solver of the MPC: fatrop (fast, default), ipopt (reference) or sqpmethod.")
-HORIZON = typer.Option(20, "--horizon", min=1, help="MPC prediction horizon N (control intervals).")
-MAX_ITER = typer.Option(200, "--max-iter", min=1, help="Iteration limit of one MPC solve.")
-GUESSES = typer.Option("lqr", "--guesses", help="Comma-separated deterministic initial guesses (lqr, zero); the cheapest solution is kept.")
-JIT = typer.Option(None, "--jit/--no-jit", help="Compile the MPC's functions with the C compiler, cached on disk (default: when a compiler is found).")
-FALLBACK = typer.Option("ipopt", "--fallback", help="Solver that retries a failed solve from the same guess, or 'none'.")
+def _default(cls: type, name: str):
+    """A dataclass field's default: every default lives once, in the library's dataclasses."""
+    import dataclasses
+
+    f = {f.name: f for f in dataclasses.fields(cls)}[name]
+    return f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+
+
+def _mpc_default(name: str):
+    from ampc.teacher import MPCConfig
+
+    return _default(MPCConfig, name)
+
+
+PLANT = typer.Option(None, "--plant", help="Built-in plant name (see `ampc plants`) or an import path module:factory (default: bicycle).")
+TEACHER = typer.Option(None, "--teacher", help="An import path module:function returning an ampc Teacher (your MPC: ampc.teacher.MPCTeacher on an OCP, from_do_mpc(...), CallableTeacher); it names its plant, so --plant and the MPC options do not apply.")
+SOLVER = typer.Option(_mpc_default("solver"), "--solver", help="NLP solver of the MPC: fatrop (fast), ipopt (reference) or sqpmethod.")
+HORIZON = typer.Option(_mpc_default("horizon"), "--horizon", min=1, help="MPC prediction horizon N (control intervals).")
+MAX_ITER = typer.Option(_mpc_default("max_iter"), "--max-iter", min=1, help="Iteration limit of one MPC solve.")
+GUESSES = typer.Option(",".join(_mpc_default("guesses")), "--guesses", help="Comma-separated deterministic initial guesses (lqr, zero); the cheapest solution is kept.")
+JIT = typer.Option(_mpc_default("jit"), "--jit/--no-jit", help="Compile the MPC's functions with the C compiler, cached on disk (default: when a compiler is found).")
+FALLBACK = typer.Option(str(_mpc_default("fallback")), "--fallback", help="Solver that retries a failed solve from the same guess, or 'none'.")
 WORKERS = typer.Option(None, "--workers", min=1, help="Processes that solve MPCs in parallel (default: every core).")
 BACKEND = typer.Option("local", "--backend", help="Where workers run: local (process pool) or ray (a Ray cluster).")
 ADDRESS = typer.Option(None, "--address", help="Ray cluster address HOST:PORT (with --backend ray).")
 ALLOW_FAILURES = typer.Option(False, "--allow-failures", help="Exit 0 even if some MPC solves failed (they are still recorded, marked).")
 QUIET = typer.Option(False, "--quiet", help="No progress bars.")
+SET = typer.Option(None, "--set", help="Override one config key, e.g. --set dagger.iterations=3 --set mpc.solver=ipopt (repeatable; see `ampc config show`).")
+FORCE = typer.Option(False, "--force", help="Replace a run of another configuration in --out (it is removed first) instead of refusing.")
+
+
+def _version(value: bool) -> None:
+    if value:
+        import ampc
+
+        console.print(f"ampc {ampc.__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                       help="Print ampc's version and exit.")) -> None:
+    """ampc: turn a slow MPC into a fast neural-network policy by imitation learning."""
+
+
+def _default_data(name: str):
+    from ampc.learners.common import DataConfig
+
+    return _default(DataConfig, name)
 
 
 def _mpc_config(solver: str, horizon: int, max_iter: int, guesses: str, jit: Optional[bool], fallback: str):
@@ -46,6 +83,17 @@ def _mpc_config(solver: str, horizon: int, max_iter: int, guesses: str, jit: Opt
     )
 
 
+def _teacher(teacher: Optional[str], plant: Optional[str], mpc, *, quiet: bool):
+    """The teacher of a command: ``--teacher``, else ampc's MPC of ``--plant`` with the MPC options."""
+    from ampc.config import ExperimentConfig
+    from ampc.experiment import build_teacher
+
+    if teacher and plant:
+        raise AmpcError("--teacher names its own plant: drop --plant (or drop --teacher to use ampc's MPC of the plant)")
+    cfg = ExperimentConfig(plant=plant or "bicycle", teacher=teacher, mpc=mpc)
+    return build_teacher(cfg, progress=not quiet), (teacher or plant or "bicycle")
+
+
 def _failures_exit(failed: int, total: int, statuses: dict, allow: bool, where: str) -> None:
     if failed and not allow:
         detail = ", ".join(f"{k} x{v}" for k, v in sorted(statuses.items()))
@@ -55,11 +103,12 @@ def _failures_exit(failed: int, total: int, statuses: dict, allow: bool, where: 
 
 # ---------------------------------------------------------------------- commands
 @app.command()
-def plants() -> None:
+def plants(plant_ref: Optional[str] = typer.Option(None, "--plant", help="Describe this plant (a built-in name or module:factory) instead of listing the built-in ones.")) -> None:
     """List the built-in plants: their states with units and training box, controls and dt."""
-    from ampc.plants import BUILTIN
+    from ampc.plants import BUILTIN, load_plant
 
-    for name, factory in BUILTIN.items():
+    chosen = {plant_ref: lambda: load_plant(plant_ref)} if plant_ref else BUILTIN
+    for name, factory in chosen.items():
         plant = factory()
         table = Table(title=f"{name}: {plant.description} (dt = {plant.dt} s)", title_justify="left")
         for col in ("kind", "name", "unit", "low", "high"):
@@ -75,12 +124,12 @@ def plants() -> None:
 @app.command()
 def collect(
     out: Path = typer.Option(..., "--out", help="Data set directory to write (resumed if it exists)."),
-    plant: str = PLANT,
-    episodes: int = typer.Option(1600, "--episodes", min=1, help="Number of closed-loop MPC episodes."),
-    steps: int = typer.Option(250, "--steps", min=1, help="Control steps per episode."),
-    region: str = typer.Option("inside", "--region", help="Initial states: inside the training box, or outside it (in 1.5x the box)."),
+    plant: Optional[str] = PLANT, teacher: Optional[str] = TEACHER,
+    episodes: int = typer.Option(_default_data("episodes"), "--episodes", min=1, help="Number of closed-loop MPC episodes."),
+    steps: int = typer.Option(_default_data("steps"), "--steps", min=1, help="Control steps per episode."),
+    region: str = typer.Option(_default_data("region"), "--region", help="Initial states: inside the training box, or outside it (in 1.5x the box)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the initial states (same seed, same data set)."),
-    chunk_episodes: int = typer.Option(20, "--chunk-episodes", min=1, help="Episodes per chunk file (the unit of resumption)."),
+    chunk_episodes: int = typer.Option(_default_data("chunk_episodes"), "--chunk-episodes", min=1, help="Episodes per chunk file (the unit of resumption)."),
     solver: str = SOLVER, horizon: int = HORIZON, max_iter: int = MAX_ITER, guesses: str = GUESSES,
     jit: Optional[bool] = JIT, fallback: str = FALLBACK, workers: Optional[int] = WORKERS, backend: str = BACKEND,
     address: Optional[str] = ADDRESS, allow_failures: bool = ALLOW_FAILURES, quiet: bool = QUIET,
@@ -89,19 +138,22 @@ def collect(
     from ampc import jobs
     from ampc.data import Dataset
     from ampc.parallel import make_executor
-    from ampc.plants import load_plant
 
-    p = load_plant(plant)
     if region not in ("inside", "outside"):
         raise AmpcError(f"unknown region {region!r}: use inside or outside")
     mpc = _mpc_config(solver, horizon, max_iter, guesses, jit, fallback)
-    config = {"job": "collect", "plant": plant, "episodes": episodes, "steps": steps, "region": region,
-              "seed": seed, "chunk_episodes": chunk_episodes, "mpc": jobs.mpc_config_dict(mpc)}
-    ds = Dataset.create(out, p, config=config)
+    t, ref = _teacher(teacher, plant, mpc, quiet=quiet)
+    config = {"job": "collect", "plant": ref, "episodes": episodes, "steps": steps, "region": region,
+              "seed": seed, "chunk_episodes": chunk_episodes, "teacher": t.describe()}
+    if teacher:
+        config["teacher_ref"] = teacher
+    else:
+        config["mpc"] = _plain_mpc(mpc)
+    ds = Dataset.create(out, t.plant, config=config)
     executor = make_executor(workers, backend, address)
     t0 = time.perf_counter()
     try:
-        jobs.collect(p, mpc, ds, episodes=episodes, steps=steps, region=region, seed=seed,
+        jobs.collect(t, ds, episodes=episodes, steps=steps, region=region, seed=seed,
                      executor=executor, chunk_episodes=chunk_episodes, progress=not quiet)
     finally:
         executor.close()
@@ -118,11 +170,17 @@ def collect(
         _failures_exit(counts["failed"], counts["rows"], dict(zip(vals, cnt.tolist())), allow_failures, str(out))
 
 
+def _plain_mpc(mpc) -> dict:
+    import dataclasses
+
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(mpc).items()}
+
+
 @app.command()
 def label(
     states: Path = typer.Option(..., "--states", help="States to label: .csv or .parquet with one column per state name, or .npy of shape (n, nx)."),
     out: Path = typer.Option(..., "--out", help="Parquet file to write: the states, the controls and the solver's record."),
-    plant: str = PLANT,
+    plant: Optional[str] = PLANT, teacher: Optional[str] = TEACHER,
     solver: str = SOLVER, horizon: int = HORIZON, max_iter: int = MAX_ITER, guesses: str = GUESSES,
     jit: Optional[bool] = JIT, fallback: str = FALLBACK, workers: Optional[int] = WORKERS, backend: str = BACKEND,
     address: Optional[str] = ADDRESS, allow_failures: bool = ALLOW_FAILURES, quiet: bool = QUIET,
@@ -132,6 +190,7 @@ def label(
     Work is written in chunks to OUT.parts/ as it finishes, so an interrupted run resumes; the
     output file is written atomically at the end.
     """
+    import hashlib
     import shutil
 
     import numpy as np
@@ -139,29 +198,32 @@ def label(
     from ampc import jobs
     from ampc.data import Dataset
     from ampc.parallel import make_executor
-    from ampc.plants import load_plant
     from ampc.statesio import check_writable, read_states, write_parquet
 
-    p = load_plant(plant)
     if out.suffix.lower() != ".parquet":
         raise AmpcError(f"--out must be a .parquet file, got {out}")
-    x = read_states(states, p)
+    if out.exists():
+        raise AmpcError(f"--out {out} exists: choose another file, or remove it first")
+    if plant is None and teacher is None and states.suffix.lower() == ".npy":
+        raise AmpcError(f"{states} is an .npy array without column names: pass --plant (or --teacher) to say "
+                        "whose states they are")
     check_writable(out)
     mpc = _mpc_config(solver, horizon, max_iter, guesses, jit, fallback)
+    t, ref = _teacher(teacher, plant, mpc, quiet=quiet)
+    x = read_states(states, t.plant)
     parts = out.with_name(out.name + ".parts")
-    import hashlib
-
     digest = hashlib.sha256(np.ascontiguousarray(x).tobytes()).hexdigest()
-    config = {"job": "label", "plant": plant, "states_sha256": digest, "mpc": jobs.mpc_config_dict(mpc)}
-    ds = Dataset.create(parts, p, config=config)
+    config = {"job": "label", "plant": ref, "states_sha256": digest, "teacher": t.describe()}
+    ds = Dataset.create(parts, t.plant, config=config)
     executor = make_executor(workers, backend, address)
     t0 = time.perf_counter()
     try:
-        jobs.label_into(p, mpc, ds, x, source="label", seed=0, key_prefix="label",
-                        executor=executor, progress=not quiet)
+        jobs.label_into(t, ds, x, source="label", seed=0, key_prefix="label", executor=executor,
+                        progress=not quiet)
     finally:
         executor.close()
     table = ds.table()
+    p = t.plant
     keep = [*p.state_names, *p.control_names, "solver_status", "solver_iterations", "solve_time_s", "solver", "cost"]
     write_parquet(table.select(keep), out)
     shutil.rmtree(parts, ignore_errors=True)
@@ -173,23 +235,31 @@ def label(
 
 
 # ---------------------------------------------------------------------- learning
-CONFIG = typer.Option(None, "--config", help="Experiment TOML file (see configs/report/); its defaults are in ampc.config.")
+CONFIG = typer.Option(None, "--config", help="Experiment TOML file (see configs/; every key and default: `ampc config show`).")
 DATA_ROOT = typer.Option(None, "--data-root", help="Folder of shared MPC data sets (default: RUN/data).")
 
 
-#: The command that runs an experiment of each learner.
-LEARNER_COMMANDS = {"bc": "train", "perturbed": "train", "dagger": "dagger", "falsify": "falsify"}
+def _learner_commands() -> dict[str, str]:
+    """The command that runs an experiment of each learner (from the registry)."""
+    from ampc.learners import registry
+
+    return {name: spec.command for name, spec in registry().items()}
 
 
-def _load_experiment(config: Optional[Path], learner: Optional[str] = None):
-    from ampc.config import ExperimentConfig, load_config
+def _load_experiment(config: Optional[Path], learner: Optional[str] = None, *, teacher: Optional[str] = None,
+                     overrides: Optional[list[str]] = None):
+    from ampc.config import ExperimentConfig, apply_overrides, load_config
 
     cfg = load_config(config) if config is not None else ExperimentConfig()
     if learner is not None and cfg.learner != learner:
         if config is not None:
             raise AmpcError(f"{config} is a {cfg.learner!r} experiment; run it with "
-                            f"`ampc {LEARNER_COMMANDS[cfg.learner]} --config {config}`")
+                            f"`ampc {_learner_commands()[cfg.learner]} --config {config}`")
         cfg = cfg.with_updates(learner=learner)
+    if teacher:
+        cfg = cfg.with_updates(teacher=teacher)
+    if overrides:
+        cfg = apply_overrides(cfg, overrides)
     return cfg
 
 
@@ -212,23 +282,26 @@ def _summary_table(metrics: dict, title: str) -> Table:
 @app.command()
 def train(
     out: Path = typer.Option(..., "--out", help="Run directory to write (config.toml, policy/, metrics.json, report.html)."),
-    data: Optional[Path] = typer.Option(None, "--data", help="Train on this existing data set (from `ampc collect`) instead of collecting."),
-    config: Optional[Path] = CONFIG,
-    data_root: Optional[Path] = DATA_ROOT,
+    data: Optional[Path] = typer.Option(None, "--data", help="Train on this existing data set (from `ampc collect`) instead of collecting; its plant and teacher come from its manifest."),
+    config: Optional[Path] = CONFIG, teacher: Optional[str] = TEACHER, set_: Optional[list[str]] = SET,
+    data_root: Optional[Path] = DATA_ROOT, force: bool = FORCE,
     workers: Optional[int] = WORKERS, backend: str = BACKEND, address: Optional[str] = ADDRESS, quiet: bool = QUIET,
 ) -> None:
     """Behaviour cloning (plain or perturbed, per the config): data, training, evaluation, report."""
     from ampc.experiment import run_experiment, train_on_dataset
 
-    cfg = _load_experiment(config)
-    if LEARNER_COMMANDS[cfg.learner] != "train":
-        raise AmpcError(f"{config} is a {cfg.learner!r} experiment; run it with "
-                        f"`ampc {LEARNER_COMMANDS[cfg.learner]} --config {config}`")
+    cfg = _load_experiment(config, teacher=teacher, overrides=set_)
+    command = _learner_commands()[cfg.learner]
+    if command != "train":
+        raise AmpcError(f"{config} is a {cfg.learner!r} experiment; run it with `ampc {command} --config {config}`")
     if data is not None:
-        metrics = train_on_dataset(cfg, data, out, workers=workers, backend=backend, address=address, progress=not quiet)
+        if force:
+            raise AmpcError("--force with --data is not supported: choose a new --out")
+        metrics = train_on_dataset(cfg, data, out, workers=workers, backend=backend, address=address,
+                                   progress=not quiet)
     else:
         metrics = run_experiment(cfg, out, data_root=data_root, workers=workers, backend=backend, address=address,
-                                 progress=not quiet)
+                                 progress=not quiet, force=force)
     console.print(_summary_table(metrics, f"{cfg.name}: {out}"))
     console.print(f"report: {out / 'report.html'}")
 
@@ -240,68 +313,69 @@ def _rows_table(title: str, rows: list[dict], columns: dict[str, str]) -> Table:
         table.add_column(head, justify="right")
     fmt = lambda v: "-" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)  # noqa: E731
     for r in rows:
-        table.add_row(*(fmt(r[c]) for c in columns))
+        table.add_row(*(fmt(r.get(c)) for c in columns))
     return table
 
 
-@app.command()
-def dagger(
-    config: Optional[Path] = CONFIG,
-    out: Path = typer.Option(..., "--out", help="Run directory (resumed from the last finished iteration if it exists)."),
-    workers: Optional[int] = WORKERS, backend: str = BACKEND, address: Optional[str] = ADDRESS, quiet: bool = QUIET,
-) -> None:
-    """DAgger with the MPC as expert: D0, then N iterations of rollout, label, aggregate, retrain."""
-    from ampc.experiment import run_experiment
+def _round_learner_command(name: str):
+    """The CLI command of a round learner of the registry (``ampc dagger``, ``ampc falsify``, ...)."""
+    def command(
+        config: Optional[Path] = CONFIG,
+        out: Path = typer.Option(..., "--out", help="Run directory (resumed from the last finished round if it exists)."),
+        teacher: Optional[str] = TEACHER, set_: Optional[list[str]] = SET, force: bool = FORCE,
+        workers: Optional[int] = WORKERS, backend: str = BACKEND, address: Optional[str] = ADDRESS, quiet: bool = QUIET,
+    ) -> None:
+        from ampc.experiment import run_experiment
+        from ampc.learners import registry
 
-    cfg = _load_experiment(config, "dagger")
-    metrics = run_experiment(cfg, out, workers=workers, backend=backend, address=address, progress=not quiet)
-    console.print(_rows_table("DAgger: control RMSE on the policy's own states", metrics["dagger"], {
-        "iteration": "iteration", "labels": "labels", "rmse_inside": "RMSE inside", "rmse_outside": "RMSE outside",
-        "success_inside": "success inside", "success_outside": "success outside"}))
-    console.print(f"report: {out / 'report.html'}")
+        spec = registry()[name]
+        cfg = _load_experiment(config, name, teacher=teacher, overrides=set_)
+        metrics = run_experiment(cfg, out, workers=workers, backend=backend, address=address, progress=not quiet,
+                                 force=force)
+        columns = {spec.round_name: spec.round_name, **{c: c.replace("_", " ") for c in spec.round_columns},
+                   "labels": "labels", "rmse_inside": "RMSE inside", "rmse_outside": "RMSE outside",
+                   "success_inside": "success inside", "success_outside": "success outside"}
+        console.print(_rows_table(f"{name}: control RMSE on the policy's own states per {spec.round_name}",
+                                  metrics[name], columns))
+        stopped = metrics["run"].get("stopped_at")
+        if stopped is not None:
+            console.print(f"stopped at {spec.round_name} {stopped}: the learner found nothing to add")
+        console.print(f"report: {out / 'report.html'}")
+
+    return command
 
 
-@app.command()
-def falsify(
-    config: Optional[Path] = CONFIG,
-    out: Path = typer.Option(..., "--out", help="Run directory (resumed from the last finished round if it exists)."),
-    workers: Optional[int] = WORKERS, backend: str = BACKEND, address: Optional[str] = ADDRESS, quiet: bool = QUIET,
-) -> None:
-    """Counterexample-guided learning: D0, then rounds of falsify the policy, label the counterexamples, retrain."""
-    from ampc.experiment import run_experiment
+def _register_learner_commands() -> None:
+    from ampc.learners import registry
 
-    cfg = _load_experiment(config, "falsify")
-    metrics = run_experiment(cfg, out, workers=workers, backend=backend, address=address, progress=not quiet)
-    console.print(_rows_table("Counterexample-guided learning: counterexamples found per round", metrics["falsify"], {
-        "round": "round", "counterexamples": "found", "by_gradient": "by gradient", "labels_added": "labels +",
-        "labels": "labels", "rmse_inside": "RMSE in", "rmse_outside": "RMSE out", "success_inside": "success in",
-        "success_outside": "success out"}))
-    stopped = metrics["run"]["stopped_at"]
-    console.print(f"stopped at round {stopped}: the falsifier found no counterexample" if stopped is not None
-                  else f"ran every round; the last policy (round {metrics['run']['last_round']}) is in {out / 'policy'}")
-    console.print(f"report: {out / 'report.html'}")
+    for name, spec in registry().items():
+        if spec.rounds is not None:
+            app.command(name=spec.command, help=spec.summary)(_round_learner_command(name))
 
 
 @app.command()
 def evaluate(
     policy: Path = typer.Option(..., "--policy", help="A run directory (with policy/ and config.toml) or a policy folder."),
-    out: Path = typer.Option(..., "--out", help="Directory for metrics.json, plots and report.html."),
+    out: Path = typer.Option(..., "--out", help="Directory for metrics.json, plots and report.html (refused if it holds another run or evaluation)."),
     config: Optional[Path] = typer.Option(None, "--config", help="Experiment TOML for the teacher and evaluation settings (default: the run's config.toml)."),
+    teacher: Optional[str] = TEACHER,
     episodes_inside: Optional[int] = typer.Option(None, "--episodes-inside", min=0, help="Evaluation episodes from inside the box."),
     episodes_outside: Optional[int] = typer.Option(None, "--episodes-outside", min=0, help="Evaluation episodes from outside the box."),
     steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Steps per evaluation episode."),
     seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the evaluation's initial states."),
     fallback: bool = typer.Option(False, "--fallback", help="Also run the policy with the MPC as fallback (ampc.safety); its numbers go under policy_with_fallback."),
+    force: bool = FORCE,
     workers: Optional[int] = WORKERS, backend: str = BACKEND, address: Optional[str] = ADDRESS,
 ) -> None:
     """Evaluate a policy in closed loop against the MPC (SPEC section 5) and write a report."""
-    from ampc.experiment import evaluate_run
+    from ampc.runs import evaluate_run
     from ampc.safety import SafetyConfig
 
     overrides = {k: v for k, v in dict(episodes_inside=episodes_inside, episodes_outside=episodes_outside,
                                        steps=steps, seed=seed).items() if v is not None}
     metrics = evaluate_run(policy, out, config=config, evaluation=overrides, workers=workers, backend=backend,
-                           address=address, safety=SafetyConfig() if fallback else None)
+                           address=address, safety=SafetyConfig() if fallback else None, teacher=teacher,
+                           force=force)
     console.print(_summary_table(metrics, f"evaluation of {policy}"))
     for region, fb in metrics.get("policy_with_fallback", {}).items():
         console.print(f"{region}, with MPC fallback: success {fb['success_rate']:.4g}, fallback rate "
@@ -318,18 +392,18 @@ def validate(
     margin: float = typer.Option(0.01, "--margin", help="Hoeffding margin for samples_needed: N >= ln(1/delta) / (2 margin^2)."),
     region: str = typer.Option("inside", "--region", help="Initial states: inside the training box, or outside it (in 1.5x the box)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the initial states (a stream no learner or evaluation uses)."),
-    steps: Optional[int] = typer.Option(None, "--steps", help="Steps per episode (default: the config's evaluation steps, 250)."),
+    steps: Optional[int] = typer.Option(None, "--steps", help="Steps per episode (default: the config's evaluation steps)."),
     fallback: bool = typer.Option(False, "--fallback", help="Validate the policy with the MPC as fallback (ampc.safety)."),
-    holdable_horizon: Optional[int] = typer.Option(None, "--holdable-horizon", help="Steps of the check whether any controller could hold a failing inside start in 1.05x the box (default: the config's, 60; 0 skips)."),
-    config: Optional[Path] = CONFIG,
+    holdable_horizon: Optional[int] = typer.Option(None, "--holdable-horizon", help="Steps of the check whether any controller could hold a failing inside start in 1.05x the box (default: the config's; 0 skips)."),
+    config: Optional[Path] = CONFIG, teacher: Optional[str] = TEACHER,
     workers: Optional[int] = WORKERS, backend: str = BACKEND, address: Optional[str] = ADDRESS, quiet: bool = QUIET,
 ) -> None:
     """Statistical validation: success rate from N random initial states, with Hoeffding and Clopper-Pearson lower bounds."""
-    from ampc.evaluate.validation import validate_run
+    from ampc.runs import validate_run
 
     r = validate_run(policy, out, samples=samples, confidence=confidence, region=region, seed=seed, margin=margin,
                      fallback=fallback, steps=steps, config=config, workers=workers, backend=backend, address=address,
-                     progress=not quiet, holdable_horizon=holdable_horizon)
+                     progress=not quiet, holdable_horizon=holdable_horizon, teacher=teacher)
     table = Table(title=f"validation of {policy} ({r['region']}, {r['steps']} steps)", title_justify="left")
     table.add_column("quantity")
     table.add_column("value", justify="right")
@@ -348,6 +422,27 @@ def validate(
         table.add_row(name, str(value))
     console.print(table)
     console.print(f"report: {out / 'report.html'}")
+
+
+config_app = typer.Typer(help="The experiment configuration: every key and its default.", no_args_is_help=True)
+app.add_typer(config_app, name="config")
+
+
+@config_app.command("show")
+def config_show(
+    learner: Optional[str] = typer.Option(None, "--learner", help="Only the tables this learner reads (default: every table)."),
+    config: Optional[Path] = CONFIG, set_: Optional[list[str]] = SET,
+) -> None:
+    """Print the full configuration as TOML: the defaults, or a config file with overrides applied."""
+    from ampc.config import default_toml
+    from ampc.learners import registry
+
+    if learner is not None and learner not in registry():
+        raise AmpcError(f"unknown learner {learner!r}: use one of {', '.join(registry())}")
+    if config is None and not set_:
+        sys.stdout.write(default_toml(learner))
+        return
+    sys.stdout.write(_load_experiment(config, learner, overrides=set_).to_toml())
 
 
 @app.command()
@@ -418,12 +513,20 @@ def bench(quick: bool = typer.Option(False, "--quick", help="Small sample counts
         raise AmpcError(f"a benchmark failed (exit {code}); see its output above")
 
 
+_register_learner_commands()
+
+
 def main() -> None:
     """Entry point: user mistakes print one line and exit non-zero, without a traceback."""
     try:
         app()  # standalone mode: usage errors print a short message and exit 2
     except AmpcError as exc:
         err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        sys.exit(2)
+    except OSError as exc:  # a file system fault the library did not turn into its own error
+        where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+        err_console.print(f"[bold red]error:[/] {exc.strerror or exc}{where}; check the path and free space, "
+                          "then rerun (finished chunks are kept)", highlight=False, soft_wrap=True)
         sys.exit(2)
     except KeyboardInterrupt:
         err_console.print("[bold red]interrupted[/]: finished chunks are saved; rerun the same command to resume")

@@ -1,257 +1,215 @@
-"""Typed experiment configuration, loaded from TOML; every default in one place.
+"""An experiment's configuration: the library's own frozen dataclasses, read from and written to TOML.
 
-An experiment file (see ``configs/report/``) has top-level keys and one table per stage::
+This module holds no default of its own.  Each TOML table is one dataclass of the stage it
+configures, and its keys are that dataclass's fields::
 
     name = "dagger"          # a label for reports
-    learner = "dagger"       # bc | perturbed | dagger | falsify
+    learner = "dagger"       # a registered learner (ampc.learners: bc, perturbed, dagger, falsify)
     plant = "bicycle"        # built-in name or module:factory
-    seed = 0                 # seeds data, training and DAgger rollouts
+    teacher = "mod:fn"       # optional: a function returning a Teacher (replaces plant and [mpc])
+    seed = 0                 # seeds data, training and the learners' rollouts
 
-    [mpc]        # the teacher (ampc.teacher.MPCConfig)
-    [data]       # MPC rollouts: BC's data set, DAgger's D0
-    [perturb]    # perturbed BC
-    [dagger]     # DAgger iterations
-    [falsify]    # the counterexample-guided learner (falsifier rounds)
-    [policy]     # network architecture
-    [train]      # the one trainer (ampc.learn.TrainConfig)
-    [evaluation] # the one evaluator
+    [mpc]        ampc.teacher.MPCConfig          (the MPC teacher of the plant)
+    [data]       ampc.learners.common.DataConfig (teacher rollouts; every learner's split)
+    [policy]     ampc.learners.common.PolicyConfig
+    [train]      ampc.learn.TrainConfig          (seed and validation_fraction come from above)
+    [evaluation] ampc.evaluate.EvaluationConfig  (workers comes from the command line)
+    [<learner>]  the learner's own settings: [perturb], [dagger], [falsify] (ampc.learners)
 
-Unknown keys are errors (a typo must not silently fall back to a default).  The config as run is
-written to each run directory as ``config.toml``.
+Unknown keys are errors (a typo must not silently fall back to a default), and so are values of
+the wrong type; each error is one line naming the file and the key.  ``ampc config show`` prints
+every default (:func:`default_toml`); ``--set section.key=value`` overrides one key
+(:func:`apply_overrides`).  The config as run is written to each run directory as ``config.toml``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import tomllib
+import typing
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Literal
+from typing import Any, Mapping
 
 import tomli_w
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from ampc.errors import AmpcError
+from ampc.evaluate.config import EvaluationConfig
+from ampc.learn import TrainConfig
+from ampc.learners.common import DataConfig, PolicyConfig
+from ampc.teacher import MPCConfig
+
+#: The tables every experiment has, with their dataclass and the fields that are not TOML keys.
+CORE_SECTIONS: dict[str, tuple[type, tuple[str, ...]]] = {
+    "mpc": (MPCConfig, ()),
+    "data": (DataConfig, ()),
+    "policy": (PolicyConfig, ()),
+    "train": (TrainConfig, ("seed", "validation_fraction")),
+    "evaluation": (EvaluationConfig, ("workers",)),
+}
+TOP_LEVEL = ("name", "learner", "plant", "teacher", "seed")
 
 
-class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+def learner_sections() -> dict[str, type]:
+    """The learners' own tables: ``{section: settings dataclass}`` from the registry."""
+    from ampc.learners import registry
+
+    return {spec.section: spec.settings for spec in registry().values() if spec.section is not None}
 
 
-class MPCSection(_Section):
-    """The teacher; fields of :class:`ampc.teacher.MPCConfig`."""
-
-    horizon: int = Field(20, ge=1)
-    q: list[float] | None = None
-    r: list[float] | None = None
-    slack_quadratic: float = 1e3
-    slack_linear: float = 1e2
-    solver: Literal["fatrop", "ipopt", "sqpmethod"] = "fatrop"
-    tol: float = 1e-10
-    max_iter: int = Field(200, ge=1)
-    guesses: list[Literal["lqr", "zero"]] = ["lqr"]
-    jit: bool | None = None
-    fallback: Literal["fatrop", "ipopt", "sqpmethod"] | None = "ipopt"
-    fatrop_tol: float = Field(1e-9, gt=0)
-    fatrop_max_iter: int = Field(50, ge=1)
-    presolve: bool = True
-    polish: bool = True
-    refine: bool = True
-    refine_tol: float = Field(1e-3, gt=0)
-    refine_max_iter: int = Field(15, ge=1)
-
-    def build(self):
-        from ampc.teacher import MPCConfig
-
-        d = self.model_dump()
-        d["guesses"] = tuple(d["guesses"])
-        for k in ("q", "r"):
-            d[k] = tuple(d[k]) if d[k] is not None else None
-        return MPCConfig(**d)
+def _sections() -> dict[str, tuple[type, tuple[str, ...]]]:
+    return {**CORE_SECTIONS, **{name: (cls, ()) for name, cls in learner_sections().items()}}
 
 
-class DataSection(_Section):
-    """Closed-loop MPC rollouts (BC's data set; DAgger's D0).
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """One experiment: a learner, its teacher, data, network, training and evaluation.
 
-    :param episodes: number of episodes (report: 1600 / 3200 / 5600 for BC, 200 for D0).
-    :param steps: steps per episode (report: 250).
-    :param region: where initial states are drawn.
-    :param validation_fraction: share of *episodes* held out for validation (the last ones).
-    :param chunk_episodes: episodes per chunk file (unit of resumption).
+    :param name: a label for reports.
+    :param learner: the learner (a name in :func:`ampc.learners.registry`).
+    :param plant: the plant: a built-in name or ``module:factory``.
+    :param teacher: ``module:function`` returning a :class:`ampc.teacher.Teacher`; when given,
+        the teacher names the plant and ``[mpc]`` is not used.
+    :param seed: seeds data, training and the learners' rollouts.
+    :param mpc: ampc's MPC teacher of ``plant`` (without ``teacher``).
+    :param data: teacher rollouts (BC's data set, D0) and the validation split.
+    :param policy: the network.
+    :param train: the one trainer.
+    :param evaluation: the one evaluator.
+    :param sections: the learners' own settings by table name (``perturb``, ``dagger``,
+        ``falsify``, ...), each its learner's dataclass; read them as attributes (``cfg.dagger``).
     """
-
-    episodes: int = Field(1600, ge=1)
-    steps: int = Field(250, ge=1)
-    region: Literal["inside", "outside"] = "inside"
-    validation_fraction: float = Field(0.2, ge=0, lt=1)
-    chunk_episodes: int = Field(20, ge=1)
-
-
-class PerturbSection(_Section):
-    """Perturbed BC: Gaussian noise on a BC data set's states, relabelled by the MPC.
-
-    :param sigma: noise standard deviation per state, as a fraction of the box half-width.
-    :param include_clean: also train on the unperturbed states and their labels.
-    """
-
-    sigma: float = Field(0.1, ge=0)
-    include_clean: bool = False
-
-
-class DaggerSection(_Section):
-    """DAgger (SPEC section 4).
-
-    :param iterations: iterations after D0 (report: 10).
-    :param episodes_per_iteration: rollouts of the current policy per iteration (report: 40).
-    :param steps: steps per rollout.
-    :param beta: the beta schedule: ``first`` (1 at iteration 0, 0 after: the default),
-        ``linear:K`` (1 - i/K, clipped at 0) or ``exponential:p`` (p**i).
-    :param retrain: ``finetune`` (continue from the last policy) or ``scratch`` (fresh weights).
-    :param rollout_region: where each iteration's initial states are drawn.
-    :param max_box_scale: states beyond this multiple of the box are not labelled (``None``:
-        every finite state is labelled).
-    :param evaluate_every: evaluate the policy of every k-th iteration (and the last), for the
-        RMSE-per-iteration table (report: every 2nd).
-    :param d0_episodes: MPC episodes of D0 (report: 200); ``[data]`` gives their steps.
-    """
-
-    iterations: int = Field(10, ge=0)
-    episodes_per_iteration: int = Field(40, ge=1)
-    steps: int = Field(250, ge=1)
-    beta: str = "first"
-    retrain: Literal["finetune", "scratch"] = "finetune"
-    rollout_region: Literal["inside", "outside", "mixed"] = "inside"
-    max_box_scale: float | None = None
-    evaluate_every: int = Field(2, ge=1)
-    d0_episodes: int = Field(200, ge=1)
-
-    @field_validator("beta")
-    @classmethod
-    def _beta(cls, v: str) -> str:
-        from ampc.learners.dagger import beta_schedule
-
-        beta_schedule(v)  # raises on a bad spec
-        return v
-
-
-class FalsifySection(_Section):
-    """The counterexample-guided learner (:mod:`ampc.learners.falsify`): D0, then rounds of
-    falsify, label the counterexample trajectories, aggregate, retrain.
-
-    :param rounds: rounds after D0, at most (the learner stops when a round finds nothing).
-    :param d0_episodes: MPC episodes of D0 (as DAgger's: 200); ``[data]`` gives their steps.
-    :param region: where the falsifier searches initial states (``inside`` or ``outside``).
-    :param budget: closed-loop rollouts the falsifier may spend per round.
-    :param steps: episode length of the search and of the labelled trajectories.
-    :param sample_fraction: share of the budget spent on random samples (the rest: gradient ascent).
-    :param top_k: near misses moved by gradient ascent.
-    :param step_size: gradient step, a fraction of the box half-width.
-    :param temperature: smoothing of the ascended failure measure (0: hard max).
-    :param margin: failure measure at which an ascended state stops moving.
-    :param max_counterexamples: counterexample trajectories labelled per round (a seeded random
-        subset when more are found): at most ``max_counterexamples * steps`` labels per round.
-    :param retrain: ``finetune`` (continue from the last policy) or ``scratch`` (fresh weights).
-    :param max_box_scale: trajectory states beyond this multiple of the box are not labelled
-        (``None``: every finite state is).
-    :param evaluate_every: evaluate the policy of every k-th round (and the last).
-    """
-
-    rounds: int = Field(10, ge=0)
-    d0_episodes: int = Field(200, ge=1)
-    region: Literal["inside", "outside"] = "inside"
-    budget: int = Field(2048, ge=1)
-    steps: int = Field(250, ge=1)
-    sample_fraction: float = Field(0.5, gt=0, le=1)
-    top_k: int = Field(32, ge=1)
-    step_size: float = Field(0.05, gt=0)
-    temperature: float = Field(0.01, ge=0)
-    margin: float = Field(0.05, ge=0)
-    max_counterexamples: int = Field(40, ge=1)
-    retrain: Literal["finetune", "scratch"] = "finetune"
-    max_box_scale: float | None = Field(1.5, gt=0)
-    evaluate_every: int = Field(2, ge=1)
-
-    def build(self):
-        """The falsifier's settings (:class:`ampc.learners.falsify.FalsifierSettings`)."""
-        from ampc.learners.falsify import FalsifierSettings
-
-        return FalsifierSettings(region=self.region, budget=self.budget, steps=self.steps,
-                                 sample_fraction=self.sample_fraction, top_k=self.top_k, step_size=self.step_size,
-                                 temperature=self.temperature, margin=self.margin)
-
-
-class PolicySection(_Section):
-    """Network architecture (SPEC section 4)."""
-
-    hidden: list[int] = [512, 512]
-    activation: Literal["relu", "tanh"] = "relu"
-
-
-class TrainSection(_Section):
-    """The one trainer; fields of :class:`ampc.learn.TrainConfig` (seed comes from the top level)."""
-
-    epochs: int = Field(5, ge=1)
-    batch_size: int = Field(256, ge=1)
-    learning_rate: float = Field(1e-3, gt=0)
-    lr_schedule: Literal["constant", "cosine", "step"] = "cosine"
-    weight_decay: float = Field(0.0, ge=0)
-    device: str = "cpu"
-
-    def build(self, seed: int):
-        from ampc.learn import TrainConfig
-
-        return TrainConfig(seed=seed, validation_fraction=0.0, **self.model_dump())
-
-
-class EvaluationSection(_Section):
-    """The one evaluator (SPEC section 5)."""
-
-    episodes_inside: int = Field(200, ge=0)
-    episodes_outside: int = Field(200, ge=0)
-    steps: int = Field(250, ge=1)
-    seed: int = 0
-    timing_samples: int = Field(200, ge=1)
-    holdable_horizon: int = Field(60, ge=0)
-    holdable_random_guesses: int = Field(24, ge=0)
-
-    def build(self, workers: int | None = None):
-        from ampc.evaluate import EvaluationConfig
-
-        return EvaluationConfig(workers=workers, **self.model_dump())
-
-
-class ExperimentConfig(_Section):
-    """One experiment: a learner, its teacher, data, network, training and evaluation."""
 
     name: str = "experiment"
-    learner: Literal["bc", "perturbed", "dagger", "falsify"] = "bc"
+    learner: str = "bc"
     plant: str = "bicycle"
+    teacher: str | None = None
     seed: int = 0
-    mpc: MPCSection = MPCSection()
-    data: DataSection = DataSection()
-    perturb: PerturbSection = PerturbSection()
-    dagger: DaggerSection = DaggerSection()
-    falsify: FalsifySection = FalsifySection()
-    policy: PolicySection = PolicySection()
-    train: TrainSection = TrainSection()
-    evaluation: EvaluationSection = EvaluationSection()
+    mpc: MPCConfig = field(default_factory=MPCConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    sections: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        from ampc.learners import registry
+
+        learners = registry()
+        if self.learner not in learners:
+            raise AmpcError(f"unknown learner {self.learner!r}: use one of {', '.join(sorted(learners))}")
+        given = dict(self.sections)
+        for name, cls in learner_sections().items():
+            value = given.get(name)
+            if value is None:
+                given[name] = cls()
+            elif isinstance(value, Mapping):
+                given[name] = _section(cls, dict(value), name, ())
+            elif not isinstance(value, cls):
+                raise AmpcError(f"section [{name}] must be a {cls.__name__}, got a {type(value).__name__}")
+        unknown = set(given) - set(learner_sections())
+        if unknown:
+            raise AmpcError(f"unknown section(s) {sorted(unknown)}")
+        object.__setattr__(self, "sections", dict(sorted(given.items())))
+
+    def __getattr__(self, name: str) -> Any:  # cfg.dagger, cfg.falsify, ... (the learners' tables)
+        sections = self.__dict__.get("sections", {})
+        if name in sections:
+            return sections[name]
+        raise AttributeError(name)
+
+    # ------------------------------------------------------------------ derived settings
+    def train_config(self) -> TrainConfig:
+        """The trainer's settings: ``[train]`` with the experiment's seed (validation is by
+        episode, done by the learners, so the trainer holds none out itself)."""
+        return dataclasses.replace(self.train, seed=self.seed, validation_fraction=0.0)
+
+    def evaluation_config(self, workers: int | None = None) -> EvaluationConfig:
+        return dataclasses.replace(self.evaluation, workers=workers)
+
+    # ------------------------------------------------------------------ TOML
+    def to_dict(self) -> dict:
+        """Plain data: top-level keys, then one table per section (``None`` values omitted)."""
+        out: dict[str, Any] = {k: getattr(self, k) for k in TOP_LEVEL if getattr(self, k) is not None}
+        for name, (_, exclude) in _sections().items():
+            out[name] = _plain(getattr(self, name), exclude)
+        return out
 
     def to_toml(self) -> str:
-        return tomli_w.dumps(self.model_dump(exclude_none=True))
+        return tomli_w.dumps(self.to_dict())
 
-    def with_updates(self, **sections: dict) -> "ExperimentConfig":
-        """A copy with some fields replaced, e.g. ``with_updates(data={"episodes": 10})``."""
-        data = self.model_dump()
-        for key, value in sections.items():
-            if isinstance(value, dict):
-                data[key] = {**data[key], **value}
+    def with_updates(self, **changes: Any) -> "ExperimentConfig":
+        """A copy with some keys replaced, e.g. ``with_updates(data={"episodes": 10}, seed=1)``."""
+        data = self.to_dict()
+        for key, value in changes.items():
+            if isinstance(value, Mapping):
+                data[key] = {**data.get(key, {}), **value}
             else:
                 data[key] = value
-        return ExperimentConfig.model_validate(data)
+        return parse_config(data, source="config")
 
 
-def _describe(err: ValidationError, source: str) -> str:
-    first = err.errors()[0]
-    where = ".".join(str(p) for p in first["loc"]) or "(top level)"
-    return f"{source}: {where}: {first['msg']}"
+def _plain(obj: Any, exclude: tuple[str, ...] = ()) -> dict:
+    out = {}
+    for f in fields(obj):
+        if not f.init or f.name in exclude:
+            continue
+        value = getattr(obj, f.name)
+        if value is None:
+            continue
+        out[f.name] = list(value) if isinstance(value, tuple) else value
+    return out
+
+
+def _section(cls: type, raw: Any, where: str, exclude: tuple[str, ...]) -> Any:
+    """The dataclass ``cls`` from a TOML table, each value checked against the field's type."""
+    from pydantic import TypeAdapter, ValidationError
+
+    if not isinstance(raw, Mapping):
+        raise AmpcError(f"{where} must be a table, got {type(raw).__name__}")
+    hints = typing.get_type_hints(cls)
+    known = [f.name for f in fields(cls) if f.init and f.name not in exclude]
+    values = {}
+    for key, value in raw.items():
+        if key not in known:
+            raise AmpcError(f"{where}.{key}: unknown key; known keys: {', '.join(known)}")
+        try:
+            values[key] = TypeAdapter(hints[key]).validate_python(value, strict=isinstance(value, str))
+        except ValidationError as err:
+            raise AmpcError(f"{where}.{key}: {err.errors()[0]['msg']} (got {value!r})") from None
+    try:
+        return cls(**values)
+    except AmpcError as exc:
+        raise AmpcError(f"[{where}] {exc}") from None
+
+
+def parse_config(raw: Mapping, *, source: str = "config") -> ExperimentConfig:
+    """An :class:`ExperimentConfig` from parsed TOML; errors name ``source`` and the key."""
+    if not isinstance(raw, Mapping):
+        raise AmpcError(f"{source}: a config is a table of keys, got {type(raw).__name__}")
+    sections = _sections()
+    top, tables, own = {}, {}, {}
+    for key, value in raw.items():
+        if key in TOP_LEVEL:
+            top[key] = value
+        elif key in sections:
+            cls, exclude = sections[key]
+            target = tables if key in CORE_SECTIONS else own
+            try:
+                target[key] = _section(cls, value, key, exclude)
+            except AmpcError as exc:
+                raise AmpcError(f"{source}: {exc}") from None
+        else:
+            raise AmpcError(f"{source}: {key}: unknown key; known: {', '.join((*TOP_LEVEL, *sections))}")
+    for key in ("name", "learner", "plant", "teacher"):
+        if key in top and not isinstance(top[key], str):
+            raise AmpcError(f"{source}: {key} must be a string, got {top[key]!r}")
+    if "seed" in top and (not isinstance(top["seed"], int) or isinstance(top["seed"], bool)):
+        raise AmpcError(f"{source}: seed must be an integer, got {top['seed']!r}")
+    try:
+        return ExperimentConfig(**top, **tables, sections=own)
+    except AmpcError as exc:
+        raise AmpcError(f"{source}: {exc}") from None
 
 
 def load_config(path: str | Path) -> ExperimentConfig:
@@ -266,8 +224,44 @@ def load_config(path: str | Path) -> ExperimentConfig:
     return parse_config(raw, source=str(path))
 
 
-def parse_config(raw: dict, *, source: str = "config") -> ExperimentConfig:
-    try:
-        return ExperimentConfig.model_validate(raw)
-    except ValidationError as err:
-        raise AmpcError(_describe(err, source)) from None
+def apply_overrides(config: ExperimentConfig, assignments: list[str] | tuple[str, ...]) -> ExperimentConfig:
+    """``config`` with ``--set key=value`` / ``--set section.key=value`` applied in order.
+
+    Values are TOML values (``10``, ``1e-3``, ``true``, ``"ipopt"``, ``[256, 256]``); a bare word
+    that is not TOML is taken as a string (``--set mpc.solver=ipopt``).
+    """
+    data = config.to_dict()
+    for item in assignments:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise AmpcError(f"--set {item!r}: write it as section.key=value (e.g. --set dagger.iterations=3)")
+        try:
+            value = tomllib.loads(f"v = {text}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = text.strip()
+        section, dot, name = key.rpartition(".")
+        if dot:
+            table = data.setdefault(section, {})
+            if not isinstance(table, dict):
+                raise AmpcError(f"--set {item!r}: {section} is not a table")
+            table[name] = value
+        else:
+            data[name] = value
+    return parse_config(data, source="--set")
+
+
+def default_toml(learner: str | None = None) -> str:
+    """Every default as TOML (for ``ampc config show``): the tables a ``learner`` reads, or all."""
+    cfg = ExperimentConfig(learner=learner) if learner else ExperimentConfig()
+    data = cfg.to_dict()
+    if learner:
+        from ampc.learners import registry
+
+        own = registry()[learner].section
+        data = {k: v for k, v in data.items() if k in TOP_LEVEL or k in CORE_SECTIONS or k == own}
+    return tomli_w.dumps(data)
+
+
+__all__ = ["CORE_SECTIONS", "ExperimentConfig", "apply_overrides", "default_toml", "learner_sections",
+           "load_config", "parse_config"]

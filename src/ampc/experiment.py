@@ -1,17 +1,22 @@
-"""Run one experiment (a config) into a run directory: data, learner, evaluation, report.
+"""The run layer: one experiment (a config) into a run directory, above every stage.
 
 Run directory (SPEC section 6)::
 
     RUN/config.toml        the configuration as run
     RUN/policy/            policy.safetensors, policy.json, policy.onnx (the final policy)
-    RUN/train_log.csv      per-epoch log (for DAgger: every iteration, with an iteration column)
+    RUN/train_log.csv      per-epoch log (for round learners: every round, with an iteration column)
     RUN/metrics.json       SPEC section 5 metrics of the final policy
-    RUN/plots/*.png        MPC-vs-network state plots (inside, outside); RMSE per iteration
+    RUN/plots/*.png        MPC-vs-network state plots (inside, outside); RMSE per round
     RUN/report.html        all of it, self-contained
-    RUN/iterations/itNN/   DAgger: each iteration's policy, training log and metrics
+    RUN/iterations/itNN/   round learners (DAgger, the falsifier): each round's policy, log and metrics
 
-Data sets of MPC rollouts live under ``data_root`` (default ``RUN/data``) and are shared between
-experiments that use the same plant, teacher, seed and episode length.
+Any learner of the registry (:func:`ampc.learners.registry`) runs through :func:`run_experiment`;
+the learner supplies its steps, this layer the teacher, data sets, evaluation and the report.
+Data sets of teacher rollouts live under ``data_root`` (default ``RUN/data``) and are shared
+between experiments with the same teacher, seed and episode length.
+
+A run directory is never overwritten silently (:func:`ampc.runs.prepare_run`): the same
+experiment resumes, another one is refused unless ``force``.
 """
 
 from __future__ import annotations
@@ -27,43 +32,59 @@ from ampc.config import ExperimentConfig
 from ampc.data import Dataset
 from ampc.data.dataset import atomic_write_text
 from ampc.errors import AmpcError
+from ampc.learners import LearnerResult, LearnerSpec, RunContext, registry
+from ampc.learners.rounds import read_state
 from ampc.parallel import Executor, make_executor
-from ampc.plants import Plant, load_plant
 from ampc.policy import Policy, load_policy, numpy_runtime
+from ampc.runs import WALL_TIME, add_wall_time, prepare_run, wall_time  # noqa: F401  (re-exported)
+from ampc.teacher import MPCTeacher, Teacher
 
 
 def _short_hash(obj: object) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:10]
 
 
-def rollout_dataset(data_root: Path, plant: Plant, config: ExperimentConfig) -> Dataset:
-    """The shared data set of MPC rollouts for this plant, teacher, region, seed and length."""
-    d = config.data
-    spec = {"job": "mpc_rollouts", "plant": config.plant, "steps": d.steps, "region": d.region,
-            "seed": config.seed, "chunk_episodes": d.chunk_episodes, "mpc": config.mpc.model_dump()}
-    name = f"rollouts-{plant.name}-{d.region}-seed{config.seed}-{_short_hash(spec)}"
-    return Dataset.create(data_root / name, plant, config=spec)
+# ---------------------------------------------------------------------- the teacher of a config
+def build_teacher(config: ExperimentConfig, *, progress: bool = False) -> Teacher:
+    """The experiment's teacher: ``config.teacher`` (``module:function``), else ampc's MPC of
+    ``config.plant`` with ``[mpc]``.  Building an MPC compiles its functions the first time a
+    problem is seen (about a minute, cached on disk); the console says so."""
+    from ampc.plants import load_plant
+    from ampc.teacher import load_teacher
+
+    def build() -> Teacher:
+        if config.teacher:
+            return load_teacher(config.teacher)
+        return MPCTeacher(load_plant(config.plant), config.mpc)
+
+    if not progress:
+        return build()
+    from rich.console import Console
+
+    with Console(stderr=True).status("building the teacher (the first build of an MPC compiles its functions, "
+                                     "about a minute; cached on disk after)"):
+        return build()
 
 
-def perturbed_dataset(data_root: Path, plant: Plant, config: ExperimentConfig) -> Dataset:
-    d = config.data
-    spec = {"job": "perturbed", "plant": config.plant, "steps": d.steps, "region": d.region, "seed": config.seed,
-            "sigma": config.perturb.sigma, "chunk_episodes": d.chunk_episodes, "mpc": config.mpc.model_dump()}
-    name = f"perturbed-{plant.name}-sigma{config.perturb.sigma:g}-seed{config.seed}-{_short_hash(spec)}"
-    return Dataset.create(data_root / name, plant, config=spec)
-
-
-def new_policy_factory(plant: Plant, config: ExperimentConfig):
+def new_policy_factory(plant, config: ExperimentConfig):
     def make() -> Policy:
         import torch
 
         torch.manual_seed(config.seed)
-        return Policy.from_plant(plant, hidden=tuple(config.policy.hidden), activation=config.policy.activation)
+        return Policy.from_plant(plant, hidden=tuple(config.policy.hidden), activation=config.policy.activation,
+                                 **({"plant_ref": config.teacher or config.plant} if _accepts_plant_ref() else {}))
 
     return make
 
 
-def evaluate_policy(policy, plant: Plant, config: ExperimentConfig, out: Path, *, executor: Executor,
+def _accepts_plant_ref() -> bool:
+    import inspect
+
+    return "plant_ref" in inspect.signature(Policy.from_plant).parameters
+
+
+# ---------------------------------------------------------------------- evaluation into a folder
+def evaluate_policy(policy, teacher: Teacher, config: ExperimentConfig, out: Path, *, executor: Executor,
                     title: str, plots: bool = True, safety=None) -> dict:
     """Evaluate with the one evaluator, write ``metrics.json`` and the state plots into ``out``.
 
@@ -77,14 +98,14 @@ def evaluate_policy(policy, plant: Plant, config: ExperimentConfig, out: Path, *
     policy_act, timing_act = policy, None
     if isinstance(policy, Policy):
         policy_act, timing_act = policy.act, numpy_runtime(policy).act
-    ev = evaluate(policy_act, plant, config.mpc.build(), config.evaluation.build(executor.workers), executor=executor,
+    ev = evaluate(policy_act, teacher, config.evaluation_config(executor.workers), executor=executor,
                   safety=safety, timing_act=timing_act)
     metrics = json_ready(dict(ev))
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
     if plots:
         (out / "plots").mkdir(exist_ok=True)
         for region in ev.rollouts:
-            plot_state_comparison(plant, ev.episode(region, "mpc"), ev.episode(region, "policy"),
+            plot_state_comparison(teacher.plant, ev.episode(region, "mpc"), ev.episode(region, "policy"),
                                   out / "plots" / f"states_{region}.png",
                                   title=f"{title}: MPC vs network from an {region} initial state")
     return metrics
@@ -93,7 +114,7 @@ def evaluate_policy(policy, plant: Plant, config: ExperimentConfig, out: Path, *
 def _figures(run: Path) -> list[tuple[Path, str]]:
     captions = {"states_inside": "MPC vs network, initial state inside the training box",
                 "states_outside": "MPC vs network, initial state outside the training box",
-                "rmse_by_iteration": "Control RMSE on the policy's own states per DAgger iteration"}
+                "rmse_by_iteration": "Control RMSE on the policy's own states per round"}
     return [(p, captions.get(p.stem, p.stem)) for p in sorted((run / "plots").glob("*.png"))]
 
 
@@ -101,7 +122,8 @@ def write_run_report(run: Path, config: ExperimentConfig, metrics: dict, extra_t
     from ampc.evaluate import metrics_tables, write_report
 
     tables = list(extra_tables or []) + metrics_tables(metrics)
-    return write_report(run, title=f"ampc: {config.name} ({config.learner}, {config.plant})",
+    what = config.teacher or config.plant
+    return write_report(run, title=f"ampc: {config.name} ({config.learner}, {what})",
                         config_toml_text=config.to_toml(), metrics=tables, figures=_figures(run))
 
 
@@ -111,212 +133,58 @@ def _run_data_config(path: Path, job: str, config: ExperimentConfig) -> dict:
     data set written before a defaulted key existed, or under another run name, resumes."""
     from ampc.config import parse_config
 
-    wanted = {"job": job, "config": config.model_dump()}
+    wanted = {"job": job, "config": config.to_dict()}
     manifest = path / "manifest.json"
     if manifest.is_file():
-        recorded = json.loads(manifest.read_text()).get("config") or {}
         try:
+            recorded = json.loads(manifest.read_text()).get("config") or {}
             same = (recorded.get("job") == job
-                    and parse_config(recorded["config"]).model_copy(update={"name": config.name}) == config)
-        except (AmpcError, KeyError, TypeError, AttributeError):
-            same = False
+                    and parse_config(recorded["config"]).with_updates(name=config.name) == config)
+        except (AmpcError, KeyError, TypeError, AttributeError, ValueError):
+            same, recorded = False, {}
         if same:
             return recorded
     return wanted
 
 
-WALL_TIME = "wall_time.json"
+# ---------------------------------------------------------------------- per-round tables
+def round_table(run: Path, spec: LearnerSpec | None = None) -> list[dict]:
+    """One row per round of a round learner's run: its record (``state.json``) and, for the
+    evaluated rounds, the policy's RMSE and success inside and outside (``None`` elsewhere).
+
+    Rows carry ``iteration`` (and the learner's ``round_name`` when it differs), ``trained``,
+    ``labels`` and the learner's ``round_columns``.
+    """
+    state = read_state(run)
+    evaluated = {}
+    for it_dir in sorted((run / "iterations").glob("it*")):
+        mfile = it_dir / "metrics.json"
+        if mfile.exists():
+            pol = json.loads(mfile.read_text())["policy"]
+            evaluated[int(it_dir.name[2:])] = {
+                "rmse_inside": pol.get("inside", {}).get("rmse_policy_states"),
+                "rmse_outside": pol.get("outside", {}).get("rmse_policy_states"),
+                "success_inside": pol.get("inside", {}).get("success_rate"),
+                "success_outside": pol.get("outside", {}).get("success_rate")}
+    rows = []
+    records = state.get("iterations", {})
+    for i in sorted({int(k) for k in records} | set(evaluated)):
+        info = records.get(str(i), {})
+        row = {"iteration": i, "trained": i in state["finished"],
+               "labels": info.get("train_size", 0) + info.get("validation_size", 0)}
+        if spec is not None:
+            if spec.round_name != "iteration":
+                row[spec.round_name] = i
+            row.update({c: info.get(c, 0) for c in spec.round_columns})
+        row.update(evaluated.get(i, dict.fromkeys(("rmse_inside", "rmse_outside", "success_inside",
+                                                   "success_outside"))))
+        rows.append(row)
+    return rows
 
 
-def add_wall_time(run: Path, seconds: float, *, new_run: bool = True) -> None:
-    """Add one invocation's wall time to ``run/wall_time.json`` (a resumed run's total is the sum
-    over its invocations, so a rerun that only resumes does not pass for the run's cost).
-
-    ``new_run`` says whether this invocation began the run.  A run resumed without a
-    ``wall_time.json`` (begun before runs recorded it) gets a record marked ``"complete": false``:
-    its earlier invocations' time is unknown."""
-    path = Path(run) / WALL_TIME
-    if path.is_file():
-        record = json.loads(path.read_text())
-    else:
-        record = {"seconds": 0.0, "invocations": 0, "complete": bool(new_run)}
-    record = {**record, "seconds": round(record["seconds"] + seconds, 1), "invocations": record["invocations"] + 1}
-    atomic_write_text(path, json.dumps(record))
-
-
-def wall_time(run: Path) -> float | None:
-    """The run's total wall time over its invocations (``None`` if it never recorded one, or if
-    its record is incomplete: the run began before it recorded wall times)."""
-    path = Path(run) / WALL_TIME
-    if not path.is_file():
-        return None
-    record = json.loads(path.read_text())
-    return record["seconds"] if record.get("complete", True) else None
-
-
-def _same_config(path: Path, config: ExperimentConfig) -> bool:
-    """Whether the run's ``config.toml`` is ``config``: compared as parsed configs, so that a run
-    written before a section or key with a default was added still matches (and resumes)."""
-    from ampc.config import load_config
-
-    if path.read_text() == config.to_toml():
-        return True
-    try:
-        return load_config(path) == config
-    except AmpcError:
-        return False
-
-
-def run_experiment(
-    config: ExperimentConfig, out: str | Path, *, data_root: str | Path | None = None,
-    executor: Executor | None = None, workers: int | None = None, backend: str = "local",
-    address: str | None = None, progress: bool = True,
-) -> dict:
-    """Run ``config`` into the run directory ``out``; returns the final metrics (resumable)."""
-    from ampc.learners.bc import behaviour_cloning
-    from ampc.learners.perturbed import perturbed_behaviour_cloning
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    config_path = out / "config.toml"
-    new_run = not config_path.exists()
-    if config_path.exists() and not _same_config(config_path, config):
-        raise AmpcError(f"{out} holds a run with another configuration; choose another --out")
-    atomic_write_text(config_path, config.to_toml())
-    if config.learner in ("bc", "perturbed") and (out / "metrics.json").exists() and (out / "policy").is_dir():
-        # finished in an earlier run with this very config (checked above): nothing to redo
-        load_policy(out / "policy")  # refuses a damaged policy
-        return json.loads((out / "metrics.json").read_text())
-    data_root = Path(data_root) if data_root is not None else out / "data"
-    plant = load_plant(config.plant)
-    teacher = config.mpc.build()
-    train_config = config.train.build(config.seed)
-    own_executor = executor is None
-    executor = executor or make_executor(workers, backend, address)
-    started = time.perf_counter()
-    try:
-        if config.learner == "dagger":
-            return _run_dagger(config, out, plant, teacher, train_config, executor, progress, started)
-        if config.learner == "falsify":
-            return _run_falsify(config, out, plant, teacher, train_config, executor, progress, started)
-        policy = new_policy_factory(plant, config)()
-        rollouts = rollout_dataset(data_root, plant, config)
-        common = dict(plant=plant, teacher=teacher, policy=policy, train_config=train_config,
-                      episodes=config.data.episodes, steps=config.data.steps, region=config.data.region,
-                      seed=config.seed, validation_fraction=config.data.validation_fraction,
-                      chunk_episodes=config.data.chunk_episodes, executor=executor,
-                      log_path=out / "train_log.csv", progress=progress)
-        if config.learner == "bc":
-            result = behaviour_cloning(dataset=rollouts, **common)
-            trained_on = rollouts
-        else:
-            trained_on = perturbed_dataset(data_root, plant, config)
-            result = perturbed_behaviour_cloning(bc_dataset=rollouts, perturbed_dataset=trained_on,
-                                                 sigma=config.perturb.sigma,
-                                                 include_clean=config.perturb.include_clean, **common)
-        from ampc.learners.common import save
-
-        save(policy, out / "policy", dataset=trained_on, result=result)
-        metrics = evaluate_policy(policy, plant, config, out, executor=executor, title=config.name)
-        metrics["run"] = {"seconds": round((wall_time(out) or 0.0) + time.perf_counter() - started, 1), "learner": config.learner,
-                          "train_loss": result.train_loss, "val_loss": result.val_loss,
-                          "labels": trained_on.rows}
-        atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
-        write_run_report(out, config, metrics)
-        return metrics
-    finally:
-        if own_executor:
-            executor.close()
-        add_wall_time(out, time.perf_counter() - started, new_run=new_run)
-
-
-def _run_dagger(config, out, plant, teacher, train_config, executor, progress, started) -> dict:
-    from ampc.evaluate import REPORT_TABLE1, plot_rmse_by_iteration
-    from ampc.learners.dagger import beta_schedule, dagger
-
-    dc = config.dagger
-    dataset = Dataset.create(out / "data", plant, config=_run_data_config(out / "data", "dagger", config))
-    last = dc.iterations
-
-    def on_iteration(i: int, policy: Policy, info: dict) -> None:
-        if i % dc.evaluate_every == 0 or i == last:
-            it = out / "iterations" / f"it{i:02d}"
-            evaluate_policy(policy, plant, config, it, executor=executor, title=f"{config.name} iteration {i}",
-                            plots=i in (0, last // 2, last))
-
-    policy = dagger(
-        plant=plant, teacher=teacher, dataset=dataset, new_policy=new_policy_factory(plant, config),
-        train_config=train_config, run_dir=out, iterations=dc.iterations, d0_episodes=dc.d0_episodes,
-        episodes_per_iteration=dc.episodes_per_iteration, steps=dc.steps, beta=beta_schedule(dc.beta),
-        retrain=dc.retrain, rollout_region=dc.rollout_region,
-        validation_fraction=config.data.validation_fraction, max_box_scale=dc.max_box_scale,
-        seed=config.seed, chunk_episodes=config.data.chunk_episodes, executor=executor,
-        on_iteration=on_iteration, progress=progress,
-    )
-    metrics = _publish_final(out, last)
-    per_iter = dagger_table(out)
-    metrics["dagger"] = per_iter
-    metrics["run"] = {"seconds": round((wall_time(out) or 0.0) + time.perf_counter() - started, 1), "learner": "dagger", "labels": dataset.rows}
-    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
-    its = [r["iteration"] for r in per_iter]
-    plot_rmse_by_iteration(its, {"inside": [r["rmse_inside"] for r in per_iter],
-                                 "outside": [r["rmse_outside"] for r in per_iter]},
-                           out / "plots" / "rmse_by_iteration.png", reference=REPORT_TABLE1)
-    _merge_train_logs(out, last)
-    rows = [[r["iteration"], r["labels"], r["rmse_inside"], r["rmse_outside"], r["success_inside"],
-             r["success_outside"], REPORT_TABLE1.get(r["iteration"])] for r in per_iter]
-    table = ("DAgger: RMSE on the policy's own states per iteration (report: Table 1)",
-             ["iteration", "labels", "RMSE inside", "RMSE outside", "success inside", "success outside", "report"], rows)
-    write_run_report(out, config, metrics, extra_tables=[table])
-    load_policy(out / "policy")  # the copy is intact
-    return metrics
-
-
-def _publish_final(out: Path, last: int) -> dict:
-    """Copy iteration ``last``'s policy and plots to the top of the run directory; its metrics."""
-    final = out / "iterations" / f"it{last:02d}"
-    if (out / "policy").exists():
-        shutil.rmtree(out / "policy")
-    shutil.copytree(final / "policy", out / "policy")
-    (out / "plots").mkdir(exist_ok=True)
-    for png in (final / "plots").glob("*.png"):
-        shutil.copy(png, out / "plots" / png.name)
-    return json.loads((final / "metrics.json").read_text())
-
-
-def _run_falsify(config, out, plant, teacher, train_config, executor, progress, started) -> dict:
-    from ampc.learners.falsify import counterexample_guided, last_round
-
-    fc = config.falsify
-    dataset = Dataset.create(out / "data", plant, config=_run_data_config(out / "data", "falsify", config))
-    it_dir = lambda i: out / "iterations" / f"it{i:02d}"  # noqa: E731
-
-    def evaluate_round(i: int, policy: Policy) -> None:
-        evaluate_policy(policy, plant, config, it_dir(i), executor=executor, title=f"{config.name} round {i}")
-
-    counterexample_guided(
-        plant=plant, teacher=teacher, dataset=dataset, new_policy=new_policy_factory(plant, config),
-        train_config=train_config, run_dir=out, falsifier=fc.build(), rounds=fc.rounds, d0_episodes=fc.d0_episodes,
-        d0_steps=config.data.steps, max_counterexamples=fc.max_counterexamples, retrain=fc.retrain,
-        validation_fraction=config.data.validation_fraction, max_box_scale=fc.max_box_scale, seed=config.seed,
-        chunk_episodes=config.data.chunk_episodes, executor=executor, progress=progress,
-        on_round=lambda i, policy, info: evaluate_round(i, policy) if i % fc.evaluate_every == 0 else None,
-    )
-    last = last_round(out)
-    # every k-th round and the last one that trained a policy (also those a resumed run skipped)
-    for i in sorted(json.loads((out / "state.json").read_text())["finished"]):
-        if (i % fc.evaluate_every == 0 or i == last) and not (it_dir(i) / "metrics.json").exists():
-            evaluate_round(i, load_policy(it_dir(i) / "policy"))
-    metrics = _publish_final(out, last)
-    per_round = falsify_table(out)
-    metrics["falsify"] = per_round
-    metrics["run"] = {"seconds": round((wall_time(out) or 0.0) + time.perf_counter() - started, 1), "learner": "falsify", "labels": dataset.rows,
-                      "last_round": last, "stopped_at": per_round[-1]["round"] if not per_round[-1]["trained"] else None}
-    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
-    _merge_train_logs(out, last)
-    write_run_report(out, config, metrics, extra_tables=[falsify_report_table(per_round)])
-    load_policy(out / "policy")  # the copy is intact
-    return metrics
+def dagger_table(run: Path) -> list[dict]:
+    """One row per evaluated round of a run directory (DAgger's RMSE-per-iteration table)."""
+    return [r for r in round_table(run) if r["rmse_inside"] is not None or r["rmse_outside"] is not None]
 
 
 #: Columns of the per-round table of a counterexample-guided run (keys of :func:`falsify_table`'s rows).
@@ -327,49 +195,27 @@ FALSIFY_COLUMNS = ("round", "counterexamples", "by_gradient", "candidates_tried"
 def falsify_table(run: Path) -> list[dict]:
     """One row per round of a counterexample-guided run: what the falsifier found, and the policy after.
 
-    The round at which the falsifier found nothing (if any) is the last row, with ``trained`` false;
-    the metrics are ``None`` for rounds that were not evaluated.
-    """
-    state = json.loads((run / "state.json").read_text())
-    evaluated = {r["iteration"]: r for r in dagger_table(run)}
-    rows = []
-    for key in sorted(state.get("iterations", {}), key=int):
-        info, i = state["iterations"][key], int(key)
-        ev = evaluated.get(i, {})
-        rows.append({"round": i, "trained": i in state["finished"], "counterexamples": info.get("counterexamples", 0),
-                     "by_gradient": info.get("by_gradient", 0), "candidates_tried": info.get("candidates_tried", 0),
-                     "labels_added": info.get("labels_added", 0),
-                     "labels": info.get("train_size", 0) + info.get("validation_size", 0),
-                     **{k: ev.get(k) for k in ("rmse_inside", "rmse_outside", "success_inside", "success_outside")}})
-    return rows
+    The round at which the falsifier found nothing (if any) is the last row, with ``trained`` false."""
+    return round_table(run, registry()["falsify"])
 
 
 def falsify_report_table(rows: list[dict], caption: str | None = None) -> tuple:
     """The per-round rows as a report table."""
     return (caption or "Counterexample-guided learning: counterexamples found per round and the policy trained after",
-            [c.replace("_", " ") for c in FALSIFY_COLUMNS], [[r[c] for c in FALSIFY_COLUMNS] for r in rows])
+            [c.replace("_", " ") for c in FALSIFY_COLUMNS], [[r.get(c) for c in FALSIFY_COLUMNS] for r in rows])
 
 
-def dagger_table(run: Path) -> list[dict]:
-    """One row per evaluated DAgger iteration of a run directory."""
-    state = json.loads((run / "state.json").read_text())
-    rows = []
-    for it_dir in sorted((run / "iterations").glob("it*")):
-        mfile = it_dir / "metrics.json"
-        if not mfile.exists():
-            continue
-        i = int(it_dir.name[2:])
-        m = json.loads(mfile.read_text())
-        info = state.get("iterations", {}).get(str(i), {})
-        pol = m["policy"]
-        rows.append({
-            "iteration": i, "labels": info.get("train_size", 0) + info.get("validation_size", 0),
-            "rmse_inside": pol.get("inside", {}).get("rmse_policy_states"),
-            "rmse_outside": pol.get("outside", {}).get("rmse_policy_states"),
-            "success_inside": pol.get("inside", {}).get("success_rate"),
-            "success_outside": pol.get("outside", {}).get("success_rate"),
-        })
-    return rows
+def _rounds_report_table(spec: LearnerSpec, rows: list[dict]) -> tuple:
+    from ampc.evaluate import REPORT_TABLE1
+
+    if spec.name == "falsify":
+        return falsify_report_table(rows)
+    cols = ["iteration", "labels", *spec.round_columns, "rmse_inside", "rmse_outside", "success_inside",
+            "success_outside"]
+    body = [[r.get(c) for c in cols] + ([REPORT_TABLE1.get(r["iteration"])] if spec.name == "dagger" else [])
+            for r in rows]
+    head = [c.replace("_", " ") for c in cols] + (["report (Table 1)"] if spec.name == "dagger" else [])
+    return (f"{spec.name}: RMSE on the policy's own states per {spec.round_name}", head, body)
 
 
 def _merge_train_logs(out: Path, last: int) -> None:
@@ -387,78 +233,195 @@ def _merge_train_logs(out: Path, last: int) -> None:
             w.writerows(rows)
 
 
+def _publish_final(out: Path, last: int) -> dict:
+    """Copy round ``last``'s policy and plots to the top of the run directory; its metrics."""
+    final = out / "iterations" / f"it{last:02d}"
+    if (out / "policy").exists():
+        shutil.rmtree(out / "policy")
+    shutil.copytree(final / "policy", out / "policy")
+    (out / "plots").mkdir(exist_ok=True)
+    for png in (final / "plots").glob("*.png"):
+        shutil.copy(png, out / "plots" / png.name)
+    return json.loads((final / "metrics.json").read_text())
+
+
+# ---------------------------------------------------------------------- one experiment
+def run_experiment(
+    config: ExperimentConfig, out: str | Path, *, data_root: str | Path | None = None,
+    executor: Executor | None = None, workers: int | None = None, backend: str = "local",
+    address: str | None = None, progress: bool = True, force: bool = False, teacher: Teacher | None = None,
+) -> dict:
+    """Run ``config`` into the run directory ``out``; returns the final metrics (resumable).
+
+    :param force: replace a run of another configuration in ``out`` (it is removed first).
+    :param teacher: the teacher, if already built (default :func:`build_teacher`).
+    """
+    spec = registry()[config.learner]
+    out = Path(out)
+    same = lambda path: _same_config(path, config)  # noqa: E731
+    prepare_run(out, config.to_toml(), same=same, force=force, check_only=True)  # refuse before slow work
+    if (spec.rounds is None and (out / "config.toml").is_file() and same(out / "config.toml")
+            and (out / "metrics.json").exists() and (out / "policy").is_dir()):
+        # a one-shot learner finished in an earlier run with this very config: nothing to redo
+        load_policy(out / "policy")  # refuses a damaged policy
+        return json.loads((out / "metrics.json").read_text())
+    teacher = teacher or build_teacher(config, progress=progress)
+    new_run = prepare_run(out, config.to_toml(), same=same, force=force)
+    plant = teacher.plant
+    data_root = Path(data_root) if data_root is not None else out / "data"
+    own_executor = executor is None
+    executor = executor or make_executor(workers, backend, address)
+    started = time.perf_counter()
+    every = spec.evaluate_every(config) if spec.evaluate_every else 1
+    last_expected = spec.rounds(config) if spec.rounds else None
+
+    def shared_dataset(kind: str, data_spec: dict) -> Dataset:
+        full = {**data_spec, "plant": config.teacher or config.plant, "teacher": teacher.fingerprint()}
+        return Dataset.create(data_root / f"{kind.split('-')[0]}-{plant.name}-{'-'.join(kind.split('-')[1:])}-"
+                              f"{_short_hash(full)}", plant, config=full)
+
+    def evaluate_round(i: int, policy: Policy, *, plots: bool | None = None) -> None:
+        if i % every == 0 or i == last_expected:
+            last = last_expected or i
+            evaluate_policy(policy, teacher, config, out / "iterations" / f"it{i:02d}", executor=executor,
+                            title=f"{config.name} {spec.round_name} {i}",
+                            plots=plots if plots is not None else i in (0, last // 2, last))
+
+    ctx = RunContext(config=config, teacher=teacher, train_config=config.train_config(), executor=executor,
+                     run_dir=out, new_policy=new_policy_factory(plant, config), shared_dataset=shared_dataset,
+                     run_dataset=lambda: Dataset.create(out / "data", plant, config=_run_data_config(
+                         out / "data", spec.name, config)),
+                     evaluate_round=evaluate_round, progress=progress)
+    try:
+        result: LearnerResult = spec.run(ctx)
+        seconds = round((wall_time(out) or 0.0) + time.perf_counter() - started, 1)
+        if result.rounds:
+            return _finish_rounds(out, config, spec, result, teacher, executor, seconds)
+        from ampc.learners.common import save
+
+        save(result.policy, out / "policy", dataset=result.dataset, result=result.training)
+        metrics = evaluate_policy(result.policy, teacher, config, out, executor=executor, title=config.name)
+        training = result.training
+        metrics["run"] = {"seconds": seconds, "learner": config.learner, "labels": result.dataset.rows,
+                          **({"train_loss": training.train_loss, "val_loss": training.val_loss} if training else {}),
+                          **result.info}
+        atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
+        write_run_report(out, config, metrics)
+        return metrics
+    finally:
+        if own_executor:
+            executor.close()
+        add_wall_time(out, time.perf_counter() - started, new_run=new_run)
+
+
+def _finish_rounds(out: Path, config: ExperimentConfig, spec: LearnerSpec, result: LearnerResult,
+                   teacher: Teacher, executor: Executor, seconds: float) -> dict:
+    """A round learner's run: evaluate the rounds a resumed run skipped, publish the last one."""
+    from ampc.evaluate import REPORT_TABLE1, plot_rmse_by_iteration
+
+    last = result.last_round
+    every = spec.evaluate_every(config) if spec.evaluate_every else 1
+    it_dir = lambda i: out / "iterations" / f"it{i:02d}"  # noqa: E731
+    for i in sorted(read_state(out)["finished"]):
+        if (i % every == 0 or i == last) and not (it_dir(i) / "metrics.json").exists():
+            evaluate_policy(load_policy(it_dir(i) / "policy"), teacher, config, it_dir(i), executor=executor,
+                            title=f"{config.name} {spec.round_name} {i}", plots=i in (0, last // 2, last))
+    metrics = _publish_final(out, last)
+    rows = round_table(out, spec) if spec.round_columns else dagger_table(out)
+    metrics[spec.name] = rows
+    metrics["run"] = {"seconds": seconds, "learner": config.learner, "labels": result.dataset.rows, **result.info}
+    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
+    evaluated = [r for r in rows if r.get("rmse_inside") is not None or r.get("rmse_outside") is not None]
+    plot_rmse_by_iteration([r["iteration"] for r in evaluated],
+                           {"inside": [r["rmse_inside"] for r in evaluated],
+                            "outside": [r["rmse_outside"] for r in evaluated]},
+                           out / "plots" / "rmse_by_iteration.png",
+                           reference=REPORT_TABLE1 if spec.name == "dagger" else None)
+    _merge_train_logs(out, last)
+    write_run_report(out, config, metrics, extra_tables=[_rounds_report_table(spec, rows)])
+    load_policy(out / "policy")  # the copy is intact
+    return metrics
+
+
+def _same_config(path: Path, config: ExperimentConfig) -> bool:
+    """Whether the run's ``config.toml`` is ``config``: compared as parsed configs, so that a run
+    written before a section or key with a default was added still matches (and resumes)."""
+    from ampc.config import load_config
+
+    if path.read_text() == config.to_toml():
+        return True
+    try:
+        return load_config(path) == config
+    except AmpcError:
+        return False
+
+
 def train_on_dataset(config: ExperimentConfig, data: str | Path, out: str | Path, *, workers: int | None = None,
-                     backend: str = "local", address: str | None = None, progress: bool = True) -> dict:
-    """BC on an existing data set (every successful row), then evaluation and report."""
+                     backend: str = "local", address: str | None = None, progress: bool = True,
+                     force: bool = False) -> dict:
+    """BC on an existing data set (every successful row), then evaluation and report.
+
+    The plant (and, where the data set records one, the teacher) comes from the data set's
+    manifest unless the config names another, which is refused.
+    """
     from ampc.learners.common import fit, save, split_by_episode
 
     out = Path(out)
     dataset = Dataset.open(data)
-    plant = load_plant(config.plant)
+    config = _config_for_dataset(config, dataset, data)
+    spec_text = config.to_toml() + f"\n# data = {Path(data).resolve()} ({dataset.content_hash})\n"
+    prepare_run(out, spec_text, check_only=True)
+    teacher = build_teacher(config, progress=progress)
+    plant = teacher.plant
     if dataset.manifest["plant"] != plant.describe():
-        from ampc.errors import AmpcError
-
-        raise AmpcError(f"{data} holds data of plant {dataset.manifest['plant']['name']!r}, not {config.plant!r}; "
-                        "pass --config with the right plant")
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "config.toml", config.to_toml())
-    policy = new_policy_factory(plant, config)()
-    split = split_by_episode(dataset.table(), plant.state_names, plant.control_names, config.data.validation_fraction)
-    result = fit(policy, split, config.train.build(config.seed), log_path=out / "train_log.csv", progress=progress)
-    save(policy, out / "policy", dataset=dataset, result=result)
-    with make_executor(workers, backend, address) as executor:
-        metrics = evaluate_policy(policy, plant, config, out, executor=executor, title=config.name)
-    metrics["run"] = {"learner": "bc", "train_loss": result.train_loss, "val_loss": result.val_loss,
-                      "labels": dataset.rows, "data": str(data)}
-    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
-    write_run_report(out, config, metrics)
-    return metrics
-
-
-def load_run_policy(policy_path: str | Path, config: str | Path | None = None,
-                    evaluation: dict | None = None) -> tuple[Policy, Path, ExperimentConfig, Plant]:
-    """A saved policy and the experiment it belongs to.
-
-    :param policy_path: a run directory (with ``policy/`` and ``config.toml``) or a policy folder.
-    :param config: experiment TOML for the teacher and evaluation settings (default: the run's
-        ``config.toml``, else the defaults for the policy's plant).
-    :param evaluation: overrides of the config's ``[evaluation]`` section.
-    :returns: ``(policy, policy folder, config, plant)``.
-    """
-    from ampc.config import load_config
-    from ampc.errors import AmpcError
-
-    policy_path = Path(policy_path)
-    from ampc.export import resolve_policy_dir
-
-    policy_dir = resolve_policy_dir(policy_path)
-    policy = load_policy(policy_dir)
-    if config is None and (policy_path / "config.toml").exists():
-        config = policy_path / "config.toml"
-    cfg = load_config(config) if config is not None else ExperimentConfig(plant=policy.spec.plant)
-    if evaluation:
-        cfg = cfg.with_updates(evaluation=evaluation)
-    plant = load_plant(cfg.plant)
-    if tuple(plant.state_names) != tuple(policy.spec.state_names):
-        raise AmpcError(f"the policy's states {policy.spec.state_names} are not plant {cfg.plant!r}'s {plant.state_names}")
-    return policy, policy_dir, cfg, plant
+        raise AmpcError(f"{data} holds data of plant {dataset.manifest['plant']['name']!r}, not "
+                        f"{config.teacher or config.plant!r}; pass --config with the right plant")
+    verify = getattr(dataset, "verify", None)
+    if callable(verify):
+        verify()
+    new_run = prepare_run(out, spec_text)
+    started = time.perf_counter()
+    try:
+        policy = new_policy_factory(plant, config)()
+        split = split_by_episode(dataset.table(), plant.state_names, plant.control_names,
+                                 config.data.validation_fraction)
+        result = fit(policy, split, config.train_config(), log_path=out / "train_log.csv", progress=progress)
+        save(policy, out / "policy", dataset=dataset, result=result)
+        with make_executor(workers, backend, address) as executor:
+            metrics = evaluate_policy(policy, teacher, config, out, executor=executor, title=config.name)
+        metrics["run"] = {"learner": "bc", "train_loss": result.train_loss, "val_loss": result.val_loss,
+                          "labels": dataset.rows, "data": str(data)}
+        atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
+        write_run_report(out, config, metrics)
+        return metrics
+    finally:
+        add_wall_time(out, time.perf_counter() - started, new_run=new_run)
 
 
-def evaluate_run(policy_path: str | Path, out: str | Path, *, config: str | Path | None = None,
-                 evaluation: dict | None = None, workers: int | None = None, backend: str = "local",
-                 address: str | None = None, safety=None) -> dict:
-    """Evaluate a saved policy (a run directory or a policy folder) into ``out``.
+def _config_for_dataset(config: ExperimentConfig, dataset: Dataset, data: str | Path) -> ExperimentConfig:
+    """``config`` with the plant (and teacher settings) the data set's manifest records, where
+    ``config`` left them at their defaults."""
+    recorded = dataset.manifest.get("config") or {}
+    plant_ref, teacher_ref = recorded.get("plant"), recorded.get("teacher_ref")
+    updates: dict = {}
+    if isinstance(teacher_ref, str) and not config.teacher:
+        updates["teacher"] = teacher_ref
+    elif (isinstance(plant_ref, str) and not config.teacher and config.plant == ExperimentConfig().plant
+          and plant_ref != config.plant):
+        updates["plant"] = plant_ref
+    mpc = recorded.get("mpc")
+    if isinstance(mpc, dict) and config.mpc == ExperimentConfig().mpc and not updates.get("teacher"):
+        from ampc.config import CORE_SECTIONS, _section
 
-    ``safety`` (a :class:`ampc.safety.SafetyConfig`) also evaluates it with the MPC as fallback.
-    """
-    policy, _, cfg, plant = load_run_policy(policy_path, config, evaluation)
-    out = Path(out)
-    with make_executor(workers, backend, address) as executor:
-        metrics = evaluate_policy(policy, plant, cfg, out, executor=executor, title=f"{cfg.name} (evaluation)",
-                                  safety=safety)
-    atomic_write_text(out / "config.toml", cfg.to_toml())
-    write_run_report(out, cfg, metrics)
-    return metrics
+        try:
+            updates["mpc"] = _section(CORE_SECTIONS["mpc"][0], mpc, "mpc", ())
+        except AmpcError:
+            pass
+    if not updates:
+        return config
+    import dataclasses
+
+    return dataclasses.replace(config, **updates)
 
 
 def demo_config() -> ExperimentConfig:

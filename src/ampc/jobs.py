@@ -1,50 +1,35 @@
-"""Long jobs that ask the teacher for labels: closed-loop collection and labelling of states.
+"""Long jobs that write a teacher's labels into a data set: closed-loop collection, labelling.
 
 Each job splits its work into chunks, hands them to an executor (:mod:`ampc.parallel`) and writes
 every finished chunk to a :class:`~ampc.data.Dataset` at once, so a killed job loses only the
 chunks in flight and a rerun with the same arguments resumes where it stopped.  Chunk keys are
 derived from the work itself (episode or state ranges), so the result does not depend on the
-number of workers or on the order in which chunks finish.
+number of workers or on the order in which chunks finish.  Labels without a data set come from
+the one labelling path, :func:`ampc.teacher.batch.label_states`.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import time
-from contextlib import contextmanager
-from typing import Iterator
 
 import numpy as np
 import pyarrow as pa
 
 from ampc.data import Dataset, labelled_table, sample_initial_states
-from ampc.parallel import Executor, SerialExecutor, cached_teacher
-from ampc.plants import Plant
+from ampc.parallel import Executor, SerialExecutor
+from ampc.progress import progress_bar
 from ampc.sim import rollout
-from ampc.teacher import Labels, MPCConfig
+from ampc.teacher import Teacher, cached_teacher
+from ampc.teacher.batch import label_states, label_task
+
+__all__ = ["collect", "label_into", "label_states", "progress_bar"]
 
 
-@contextmanager
-def progress_bar(enabled: bool, description: str, total: int) -> Iterator:
-    """A Rich progress bar (or a no-op) yielding ``advance(n)``."""
-    if not enabled:
-        yield lambda n=1: None
-        return
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    with Progress(
-        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-        TimeElapsedColumn(), TimeRemainingColumn(), transient=False,
-    ) as bar:
-        task = bar.add_task(description, total=total)
-        yield lambda n=1: bar.advance(task, n)
-
-
-# ---------------------------------------------------------------------- worker tasks
+# ---------------------------------------------------------------------- worker task
 def _rollout_task(args: tuple) -> pa.Table:
-    plant, mpc_config, x0, steps, first_episode, seed, source, iteration = args
-    teacher = cached_teacher(plant, mpc_config)
-    run = rollout(teacher.label, plant, x0, steps)
+    teacher, x0, steps, first_episode, seed, source, iteration = args
+    plant = teacher.plant
+    run = rollout(cached_teacher(teacher).label, plant, x0, steps)
     n = len(x0)
     episode = np.repeat(np.arange(first_episode, first_episode + n), steps)
     step = np.tile(np.arange(steps), n)
@@ -52,24 +37,20 @@ def _rollout_task(args: tuple) -> pa.Table:
                           episode=episode, step=step, iteration=iteration)
 
 
-def _label_task(args: tuple) -> Labels:
-    plant, mpc_config, states = args
-    return cached_teacher(plant, mpc_config).label(states)
-
-
 # ---------------------------------------------------------------------- jobs
 def collect(
-    plant: Plant, mpc_config: MPCConfig, dataset: Dataset, *, episodes: int, steps: int, region: str,
+    teacher: Teacher, dataset: Dataset, *, episodes: int, steps: int, region: str,
     seed: int, executor: Executor | None = None, chunk_episodes: int = 20, iteration: int = 0,
     source: str = "mpc_rollout", key_prefix: str | None = None, progress: bool = False,
 ) -> Dataset:
-    """Run the MPC in closed loop for ``episodes`` episodes and write every visited state.
+    """Run the teacher in closed loop for ``episodes`` episodes and write every visited state.
 
-    Initial states come from ``sample_initial_states(plant, episodes, region, default_rng(seed))``;
-    episode ``i`` is the same episode whatever the chunking.  Chunks already in ``dataset`` are
-    skipped, which is how an interrupted collection resumes.
+    Initial states come from ``sample_initial_states(teacher.plant, episodes, region,
+    default_rng(seed))``; episode ``i`` is the same episode whatever the chunking.  Chunks already
+    in ``dataset`` are skipped, which is how an interrupted collection resumes.
     """
     executor = executor or SerialExecutor()
+    plant = teacher.plant
     x0 = sample_initial_states(plant, episodes, region, np.random.default_rng(seed))
     prefix = key_prefix or f"{source}-it{iteration:03d}"
     todo = []
@@ -77,39 +58,20 @@ def collect(
         stop = min(start + chunk_episodes, episodes)
         key = f"{prefix}-ep{start:07d}-{stop:07d}"
         if not dataset.has_chunk(key):
-            todo.append((key, (plant, mpc_config, x0[start:stop], steps, start, seed, source, iteration)))
+            todo.append((key, (teacher, x0[start:stop], steps, start, seed, source, iteration)))
     t0 = time.perf_counter()
-    done_eps = episodes - sum(len(t[1][2]) for t in todo)
+    done_eps = episodes - sum(len(t[1][1]) for t in todo)
     with progress_bar(progress, f"collect {plant.name} ({region})", episodes) as advance:
         advance(done_eps)
         for i, table in executor.run(_rollout_task, [t[1] for t in todo]):
             key = todo[i][0]
             dataset.write_chunk(key, table, extra={"seconds_total": round(time.perf_counter() - t0, 3)})
-            advance(len(todo[i][1][2]))
+            advance(len(todo[i][1][1]))
     return dataset
 
 
-def label_states(
-    plant: Plant, mpc_config: MPCConfig, states: np.ndarray, *, executor: Executor | None = None,
-    chunk_size: int = 500, progress: bool = False, description: str = "label",
-) -> Labels:
-    """Labels of ``states`` in their order, computed in chunks on the executor (nothing written)."""
-    executor = executor or SerialExecutor()
-    states = np.asarray(states, dtype=float).reshape(-1, plant.nx)
-    starts = list(range(0, len(states), chunk_size))
-    parts: dict[int, Labels] = {}
-    with progress_bar(progress, description, len(states)) as advance:
-        tasks = [(plant, mpc_config, states[s : s + chunk_size]) for s in starts]
-        for i, labels in executor.run(_label_task, tasks):
-            parts[i] = labels
-            advance(len(labels))
-    if not starts:
-        return Labels(*(np.empty((0, plant.nu)) if f == "controls" else np.empty(0) for f in Labels.__dataclass_fields__))
-    return Labels.concatenate([parts[i] for i in range(len(starts))])
-
-
 def label_into(
-    plant: Plant, mpc_config: MPCConfig, dataset: Dataset, states: np.ndarray, *, source: str,
+    teacher: Teacher, dataset: Dataset, states: np.ndarray, *, source: str,
     seed: int, iteration: int = 0, key_prefix: str, executor: Executor | None = None,
     chunk_size: int = 500, episode: np.ndarray | None = None, step: np.ndarray | None = None,
     progress: bool = False,
@@ -120,6 +82,7 @@ def label_into(
     skipped.  ``episode`` and ``step`` (per state) are recorded when given.
     """
     executor = executor or SerialExecutor()
+    plant = teacher.plant
     states = np.asarray(states, dtype=float).reshape(-1, plant.nx)
     n = len(states)
     episode = np.full(n, -1) if episode is None else np.asarray(episode)
@@ -131,16 +94,11 @@ def label_into(
             todo.append((key, start, min(start + chunk_size, n)))
     with progress_bar(progress, f"label ({source})", n) as advance:
         advance(n - sum(b - a for _, a, b in todo))
-        tasks = [(plant, mpc_config, states[a:b]) for _, a, b in todo]
-        for i, labels in executor.run(_label_task, tasks):
+        tasks = [(teacher, states[a:b], None) for _, a, b in todo]
+        for i, labels in executor.run(label_task, tasks):
             key, a, b = todo[i]
             table = labelled_table(plant, states[a:b], labels, source=source, seed=seed,
                                    episode=episode[a:b], step=step[a:b], iteration=iteration)
             dataset.write_chunk(key, table)
             advance(b - a)
     return dataset
-
-
-def mpc_config_dict(config: MPCConfig) -> dict:
-    """The MPC settings as plain data (for manifests and run configs)."""
-    return dataclasses.asdict(config)

@@ -24,6 +24,7 @@ from ampc.config import ExperimentConfig, load_config
 from ampc.data.dataset import atomic_write_text
 from ampc.errors import AmpcError
 from ampc.experiment import run_experiment, wall_time
+from ampc.learners import registry
 from ampc.parallel import make_executor
 
 ORDER = ("bc-400k", "bc-800k", "bc-1400k", "perturbed-800k", "perturbed-1400k", "dagger")
@@ -68,7 +69,7 @@ def experiments(scale: str, seeds: int, only: list[str] | None, variants: bool =
         cfg = load_config((folder if name in ORDER else folder.parent / "variants") / f"{name}.toml")
         if scale == "small":
             cfg = small(cfg)
-        if cfg.learner in ("dagger", "falsify"):
+        if registry()[cfg.learner].rounds is not None:
             out += [cfg.with_updates(name=f"{name}-seed{s}", seed=s) for s in range(seeds)]
         else:
             out.append(cfg)
@@ -89,7 +90,7 @@ def reproduce(out: str | Path, *, scale: str = "small", seeds: int = 3, only: li
     from rich.table import Table
 
     from ampc.evaluate import REPORT_TABLE1, plot_rmse_by_iteration, success_upper_bound, write_report
-    from ampc.plants import load_plant
+    from ampc.experiment import build_teacher
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -108,11 +109,11 @@ def reproduce(out: str | Path, *, scale: str = "small", seeds: int = 3, only: li
         # (one check per teacher and evaluation; runs evaluated before the check existed lack it)
         bounds: dict[str, dict] = {}
         for cfg in configs:
-            key = repr((cfg.plant, cfg.mpc, cfg.evaluation))
+            key = repr((cfg.teacher, cfg.plant, cfg.mpc, cfg.evaluation))
             if key not in bounds and cfg.evaluation.episodes_inside > 0:
-                bounds[key] = success_upper_bound(load_plant(cfg.plant), cfg.mpc.build(),
-                                                  cfg.evaluation.build(workers), executor=executor)
-    bound_of = {cfg.name: bounds.get(repr((cfg.plant, cfg.mpc, cfg.evaluation))) for cfg in configs}
+                bounds[key] = success_upper_bound(build_teacher(cfg), cfg.evaluation_config(workers),
+                                                  executor=executor)
+    bound_of = {cfg.name: bounds.get(repr((cfg.teacher, cfg.plant, cfg.mpc, cfg.evaluation))) for cfg in configs}
 
     # ---- table: every learner beside the MPC on the same evaluation states
     rows = []

@@ -2,7 +2,7 @@
 
 A controller is any callable ``controller(states) -> controls`` taking a batch ``(n, nx)`` and
 returning ``(n, nu)``.  A network steps the whole batch at once; the MPC teacher
-(:meth:`ampc.teacher.MPCTeacher.label`) returns :class:`~ampc.teacher.Labels`, whose solver
+(any :class:`ampc.teacher.Teacher`'s ``label``) returns :class:`~ampc.teacher.Labels`, whose solver
 records are kept step by step.
 """
 
@@ -13,8 +13,9 @@ from typing import Callable, Union
 
 import numpy as np
 
+from ampc.parallel import Executor, SerialExecutor
 from ampc.plants import Plant
-from ampc.teacher import Labels
+from ampc.teacher import Labels, Teacher, cached_teacher
 
 Controller = Callable[[np.ndarray], Union[np.ndarray, Labels]]
 
@@ -83,3 +84,34 @@ def rollout(
         labels = Labels.concatenate(parts)
         labels = Labels(*(getattr(labels, f)[order] for f in Labels.__dataclass_fields__))
     return Rollout(states=states, controls=controls, labels=labels)
+
+
+def _teacher_rollout_task(task: tuple) -> Rollout:
+    """Worker: the teacher in closed loop from a chunk of initial states."""
+    teacher, x0, steps, simulator = task
+    return rollout(cached_teacher(teacher).label, teacher.plant, x0, steps, simulator=simulator)
+
+
+def teacher_rollout(
+    teacher: Teacher, initial_states: np.ndarray, steps: int, *, executor: Executor | None = None,
+    simulator: Plant | None = None, chunk_episodes: int | None = None,
+) -> Rollout:
+    """The teacher in closed loop from each initial state, chunks of episodes on ``executor``.
+
+    :param chunk_episodes: episodes per task (default: enough tasks to keep every worker busy
+        four times over, at least one episode each).
+    :returns: the rollouts in the order of ``initial_states``, with the solver record of every step.
+    """
+    executor = executor or SerialExecutor()
+    x0 = np.atleast_2d(np.asarray(initial_states, dtype=float))
+    n = len(x0)
+    size = chunk_episodes or max(1, -(-n // (4 * max(1, getattr(executor, "workers", 1)))))
+    parts = [slice(i, min(i + size, n)) for i in range(0, n, size)]
+    if not parts:
+        return rollout(teacher.label, teacher.plant, x0, steps, simulator=simulator)
+    done = dict(executor.run(_teacher_rollout_task, [(teacher, x0[s], steps, simulator) for s in parts]))
+    pieces = [done[i] for i in range(len(parts))]
+    # Each piece's labels are episode-major, so concatenating pieces keeps row i * T + t.
+    return Rollout(states=np.concatenate([p.states for p in pieces]),
+                   controls=np.concatenate([p.controls for p in pieces]),
+                   labels=Labels.concatenate([p.labels for p in pieces]))

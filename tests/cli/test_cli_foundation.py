@@ -46,7 +46,9 @@ def test_label_csv_parquet_npy(tmp_path, bicycle):
     (tmp_path / "s.csv").write_text("gamma,theta,v,y\n" + "\n".join(",".join(str(v) for v in row[::-1]) for row in states))
     results = []
     for name in ("s.parquet", "s.npy", "s.csv"):
-        rc, out, err = ampc("label", "--states", tmp_path / name, "--out", tmp_path / f"{name}.labels.parquet", "--workers", "1", "--quiet")
+        plant = ("--plant", "bicycle") if name.endswith(".npy") else ()  # an array has no column names
+        rc, out, err = ampc("label", "--states", tmp_path / name, "--out", tmp_path / f"{name}.labels.parquet",
+                            *plant, "--workers", "1", "--quiet")
         assert rc == 0, err
         table = pq.read_table(tmp_path / f"{name}.labels.parquet")
         for col in ("y", "v", "theta", "gamma", "u1", "u2", "solver_status", "solver_iterations", "solve_time_s"):
@@ -60,6 +62,17 @@ def test_label_csv_parquet_npy(tmp_path, bicycle):
     from ampc.teacher import MPCTeacher
 
     np.testing.assert_array_equal(results[0], MPCTeacher(bicycle).label(states).controls)
+
+
+def test_label_refuses_a_bare_array_without_a_plant_and_an_existing_output(tmp_path):
+    np.save(tmp_path / "s.npy", np.zeros((2, 4)))
+    one_line_error(*_rc_err(ampc("label", "--states", tmp_path / "s.npy", "--out", tmp_path / "o.parquet")),
+                   "pass --plant")
+    assert not (tmp_path / "o.parquet.parts").exists()
+    (tmp_path / "o.parquet").write_bytes(b"x")
+    one_line_error(*_rc_err(ampc("label", "--states", tmp_path / "s.npy", "--plant", "bicycle", "--out",
+                                 tmp_path / "o.parquet")), "exists")
+    assert (tmp_path / "o.parquet").read_bytes() == b"x"
 
 
 def test_unknown_plant(tmp_path):

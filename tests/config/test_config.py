@@ -15,7 +15,7 @@ def test_report_configs_load_and_match_the_report():
     assert [configs[n].data.episodes * configs[n].data.steps for n in ("bc-400k", "bc-800k", "bc-1400k")] == [400_000, 800_000, 1_400_000]
     d = configs["dagger"].dagger
     assert (d.d0_episodes * d.steps, d.iterations, d.episodes_per_iteration * d.steps) == (50_000, 10, 10_000)
-    assert all(c.policy.hidden == [512, 512] and c.train.epochs == 5 for c in configs.values())
+    assert all(c.policy.hidden == (512, 512) and c.train.epochs == 5 for c in configs.values())
 
 
 def test_round_trip_through_toml(tmp_path):
@@ -26,8 +26,10 @@ def test_round_trip_through_toml(tmp_path):
 
 
 @pytest.mark.parametrize("raw, message", [
-    ({"learnr": "bc"}, "learnr"), ({"train": {"epochs": 0}}, "train.epochs"),
-    ({"dagger": {"beta": "sometimes"}}, "beta"), ({"mpc": {"solver": "cplex"}}, "mpc.solver"),
+    ({"learnr": "bc"}, "learnr"), ({"train": {"epochs": 0}}, r"\[train\].*epochs"),
+    ({"dagger": {"beta": "sometimes"}}, "beta"), ({"mpc": {"solver": "cplex"}}, r"\[mpc\].*solver"),
+    ({"train": {"epochs": "five"}}, "train.epochs"), ({"policy": {"hidden": [64, "x"]}}, "policy.hidden"),
+    ({"learner": "boosting"}, "unknown learner"), ({"mpc": {"horizon": 20.5}}, "mpc.horizon"),
 ])
 def test_bad_configs_name_the_key(raw, message):
     with pytest.raises(AmpcError, match=message):
@@ -62,14 +64,15 @@ def test_toml_defaults_are_the_library_defaults():
     from ampc.learn import TrainConfig
     from ampc.teacher import MPCConfig
 
+    from ampc.learners.dagger import DaggerConfig
+
     cfg = ExperimentConfig()
-    assert cfg.mpc.build() == MPCConfig()
-    train = cfg.train.build(seed=0)
-    assert (train.epochs, train.batch_size, train.learning_rate, train.lr_schedule) == (
-        TrainConfig().epochs, TrainConfig().batch_size, TrainConfig().learning_rate, TrainConfig().lr_schedule)
-    ev = cfg.evaluation.build()
-    assert (ev.episodes_inside, ev.episodes_outside, ev.steps, ev.seed) == (
-        EvaluationConfig().episodes_inside, EvaluationConfig().episodes_outside, EvaluationConfig().steps, EvaluationConfig().seed)
+    # the tables are the library's own dataclasses: one default, in one place
+    assert cfg.mpc == MPCConfig() and cfg.evaluation == EvaluationConfig() and cfg.dagger == DaggerConfig()
+    train = cfg.train_config()
+    assert train == TrainConfig(seed=0, validation_fraction=0.0)
+    # and the TOML written from them parses back to them
+    assert parse_config(__import__("tomllib").loads(cfg.to_toml())) == cfg
 
 
 def test_a_run_written_before_a_defaulted_section_existed_still_matches(tmp_path):
@@ -95,11 +98,28 @@ def test_a_run_data_set_recorded_before_a_defaulted_key_or_under_another_name_re
     from ampc.experiment import _run_data_config
 
     config = parse_config({"name": "new-name", "learner": "dagger", "plant": "bicycle"})
-    old = config.model_dump()
+    old = config.to_dict()
     old["name"] = "old-name"
     del old["falsify"]  # as written before the [falsify] section existed
     (tmp_path / "manifest.json").write_text(json.dumps({"config": {"job": "dagger", "config": old}}))
     assert _run_data_config(tmp_path, "dagger", config) == {"job": "dagger", "config": old}
-    other = config.model_copy(update={"seed": 5})
-    assert _run_data_config(tmp_path, "dagger", other) == {"job": "dagger", "config": other.model_dump()}
+    other = config.with_updates(seed=5)
+    assert _run_data_config(tmp_path, "dagger", other) == {"job": "dagger", "config": other.to_dict()}
     assert _run_data_config(tmp_path, "falsify", config)["job"] == "falsify"
+
+
+def test_set_overrides_and_config_show(tmp_path):
+    from ampc.config import apply_overrides, default_toml
+
+    cfg = apply_overrides(ExperimentConfig(learner="dagger"), ["dagger.iterations=3", "mpc.solver=ipopt",
+                                                               "policy.hidden=[32, 32]", "seed=4"])
+    assert (cfg.dagger.iterations, cfg.mpc.solver, cfg.policy.hidden, cfg.seed) == (3, "ipopt", (32, 32), 4)
+    with pytest.raises(AmpcError, match="dagger.iteratons"):
+        apply_overrides(cfg, ["dagger.iteratons=3"])
+    with pytest.raises(AmpcError, match="section.key=value"):
+        apply_overrides(cfg, ["dagger.iterations"])
+    shown = __import__("tomllib").loads(default_toml("dagger"))
+    assert shown["dagger"]["iterations"] == 10 and "falsify" not in shown and shown["mpc"]["horizon"] == 20
+    proc = subprocess.run([sys.executable, "-m", "ampc", "config", "show", "--learner", "falsify"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0 and "[falsify]" in proc.stdout and "[dagger]" not in proc.stdout

@@ -13,7 +13,7 @@ import pytest
 from ampc import jobs
 from ampc.data import Dataset, sample_initial_states, table_hash
 from ampc.errors import DataError
-from ampc.teacher import MPCConfig
+from ampc.teacher import MPCConfig, MPCTeacher
 
 
 def test_sampling_regions(bicycle, rng):
@@ -28,7 +28,7 @@ def test_sampling_regions(bicycle, rng):
 
 def test_round_trip_and_append(tmp_path, bicycle):
     ds = Dataset.create(tmp_path / "ds", bicycle, config={"job": "test"})
-    jobs.collect(bicycle, MPCConfig(), ds, episodes=3, steps=5, region="inside", seed=1, chunk_episodes=2)
+    jobs.collect(MPCTeacher.shared(bicycle, MPCConfig()), ds, episodes=3, steps=5, region="inside", seed=1, chunk_episodes=2)
     states, controls = ds.arrays()
     assert states.shape == (15, 4) and controls.shape == (15, 2)
     table = ds.table()
@@ -46,7 +46,7 @@ def test_round_trip_and_append(tmp_path, bicycle):
     assert manifest["config"] == {"job": "test"}
     # append a second source, as DAgger does
     extra = sample_initial_states(bicycle, 4, "outside", np.random.default_rng(2))
-    jobs.label_into(bicycle, MPCConfig(), again, extra, source="dagger", seed=1, iteration=1, key_prefix="dagger-it001")
+    jobs.label_into(MPCTeacher.shared(bicycle, MPCConfig()), again, extra, source="dagger", seed=1, iteration=1, key_prefix="dagger-it001")
     t2 = Dataset.open(tmp_path / "ds").table()
     assert t2.num_rows == 19
     assert sorted(set(zip(t2.column("source").to_pylist(), t2.column("iteration").to_pylist()))) == [("dagger", 1), ("mpc_rollout", 0)]
@@ -64,7 +64,7 @@ def test_other_config_is_refused(tmp_path, bicycle, double_integrator):
 
 def test_orphan_chunk_is_adopted_and_partial_file_ignored(tmp_path, bicycle):
     ds = Dataset.create(tmp_path / "ds", bicycle)
-    jobs.collect(bicycle, MPCConfig(), ds, episodes=2, steps=3, region="inside", seed=0, chunk_episodes=1)
+    jobs.collect(MPCTeacher.shared(bicycle, MPCConfig()), ds, episodes=2, steps=3, region="inside", seed=0, chunk_episodes=1)
     manifest_path = tmp_path / "ds" / "manifest.json"
     manifest = json.loads(manifest_path.read_text())
     full_hash = manifest["content_hash"]

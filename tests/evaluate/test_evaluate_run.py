@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from ampc.evaluate import MPC, EvaluationConfig, clipped_lqr_act, evaluate, mpc_reference
-from ampc.parallel import cached_teacher, make_executor
+from ampc.parallel import make_executor
 from ampc.plants import make_bicycle
-from ampc.teacher import MPCConfig
+from ampc.teacher import MPCConfig, MPCTeacher
 
 SMALL = EvaluationConfig(episodes_inside=3, episodes_outside=2, steps=60, workers=1, timing_samples=4)
 
@@ -20,7 +20,7 @@ def plant():
 
 @pytest.fixture(scope="module")
 def mpc_eval(plant, tmp_path_factory):
-    return evaluate(MPC, plant, MPCConfig(), SMALL, cache_dir=tmp_path_factory.mktemp("cache"))
+    return evaluate(MPC, MPCTeacher.shared(plant, MPCConfig()), SMALL, cache_dir=tmp_path_factory.mktemp("cache"))
 
 
 def test_metrics_structure_is_spec_section_5(mpc_eval, plant):
@@ -58,7 +58,7 @@ def test_mpc_as_policy_is_exact(mpc_eval):
 def test_zeros_policy_fails(plant, tmp_path):
     cfg = EvaluationConfig(episodes_inside=4, episodes_outside=0, steps=60, workers=1, timing_samples=3,
                            diverged_scale=2.0)  # far states are slow to label and not needed here
-    ev = evaluate(lambda x: np.zeros((len(x), 2)), plant, MPCConfig(), cfg, cache_dir=tmp_path)
+    ev = evaluate(lambda x: np.zeros((len(x), 2)), MPCTeacher.shared(plant, MPCConfig()), cfg, cache_dir=tmp_path)
     pol = ev["policy"]["inside"]
     assert pol["success_rate"] < 0.5 and ev["mpc"]["inside"]["success_rate"] == 1.0
     assert pol["rmse_policy_states"] > 1.0 and pol["rmse_expert_states"] > 0.1
@@ -69,13 +69,13 @@ def test_zeros_policy_fails(plant, tmp_path):
 
 
 def test_clipped_lqr_baseline(plant, tmp_path):
-    teacher = cached_teacher(plant, MPCConfig())
+    teacher = (MPCTeacher.shared(plant, MPCConfig()))
     act = clipped_lqr_act(teacher)
     x = np.array([[0.1, 0.0, 0.0, 0.0], [100.0, 0.0, 0.0, 0.0]])
     assert np.allclose(act(x)[0], -teacher.K @ x[0])
     assert np.all(np.abs(act(x)[1]) <= 10.0)
     cfg = EvaluationConfig(episodes_inside=2, episodes_outside=0, steps=40, workers=1, timing_samples=3)
-    ev = evaluate(act, plant, MPCConfig(), cfg, cache_dir=tmp_path)
+    ev = evaluate(act, MPCTeacher.shared(plant, MPCConfig()), cfg, cache_dir=tmp_path)
     pol = ev["policy"]["inside"]
     assert 0.0 < pol["rmse_expert_states"] < 10 and 0.0 < pol["rmse_policy_states"] < 10
     assert ev["time_per_step_s"]["policy"]["median"] < ev["time_per_step_s"]["mpc"]["median"]
@@ -83,10 +83,10 @@ def test_clipped_lqr_baseline(plant, tmp_path):
 
 def test_parallel_reference_equals_serial(plant):
     x0 = np.array([[0.5, -0.3, 0.2, 0.1], [1.0, 1.0, -0.5, 0.3], [-1.5, 0.2, 0.8, -0.4]])
-    serial = mpc_reference(plant, MPCConfig(), x0, 15, make_executor(1), cache=False)
+    serial = mpc_reference(MPCTeacher.shared(plant, MPCConfig()), x0, 15, make_executor(1), cache=False)
     ex = make_executor(2)
     try:
-        par = mpc_reference(plant, MPCConfig(), x0, 15, ex, cache=False)
+        par = mpc_reference(MPCTeacher.shared(plant, MPCConfig()), x0, 15, ex, cache=False)
     finally:
         ex.close()
     assert np.array_equal(serial.states, par.states) and np.array_equal(serial.controls, par.controls)
@@ -100,4 +100,4 @@ def test_unknown_policy_string(plant):
     from ampc.errors import AmpcError
 
     with pytest.raises(AmpcError):
-        evaluate("lqr", plant, MPCConfig(), SMALL)
+        evaluate("lqr", MPCTeacher.shared(plant, MPCConfig()), SMALL)

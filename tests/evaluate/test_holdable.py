@@ -14,7 +14,7 @@ from ampc.evaluate.holdable import check_starts, min_excursion, relative_excursi
 from ampc.evaluate.config import evaluation_states
 from ampc.evaluate.metrics import episode_success
 from ampc.plants import make_bicycle, make_double_integrator
-from ampc.teacher import MPCConfig
+from ampc.teacher import MPCConfig, MPCTeacher
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +86,7 @@ def test_evaluator_reports_the_upper_bound(di, tmp_path):
     def zeros(x):
         return np.zeros((len(x), 2))
 
-    ev = evaluate(zeros, di, MPCConfig(), cfg, states=starts, cache_dir=tmp_path)
+    ev = evaluate(zeros, MPCTeacher.shared(di, MPCConfig()), cfg, states=starts, cache_dir=tmp_path)
     mpc, pol = ev["mpc"]["inside"], ev["policy"]["inside"]
     ok = episode_success(di, ev.rollouts["inside"]["mpc"].states)
     assert ok.tolist() == [False, True, True]  # the MPC cannot hold the first start either
@@ -100,7 +100,7 @@ def test_evaluator_reports_the_upper_bound(di, tmp_path):
     caption, header, rows = metrics_tables(ev.metrics)[0]
     cells = dict(zip(header, rows[0]))
     assert cells["upper bound"] == pytest.approx(2 / 3) and cells["policy's failures on holdable starts"] == "1, 2"
-    off = evaluate(zeros, di, MPCConfig(), EvaluationConfig(steps=40, workers=1, timing_samples=2,
+    off = evaluate(zeros, MPCTeacher.shared(di, MPCConfig()), EvaluationConfig(steps=40, workers=1, timing_samples=2,
                                                             holdable_horizon=0),
                    states=starts, cache_dir=tmp_path)
     assert "holdable" not in off["mpc"]["inside"] and "success_upper_bound" not in off["policy"]["inside"]
@@ -114,7 +114,7 @@ def test_success_upper_bound_of_the_bicycle_evaluation(tmp_path):
     cfg = EvaluationConfig(episodes_inside=30, episodes_outside=0, steps=60, workers=1, holdable_random_guesses=8)
     first = evaluation_states(make_bicycle(), cfg)["inside"]
     np.testing.assert_array_equal(first, evaluation_states(make_bicycle(), EvaluationConfig())["inside"][:30])
-    out = success_upper_bound(make_bicycle(), MPCConfig(), cfg, cache_dir=tmp_path)
+    out = success_upper_bound(MPCTeacher.shared(make_bicycle(), MPCConfig()), cfg, cache_dir=tmp_path)
     assert out["unholdable"] == [23] and 23 in out["checked"]
     assert out["success_upper_bound"] == pytest.approx(29 / 30)
     assert out["mpc_success_rate"] <= out["success_upper_bound"] and out["episodes"] == 30

@@ -17,9 +17,9 @@ from ampc.evaluate.validation import (
     FAILURE_REASONS, clopper_pearson_lower_bound, failure_reasons, hoeffding_lower_bound, samples_needed,
     validate, validation_states,
 )
-from ampc.parallel import SerialExecutor, cached_teacher
+from ampc.parallel import SerialExecutor
 from ampc.safety import SafetyConfig
-from ampc.teacher import MPCConfig
+from ampc.teacher import MPCConfig, MPCTeacher
 
 STEPS = 100  # enough for the MPC to reach the target set from inside
 
@@ -100,7 +100,7 @@ def test_failure_reasons(bicycle):
 # ---------------------------------------------------------------------- validate()
 @pytest.fixture(scope="module")
 def mpc_runs(bicycle):
-    return {seed: validate("mpc", bicycle, MPCConfig(), samples=20, seed=seed, steps=STEPS,
+    return {seed: validate("mpc", MPCTeacher.shared(bicycle, MPCConfig()), samples=20, seed=seed, steps=STEPS,
                            executor=SerialExecutor()) for seed in (0, 1)}
 
 
@@ -121,7 +121,7 @@ def test_validate_matches_an_independent_closed_loop(bicycle, mpc_runs):
     by the evaluator's reference code fail in the same place, for the reason given."""
     run = mpc_runs[0]
     assert run.successes == 19 and list(run.reasons[~run.success]) == ["left_box"]
-    ref = mpc_reference(bicycle, MPCConfig(), run.initial_states, STEPS, SerialExecutor(), cache=False)
+    ref = mpc_reference(MPCTeacher.shared(bicycle, MPCConfig()), run.initial_states, STEPS, SerialExecutor(), cache=False)
     from ampc.evaluate import episode_success
 
     np.testing.assert_array_equal(episode_success(bicycle, ref.states), run.success)
@@ -135,11 +135,11 @@ def test_validate_matches_an_independent_closed_loop(bicycle, mpc_runs):
 
 
 def test_validate_a_policy_with_and_without_fallback(bicycle):
-    teacher = cached_teacher(bicycle, MPCConfig())
+    teacher = (MPCTeacher.shared(bicycle, MPCConfig()))
     lqr = clipped_lqr_act(teacher)
     kw = dict(samples=20, seed=0, steps=STEPS, executor=SerialExecutor(), chunk_episodes=7)
-    plain = validate(lqr, bicycle, MPCConfig(), **kw)
-    safe = validate(lqr, bicycle, MPCConfig(), safety=SafetyConfig(), **kw)
+    plain = validate(lqr, MPCTeacher.shared(bicycle, MPCConfig()), **kw)
+    safe = validate(lqr, MPCTeacher.shared(bicycle, MPCConfig()), safety=SafetyConfig(), **kw)
     assert plain.success_rate < 1.0 and plain.fallback_steps is None and plain.mpc_label_failures is None
     assert safe.mpc_label_failures == 0
     assert safe.success_rate > plain.success_rate
@@ -148,19 +148,19 @@ def test_validate_a_policy_with_and_without_fallback(bicycle):
     assert safe.fallback["fallback_rate"] == pytest.approx(safe.fallback_steps.sum() / (20 * STEPS))
     np.testing.assert_array_equal(plain.initial_states, safe.initial_states)
     # chunking does not change the outcome
-    whole = validate(lqr, bicycle, MPCConfig(), **{**kw, "chunk_episodes": None})
+    whole = validate(lqr, MPCTeacher.shared(bicycle, MPCConfig()), **{**kw, "chunk_episodes": None})
     np.testing.assert_array_equal(whole.success, plain.success)
 
 
 def test_validate_refuses(bicycle):
     with pytest.raises(AmpcError, match="needs none"):
-        validate("mpc", bicycle, MPCConfig(), samples=2, safety=SafetyConfig())
+        validate("mpc", MPCTeacher.shared(bicycle, MPCConfig()), samples=2, safety=SafetyConfig())
     with pytest.raises(AmpcError, match="samples"):
-        validate("mpc", bicycle, MPCConfig(), samples=0)
+        validate("mpc", MPCTeacher.shared(bicycle, MPCConfig()), samples=0)
     with pytest.raises(AmpcError, match="confidence"):
-        validate("mpc", bicycle, MPCConfig(), samples=2, confidence=1.0)
+        validate("mpc", MPCTeacher.shared(bicycle, MPCConfig()), samples=2, confidence=1.0)
     with pytest.raises(AmpcError, match="unknown controller"):
-        validate("lqr", bicycle, MPCConfig(), samples=2)
+        validate("lqr", MPCTeacher.shared(bicycle, MPCConfig()), samples=2)
 
 
 # ---------------------------------------------------------------------- the CLI
@@ -240,7 +240,7 @@ def test_validation_finds_the_starts_no_controller_holds():
     # |a| <= 2 instead of 10, so that a good share of the box's starts overshoot it
     di = dataclasses.replace(make_double_integrator(), control_bounds=[[-2.0, 2.0], [-2.0, 2.0]])
     horizon = 15
-    v = validate(lambda x: np.zeros((len(x), 2)), di, MPCConfig(), samples=40, seed=4, steps=30,
+    v = validate(lambda x: np.zeros((len(x), 2)), MPCTeacher.shared(di, MPCConfig()), samples=40, seed=4, steps=30,
                  executor=SerialExecutor(), holdable_horizon=horizon, holdable_random_guesses=2)
     assert v.successes == 0
     bound = np.array([_braking_bound(x, horizon, a=2.0) for x in v.initial_states])
@@ -254,6 +254,6 @@ def test_validation_finds_the_starts_no_controller_holds():
     assert d["success_rate_holdable"] == 0.0
     table = v.failing_table(di.state_names)
     assert table.column("holdable").to_pylist() == v.holdable.tolist()
-    outside = validate(lambda x: np.zeros((len(x), 2)), di, MPCConfig(), samples=5, seed=4, steps=30,
+    outside = validate(lambda x: np.zeros((len(x), 2)), MPCTeacher.shared(di, MPCConfig()), samples=5, seed=4, steps=30,
                        region="outside", executor=SerialExecutor())
     assert outside.holdable is None and outside.to_dict()["success_upper_bound"] is None

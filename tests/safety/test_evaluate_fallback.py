@@ -8,7 +8,7 @@ import pytest
 from ampc.errors import AmpcError
 from ampc.evaluate import MPC, EvaluationConfig, evaluate, metrics_tables
 from ampc.safety import SafetyConfig
-from ampc.teacher import MPCConfig
+from ampc.teacher import MPCConfig, MPCTeacher
 
 # diverged_scale 2: the zeros policy's far states are slow to label and not needed here.
 SMALL = EvaluationConfig(episodes_inside=3, episodes_outside=2, steps=100, workers=1, timing_samples=3,
@@ -22,8 +22,8 @@ def zeros(x):
 @pytest.fixture(scope="module")
 def evaluations(bicycle, tmp_path_factory):
     cache = tmp_path_factory.mktemp("cache")
-    plain = evaluate(zeros, bicycle, MPCConfig(), SMALL, cache_dir=cache)
-    safe = evaluate(zeros, bicycle, MPCConfig(), SMALL, cache_dir=cache, safety=SafetyConfig())
+    plain = evaluate(zeros, MPCTeacher.shared(bicycle, MPCConfig()), SMALL, cache_dir=cache)
+    safe = evaluate(zeros, MPCTeacher.shared(bicycle, MPCConfig()), SMALL, cache_dir=cache, safety=SafetyConfig())
     return plain, safe
 
 
@@ -65,7 +65,7 @@ def test_report_shows_fallback(evaluations):
 
 def test_mpc_needs_no_fallback(bicycle):
     with pytest.raises(AmpcError, match="needs none"):
-        evaluate(MPC, bicycle, MPCConfig(), SMALL, safety=SafetyConfig())
+        evaluate(MPC, MPCTeacher.shared(bicycle, MPCConfig()), SMALL, safety=SafetyConfig())
 
 
 def test_cli_evaluate_fallback(tmp_path, bicycle):

@@ -9,17 +9,16 @@ import pytest
 from ampc.data.sampling import sample_initial_states
 from ampc.errors import AmpcError
 from ampc.evaluate import clipped_lqr_act, episode_success
-from ampc.parallel import cached_teacher
 from ampc.safety import REASONS, SafetyConfig, SafetyMonitor, monitored_rollout
 from ampc.sim import rollout
-from ampc.teacher import MPCConfig
+from ampc.teacher import MPCConfig, MPCTeacher
 
 STEPS = 100
 
 
 @pytest.fixture(scope="module")
 def teacher(bicycle):
-    return cached_teacher(bicycle, MPCConfig())
+    return (MPCTeacher.shared(bicycle, MPCConfig()))
 
 
 @pytest.fixture(scope="module")

@@ -42,8 +42,8 @@ def test_failed_solve_is_recorded_not_replaced(bicycle):
 def _fast_and_reference(plant, states):
     executor = make_executor(2)
     try:
-        fast = label_states(plant, MPCConfig(), states, executor=executor, chunk_size=25)
-        ref = label_states(plant, MPCConfig(solver="ipopt", fallback=None), states, executor=executor, chunk_size=25)
+        fast = label_states(MPCTeacher.shared(plant, MPCConfig()), states, executor=executor, chunk_size=25)
+        ref = label_states(MPCTeacher.shared(plant, MPCConfig(solver="ipopt", fallback=None)), states, executor=executor, chunk_size=25)
     finally:
         executor.close()
     return fast, ref
@@ -185,8 +185,8 @@ def test_labels_are_a_function_of_the_state_alone(bicycle):
     order = rng.permutation(len(states))
     executor = make_executor(2)
     try:
-        shuffled = label_states(bicycle, MPCConfig(), states[order], executor=executor, chunk_size=5)
-        twice = label_states(bicycle, MPCConfig(), np.concatenate([states, states]), executor=executor, chunk_size=7)
+        shuffled = label_states(MPCTeacher.shared(bicycle, MPCConfig()), states[order], executor=executor, chunk_size=5)
+        twice = label_states(MPCTeacher.shared(bicycle, MPCConfig()), np.concatenate([states, states]), executor=executor, chunk_size=7)
     finally:
         executor.close()
     np.testing.assert_array_equal(shuffled.controls, serial.controls[order])
@@ -322,7 +322,7 @@ def test_bicycle_mpc_closed_loop_meets_the_success_criterion(bicycle, capsys):
     try:
         for region in ("inside", "outside"):
             states = sample_initial_states(bicycle, 100, region, rng)
-            run = mpc_reference(bicycle, MPCConfig(), states, 250, executor, cache=False)
+            run = mpc_reference(MPCTeacher.shared(bicycle, MPCConfig()), states, 250, executor, cache=False)
             assert np.all(np.abs(run.controls) <= 10.0)  # never beyond the hard bounds
             assert np.all(np.abs(run.labels.controls) <= 10.0)
             results[region] = episode_success(bicycle, run.states)

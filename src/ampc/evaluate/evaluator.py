@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from pathlib import Path
 from typing import Callable, Sequence, Union
@@ -10,16 +9,15 @@ from typing import Callable, Sequence, Union
 import numpy as np
 
 from ampc.evaluate.config import EvaluationConfig, evaluation_states
-from ampc.evaluate.metrics import (
-    closed_loop_cost, control_rmse, diverged, episode_success, json_ready, summary, target_half_widths,
-)
+from ampc.evaluate.metrics import control_rmse, diverged, episode_success, json_ready, summary, target_half_widths
 from ampc.evaluate.holdable import DEFAULT_HORIZON, check_starts
-from ampc.evaluate.reference import label_states, mpc_reference, reference_key
-from ampc.parallel import Executor, cached_teacher, make_executor
+from ampc.evaluate.reference import mpc_reference, reference_key
+from ampc.parallel import Executor, make_executor
 from ampc.plants import Plant
 from ampc.sim import Rollout, rollout
 from ampc.safety import SafetyConfig, SafetyMonitor, monitored_rollout
-from ampc.teacher import Labels, MPCConfig, MPCTeacher
+from ampc.teacher import Labels, Teacher, cached_teacher, lqr_gain, stage_cost
+from ampc.teacher.batch import label_states
 
 #: Pass this as ``policy_act`` to evaluate the MPC itself as the policy.
 MPC = "mpc"
@@ -50,9 +48,9 @@ class Evaluation(dict):
         return self.rollouts[region][source].states[index]
 
 
-def clipped_lqr_act(teacher: MPCTeacher) -> Callable[[np.ndarray], np.ndarray]:
+def clipped_lqr_act(teacher: Teacher) -> Callable[[np.ndarray], np.ndarray]:
     """A baseline policy: the teacher's LQR law ``u = clip(-K x)`` at the control bounds."""
-    k, lo, hi = np.array(teacher.K), teacher.plant.u_low, teacher.plant.u_high
+    k, lo, hi = lqr_gain(teacher), teacher.plant.u_low, teacher.plant.u_high
 
     def act(states: np.ndarray) -> np.ndarray:
         return np.clip(-np.atleast_2d(states) @ k.T, lo, hi)
@@ -67,8 +65,8 @@ def _policy_on(policy_act: Callable, plant: Plant, states: np.ndarray, batch: in
     return np.clip(u, plant.u_low, plant.u_high)
 
 
-def _mpc_region(plant: Plant, ref: Rollout, target: np.ndarray, teacher: MPCTeacher, scale: float) -> dict:
-    cost = closed_loop_cost(ref.states, ref.controls, teacher.q, teacher.r)
+def _mpc_region(plant: Plant, ref: Rollout, target: np.ndarray, teacher: Teacher, scale: float) -> dict:
+    cost = stage_cost(teacher, ref.states, ref.controls)
     return {
         "success_rate": float(np.mean(episode_success(plant, ref.states, target))),
         "episodes": ref.episodes,
@@ -79,12 +77,12 @@ def _mpc_region(plant: Plant, ref: Rollout, target: np.ndarray, teacher: MPCTeac
     }
 
 
-def _closed_loop(plant: Plant, ref: Rollout, pol: Rollout, target: np.ndarray, teacher: MPCTeacher,
+def _closed_loop(plant: Plant, ref: Rollout, pol: Rollout, target: np.ndarray, teacher: Teacher,
                  scale: float) -> dict:
     """Closed-loop metrics of a controller's rollout ``pol`` beside the MPC's ``ref``."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        cost_ratio = (closed_loop_cost(pol.states, pol.controls, teacher.q, teacher.r)
-                      / closed_loop_cost(ref.states, ref.controls, teacher.q, teacher.r))
+        cost_ratio = (stage_cost(teacher, pol.states, pol.controls)
+                      / stage_cost(teacher, ref.states, ref.controls))
     both = np.all(np.isfinite(pol.states), axis=(1, 2)) & np.all(np.isfinite(ref.states), axis=(1, 2))
     with np.errstate(over="ignore", invalid="ignore"):
         sq = (pol.states[both] - ref.states[both]) ** 2
@@ -100,8 +98,8 @@ def _closed_loop(plant: Plant, ref: Rollout, pol: Rollout, target: np.ndarray, t
 
 
 def _policy_region(
-    plant: Plant, mpc_config: MPCConfig, ref: Rollout, pol: Rollout, policy_act: PolicyAct,
-    executor: Executor, config: EvaluationConfig, target: np.ndarray, teacher: MPCTeacher,
+    plant: Plant, ref: Rollout, pol: Rollout, policy_act: PolicyAct,
+    executor: Executor, config: EvaluationConfig, target: np.ndarray, teacher: Teacher,
 ) -> dict:
     is_mpc = isinstance(policy_act, str)
     nu = plant.nu
@@ -113,7 +111,7 @@ def _policy_region(
     if is_mpc:  # the reference already holds the MPC's label of every state it visits
         lab_u, lab_ok = ref.labels.controls[use], ref.labels.success[use]
     else:
-        lab = label_states(plant, mpc_config, visited[use], executor, chunk=config.label_chunk)
+        lab = label_states(teacher, visited[use], executor=executor, chunk_size=config.label_chunk)
         lab_u, lab_ok = lab.controls, lab.success
     lab_ok = lab_ok & np.all(np.isfinite(lab_u), axis=1)
     u_mpc, u_nn = lab_u[lab_ok], u_pol[use][lab_ok]
@@ -142,29 +140,30 @@ def _policy_region(
 _HOLDABLE: dict[tuple, tuple[dict, np.ndarray]] = {}
 
 
-def _reference_holdable(plant: Plant, mpc_config: MPCConfig, x0: np.ndarray, ref: Rollout, target: np.ndarray,
+def _reference_holdable(teacher: Teacher, x0: np.ndarray, ref: Rollout, target: np.ndarray,
                         config: EvaluationConfig, simulator: Plant | None) -> tuple[dict, np.ndarray]:
     """:func:`ampc.evaluate.holdable.check_starts` on the MPC reference ``ref`` from ``x0``: the
     check's dict (without its mask) and the ``(n,)`` holdable mask."""
-    key = (reference_key(plant, mpc_config, x0, config.steps, simulator), target.tobytes(),
+    plant = teacher.plant
+    key = (reference_key(teacher, x0, config.steps, simulator), target.tobytes(),
            config.holdable_horizon or DEFAULT_HORIZON, config.holdable_random_guesses, config.seed)
     if key not in _HOLDABLE:
         sim = simulator or plant
         ok = episode_success(sim, ref.states, target)
-        check = check_starts(sim, ref.states, ref.controls, ok, gain=np.array(cached_teacher(plant, mpc_config).K),
+        check = check_starts(sim, ref.states, ref.controls, ok, gain=lqr_gain(teacher),
                              horizon=key[2], random_guesses=config.holdable_random_guesses, seed=config.seed)
         _HOLDABLE[key] = (check, np.array(check.pop("holdable"), dtype=bool))
     check, holdable = _HOLDABLE[key]
     return dict(check), holdable.copy()
 
 
-def _holdable(plant: Plant, mpc_config: MPCConfig, x0: np.ndarray, runs: dict[str, Rollout], target: np.ndarray,
+def _holdable(teacher: Teacher, x0: np.ndarray, runs: dict[str, Rollout], target: np.ndarray,
               config: EvaluationConfig, simulator: Plant | None, mpc_m: dict, pol_m: dict, fb_m: dict | None) -> None:
     """Which starts any controller could hold (:mod:`ampc.evaluate.holdable`), and each
     controller's success rate on those: the MPC's failures are told apart as the plant's or its own."""
-    check, holdable = _reference_holdable(plant, mpc_config, x0, runs["mpc"], target, config, simulator)
+    check, holdable = _reference_holdable(teacher, x0, runs["mpc"], target, config, simulator)
     mpc_m["holdable"] = check
-    sim = simulator or plant
+    sim = simulator or teacher.plant
 
     def record(m: dict, ro: Rollout) -> None:
         ok = episode_success(sim, ro.states, target)
@@ -180,7 +179,7 @@ def _holdable(plant: Plant, mpc_config: MPCConfig, x0: np.ndarray, runs: dict[st
 
 
 def success_upper_bound(
-    plant: Plant, mpc_config: MPCConfig, config: EvaluationConfig | None = None, *, region: str = "inside",
+    teacher: Teacher, config: EvaluationConfig | None = None, *, region: str = "inside",
     executor: Executor | None = None, cache_dir: str | Path | None = None, simulator: Plant | None = None,
     target_set: Sequence[float] | None = None,
 ) -> dict:
@@ -194,25 +193,26 @@ def success_upper_bound(
         settings) with ``mpc_success_rate`` and ``episodes``.
     """
     config = config or EvaluationConfig()
+    plant = teacher.plant
     x0 = evaluation_states(plant, config)[region]
     own = executor is None
     executor = executor or make_executor(config.workers)
     try:
-        ref = mpc_reference(plant, mpc_config, x0, config.steps, executor, cache_dir=cache_dir, simulator=simulator)
+        ref = mpc_reference(teacher, x0, config.steps, executor, cache_dir=cache_dir, simulator=simulator)
     finally:
         if own:
             executor.close()
     target = target_half_widths(plant, target_set)
-    check, _ = _reference_holdable(plant, mpc_config, x0, ref, target, config, simulator)
+    check, _ = _reference_holdable(teacher, x0, ref, target, config, simulator)
     ok = episode_success(simulator or plant, ref.states, target)
     return {**check, "mpc_success_rate": float(np.mean(ok)), "episodes": int(len(ok))}
 
 
-def fallback_labeller(plant: Plant, mpc_config: MPCConfig, executor: Executor) -> Callable[[np.ndarray], Labels]:
+def fallback_labeller(teacher: Teacher, executor: Executor) -> Callable[[np.ndarray], Labels]:
     """MPC labels of a safety monitor's fallback rows, split over the executor's workers."""
     def label(states: np.ndarray) -> Labels:
         chunk = max(1, -(-len(states) // max(1, executor.workers)))
-        return label_states(plant, mpc_config, states, executor, chunk=chunk)
+        return label_states(teacher, states, executor=executor, chunk_size=chunk)
 
     return label
 
@@ -228,7 +228,7 @@ def _latency(fn: Callable[[np.ndarray], object], states: np.ndarray, warmup: int
     return times
 
 
-def _timing(policy_act: PolicyAct, teacher: MPCTeacher, refs: Sequence[Rollout], config: EvaluationConfig,
+def _timing(policy_act: PolicyAct, teacher: Teacher, refs: Sequence[Rollout], config: EvaluationConfig,
             safety: SafetyConfig | None = None, timing_act: PolicyAct | None = None) -> dict:
     pool = np.concatenate([r.visited() for r in refs])
     pool = pool[np.all(np.isfinite(pool), axis=1)]
@@ -238,7 +238,7 @@ def _timing(policy_act: PolicyAct, teacher: MPCTeacher, refs: Sequence[Rollout],
         return {"mpc": nan, "policy": nan, "speedup_median": float("nan"), "samples": 0}
     pick = np.random.default_rng([config.seed, 2]).choice(len(pool), size=n, replace=False)
     states = pool[pick]
-    mpc_t = _latency(teacher.solve, states)
+    mpc_t = _latency(getattr(teacher, "solve", None) or (lambda x: teacher.label(x[None, :])), states)
     timed = timing_act if timing_act is not None else policy_act
     pol_t = mpc_t if isinstance(policy_act, str) else _latency(lambda x: timed(x[None, :]), states)
     mpc_s, pol_s = summary(mpc_t), summary(pol_t)
@@ -251,8 +251,7 @@ def _timing(policy_act: PolicyAct, teacher: MPCTeacher, refs: Sequence[Rollout],
 
 def evaluate(
     policy_act: PolicyAct,
-    plant: Plant,
-    mpc_config: MPCConfig,
+    teacher: Teacher,
     config: EvaluationConfig | None = None,
     *,
     executor: Executor | None = None,
@@ -269,8 +268,8 @@ def evaluate(
     :param policy_act: batch controller ``(n, nx) -> (n, nu)`` (stateless; stepped for the whole
         batch at once), or ``"mpc"`` to evaluate the MPC itself (its reference rollouts are the
         policy's, so both RMSEs are exactly 0).
-    :param plant: the plant (the MPC's model; also the simulated plant unless ``simulator``).
-    :param mpc_config: the teacher's settings; labels and reference use this teacher.
+    :param teacher: the MPC (any :class:`ampc.teacher.Teacher`): labels and reference; its plant
+        is the simulated one unless ``simulator``.
     :param config: sizes and seed (default :class:`EvaluationConfig`).
     :param executor: runs MPC solves; default one of ``config.workers`` processes, closed after.
     :param reference_cache: reuse MPC reference rollouts from the on-disk cache.
@@ -299,33 +298,33 @@ def evaluate(
     if safety is not None and isinstance(policy_act, str):
         raise AmpcError("the MPC fallback wraps a policy; the MPC itself needs none (drop the fallback)")
     config = config or EvaluationConfig()
+    teacher = cached_teacher(teacher)
+    plant = teacher.plant
     states = states if states is not None else evaluation_states(plant, config)
     target = target_half_widths(plant, target_set)
-    teacher = cached_teacher(plant, mpc_config)
     own = executor is None
     executor = executor or make_executor(config.workers)
     mpc_m, pol_m, fb_m, rollouts = {}, {}, {}, {}
     monitor = None
     if safety is not None:
         monitor = SafetyMonitor(policy=policy_act, teacher=teacher, config=safety,
-                                label=fallback_labeller(plant, mpc_config, executor))
+                                label=fallback_labeller(teacher, executor))
     try:
         for region, x0 in states.items():
-            ref = mpc_reference(plant, mpc_config, x0, config.steps, executor, cache=reference_cache,
+            ref = mpc_reference(teacher, x0, config.steps, executor, cache=reference_cache,
                                 cache_dir=cache_dir, simulator=simulator)
             pol = ref if isinstance(policy_act, str) else rollout(
                 policy_act, plant, x0, config.steps, simulator=simulator)
             rollouts[region] = {"mpc": ref, "policy": pol}
             mpc_m[region] = _mpc_region(plant, ref, target, teacher, config.diverged_scale)
-            pol_m[region] = _policy_region(plant, mpc_config, ref, pol, policy_act, executor, config,
-                                           target, teacher)
+            pol_m[region] = _policy_region(plant, ref, pol, policy_act, executor, config, target, teacher)
             if monitor is not None:
                 run = monitored_rollout(monitor, x0, config.steps, simulator=simulator)
                 rollouts[region]["policy_with_fallback"] = run.rollout
                 fb_m[region] = {**_closed_loop(plant, ref, run.rollout, target, teacher, config.diverged_scale),
                                 **run.summary()}
             if config.holdable_horizon > 0 and len(x0) and np.all(plant.in_box(x0)):
-                _holdable(plant, mpc_config, x0, rollouts[region], target, config, simulator,
+                _holdable(teacher, x0, rollouts[region], target, config, simulator,
                           mpc_m[region], pol_m[region], fb_m.get(region))
     finally:
         if own:
@@ -342,7 +341,7 @@ def evaluate(
         "mpc": mpc_m,
         "policy": pol_m,
         "time_per_step_s": timing,
-        "mpc_config": dataclasses.asdict(mpc_config),
+        "teacher": teacher.describe(),
     }
     if monitor is not None:
         metrics["policy_with_fallback"] = fb_m

@@ -7,6 +7,7 @@ from typing import Sequence
 import numpy as np
 
 from ampc.plants import Plant
+from ampc.success import diverged, episode_success, target_half_widths  # noqa: F401  (part of this module's API)
 
 
 def control_rmse(u_true: np.ndarray, u_pred: np.ndarray) -> float:
@@ -21,59 +22,6 @@ def control_rmse(u_true: np.ndarray, u_pred: np.ndarray) -> float:
     if a.size == 0:
         return float("nan")
     return float(np.sqrt(np.sum((a - b) ** 2) / a.size))
-
-
-def target_half_widths(plant: Plant, target_set: Sequence[float] | None = None) -> np.ndarray:
-    """Half-widths of the target set around the origin.
-
-    :param plant: its ``target_set`` attribute is used when present, else 5% of the box
-        half-width per state.
-    :param target_set: overrides the plant's.
-    """
-    ts = target_set if target_set is not None else getattr(plant, "target_set", None)
-    if ts is None:
-        ts = 0.05 * (plant.state_high - plant.state_low) / 2
-    ts = np.asarray(ts, dtype=float)
-    if ts.shape != (plant.nx,):
-        from ampc.errors import AmpcError
-
-        raise AmpcError(f"target_set needs {plant.nx} entries, got {ts.shape}")
-    return ts
-
-
-def episode_success(
-    plant: Plant, states: np.ndarray, target_set: Sequence[float] | None = None, *, exit_scale: float = 1.05
-) -> np.ndarray:
-    """Which episodes succeed (SPEC section 5).
-
-    An episode succeeds when its trajectory is finite, its final state lies in the target set,
-    its state enters the training box B at some step, and from the first such step on it never
-    leaves ``exit_scale`` x B.
-
-    :param plant: gives the box.
-    :param states: ``(n, T + 1, nx)`` trajectories.
-    :param target_set: target half-widths (see :func:`target_half_widths`).
-    :param exit_scale: the box, relative to B, that an episode must stay in once in B.
-    :returns: ``(n,)`` booleans.
-    """
-    x = np.asarray(states, dtype=float)
-    finite = np.all(np.isfinite(x), axis=(1, 2))
-    with np.errstate(invalid="ignore"):
-        final_ok = np.all(np.abs(x[:, -1]) <= target_half_widths(plant, target_set), axis=-1)
-        inside = plant.in_box(x)
-        within = plant.in_box(x, exit_scale)
-    entered = inside.any(axis=1)
-    first = np.argmax(inside, axis=1)
-    after = np.arange(x.shape[1])[None, :] >= first[:, None]
-    stays = np.all(within | ~after, axis=1)
-    return finite & final_ok & entered & stays
-
-
-def diverged(plant: Plant, states: np.ndarray, scale: float = 10.0) -> np.ndarray:
-    """Mask of states (any leading shape) that are non-finite or outside ``scale`` x B."""
-    x = np.asarray(states, dtype=float)
-    with np.errstate(invalid="ignore"):
-        return ~(np.all(np.isfinite(x), axis=-1) & plant.in_box(x, scale))
 
 
 def closed_loop_cost(states: np.ndarray, controls: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:

@@ -28,25 +28,23 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence, Union
 
 import numpy as np
 
-import ampc
 from ampc.data.sampling import REGIONS, sample_initial_states
 from ampc.errors import AmpcError
 from ampc.evaluate.evaluator import MPC, fallback_labeller
 from ampc.evaluate.holdable import DEFAULT_HORIZON, DEFAULT_RANDOM_GUESSES, check_starts
 from ampc.evaluate.metrics import episode_success, json_ready, target_half_widths
-from ampc.evaluate.reference import _rollout_task
-from ampc.jobs import progress_bar
-from ampc.parallel import Executor, cached_teacher, make_executor
+from ampc.parallel import Executor, make_executor
 from ampc.plants import Plant
+from ampc.progress import progress_bar
 from ampc.safety import SafetyConfig, SafetyMonitor, monitored_rollout
-from ampc.sim import Rollout, rollout
-from ampc.teacher import MPCConfig
+from ampc.sim import Rollout, _teacher_rollout_task, rollout
+from ampc.teacher import Teacher, cached_teacher, lqr_gain
 
 #: Second entry of the seed sequence ``[seed, VALIDATION_STREAM + region index]`` of the initial
 #: states ("vali" in ASCII): learners and evaluations draw from ``[seed]`` and ``[seed, small i]``.
@@ -275,8 +273,7 @@ class Validation:
 
 def validate(
     controller: Controller,
-    plant: Plant,
-    mpc_config: MPCConfig,
+    teacher: Teacher,
     *,
     samples: int,
     confidence: float = 0.99,
@@ -297,8 +294,8 @@ def validate(
     """Simulate ``samples`` closed-loop episodes from independent initial states and count successes.
 
     :param controller: a batch policy ``(n, nx) -> (n, nu)``, or ``"mpc"`` for the teacher itself.
-    :param plant: the plant (the MPC's model; also simulated unless ``simulator``).
-    :param mpc_config: the teacher (the fallback, or the controller for ``"mpc"``).
+    :param teacher: the MPC (the fallback, or the controller for ``"mpc"``); its plant is the
+        simulated one unless ``simulator``.
     :param samples: number of episodes ``N`` (at least 1).
     :param confidence: ``1 - delta`` of the bounds, in (0, 1).
     :param region: where the initial states are drawn (``inside`` or ``outside``, SPEC section 3).
@@ -330,13 +327,14 @@ def validate(
         raise AmpcError(f"steps must be at least 1, got {steps}")
     if chunk_episodes is not None and chunk_episodes < 1:
         raise AmpcError(f"chunk_episodes must be at least 1, got {chunk_episodes}")
+    teacher = cached_teacher(teacher)
+    plant = teacher.plant
     x0 = validation_states(plant, samples, region, seed, outer_scale=outer_scale)
     target = target_half_widths(plant, target_set)
     own = executor is None
     executor = executor or make_executor()
-    teacher = cached_teacher(plant, mpc_config)
     monitor = None if safety is None else SafetyMonitor(
-        policy=controller, teacher=teacher, config=safety, label=fallback_labeller(plant, mpc_config, executor))
+        policy=controller, teacher=teacher, config=safety, label=fallback_labeller(teacher, executor))
     size = chunk_episodes or (max(1, min(50, -(-samples // (4 * max(1, executor.workers))))) if is_mpc else 500)
     parts = [slice(i, min(i + size, samples)) for i in range(0, samples, size)]
     success = np.zeros(samples, dtype=bool)
@@ -354,7 +352,7 @@ def validate(
         reasons[s] = failure_reasons(plant, ro.states, target)
         final[s] = ro.states[:, -1]
         if check:
-            found = check_starts(sim, ro.states, ro.controls, success[s], gain=np.array(teacher.K),
+            found = check_starts(sim, ro.states, ro.controls, success[s], gain=lqr_gain(teacher),
                                  horizon=holdable_horizon, random_guesses=holdable_random_guesses, seed=seed)
             holdable[s] = found["holdable"]
             idx = np.arange(s.start, s.stop)[found["checked"]]
@@ -364,8 +362,8 @@ def validate(
     try:
         with progress_bar(progress, f"validate {'mpc' if is_mpc else 'policy'} ({region})", samples) as advance:
             if is_mpc:
-                tasks = [(plant, mpc_config, x0[s], steps, simulator) for s in parts]
-                for i, ro in executor.run(_rollout_task, tasks):
+                tasks = [(teacher, x0[s], steps, simulator) for s in parts]
+                for i, ro in executor.run(_teacher_rollout_task, tasks):
                     record(parts[i], ro)
                     label_failures += int(np.sum(~ro.labels.success))
                     advance(parts[i].stop - parts[i].start)
@@ -473,73 +471,3 @@ def write_validation(validation: Validation, out: str | Path, *, state_names: Se
     write_report(out, title=title, config_toml_text=config_toml_text,
                  metrics=validation_tables(result, failing, state_names), figures=[], extra_html=note)
     return result
-
-
-def validate_run(
-    policy: str | Path, out: str | Path, *, samples: int, confidence: float = 0.99, region: str = "inside",
-    seed: int = 0, margin: float = 0.01, fallback: bool = False, steps: int | None = None,
-    config: str | Path | None = None, workers: int | None = None, backend: str = "local",
-    address: str | None = None, progress: bool = False, holdable_horizon: int | None = None,
-) -> dict:
-    """Validate a saved policy (or the MPC) and write the validation files into ``out``.
-
-    :param policy: a run directory or policy folder, or ``"mpc"`` for the teacher itself.
-    :param out: output directory (``validation.json``, ``failing_states.parquet``, ``report.html``).
-    :param samples: number of independent initial states.
-    :param confidence: ``1 - delta`` of the bounds.
-    :param region: ``inside`` or ``outside``.
-    :param seed: seed of the initial states.
-    :param margin: margin for ``samples_needed``.
-    :param fallback: validate the policy with the MPC as fallback (default :class:`SafetyConfig`).
-    :param steps: steps per episode (default the config's evaluation steps, SPEC section 5: 250).
-    :param config: experiment TOML for the teacher (default the run's ``config.toml``).
-    :param workers: processes for MPC solves (default every core).
-    :param backend: ``local`` or ``ray``.
-    :param address: Ray cluster address.
-    :param progress: show a Rich progress bar.
-    :param holdable_horizon: steps of the check of failing inside starts (0 skips it; default the
-        config's ``[evaluation] holdable_horizon``, see :func:`validate`).
-    :returns: the ``validation.json`` dict.
-    """
-    # Cheap checks first, before torch is imported, a policy loaded or a worker started.
-    _delta(confidence)
-    samples_needed(margin, confidence)
-    if samples < 1:
-        raise AmpcError(f"samples must be at least 1, got {samples}")
-    if region not in REGIONS:
-        raise AmpcError(f"unknown region {region!r}: use inside or outside")
-    if steps is not None and steps < 1:
-        raise AmpcError(f"steps must be at least 1, got {steps}")
-    if holdable_horizon is not None and holdable_horizon < 0:
-        raise AmpcError(f"holdable horizon must be >= 0 (0 skips the check), got {holdable_horizon}")
-    if str(policy) == MPC and fallback:
-        raise AmpcError("the MPC fallback wraps a policy; the MPC itself needs none (drop --fallback)")
-    from ampc.config import ExperimentConfig, load_config
-    from ampc.experiment import load_run_policy
-    from ampc.plants import load_plant
-    from ampc.policy import sha256_file
-    from ampc.policy.io import WEIGHTS_FILE
-
-    if str(policy) == MPC:
-        cfg = load_config(config) if config is not None else ExperimentConfig()
-        plant, controller = load_plant(cfg.plant), MPC
-        policy_info = {"path": MPC, "sha256": None}
-    else:
-        net, policy_dir, cfg, plant = load_run_policy(policy, config)
-        controller = net.act
-        policy_info = {"path": str(Path(policy_dir).resolve()), "sha256": sha256_file(Path(policy_dir) / WEIGHTS_FILE),
-                       "sha256_of": WEIGHTS_FILE}
-    mpc_config = cfg.mpc.build()
-    with make_executor(workers, backend, address) as executor:
-        result = validate(controller, plant, mpc_config, samples=samples, confidence=confidence, region=region,
-                          seed=seed, steps=steps if steps is not None else cfg.evaluation.steps, margin=margin,
-                          safety=SafetyConfig() if fallback else None, executor=executor, progress=progress,
-                          holdable_horizon=(cfg.evaluation.holdable_horizon if holdable_horizon is None
-                                            else holdable_horizon),
-                          holdable_random_guesses=cfg.evaluation.holdable_random_guesses)
-    provenance = {"policy": policy_info, "mpc_config": asdict(mpc_config), "ampc": ampc.__version__,
-                  "experiment": cfg.name}
-    what = "the MPC" if str(policy) == MPC else f"{cfg.name}{' with MPC fallback' if fallback else ''}"
-    return write_validation(result, out, state_names=plant.state_names, provenance=provenance,
-                            config_toml_text=cfg.to_toml(), title=f"ampc: statistical validation of {what}")
-

@@ -14,23 +14,22 @@ from pathlib import Path
 from ampc import jobs
 from ampc.data import Dataset
 from ampc.learn import TrainConfig, TrainResult
+from ampc.learners.base import LearnerResult, LearnerSpec, RunContext
 from ampc.learners.common import episodes_up_to, fit, split_by_episode
 from ampc.parallel import Executor
-from ampc.plants import Plant
 from ampc.policy import Policy
-from ampc.teacher import MPCConfig
+from ampc.teacher import Teacher
 
 
 def behaviour_cloning(
-    *, plant: Plant, teacher: MPCConfig, dataset: Dataset, policy: Policy, train_config: TrainConfig,
+    *, teacher: Teacher, dataset: Dataset, policy: Policy, train_config: TrainConfig,
     episodes: int, steps: int, region: str = "inside", seed: int = 0, validation_fraction: float = 0.2,
     chunk_episodes: int = 20, executor: Executor | None = None, log_path: Path | None = None,
     progress: bool = False,
 ) -> TrainResult:
     """Train ``policy`` by BC on ``episodes`` MPC rollouts (collected into ``dataset`` if missing).
 
-    :param plant: the plant.
-    :param teacher: the MPC's settings.
+    :param teacher: the expert (any :class:`ampc.teacher.Teacher`).
     :param dataset: where the rollouts are (or will be) stored; a larger collection with the
         same seed is reused, taking its first ``episodes`` episodes.
     :param policy: the network to train (in place).
@@ -45,11 +44,31 @@ def behaviour_cloning(
     :param log_path: per-epoch CSV log.
     :param progress: show progress bars.
     """
+    plant = teacher.plant
     # 1. MPC rollouts (only the missing chunks are computed)
-    jobs.collect(plant, teacher, dataset, episodes=episodes, steps=steps, region=region, seed=seed,
+    jobs.collect(teacher, dataset, episodes=episodes, steps=steps, region=region, seed=seed,
                  executor=executor, chunk_episodes=chunk_episodes, progress=progress)
     # 2. the visited states and their labels
     table = dataset.table(keys=episodes_up_to(dataset, episodes))
     split = split_by_episode(table, plant.state_names, plant.control_names, validation_fraction)
     # 3. supervised learning
     return fit(policy, split, train_config, log_path=log_path, progress=progress)
+
+
+def _run(ctx: RunContext) -> LearnerResult:
+    """BC as an experiment: the shared data set of teacher rollouts, then training."""
+    cfg, d = ctx.config, ctx.config.data
+    rollouts = ctx.shared_dataset(f"rollouts-{d.region}-seed{cfg.seed}", {
+        "job": "mpc_rollouts", "steps": d.steps, "region": d.region, "seed": cfg.seed,
+        "chunk_episodes": d.chunk_episodes})
+    policy = ctx.new_policy()
+    result = behaviour_cloning(
+        teacher=ctx.teacher, dataset=rollouts, policy=policy, train_config=ctx.train_config, episodes=d.episodes,
+        steps=d.steps, region=d.region, seed=cfg.seed, validation_fraction=d.validation_fraction,
+        chunk_episodes=d.chunk_episodes, executor=ctx.executor, log_path=ctx.run_dir / "train_log.csv",
+        progress=ctx.progress)
+    return LearnerResult(policy=policy, dataset=rollouts, training=result)
+
+
+LEARNER = LearnerSpec(name="bc", command="train", run=_run,
+                      summary="Behaviour cloning on closed-loop teacher rollouts (settings: the TOML table data).")

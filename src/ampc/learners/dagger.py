@@ -9,30 +9,30 @@
 5. retrain (fine-tune pi_{i-1}, or from scratch) on D_i: pi_i.
 
 The beta schedule is a callable ``beta(i) -> [0, 1]`` (:func:`beta_schedule` parses the config's
-string).  Every iteration's policy is kept under ``iterations/itNN/``; ``state.json`` records the
-finished iterations, so an interrupted run continues from the last one that finished.
+string).  Steps 1, 4 and 5 are the round loop shared with the falsifier (:mod:`ampc.learners.rounds`);
+this module supplies step 2 (and the loop labels, step 3).  Every iteration's policy is kept under
+``iterations/itNN/``; ``state.json`` records the finished iterations, so an interrupted run
+continues from the last one that finished.
 """
 
 from __future__ import annotations
 
-import json
 import re
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Literal
 
 import numpy as np
-import pyarrow as pa
 
-from ampc import jobs
 from ampc.data import Dataset, sample_initial_states
-from ampc.data.dataset import atomic_write_text
 from ampc.learn import TrainConfig
-from ampc.learners.common import fit, save, split_by_episode
-from ampc.parallel import Executor, cached_teacher
+from ampc.learners.base import LearnerResult, LearnerSpec, RunContext
+from ampc.learners.rounds import RoundStates, learn_in_rounds, loop_arguments
+from ampc.parallel import Executor
 from ampc.plants import Plant
-from ampc.policy import Policy, load_policy
+from ampc.policy import Policy
 from ampc.sim import rollout
-from ampc.teacher import MPCConfig
+from ampc.teacher import Teacher, cached_teacher
 
 BetaSchedule = Callable[[int], float]
 
@@ -53,11 +53,11 @@ def beta_schedule(spec: str) -> BetaSchedule:
     raise AmpcError(f"unknown beta schedule {spec!r}: use first, linear:K (K > 0) or exponential:p (0 <= p <= 1)")
 
 
-def mixture(policy: Policy, plant: Plant, teacher: MPCConfig, beta: float, rng: np.random.Generator):
-    """Per step and episode, the MPC's control with probability ``beta``, else the policy's."""
+def mixture(policy: Policy, teacher: Teacher, beta: float, rng: np.random.Generator):
+    """Per step and episode, the teacher's control with probability ``beta``, else the policy's."""
     if beta <= 0:
         return policy.act
-    expert = cached_teacher(plant, teacher)
+    expert = cached_teacher(teacher)
 
     def act(states: np.ndarray) -> np.ndarray:
         u = policy.act(states)
@@ -67,6 +67,51 @@ def mixture(policy: Policy, plant: Plant, teacher: MPCConfig, beta: float, rng: 
         return u
 
     return act
+
+
+@dataclass(frozen=True)
+class DaggerConfig:
+    """DAgger (SPEC section 4).
+
+    :param iterations: iterations after D0 (report: 10).
+    :param episodes_per_iteration: rollouts of the current policy per iteration (report: 40).
+    :param steps: steps per rollout (and per D0 episode).
+    :param beta: the beta schedule: ``first`` (1 at iteration 0, 0 after: the default),
+        ``linear:K`` (1 - i/K, clipped at 0) or ``exponential:p`` (p**i).
+    :param retrain: ``finetune`` (continue from the last policy) or ``scratch`` (fresh weights).
+    :param rollout_region: where each iteration's initial states are drawn (``inside``,
+        ``outside`` or ``mixed``).
+    :param max_box_scale: states beyond this multiple of the box are not labelled (``None``:
+        every finite state is labelled).
+    :param evaluate_every: evaluate the policy of every k-th iteration (and the last), for the
+        RMSE-per-iteration table (report: every 2nd).
+    :param d0_episodes: MPC episodes of D0 (report: 200).
+    """
+
+    iterations: int = 10
+    episodes_per_iteration: int = 40
+    steps: int = 250
+    beta: str = "first"
+    retrain: Literal["finetune", "scratch"] = "finetune"
+    rollout_region: Literal["inside", "outside", "mixed"] = "inside"
+    max_box_scale: float | None = None
+    evaluate_every: int = 2
+    d0_episodes: int = 200
+
+    def __post_init__(self) -> None:
+        from ampc.errors import AmpcError
+
+        beta_schedule(self.beta)  # raises on a bad spec
+        if self.iterations < 0:
+            raise AmpcError("dagger: iterations must be >= 0")
+        if min(self.episodes_per_iteration, self.steps, self.evaluate_every, self.d0_episodes) < 1:
+            raise AmpcError("dagger: episodes_per_iteration, steps, evaluate_every and d0_episodes must be >= 1")
+        if self.retrain not in ("finetune", "scratch"):
+            raise AmpcError(f"dagger: unknown retrain {self.retrain!r}: use finetune or scratch")
+        if self.rollout_region not in ("inside", "outside", "mixed"):
+            raise AmpcError(f"dagger: unknown rollout_region {self.rollout_region!r}: use inside, outside or mixed")
+        if self.max_box_scale is not None and not self.max_box_scale > 0:
+            raise AmpcError("dagger: max_box_scale must be positive")
 
 
 def rollout_starts(plant: Plant, n: int, region: str, rng: np.random.Generator) -> np.ndarray:
@@ -82,13 +127,8 @@ def rollout_starts(plant: Plant, n: int, region: str, rng: np.random.Generator) 
     return np.concatenate([inside, sample_initial_states(plant, n // 2, "outside", rng)])
 
 
-def _state(run_dir: Path) -> dict:
-    path = run_dir / "state.json"
-    return json.loads(path.read_text()) if path.exists() else {"finished": []}
-
-
 def dagger(
-    *, plant: Plant, teacher: MPCConfig, dataset: Dataset, new_policy: Callable[[], Policy],
+    *, teacher: Teacher, dataset: Dataset, new_policy: Callable[[], Policy],
     train_config: TrainConfig, run_dir: Path, iterations: int = 10, d0_episodes: int = 200,
     episodes_per_iteration: int = 40, steps: int = 250, beta: BetaSchedule = beta_schedule("first"),
     retrain: str = "finetune", rollout_region: str = "inside", validation_fraction: float = 0.2,
@@ -98,8 +138,7 @@ def dagger(
 ) -> Policy:
     """Run DAgger; returns the last policy.  Policies go to ``run_dir/iterations/itNN/``.
 
-    :param plant: the plant.
-    :param teacher: the MPC's settings (the expert).
+    :param teacher: the expert (any :class:`ampc.teacher.Teacher`).
     :param dataset: the aggregated data set (D0 and every iteration's labelled states).
     :param new_policy: makes a fresh, untrained policy (iteration 0; ``retrain="scratch"``).
     :param train_config: the trainer's settings, used at every iteration.
@@ -107,7 +146,7 @@ def dagger(
     :param iterations: iterations after D0 (report: 10).
     :param d0_episodes: MPC episodes of D0 (report: 200 = 40k train + 10k validation).
     :param episodes_per_iteration: rollouts per iteration (report: 40 = 8k + 2k).
-    :param steps: steps per episode.
+    :param steps: steps per episode (D0's and the rollouts').
     :param beta: the beta schedule, ``beta(i)`` = probability of the MPC's control at iteration i.
     :param retrain: ``finetune`` (continue from pi_{i-1}) or ``scratch``.
     :param rollout_region: where each iteration's initial states are drawn: ``inside``,
@@ -122,56 +161,38 @@ def dagger(
         (evaluation, plots); not called again for iterations finished in an earlier run.
     :param progress: show progress bars.
     """
-    run_dir = Path(run_dir)
-    state = _state(run_dir)
-    it_dir = lambda i: run_dir / "iterations" / f"it{i:02d}"  # noqa: E731
-    policy: Policy | None = None
+    plant = teacher.plant
 
-    def retrain_on_aggregate(i: int, policy: Policy, dropped: int) -> dict:
-        table = dataset.table()
-        table = table.filter(pa.array(table.column("iteration").to_numpy() <= i))
-        split = split_by_episode(table, plant.state_names, plant.control_names, validation_fraction)
-        result = fit(policy, split, train_config, log_path=it_dir(i) / "train_log.csv", progress=progress)
-        info = {"iteration": i, "train_size": split.sizes["train"], "validation_size": split.sizes["validation"],
-                "train_loss": result.train_loss, "val_loss": result.val_loss, "seconds": result.seconds,
-                "beta": beta(i), "states_not_labelled": dropped}
-        save(policy, it_dir(i) / "policy", dataset=dataset, result=result, extra={"dagger": info})
-        state["finished"] = sorted(set(state["finished"]) | {i})
-        state.setdefault("iterations", {})[str(i)] = info
-        atomic_write_text(run_dir / "state.json", json.dumps(state, indent=2))
-        return info
+    def propose(i: int, policy: Policy, rng: np.random.Generator) -> RoundStates:
+        # 2. roll out the beta-mixture of the MPC and the current policy
+        x0 = rollout_starts(plant, episodes_per_iteration, rollout_region, rng)
+        run = rollout(mixture(policy, teacher, beta(i), rng), plant, x0, steps)
+        # 3. every visited state is labelled by the loop
+        return RoundStates(run.visited(), np.repeat(np.arange(episodes_per_iteration), steps),
+                           np.tile(np.arange(steps), episodes_per_iteration), {"beta": beta(i)})
 
-    for i in range(iterations + 1):
-        if i in state["finished"]:
-            policy = load_policy(it_dir(i) / "policy")  # finished in an earlier run
-            continue
-        dropped = 0
-        if i == 0:
-            # 1. D0: MPC rollouts (beta_0 = 1); train pi_0
-            jobs.collect(plant, teacher, dataset, episodes=d0_episodes, steps=steps, region="inside",
-                         seed=seed, executor=executor, chunk_episodes=chunk_episodes, progress=progress)
-            policy = new_policy()
-        else:
-            # 2. roll out the beta-mixture of the MPC and the current policy
-            rng = np.random.default_rng([seed, i])
-            x0 = rollout_starts(plant, episodes_per_iteration, rollout_region, rng)
-            run = rollout(mixture(policy, plant, teacher, beta(i), rng), plant, x0, steps)
-            visited = run.visited()
-            episode = np.repeat(np.arange(episodes_per_iteration), steps)
-            step = np.tile(np.arange(steps), episodes_per_iteration)
-            keep = np.all(np.isfinite(visited), axis=1)
-            if max_box_scale is not None:
-                keep &= plant.in_box(visited, scale=max_box_scale)
-            dropped = int((~keep).sum())
-            # 3.-4. label every visited state with the MPC, aggregate into the one data set
-            jobs.label_into(plant, teacher, dataset, visited[keep], source="dagger", seed=seed, iteration=i,
-                            key_prefix=f"dagger-it{i:03d}", executor=executor, episode=episode[keep],
-                            step=step[keep], progress=progress)
-            # 5. retrain on the aggregate
-            if retrain == "scratch":
-                policy = new_policy()
-        info = retrain_on_aggregate(i, policy, dropped)
-        if on_iteration is not None:
-            on_iteration(i, policy, info)
-    assert policy is not None
-    return policy
+    # 1., 4., 5.: D0, aggregate, retrain -- the round loop shared with the falsifier
+    return learn_in_rounds(propose=propose, rounds=iterations, source="dagger", d0_steps=steps,
+                           on_round=on_iteration, record_key="dagger", **loop_arguments(locals()))
+
+
+def _run(ctx: RunContext) -> LearnerResult:
+    """DAgger as an experiment: the run's own aggregated data set, every iteration evaluated by the run."""
+    cfg, dc = ctx.config, ctx.config.dagger
+    dataset = ctx.run_dataset()
+    policy = dagger(
+        teacher=ctx.teacher, dataset=dataset, new_policy=ctx.new_policy, train_config=ctx.train_config,
+        run_dir=ctx.run_dir, iterations=dc.iterations, d0_episodes=dc.d0_episodes,
+        episodes_per_iteration=dc.episodes_per_iteration, steps=dc.steps, beta=beta_schedule(dc.beta),
+        retrain=dc.retrain, rollout_region=dc.rollout_region, validation_fraction=cfg.data.validation_fraction,
+        max_box_scale=dc.max_box_scale, seed=cfg.seed, chunk_episodes=cfg.data.chunk_episodes,
+        executor=ctx.executor, on_iteration=lambda i, policy, info: ctx.evaluate_round(i, policy),
+        progress=ctx.progress)
+    return LearnerResult(policy=policy, dataset=dataset, rounds=True, last_round=dc.iterations)
+
+
+LEARNER = LearnerSpec(name="dagger", command="dagger", run=_run, section="dagger", settings=DaggerConfig,
+                      summary="DAgger with the teacher as expert: D0, then rounds of rollout, label, aggregate, "
+                              "retrain (settings: the TOML table dagger).",
+                      rounds=lambda cfg: cfg.dagger.iterations,
+                      evaluate_every=lambda cfg: cfg.dagger.evaluate_every)

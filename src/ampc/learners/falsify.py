@@ -35,27 +35,25 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator, Sequence
+from typing import Callable, Iterator, Literal, Sequence
 
 import numpy as np
 import pyarrow as pa
 import torch
 
-from ampc import jobs
 from ampc.data import Dataset, sample_initial_states
-from ampc.data.dataset import atomic_write_text
 from ampc.data.sampling import REGIONS
 from ampc.errors import AmpcError
-from ampc.evaluate.metrics import episode_success, target_half_widths
 from ampc.learn import TrainConfig
-from ampc.learners.common import fit, save, split_by_episode
-from ampc.learners.dagger import _state
+from ampc.learners.base import LearnerResult, LearnerSpec, RunContext
+from ampc.learners.rounds import RoundStates, last_round, learn_in_rounds, loop_arguments, read_state
 from ampc.parallel import Executor
 from ampc.plants import Plant
 from ampc.plants.differentiable import TorchPlantStep
-from ampc.policy import Policy, load_policy
+from ampc.policy import Policy
 from ampc.sim import Controller, rollout
-from ampc.teacher import MPCConfig
+from ampc.success import episode_success, target_half_widths
+from ampc.teacher import Teacher
 
 #: The box (relative to B) that an episode must not leave once in B (SPEC section 5).
 EXIT_SCALE = 1.05
@@ -417,8 +415,53 @@ class FalsifierSettings:
                        temperature=self.temperature, margin=self.margin)
 
 
+@dataclass(frozen=True)
+class FalsifyConfig(FalsifierSettings):
+    """The counterexample-guided learner: D0, then rounds of falsify, label the counterexample
+    trajectories, aggregate, retrain.  Its search settings are :class:`FalsifierSettings`'
+    (``region``, ``budget``, ``steps``, ``sample_fraction``, ``top_k``, ``step_size``,
+    ``temperature``, ``margin``: the same defaults); besides them:
+
+    :param rounds: rounds after D0, at most (the learner stops when a round finds nothing).
+    :param d0_episodes: MPC episodes of D0 (as DAgger's: 200); ``[data]`` gives their steps.
+    :param max_counterexamples: counterexample trajectories labelled per round (a seeded random
+        subset when more are found): at most ``max_counterexamples * steps`` labels per round.
+    :param retrain: ``finetune`` (continue from the last policy) or ``scratch`` (fresh weights).
+    :param max_box_scale: trajectory states beyond this multiple of the box are not labelled
+        (``None``: every finite state is).
+    :param evaluate_every: evaluate the policy of every k-th round (and the last).
+    """
+
+    rounds: int = 10
+    d0_episodes: int = 200
+    max_counterexamples: int = 40
+    retrain: Literal["finetune", "scratch"] = "finetune"
+    max_box_scale: float | None = 1.5
+    evaluate_every: int = 2
+
+    def __post_init__(self) -> None:
+        problems = []
+        if self.rounds < 0:
+            problems.append("rounds must be >= 0")
+        if min(self.d0_episodes, self.budget, self.steps, self.top_k, self.max_counterexamples,
+               self.evaluate_every) < 1:
+            problems.append("d0_episodes, budget, steps, top_k, max_counterexamples and evaluate_every must be >= 1")
+        if not 0 < self.sample_fraction <= 1:
+            problems.append("sample_fraction must be in (0, 1]")
+        if not self.step_size > 0 or self.temperature < 0 or self.margin < 0:
+            problems.append("step_size must be positive, temperature and margin non-negative")
+        if self.region not in REGIONS:
+            problems.append(f"unknown region {self.region!r}")
+        if self.retrain not in ("finetune", "scratch"):
+            problems.append(f"unknown retrain {self.retrain!r}")
+        if self.max_box_scale is not None and not self.max_box_scale > 0:
+            problems.append("max_box_scale must be positive")
+        if problems:
+            raise AmpcError("falsify: " + "; ".join(problems))
+
+
 def counterexample_guided(
-    *, plant: Plant, teacher: MPCConfig, dataset: Dataset, new_policy: Callable[[], Policy],
+    *, teacher: Teacher, dataset: Dataset, new_policy: Callable[[], Policy],
     train_config: TrainConfig, run_dir: Path, falsifier: FalsifierSettings = FalsifierSettings(),
     rounds: int = 10, d0_episodes: int = 200, d0_steps: int = 250, max_counterexamples: int = 40,
     retrain: str = "finetune", validation_fraction: float = 0.2, max_box_scale: float | None = 1.5,
@@ -427,8 +470,7 @@ def counterexample_guided(
 ) -> Policy:
     """Counterexample-guided learning; returns the last policy.  Policies go to ``run_dir/iterations/itNN/``.
 
-    :param plant: the plant.
-    :param teacher: the MPC's settings (labels every counterexample state).
+    :param teacher: labels every counterexample state (any :class:`ampc.teacher.Teacher`).
     :param dataset: the aggregated data set (D0 and every round's labelled states).
     :param new_policy: makes a fresh, untrained policy (round 0; ``retrain="scratch"``).
     :param train_config: the trainer's settings, used at every round.
@@ -451,81 +493,53 @@ def counterexample_guided(
         policy (evaluation, plots); not called again for rounds finished in an earlier run.
     :param progress: show progress bars.
     """
-    if retrain not in ("finetune", "scratch"):
-        raise AmpcError(f"unknown retrain mode {retrain!r}: use finetune or scratch")
-    run_dir = Path(run_dir)
-    state = _state(run_dir)
-    it_dir = lambda i: run_dir / "iterations" / f"it{i:02d}"  # noqa: E731
-    policy: Policy | None = None
+    plant = teacher.plant
 
-    def record(i: int, info: dict) -> None:
-        state.setdefault("iterations", {})[str(i)] = info
-        atomic_write_text(run_dir / "state.json", json.dumps(state, indent=2))
+    def propose(i: int, policy: Policy, rng: np.random.Generator) -> RoundStates:
+        # 2. falsify the current policy
+        t0 = time.perf_counter()
+        result = falsifier.run(policy, plant, rng)
+        info = {"counterexamples": 0, **result.summary(), "falsify_seconds": round(time.perf_counter() - t0, 2)}
+        if result.found == 0:
+            return RoundStates.nothing(info)  # nothing found within the budget: the last policy stands
+        pick = np.arange(result.found)
+        if result.found > max_counterexamples:
+            pick = np.sort(rng.choice(result.found, size=max_counterexamples, replace=False))
+        # 3. the states along the counterexample trajectories (labelled by the loop)
+        trajs = result.trajectories[pick, :-1]
+        info["labelled_counterexamples"] = int(len(pick))
+        return RoundStates(trajs.reshape(-1, plant.nx), np.repeat(np.arange(len(pick)), trajs.shape[1]),
+                           np.tile(np.arange(trajs.shape[1]), len(pick)), info)
 
-    for i in range(rounds + 1):
-        if i in state["finished"]:
-            policy = load_policy(it_dir(i) / "policy")  # finished in an earlier run
-            continue
-        if state.get("stopped") is not None:
-            break  # an earlier run's falsifier found nothing at this round
-        info: dict = {"iteration": i, "counterexamples": 0, "labels_added": 0, "states_not_labelled": 0}
-        if i == 0:
-            # 1. D0: MPC rollouts; train pi_0
-            jobs.collect(plant, teacher, dataset, episodes=d0_episodes, steps=d0_steps, region="inside",
-                         seed=seed, executor=executor, chunk_episodes=chunk_episodes, progress=progress)
-            info["labels_added"] = dataset.rows
-            policy = new_policy()
-        else:
-            # 2. falsify the current policy
-            rng = np.random.default_rng([seed, i])
-            t0 = time.perf_counter()
-            result = falsifier.run(policy, plant, rng)
-            info.update(result.summary(), falsify_seconds=round(time.perf_counter() - t0, 2))
-            if result.found == 0:
-                state["stopped"] = i  # nothing found within the budget: the last policy stands
-                record(i, info)
-                break
-            pick = np.arange(result.found)
-            if result.found > max_counterexamples:
-                pick = np.sort(rng.choice(result.found, size=max_counterexamples, replace=False))
-            # 3. label the states along the counterexample trajectories
-            trajs = result.trajectories[pick, :-1]
-            visited = trajs.reshape(-1, plant.nx)
-            episode = np.repeat(np.arange(len(pick)), trajs.shape[1])
-            step = np.tile(np.arange(trajs.shape[1]), len(pick))
-            keep = np.all(np.isfinite(visited), axis=1)
-            if max_box_scale is not None:
-                keep &= plant.in_box(visited, scale=max_box_scale)
-            info.update(labelled_counterexamples=int(len(pick)), labels_added=int(keep.sum()),
-                        states_not_labelled=int((~keep).sum()))
-            # 4. aggregate into the one data set; retrain
-            jobs.label_into(plant, teacher, dataset, visited[keep], source="falsifier", seed=seed, iteration=i,
-                            key_prefix=f"falsifier-it{i:03d}", executor=executor, episode=episode[keep],
-                            step=step[keep], progress=progress)
-            if retrain == "scratch":
-                policy = new_policy()
-        table = dataset.table()
-        table = table.filter(pa.array(table.column("iteration").to_numpy() <= i))
-        split = split_by_episode(table, plant.state_names, plant.control_names, validation_fraction)
-        fitted = fit(policy, split, train_config, log_path=it_dir(i) / "train_log.csv", progress=progress)
-        info.update(train_size=split.sizes["train"], validation_size=split.sizes["validation"],
-                    train_loss=fitted.train_loss, val_loss=fitted.val_loss, seconds=fitted.seconds)
-        save(policy, it_dir(i) / "policy", dataset=dataset, result=fitted, extra={"falsify": info})
-        state["finished"] = sorted(set(state["finished"]) | {i})
-        record(i, info)
-        if on_round is not None:
-            on_round(i, policy, info)
-    assert policy is not None
-    return policy
+    # 1., 4., 5.: D0, aggregate, retrain -- the round loop shared with DAgger
+    return learn_in_rounds(propose=propose, rounds=rounds, source="falsifier", d0_steps=d0_steps,
+                           on_round=on_round, record_key="falsify", **loop_arguments(locals()))
 
 
-def last_round(run_dir: Path) -> int:
-    """The last round of a run directory that trained a policy."""
-    finished = _state(Path(run_dir))["finished"]
-    if not finished:
-        raise AmpcError(f"{run_dir} has no finished round")
-    return max(finished)
-
-
-__all__ = ["EXIT_SCALE", "Falsification", "FalsifierSettings", "counterexample_guided", "failure_measure",
+__all__ = ["EXIT_SCALE", "Falsification", "FalsifierSettings", "FalsifyConfig", "counterexample_guided", "failure_measure",
            "falsify", "last_round", "project", "torch_rollout"]
+
+
+def _run(ctx: RunContext) -> LearnerResult:
+    """The falsifier as an experiment: rounds until one finds no counterexample, or the last."""
+    cfg, fc = ctx.config, ctx.config.falsify
+    dataset = ctx.run_dataset()
+    policy = counterexample_guided(
+        teacher=ctx.teacher, dataset=dataset, new_policy=ctx.new_policy, train_config=ctx.train_config,
+        run_dir=ctx.run_dir, falsifier=fc, rounds=fc.rounds, d0_episodes=fc.d0_episodes,
+        d0_steps=cfg.data.steps, max_counterexamples=fc.max_counterexamples, retrain=fc.retrain,
+        validation_fraction=cfg.data.validation_fraction, max_box_scale=fc.max_box_scale, seed=cfg.seed,
+        chunk_episodes=cfg.data.chunk_episodes, executor=ctx.executor, progress=ctx.progress,
+        on_round=lambda i, policy, info: ctx.evaluate_round(i, policy))
+    last = last_round(ctx.run_dir)
+    stopped = read_state(ctx.run_dir).get("stopped")
+    return LearnerResult(policy=policy, dataset=dataset, rounds=True, last_round=last,
+                         info={"last_round": last, "stopped_at": stopped})
+
+
+LEARNER = LearnerSpec(name="falsify", command="falsify", run=_run, section="falsify", settings=FalsifyConfig,
+                      summary="Counterexample-guided learning: D0, then rounds of falsify the policy, label the "
+                              "counterexamples, retrain ([falsify]).",
+                      round_name="round", rounds=lambda cfg: cfg.falsify.rounds,
+                      evaluate_every=lambda cfg: cfg.falsify.evaluate_every,
+                      round_columns=("counterexamples", "by_gradient", "candidates_tried", "labels_added"))

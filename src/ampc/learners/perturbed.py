@@ -11,6 +11,7 @@ set is the first 3200 episodes of the perturbed 1400k one.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -19,11 +20,30 @@ import pyarrow as pa
 from ampc import jobs
 from ampc.data import Dataset, table_arrays
 from ampc.learn import TrainConfig, TrainResult
+from ampc.learners.base import LearnerResult, LearnerSpec, RunContext
 from ampc.learners.common import Split, episodes_up_to, fit, split_by_episode
 from ampc.parallel import Executor
 from ampc.plants import Plant
 from ampc.policy import Policy
-from ampc.teacher import MPCConfig
+from ampc.teacher import Teacher
+
+
+@dataclass(frozen=True)
+class PerturbConfig:
+    """Perturbed BC: Gaussian noise on a BC data set's states, relabelled by the teacher.
+
+    :param sigma: noise standard deviation per state, as a fraction of the box half-width.
+    :param include_clean: also train on the unperturbed states and their labels.
+    """
+
+    sigma: float = 0.1
+    include_clean: bool = False
+
+    def __post_init__(self) -> None:
+        if not self.sigma >= 0:
+            from ampc.errors import AmpcError
+
+            raise AmpcError(f"perturb: sigma must be non-negative, got {self.sigma}")
 
 
 def perturb_states(plant: Plant, states: np.ndarray, episode: np.ndarray, *, sigma: float, seed: int) -> np.ndarray:
@@ -38,7 +58,7 @@ def perturb_states(plant: Plant, states: np.ndarray, episode: np.ndarray, *, sig
 
 
 def perturbed_behaviour_cloning(
-    *, plant: Plant, teacher: MPCConfig, bc_dataset: Dataset, perturbed_dataset: Dataset, policy: Policy,
+    *, teacher: Teacher, bc_dataset: Dataset, perturbed_dataset: Dataset, policy: Policy,
     train_config: TrainConfig, episodes: int, steps: int, sigma: float = 0.1, include_clean: bool = False,
     region: str = "inside", seed: int = 0, validation_fraction: float = 0.2, chunk_episodes: int = 20,
     executor: Executor | None = None, log_path: Path | None = None, progress: bool = False,
@@ -51,8 +71,9 @@ def perturbed_behaviour_cloning(
     :param include_clean: train on the clean rollouts as well.
     Other parameters as in :func:`ampc.learners.bc.behaviour_cloning`.
     """
+    plant = teacher.plant
     # 1. the BC data set's states
-    jobs.collect(plant, teacher, bc_dataset, episodes=episodes, steps=steps, region=region, seed=seed,
+    jobs.collect(teacher, bc_dataset, episodes=episodes, steps=steps, region=region, seed=seed,
                  executor=executor, chunk_episodes=chunk_episodes, progress=progress)
     # 2. perturb the visited states (rows are in episode order)
     clean = bc_dataset.table(keys=episodes_up_to(bc_dataset, episodes))
@@ -60,7 +81,7 @@ def perturbed_behaviour_cloning(
     episode, step = clean.column("episode").to_numpy(), clean.column("step").to_numpy()
     noisy = perturb_states(plant, states, episode, sigma=sigma, seed=seed)
     # 3. relabel with the MPC, in chunks keyed by row offset: a prefix of a larger run is reused
-    jobs.label_into(plant, teacher, perturbed_dataset, noisy, source="perturbed", seed=seed,
+    jobs.label_into(teacher, perturbed_dataset, noisy, source="perturbed", seed=seed,
                     key_prefix="perturbed", executor=executor, chunk_size=1000,
                     episode=episode, step=step, progress=progress)
     # 4. train
@@ -70,3 +91,25 @@ def perturbed_behaviour_cloning(
         table = pa.concat_tables([table, clean])
     split: Split = split_by_episode(table, plant.state_names, plant.control_names, validation_fraction)
     return fit(policy, split, train_config, log_path=log_path, progress=progress)
+
+
+def _run(ctx: RunContext) -> LearnerResult:
+    """Perturbed BC as an experiment: the shared rollouts, their perturbed and relabelled states."""
+    cfg, d, pc = ctx.config, ctx.config.data, ctx.config.perturb
+    spec = {"job": "mpc_rollouts", "steps": d.steps, "region": d.region, "seed": cfg.seed,
+            "chunk_episodes": d.chunk_episodes}
+    rollouts = ctx.shared_dataset(f"rollouts-{d.region}-seed{cfg.seed}", spec)
+    perturbed = ctx.shared_dataset(f"perturbed-sigma{pc.sigma:g}-seed{cfg.seed}",
+                                   {**spec, "job": "perturbed", "sigma": pc.sigma})
+    policy = ctx.new_policy()
+    result = perturbed_behaviour_cloning(
+        teacher=ctx.teacher, bc_dataset=rollouts, perturbed_dataset=perturbed, policy=policy,
+        train_config=ctx.train_config, episodes=d.episodes, steps=d.steps, sigma=pc.sigma,
+        include_clean=pc.include_clean, region=d.region, seed=cfg.seed, validation_fraction=d.validation_fraction,
+        chunk_episodes=d.chunk_episodes, executor=ctx.executor, log_path=ctx.run_dir / "train_log.csv",
+        progress=ctx.progress)
+    return LearnerResult(policy=policy, dataset=perturbed, training=result)
+
+
+LEARNER = LearnerSpec(name="perturbed", command="train", run=_run, section="perturb", settings=PerturbConfig,
+                      summary="BC on teacher rollouts whose states are perturbed and relabelled (settings: the TOML table perturb).")

@@ -3,7 +3,7 @@
 Work is a list of tasks, each a picklable argument to a module-level function.  Results come
 back *as they finish* together with the task's index, so a caller can write each one to disk at
 once: a killed run loses only the tasks in flight.  Workers build their teacher once and reuse
-it (see :func:`cached_teacher`).
+it (see :func:`ampc.teacher.cached_teacher`).
 """
 
 from __future__ import annotations
@@ -13,20 +13,6 @@ import multiprocessing as mp
 import os
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any, Callable, Iterable, Iterator, Protocol
-
-from ampc.plants import Plant
-from ampc.teacher import MPCConfig, MPCTeacher
-
-_TEACHERS: dict[tuple, MPCTeacher] = {}
-
-
-def cached_teacher(plant: Plant, config: MPCConfig) -> MPCTeacher:
-    """Deprecated shim (removed by the pipeline's move to Teacher objects)."""
-    key = (plant.name, repr(plant.describe()), getattr(plant.dynamics, "__qualname__", ""), repr(config))
-    teacher = _TEACHERS.get(key)
-    if teacher is None:
-        teacher = _TEACHERS[key] = MPCTeacher(plant, config)
-    return teacher
 
 
 class Executor(Protocol):

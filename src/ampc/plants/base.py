@@ -61,6 +61,7 @@ class Plant:
     :param target_set: per-state half-widths of the target set around the origin that an
         episode must end in to succeed (SPEC section 5); ``None``: 5% of the box half-width.
     :param description: one line shown by ``ampc plants``.
+    :param target_centre: the centre of the target set (default: the origin).
     :param discrete_dynamics: ``F(x, u, params) -> x_next`` in CasADi symbolics, when the plant
         is given in discrete time; it replaces the RK4 map of ``dynamics`` (which then serves
         only :meth:`xdot`).  A plant augmented with its previous control
@@ -83,6 +84,7 @@ class Plant:
     target_set: tuple[float, ...] | None = None
     description: str = ""
     discrete_dynamics: Callable[[ca.SX, ca.SX, Mapping[str, float]], object] | None = None
+    target_centre: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         box = np.asarray(self.state_box, dtype=float)
@@ -109,7 +111,8 @@ class Plant:
         if self.target_set is None:
             half = (box[:, 1] - box[:, 0]) / 2 if box.shape == (nx, 2) else np.ones(nx)
             object.__setattr__(self, "target_set", tuple(float(h) * 0.05 for h in half))
-        for label, w, n in (("cost_q", self.cost_q, nx), ("cost_r", self.cost_r, nu), ("target_set", self.target_set, nx)):
+        for label, w, n in (("cost_q", self.cost_q, nx), ("cost_r", self.cost_r, nu), ("target_set", self.target_set, nx),
+                            ("target_centre", self.target_centre, nx)):
             if w is not None and len(w) != n:
                 problems.append(f"{label} must have {n} entries")
         if problems:
@@ -224,13 +227,14 @@ class Plant:
             from ampc.errors import PlantError
 
             raise PlantError(f"plant {self.name!r} already has states named {sorted(clash)}")
-        half = (self.control_bounds[:, 1] - self.control_bounds[:, 0]) / 2
+        reach = np.max(np.abs(self.control_bounds), axis=1)  # the target set leaves u_prev free
         return dataclasses.replace(
             self, state_names=self.state_names + prev, state_units=self.state_units + self.control_units,
             state_box=np.vstack([self.state_box, self.control_bounds]),
             dynamics=PreviousControl(self, continuous=True), discrete_dynamics=PreviousControl(self),
             cost_q=None if self.cost_q is None else tuple(self.cost_q) + (0.0,) * self.nu,
-            target_set=tuple(self.target_set) + tuple(float(h) * 2 for h in half),
+            target_set=tuple(self.target_set) + tuple(float(h) for h in reach),
+            target_centre=None if self.target_centre is None else tuple(self.target_centre) + (0.0,) * self.nu,
         )
 
     @property
@@ -261,6 +265,7 @@ class Plant:
             ],
             "dt": self.dt,
             "target_set": list(self.target_set),
+            **({"target_centre": list(self.target_centre)} if self.target_centre is not None else {}),
             "substeps": self.substeps,
             "params": dict(self.params),
         }

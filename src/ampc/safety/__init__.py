@@ -56,7 +56,7 @@ import numpy as np
 from ampc.errors import AmpcError
 from ampc.plants import Plant
 from ampc.sim import Rollout, rollout
-from ampc.teacher import Labels, MPCTeacher
+from ampc.teacher import Labels, Teacher, quadratic_weights
 
 #: The checks, in the order they are reported.
 REASONS: tuple[str, ...] = ("region", "next_state", "progress")
@@ -159,7 +159,8 @@ class SafetyMonitor:
 
     :param policy: the batch controller ``(n, nx) -> (n, nu)`` to monitor (e.g. ``Policy.act``).
     :param teacher: the MPC: its plant is the model of the ``next_state`` and ``progress``
-        checks, its ``P``, ``q``, ``r`` give ``V`` and ``l``, and it solves the fallback rows.
+        checks, its quadratic weights (:func:`ampc.teacher.quadratic_weights`) give ``V`` and ``l``,
+        and it solves the fallback rows.
     :param config: the checks' settings (default :class:`SafetyConfig`).
     :param label: solves the MPC at the fallback rows ``(m, nx) -> Labels``, e.g. in parallel;
         default ``teacher.label`` in this process.  It must be the same MPC as ``teacher``.
@@ -168,7 +169,7 @@ class SafetyMonitor:
     """
 
     def __init__(
-        self, *, policy: Callable[[np.ndarray], np.ndarray], teacher: MPCTeacher,
+        self, *, policy: Callable[[np.ndarray], np.ndarray], teacher: Teacher,
         config: SafetyConfig | None = None, label: Callable[[np.ndarray], Labels] | None = None,
     ) -> None:
         if not callable(policy):
@@ -180,8 +181,7 @@ class SafetyMonitor:
         self._label = label or teacher.label
         box = self.config.validated_box(self.plant)
         self._region_centre, self._region_half = box.mean(axis=1), (box[:, 1] - box[:, 0]) / 2
-        self._p = np.asarray(teacher.P, dtype=float)
-        self._q, self._r = np.asarray(teacher.q, dtype=float), np.asarray(teacher.r, dtype=float)
+        self._q, self._r, self._p = (np.asarray(w, dtype=float) for w in quadratic_weights(teacher))
         # The largest level c with {x : x' P x <= c} inside the target set: on that ellipsoid
         # max |x_i| = sqrt(c (P^-1)_ii).
         target = np.asarray(self.plant.target_set, dtype=float)

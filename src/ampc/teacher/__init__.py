@@ -5,10 +5,10 @@ See :mod:`ampc.teacher.base` for the protocol and :mod:`ampc.teacher.mpc` for am
 
 from ampc.teacher.base import (
     CallableTeacher, Labels, SharedTeacher, Teacher, TeacherError, cached_teacher, check_teacher, load_teacher,
-    lqr_gain, stage_cost,
+    lqr_gain, quadratic_weights, stage_cost,
 )
 from ampc.teacher.mpc import GUESSES, SOLVERS, MPCConfig, MPCTeacher, Solution, lqr
 
 __all__ = ["GUESSES", "SOLVERS", "CallableTeacher", "Labels", "MPCConfig", "MPCTeacher", "SharedTeacher", "Solution",
            "Teacher", "TeacherError", "cached_teacher", "check_teacher", "load_teacher", "lqr", "lqr_gain",
-           "stage_cost"]
+           "quadratic_weights", "stage_cost"]

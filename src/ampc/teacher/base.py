@@ -110,11 +110,23 @@ def stage_cost(teacher: Teacher, states: np.ndarray, controls: np.ndarray) -> np
         return (np.sum(states[:, :t] ** 2, axis=(1, 2)) + np.sum(controls ** 2, axis=(1, 2)))
 
 
+def quadratic_weights(teacher: Teacher) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(Q, R, P)`` of the teacher's quadratic cost on its own plant's states: its OCP's where
+    the OCP is on that plant, else SPEC section 2's defaults for the plant (a Lyapunov-like
+    ``x'Px`` and a stage cost for checks such as the safety monitor's progress check)."""
+    ocp = getattr(teacher, "ocp", None)
+    if ocp is None or ocp.plant is not teacher.plant:
+        from ampc.ocp import OCP
+
+        ocp = OCP(teacher.plant)
+    return ocp.Q, ocp.R, ocp.P
+
+
 def lqr_gain(teacher: Teacher) -> np.ndarray:
     """The gain ``K`` of a linear baseline ``u = clip(-K x)``: the teacher's own if it has one,
     else the LQR of the plant's linearisation at the origin with its default weights."""
     gain = getattr(teacher, "K", None)
-    if gain is not None:
+    if gain is not None and np.shape(gain) == (teacher.plant.nu, teacher.plant.nx):
         return np.asarray(gain, dtype=float)
     from ampc.ocp import OCP
 

@@ -359,12 +359,29 @@ class MPCTeacher(SharedTeacher):
         self.K = ocp.lqr_gain
         self._build()
 
-    def fingerprint(self) -> str:
-        """Digest of the OCP and the solver settings: equal fingerprints, equal label maps."""
+    @staticmethod
+    def _key(ocp: OCP, config: MPCConfig) -> str:
         import hashlib
 
-        cfg = dataclasses.replace(self.config, jit=None)  # compiled or not, the same numbers
-        return hashlib.sha256(f"{self.ocp.fingerprint}|{cfg!r}".encode()).hexdigest()
+        cfg = dataclasses.replace(config, jit=None, horizon=ocp.horizon, slack_quadratic=ocp.slack_quadratic,
+                                  slack_linear=ocp.slack_linear, q=None, r=None)  # the OCP says these
+        return hashlib.sha256(f"{ocp.fingerprint}|{cfg!r}".encode()).hexdigest()
+
+    def fingerprint(self) -> str:
+        """Digest of the OCP and the solver settings: equal fingerprints, equal label maps."""
+        return self._key(self.ocp, self.config)
+
+    @classmethod
+    def shared(cls, problem: OCP | Plant, config: MPCConfig | None = None) -> "MPCTeacher":
+        """This process's teacher of ``(problem, config)``: built on first use, then reused."""
+        from ampc.teacher.base import _TEACHERS
+
+        config = config or MPCConfig()
+        ocp = problem if isinstance(problem, OCP) else config.default_ocp(problem)
+        key = cls._key(ocp, config)
+        if key not in _TEACHERS:
+            _TEACHERS[key] = cls(problem, config)
+        return _TEACHERS[key]
 
     def describe(self) -> dict:
         return {"kind": "mpc", "name": self.name, "ocp": self.ocp.describe(),

@@ -1,0 +1,5 @@
+"""``python -m ampc``: the command line, as ``ampc``."""
+
+from ampc.cli import main
+
+main()

@@ -1,0 +1,189 @@
+"""The one round loop of the interactive learners (DAgger, the falsifier).
+
+Both learn in rounds over one aggregated data set; they differ only in *which states* each round
+adds.  The loop, in the order of the papers' pseudo-code:
+
+1. round 0: roll out the teacher for ``d0_episodes`` episodes (D0); train a fresh policy on it;
+2. round i = 1..N: ask the learner's ``propose(i, policy, rng)`` for the round's states (DAgger:
+   the states its beta-mixture visits; the falsifier: the trajectories of the counterexamples it
+   finds).  A proposal marked ``stop`` ends the loop (a falsifier that found nothing): the last
+   policy stands;
+3. drop non-finite states and those beyond ``max_box_scale`` x the box; label the rest with the
+   teacher, in resumable chunks;
+4. aggregate: D_i = D_{i-1} + the new rows (tagged ``iteration=i``);
+5. retrain (fine-tune pi_{i-1}, or from scratch) on D_i; save pi_i to ``run_dir/iterations/itNN/``.
+
+``state.json`` in the run directory records the finished rounds and what each one did, so an
+interrupted run continues from the last round that finished.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import pyarrow as pa
+
+from ampc import jobs
+from ampc.data import Dataset
+from ampc.data.dataset import atomic_write_text
+from ampc.errors import AmpcError
+from ampc.learn import TrainConfig
+from ampc.learners.common import fit, save, split_by_episode
+from ampc.parallel import Executor
+from ampc.policy import Policy, load_policy
+from ampc.teacher import Teacher
+
+RETRAIN = ("finetune", "scratch")
+
+
+@dataclass(frozen=True)
+class RoundStates:
+    """What one round adds: states ``(n, nx)`` with their episode and step, and a record.
+
+    :param states: the states to label.
+    :param episode: episode index of each state (the validation split holds out whole episodes).
+    :param step: step of each state within its episode.
+    :param info: what the round did (written to ``state.json`` and the round's sidecar).
+    :param stop: the learner found nothing to add (a falsifier without a counterexample): the
+        loop records ``info`` and stops; the last policy stands.
+    """
+
+    states: np.ndarray
+    episode: np.ndarray
+    step: np.ndarray
+    info: dict = field(default_factory=dict)
+    stop: bool = False
+
+    @staticmethod
+    def nothing(info: dict) -> "RoundStates":
+        """A proposal that stops the loop."""
+        return RoundStates(np.empty((0, 0)), np.empty(0, np.int64), np.empty(0, np.int64), info, stop=True)
+
+
+#: ``propose(i, policy, rng) -> RoundStates``.
+Propose = Callable[[int, Policy, np.random.Generator], RoundStates]
+
+
+#: The round loop's settings that DAgger and the falsifier take under the same names and pass on.
+LOOP_ARGUMENTS = ("teacher", "dataset", "new_policy", "train_config", "run_dir", "d0_episodes", "retrain",
+                  "validation_fraction", "max_box_scale", "seed", "chunk_episodes", "executor", "progress")
+
+
+def loop_arguments(namespace: dict) -> dict:
+    """The :data:`LOOP_ARGUMENTS` of a learner's own arguments (``locals()``), to pass on."""
+    return {name: namespace[name] for name in LOOP_ARGUMENTS}
+
+
+def read_state(run_dir: Path) -> dict:
+    """The round loop's record of a run directory (empty for a new run)."""
+    path = Path(run_dir) / "state.json"
+    return json.loads(path.read_text()) if path.exists() else {"finished": []}
+
+
+def last_round(run_dir: Path) -> int:
+    """The last round of a run directory that trained a policy."""
+    finished = read_state(Path(run_dir))["finished"]
+    if not finished:
+        raise AmpcError(f"{run_dir} has no finished round")
+    return max(finished)
+
+
+def learn_in_rounds(
+    *, teacher: Teacher, dataset: Dataset, new_policy: Callable[[], Policy], train_config: TrainConfig,
+    run_dir: Path, propose: Propose, rounds: int, source: str, d0_episodes: int = 200, d0_steps: int = 250,
+    retrain: str = "finetune", validation_fraction: float = 0.2, max_box_scale: float | None = None,
+    seed: int = 0, chunk_episodes: int = 20, executor: Executor | None = None,
+    on_round: Callable[[int, Policy, dict], None] | None = None, progress: bool = False, record_key: str = "round",
+) -> Policy:
+    """Run the round loop of the module docstring; returns the last policy.
+
+    :param teacher: labels D0 and every round's states.
+    :param dataset: the aggregated data set.
+    :param new_policy: makes a fresh, untrained policy (round 0; ``retrain="scratch"``).
+    :param train_config: the trainer's settings, every round.
+    :param run_dir: the run directory (``iterations/itNN/``, ``state.json``).
+    :param propose: the learner's states of round ``i`` (see :data:`Propose`).
+    :param rounds: rounds after D0.
+    :param source: the data set's ``source`` tag of the rounds' rows (``dagger``, ``falsifier``).
+    :param d0_episodes: teacher episodes of D0.
+    :param d0_steps: steps per D0 episode.
+    :param retrain: ``finetune`` (continue from pi_{i-1}) or ``scratch``.
+    :param validation_fraction: share of each round's episodes held out.
+    :param max_box_scale: states beyond this multiple of the box are not labelled (``None``:
+        every finite state is).
+    :param seed: seeds D0 and each round's generator ``default_rng([seed, i])``.
+    :param chunk_episodes: episodes per chunk of D0.
+    :param executor: runs the teacher's solves.
+    :param on_round: called as ``on_round(i, policy, info)`` after each new round that trained a
+        policy; not called again for rounds finished in an earlier run.
+    :param progress: show progress bars.
+    :param record_key: the key of the round's record in the policy sidecar (``dagger``, ``falsify``).
+    """
+    if retrain not in RETRAIN:
+        raise AmpcError(f"unknown retrain mode {retrain!r}: use finetune or scratch")
+    plant = teacher.plant
+    run_dir = Path(run_dir)
+    state = read_state(run_dir)
+    it_dir = lambda i: run_dir / "iterations" / f"it{i:02d}"  # noqa: E731
+    policy: Policy | None = None
+
+    def record(i: int, info: dict) -> None:
+        state.setdefault("iterations", {})[str(i)] = info
+        atomic_write_text(run_dir / "state.json", json.dumps(state, indent=2))
+
+    for i in range(rounds + 1):
+        if i in state["finished"]:
+            policy = load_policy(it_dir(i) / "policy")  # finished in an earlier run
+            continue
+        if state.get("stopped") is not None:
+            break  # an earlier run's learner proposed nothing at this round
+        info: dict = {"iteration": i, "labels_added": 0, "states_not_labelled": 0}
+        if i == 0:
+            # 1. D0: teacher rollouts; a fresh policy
+            jobs.collect(teacher, dataset, episodes=d0_episodes, steps=d0_steps, region="inside", seed=seed,
+                         executor=executor, chunk_episodes=chunk_episodes, progress=progress)
+            info["labels_added"] = dataset.rows
+            policy = new_policy()
+        else:
+            # 2. the learner's states of this round
+            proposal = propose(i, policy, np.random.default_rng([seed, i]))
+            info.update(proposal.info)
+            if proposal.stop:
+                state["stopped"] = i
+                record(i, info)
+                break
+            # 3. label what is finite and near the box
+            visited = np.asarray(proposal.states, dtype=float).reshape(-1, plant.nx)
+            keep = np.all(np.isfinite(visited), axis=1)
+            if max_box_scale is not None:
+                keep &= plant.in_box(visited, scale=max_box_scale)
+            info.update(labels_added=int(keep.sum()), states_not_labelled=int((~keep).sum()))
+            # 4. aggregate into the one data set
+            jobs.label_into(teacher, dataset, visited[keep], source=source, seed=seed, iteration=i,
+                            key_prefix=f"{source}-it{i:03d}", executor=executor,
+                            episode=np.asarray(proposal.episode)[keep], step=np.asarray(proposal.step)[keep],
+                            progress=progress)
+            if retrain == "scratch":
+                policy = new_policy()
+        # 5. retrain on the aggregate
+        table = dataset.table()
+        table = table.filter(pa.array(table.column("iteration").to_numpy() <= i))
+        split = split_by_episode(table, plant.state_names, plant.control_names, validation_fraction)
+        fitted = fit(policy, split, train_config, log_path=it_dir(i) / "train_log.csv", progress=progress)
+        info.update(train_size=split.sizes["train"], validation_size=split.sizes["validation"],
+                    train_loss=fitted.train_loss, val_loss=fitted.val_loss, seconds=fitted.seconds)
+        save(policy, it_dir(i) / "policy", dataset=dataset, result=fitted, extra={record_key: info})
+        state["finished"] = sorted(set(state["finished"]) | {i})
+        record(i, info)
+        if on_round is not None:
+            on_round(i, policy, info)
+    assert policy is not None
+    return policy
+
+
+__all__ = ["LOOP_ARGUMENTS", "RETRAIN", "Propose", "RoundStates", "last_round", "learn_in_rounds", "loop_arguments",
+           "read_state"]

@@ -1,0 +1,275 @@
+"""Run folders: create, refuse to overwrite, resume; load a run's policy; evaluate and validate runs.
+
+This is the layer above the stages: it reads configs and run directories and calls the
+evaluator, validation and the learners; none of them imports it.
+
+A run folder is never overwritten silently.  :func:`prepare_run` creates it, resumes it when it
+holds the same experiment, and otherwise refuses with one line (naming the first key that
+differs) unless ``force``, which removes the old run first and says so.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Callable
+
+from ampc.data.dataset import atomic_write_text
+from ampc.errors import AmpcError
+
+WALL_TIME = "wall_time.json"
+
+
+# ---------------------------------------------------------------------- run folders
+def _first_difference(old_text: str, new_text: str) -> str:
+    """``key: old -> new`` for the first differing key of two TOML texts (best effort)."""
+    import tomllib
+
+    try:
+        old, new = tomllib.loads(old_text), tomllib.loads(new_text)
+    except tomllib.TOMLDecodeError:
+        return "its config.toml is not valid TOML"
+
+    def walk(a, b, prefix=""):
+        for key in sorted(set(a) | set(b)):
+            x, y = a.get(key), b.get(key)
+            if isinstance(x, dict) and isinstance(y, dict):
+                found = walk(x, y, f"{prefix}{key}.")
+                if found:
+                    return found
+            elif x != y:
+                return f"{prefix}{key}: {x!r} there, {y!r} here"
+        return None
+
+    return walk(old, new) or "the texts differ"
+
+
+def prepare_run(out: str | Path, config_text: str, *, same: Callable[[Path], bool] | None = None,
+                force: bool = False, what: str = "run", config_name: str = "config.toml", check_only: bool = False) -> bool:
+    """Make ``out`` the folder of a run whose config is ``config_text``; whether it is new.
+
+    :param same: ``same(config_path) -> bool``: whether an existing run is this experiment
+        (default: the same text).  The same experiment resumes.
+    :param force: replace another run in ``out`` (its files are removed; the console is told).
+    :param check_only: only raise if ``out`` would be refused; write nothing (call it before slow
+        work such as building a teacher, so that a refusal comes at once and leaves nothing behind).
+    :raises AmpcError: ``out`` is a file, not writable, or holds another run (without ``force``).
+    """
+    out = Path(out)
+    same = same or (lambda path: path.read_text() == config_text)
+    if out.exists() and not out.is_dir():
+        raise AmpcError(f"--out {out} is a file, not a folder: choose a folder path")
+    config_path = out / config_name
+    if out.is_dir() and any(out.iterdir()):
+        if config_path.is_file() and same(config_path):
+            return False  # the same experiment: resume
+        if not force:
+            if config_path.is_file():
+                why = _first_difference(config_path.read_text(), config_text)
+                raise AmpcError(f"{out} holds a {what} of another configuration ({why}); choose another --out, "
+                                "or pass --force to replace it")
+            raise AmpcError(f"{out} is not empty and holds no {what} ({config_name} missing); choose another --out, "
+                            "or pass --force to replace its contents")
+        if check_only:
+            return True
+        from rich.console import Console
+
+        Console(stderr=True).print(f"--force: replacing the {what} in {out} ({len(list(out.iterdir()))} entries)")
+        try:
+            shutil.rmtree(out)
+        except OSError as exc:
+            raise AmpcError(f"cannot remove {out} for --force: {exc.strerror}") from None
+    if check_only:
+        parent = next((p for p in [out, *out.parents] if p.exists()), None)
+        import os
+
+        if parent is not None and not os.access(parent, os.W_OK):
+            raise AmpcError(f"cannot write the {what} folder {out}: {parent} is not writable; choose a writable --out")
+        return not config_path.is_file()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(config_path, config_text)
+    except OSError as exc:
+        raise AmpcError(f"cannot write the {what} folder {out}: {exc.strerror or exc}; choose a writable --out") from None
+    return True
+
+
+def add_wall_time(run: Path, seconds: float, *, new_run: bool = True) -> None:
+    """Add one invocation's wall time to ``run/wall_time.json`` (a resumed run's total is the sum
+    over its invocations, so a rerun that only resumes does not pass for the run's cost).
+
+    ``new_run`` says whether this invocation began the run.  A run resumed without a
+    ``wall_time.json`` (begun before runs recorded it) gets a record marked ``"complete": false``:
+    its earlier invocations' time is unknown."""
+    path = Path(run) / WALL_TIME
+    if not Path(run).is_dir():
+        return
+    if path.is_file():
+        record = json.loads(path.read_text())
+    else:
+        record = {"seconds": 0.0, "invocations": 0, "complete": bool(new_run)}
+    record = {**record, "seconds": round(record["seconds"] + seconds, 1), "invocations": record["invocations"] + 1}
+    atomic_write_text(path, json.dumps(record))
+
+
+def wall_time(run: Path) -> float | None:
+    """The run's total wall time over its invocations (``None`` if it never recorded one, or if
+    its record is incomplete: the run began before it recorded wall times)."""
+    path = Path(run) / WALL_TIME
+    if not path.is_file():
+        return None
+    record = json.loads(path.read_text())
+    return record["seconds"] if record.get("complete", True) else None
+
+
+# ---------------------------------------------------------------------- a run's policy
+def load_run_policy(policy_path: str | Path, config: str | Path | None = None, evaluation: dict | None = None,
+                    teacher: str | None = None):
+    """A saved policy, the experiment it belongs to and its teacher.
+
+    :param policy_path: a run directory (with ``policy/`` and ``config.toml``) or a policy folder.
+    :param config: experiment TOML for the teacher and evaluation settings (default: the run's
+        ``config.toml``, else the defaults for the policy's plant).
+    :param evaluation: overrides of the config's ``[evaluation]`` section.
+    :param teacher: ``module:function`` of a teacher, replacing the config's.
+    :returns: ``(policy, policy folder, config, teacher)``.
+    """
+    from ampc.config import ExperimentConfig, load_config
+    from ampc.experiment import build_teacher
+    from ampc.export import resolve_policy_dir
+    from ampc.policy import load_policy
+
+    policy_path = Path(policy_path)
+    policy_dir = resolve_policy_dir(policy_path)
+    policy = load_policy(policy_dir)
+    if config is None and (policy_path / "config.toml").exists():
+        config = policy_path / "config.toml"
+    if config is not None:
+        cfg = load_config(config)
+    else:
+        plant_ref = getattr(policy.spec, "plant_ref", None) or policy.spec.plant
+        cfg = ExperimentConfig(plant=plant_ref)
+    if evaluation:
+        cfg = cfg.with_updates(evaluation=evaluation)
+    if teacher:
+        cfg = cfg.with_updates(teacher=teacher)
+    built = build_teacher(cfg)
+    plant = built.plant
+    if tuple(plant.state_names) != tuple(policy.spec.state_names):
+        raise AmpcError(f"the policy's states {list(policy.spec.state_names)} are not the teacher's plant "
+                        f"{plant.name!r}'s {list(plant.state_names)}; pass --teacher or --config of its experiment")
+    return policy, policy_dir, cfg, built
+
+
+def evaluate_run(policy_path: str | Path, out: str | Path, *, config: str | Path | None = None,
+                 evaluation: dict | None = None, workers: int | None = None, backend: str = "local",
+                 address: str | None = None, safety=None, teacher: str | None = None, force: bool = False) -> dict:
+    """Evaluate a saved policy (a run directory or a policy folder) into ``out``.
+
+    ``safety`` (a :class:`ampc.safety.SafetyConfig`) also evaluates it with the MPC as fallback.
+    ``out`` is refused if it holds another run or evaluation (unless ``force``).
+    """
+    from ampc.experiment import evaluate_policy, write_run_report
+    from ampc.parallel import make_executor
+    from ampc.policy import sha256_file
+    from ampc.policy.io import WEIGHTS_FILE
+
+    out = Path(out)
+    prepare_run(out, "", force=force, what="evaluation", config_name="evaluation.toml", check_only=True,
+                same=lambda path: True)
+    policy, policy_dir, cfg, built = load_run_policy(policy_path, config, evaluation, teacher)
+    if out.resolve() == Path(policy_path).resolve() or out.resolve() == Path(policy_dir).resolve():
+        raise AmpcError(f"--out {out} is the policy's own folder: choose another folder for the evaluation")
+    record = (cfg.to_toml() + f"\n# policy = {Path(policy_dir).resolve()} "
+              f"sha256 {sha256_file(Path(policy_dir) / WEIGHTS_FILE)}\n# fallback = {safety is not None}\n")
+    prepare_run(out, record, force=force, what="evaluation", config_name="evaluation.toml")
+    with make_executor(workers, backend, address) as executor:
+        metrics = evaluate_policy(policy, built, cfg, out, executor=executor, title=f"{cfg.name} (evaluation)",
+                                  safety=safety)
+    atomic_write_text(out / "config.toml", cfg.to_toml())
+    write_run_report(out, cfg, metrics)
+    return metrics
+
+
+# ---------------------------------------------------------------------- validation of a run
+def validate_run(
+    policy: str | Path, out: str | Path, *, samples: int, confidence: float = 0.99, region: str = "inside",
+    seed: int = 0, margin: float = 0.01, fallback: bool = False, steps: int | None = None,
+    config: str | Path | None = None, workers: int | None = None, backend: str = "local",
+    address: str | None = None, progress: bool = False, holdable_horizon: int | None = None,
+    teacher: str | None = None,
+) -> dict:
+    """Validate a saved policy (or the MPC) and write the validation files into ``out``.
+
+    :param policy: a run directory or policy folder, or ``"mpc"`` for the teacher itself.
+    :param out: output directory (``validation.json``, ``failing_states.parquet``, ``report.html``).
+    :param samples: number of independent initial states.
+    :param confidence: ``1 - delta`` of the bounds.
+    :param region: ``inside`` or ``outside``.
+    :param seed: seed of the initial states.
+    :param margin: margin for ``samples_needed``.
+    :param fallback: validate the policy with the MPC as fallback (default :class:`SafetyConfig`).
+    :param steps: steps per episode (default the config's evaluation steps, SPEC section 5: 250).
+    :param config: experiment TOML for the teacher (default the run's ``config.toml``).
+    :param workers: processes for MPC solves (default every core).
+    :param backend: ``local`` or ``ray``.
+    :param address: Ray cluster address.
+    :param progress: show a Rich progress bar.
+    :param holdable_horizon: steps of the check of failing inside starts (0 skips it; default the
+        config's ``[evaluation] holdable_horizon``, see :func:`ampc.evaluate.validation.validate`).
+    :param teacher: ``module:function`` of a teacher, replacing the config's.
+    :returns: the ``validation.json`` dict.
+    """
+    import ampc
+    from ampc.data.sampling import REGIONS
+    from ampc.evaluate.evaluator import MPC
+    from ampc.evaluate.validation import _delta, samples_needed, validate, write_validation
+    from ampc.parallel import make_executor
+    from ampc.safety import SafetyConfig
+
+    # Cheap checks first, before torch is imported, a policy loaded or a worker started.
+    _delta(confidence)
+    samples_needed(margin, confidence)
+    if samples < 1:
+        raise AmpcError(f"samples must be at least 1, got {samples}")
+    if region not in REGIONS:
+        raise AmpcError(f"unknown region {region!r}: use inside or outside")
+    if steps is not None and steps < 1:
+        raise AmpcError(f"steps must be at least 1, got {steps}")
+    if holdable_horizon is not None and holdable_horizon < 0:
+        raise AmpcError(f"holdable horizon must be >= 0 (0 skips the check), got {holdable_horizon}")
+    if str(policy) == MPC and fallback:
+        raise AmpcError("the MPC fallback wraps a policy; the MPC itself needs none (drop --fallback)")
+    from ampc.config import ExperimentConfig, load_config
+    from ampc.experiment import build_teacher
+    from ampc.policy import sha256_file
+    from ampc.policy.io import WEIGHTS_FILE
+
+    if str(policy) == MPC:
+        cfg = load_config(config) if config is not None else ExperimentConfig()
+        if teacher:
+            cfg = cfg.with_updates(teacher=teacher)
+        built, controller = build_teacher(cfg), MPC
+        policy_info = {"path": MPC, "sha256": None}
+    else:
+        net, policy_dir, cfg, built = load_run_policy(policy, config, teacher=teacher)
+        controller = net.act
+        policy_info = {"path": str(Path(policy_dir).resolve()), "sha256": sha256_file(Path(policy_dir) / WEIGHTS_FILE),
+                       "sha256_of": WEIGHTS_FILE}
+    with make_executor(workers, backend, address) as executor:
+        result = validate(controller, built, samples=samples, confidence=confidence, region=region,
+                          seed=seed, steps=steps if steps is not None else cfg.evaluation.steps, margin=margin,
+                          safety=SafetyConfig() if fallback else None, executor=executor, progress=progress,
+                          holdable_horizon=(cfg.evaluation.holdable_horizon if holdable_horizon is None
+                                            else holdable_horizon),
+                          holdable_random_guesses=cfg.evaluation.holdable_random_guesses)
+    provenance = {"policy": policy_info, "teacher": built.describe(), "ampc": ampc.__version__,
+                  "experiment": cfg.name}
+    what = "the MPC" if str(policy) == MPC else f"{cfg.name}{' with MPC fallback' if fallback else ''}"
+    return write_validation(result, out, state_names=built.plant.state_names, provenance=provenance,
+                            config_toml_text=cfg.to_toml(), title=f"ampc: statistical validation of {what}")
+
+
+__all__ = ["WALL_TIME", "add_wall_time", "evaluate_run", "load_run_policy", "prepare_run", "validate_run",
+           "wall_time"]
