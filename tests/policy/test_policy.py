@@ -115,9 +115,12 @@ def test_tampered_weights_are_refused(plant, tmp_path):
 
 
 def test_sidecar_disagreeing_with_weights_is_refused(plant, tmp_path):
+    """The weights-against-spec checks (what a format-1 sidecar, which has no digest, relies on)."""
     save_policy(Policy.from_plant(plant, hidden=(16,)), tmp_path)
     sidecar_path = tmp_path / "policy.json"
     original = json.loads(sidecar_path.read_text())
+    original["format_version"] = 1
+    del original["digest"]
 
     sidecar = json.loads(json.dumps(original))
     sidecar["spec"]["hidden"] = [32]

@@ -1,24 +1,49 @@
 """Policies: the MLP that imitates the MPC, its spec, and its files (SPEC sections 4 and 6).
 
-``Policy.from_plant(plant)`` builds a 4-512-512-2 ReLU network whose ``forward`` normalises the
-states with the plant's box and saturates the controls to its bounds; ``save_policy`` /
+``Policy.from_plant(plant)`` builds an nx-512-512-nu ReLU network whose ``forward`` normalises
+the states with the plant's box and saturates the controls to its bounds; ``save_policy`` /
 ``load_policy`` write and read ``policy.safetensors``, ``policy.json`` and ``policy.onnx``.
+
+The names are imported on first use: ``ampc.policy.spec`` and ``ampc.policy.sidecar`` need
+neither torch nor CasADi, so :mod:`ampc.runtime` can use them where torch is not installed.
 """
 
 from __future__ import annotations
 
-from ampc.policy.io import export_onnx, load_policy, numpy_runtime, read_sidecar, save_policy, sha256_file
-from ampc.policy.mlp import Policy
-from ampc.policy.spec import ACTIVATIONS, PolicySpec
+import importlib
+from typing import TYPE_CHECKING, Any
 
-__all__ = [
-    "ACTIVATIONS",
-    "Policy",
-    "PolicySpec",
-    "export_onnx",
-    "load_policy",
-    "numpy_runtime",
-    "read_sidecar",
-    "save_policy",
-    "sha256_file",
-]
+if TYPE_CHECKING:
+    from ampc.policy.io import export_onnx, load_policy, numpy_runtime, save_policy
+    from ampc.policy.mlp import Policy
+    from ampc.policy.sidecar import PolicyError, read_sidecar, sha256_file
+    from ampc.policy.spec import ACTIVATIONS, PolicySpec
+
+#: Where each public name lives.
+_HOMES = {
+    "ACTIVATIONS": "spec",
+    "Policy": "mlp",
+    "PolicyError": "sidecar",
+    "PolicySpec": "spec",
+    "export_onnx": "io",
+    "load_policy": "io",
+    "numpy_runtime": "io",
+    "read_sidecar": "sidecar",
+    "save_policy": "io",
+    "sha256_file": "sidecar",
+}
+
+__all__ = sorted(_HOMES)
+
+
+def __getattr__(name: str) -> Any:
+    home = _HOMES.get(name)
+    if home is None:
+        raise AttributeError(f"module 'ampc.policy' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"ampc.policy.{home}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_HOMES))

@@ -3,8 +3,9 @@
 * ``policy.safetensors`` -- every tensor of the state dict (weights and normalisation buffers);
   loads without executing code.
 * ``policy.json`` -- the sidecar: the :class:`PolicySpec`, the sha256 and tensor shapes of the
-  weights file, the parameter count, versions, the ONNX file's hash, and caller extras (e.g. the
-  training data hash).
+  weights file, the ``digest`` (one sha256 over the spec's function fields and the weights'
+  sha256, see :mod:`ampc.policy.sidecar`), the parameter count, versions, the ONNX file's hash,
+  and caller extras (e.g. the training data hash).
 * ``policy.onnx`` -- input ``state`` [batch, nx] float32, output ``control`` [batch, nu] float32,
   normalisation and saturation included.
 """
@@ -12,7 +13,6 @@
 from __future__ import annotations
 
 import copy
-import hashlib
 import json
 import warnings
 from pathlib import Path
@@ -23,30 +23,16 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 import ampc
-from ampc.errors import AmpcError, DataError
+from ampc.errors import AmpcError
 from ampc.policy.mlp import Policy
-from ampc.policy.spec import PolicySpec
+from ampc.policy.sidecar import (FORMAT, FORMAT_VERSION, SIDECAR_FILE, PolicyError, check_file, digest_record,
+                                 load_sidecar, member_path, read_sidecar, resolve_policy_dir, sha256_file)
 
 WEIGHTS_FILE = "policy.safetensors"
-SIDECAR_FILE = "policy.json"
 ONNX_FILE = "policy.onnx"
-FORMAT = "ampc-policy"
-FORMAT_VERSION = 1
 ONNX_OPSET = 17
-_RESERVED = {"format", "format_version", "spec", "weights", "onnx", "parameter_count",
+_RESERVED = {"format", "format_version", "spec", "weights", "onnx", "digest", "parameter_count",
              "ampc_version", "torch_version"}
-
-
-def sha256_file(path: Path) -> str:
-    """Hex sha256 of a file's bytes.
-
-    :param path: the file.
-    """
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def export_onnx(policy: Policy, path: Path) -> None:
@@ -97,16 +83,18 @@ def save_policy(policy: Policy, directory: str | Path, *, extra: dict | None = N
     tensors = {k: v.detach().to("cpu").contiguous() for k, v in policy.state_dict().items()}
     save_file(tensors, str(directory / WEIGHTS_FILE), metadata={"format": FORMAT})
     export_onnx(policy, directory / ONNX_FILE)
+    weights_sha256 = sha256_file(directory / WEIGHTS_FILE)
     sidecar: dict[str, Any] = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "spec": policy.spec.to_dict(),
         "weights": {
             "file": WEIGHTS_FILE,
-            "sha256": sha256_file(directory / WEIGHTS_FILE),
+            "sha256": weights_sha256,
             "tensors": {k: {"shape": list(v.shape), "dtype": str(v.dtype).removeprefix("torch.")}
                         for k, v in tensors.items()},
         },
+        "digest": digest_record(policy.spec, weights_sha256),
         "onnx": {"file": ONNX_FILE, "sha256": sha256_file(directory / ONNX_FILE), "opset": ONNX_OPSET,
                  "input": "state", "output": "control"},
         "parameter_count": policy.parameter_count(),
@@ -118,60 +106,40 @@ def save_policy(policy: Policy, directory: str | Path, *, extra: dict | None = N
     return directory
 
 
-def read_sidecar(directory: str | Path) -> dict:
-    """The parsed ``policy.json`` of a policy directory.
-
-    :param directory: the policy folder.
-    :raises DataError: when the file is missing or not a JSON object.
-    """
-    path = Path(directory) / SIDECAR_FILE
-    if not path.is_file():
-        raise DataError(f"no policy sidecar {path}: save the policy with ampc first")
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DataError(f"policy sidecar {path} is not valid JSON: {exc}") from None
-    if not isinstance(data, dict) or data.get("format") != FORMAT:
-        raise DataError(f"{path} is not an ampc policy sidecar (format must be {FORMAT!r})")
-    return data
-
-
 def load_policy(directory: str | Path) -> Policy:
     """Load a policy saved by :func:`save_policy`, without unpickling anything.
 
-    Checks the weights file's sha256 against the sidecar, and every tensor's name and shape (and
-    the normalisation buffers' values) against the sidecar's spec.
+    Checks the sidecar (its fields, and its digest over the spec and the weights' hash, see
+    :mod:`ampc.policy.sidecar`), the weights file's sha256 against the sidecar, and every
+    tensor's name and shape (and the normalisation buffers' values) against the sidecar's spec.
 
-    :param directory: the policy folder.
-    :raises DataError: on a missing, tampered or inconsistent file (one-line message).
+    :param directory: the policy folder, or a run directory with ``policy/`` (the rule of
+        :func:`ampc.policy.sidecar.resolve_policy_dir`).
+    :raises PolicyError: on a missing, tampered or inconsistent file (one-line message; a
+        :class:`~ampc.errors.DataError`).
     """
     directory = Path(directory)
-    sidecar = read_sidecar(directory)
-    spec = PolicySpec.from_dict(sidecar.get("spec"))
-    weights = directory / WEIGHTS_FILE
-    if not weights.is_file():
-        raise DataError(f"policy weights {weights} are missing")
-    expected = (sidecar.get("weights") or {}).get("sha256")
-    actual = sha256_file(weights)
-    if expected != actual:
-        raise DataError(f"{weights} does not match its sidecar (sha256 {actual[:12]}..., "
-                        f"sidecar says {str(expected)[:12]}...): the file was changed or replaced")
+    if not (directory / SIDECAR_FILE).is_file() and (directory / "policy" / SIDECAR_FILE).is_file():
+        directory = resolve_policy_dir(directory)
+    sidecar, spec = load_sidecar(directory)
+    weights = member_path(directory, sidecar, "weights")
+    check_file(weights, sidecar, "weights")
     try:
         tensors = load_file(str(weights))
     except (SafetensorError, OSError, ValueError) as exc:
-        raise DataError(f"cannot read {weights}: {exc}") from None
+        raise PolicyError(f"cannot read {weights}: {exc}") from None
     policy = Policy(spec)
     wanted = policy.state_dict()
     if set(tensors) != set(wanted):
-        raise DataError(f"{weights} holds tensors {sorted(tensors)}, the spec in {SIDECAR_FILE} "
-                        f"needs {sorted(wanted)}")
+        raise PolicyError(f"{weights} holds tensors {sorted(tensors)}, the spec in {SIDECAR_FILE} "
+                          f"needs {sorted(wanted)}")
     for name, ref in wanted.items():
         if tuple(tensors[name].shape) != tuple(ref.shape):
-            raise DataError(f"{weights}: tensor {name} has shape {tuple(tensors[name].shape)}, the "
-                            f"spec in {SIDECAR_FILE} needs {tuple(ref.shape)}")
+            raise PolicyError(f"{weights}: tensor {name} has shape {tuple(tensors[name].shape)}, the "
+                              f"spec in {SIDECAR_FILE} needs {tuple(ref.shape)}")
         if name.startswith(("state_", "control_")) and not torch.equal(tensors[name].to(ref.dtype), ref):
-            raise DataError(f"{weights}: normalisation tensor {name} disagrees with the boxes in "
-                            f"{SIDECAR_FILE}")
+            raise PolicyError(f"{weights}: normalisation tensor {name} disagrees with the boxes in "
+                              f"{SIDECAR_FILE}")
     policy.load_state_dict({k: v.to(wanted[k].dtype) for k, v in tensors.items()})
     return policy.eval()
 

@@ -54,14 +54,18 @@ class Policy(nn.Module):
         activation: str = "relu",
         *,
         seed: int | None = 0,
+        plant_ref: str | None = None,
     ) -> "Policy":
         """A freshly initialised policy for ``plant``.
 
-        :param plant: the plant; its state box and control bounds fix the normalisation.
+        :param plant: the plant; its state box and control bounds fix the normalisation, its
+            units are recorded in the spec.
         :param hidden: hidden-layer widths.
         :param activation: hidden-layer activation (``"relu"``, ``"tanh"`` or ``"elu"``).
         :param seed: seed of the weight initialisation (PyTorch's default Linear init), so that
             the same seed gives the same weights; ``None`` draws from torch's global generator.
+        :param plant_ref: the plant's import path as ``ampc`` takes it (``"bicycle"``,
+            ``"examples.pendulum_cart:make_plant"``), recorded in the spec; ``None``: not recorded.
         """
         spec = PolicySpec(
             plant=plant.name,
@@ -71,6 +75,9 @@ class Policy(nn.Module):
             control_bounds=plant.control_bounds.tolist(),
             hidden=tuple(hidden),
             activation=activation,
+            plant_ref=plant_ref,
+            state_units=tuple(plant.state_units),
+            control_units=tuple(plant.control_units),
         )
         if seed is None:
             return cls(spec)

@@ -2,13 +2,20 @@
 
 A spec holds everything needed to rebuild a :class:`~ampc.policy.mlp.Policy` before its weights
 are loaded: the plant's name, state and control names, the training box and control bounds (which
-fix the input/output normalisation and the output saturation), and the architecture.
+fix the input/output normalisation and the output saturation), and the architecture; and, for
+people and the C export, the plant's import path and the units of its states and controls.
+
+The fields that define the function the network computes are :data:`FUNCTION_FIELDS`; their
+canonical JSON (:meth:`PolicySpec.function_json`) is hashed with the weights into the sidecar's
+digest (:mod:`ampc.policy.sidecar`).  This module imports neither torch nor CasADi.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+import math
+import operator
+from dataclasses import asdict, dataclass, fields
 from typing import Any, Mapping
 
 from ampc.errors import AmpcError, DataError
@@ -16,17 +23,48 @@ from ampc.errors import AmpcError, DataError
 #: Hidden-layer activations a policy may use (the name is stored in the spec).
 ACTIVATIONS: tuple[str, ...] = ("relu", "tanh", "elu")
 
+#: The spec fields that define the function ``state -> control`` (architecture, activation,
+#: normalisation box, control bounds, input and output names); the sidecar's digest covers them.
+#: Inputs added later (parameters, previous controls: issue 11) belong here too; so that digests
+#: of older files stay valid, such a field should enter :meth:`PolicySpec.function_json` only
+#: when it is set (not at its default).
+FUNCTION_FIELDS: tuple[str, ...] = ("state_names", "control_names", "state_box", "control_bounds", "hidden",
+                                    "activation")
+
 
 def _pairs(value: Any, n: int, label: str) -> tuple[tuple[float, float], ...]:
     try:
-        pairs = tuple((float(lo), float(hi)) for lo, hi in value)
+        if isinstance(value, (str, bytes)):
+            raise TypeError
+        pairs = []
+        for row in value:
+            if isinstance(row, (str, bytes)) or any(isinstance(v, (str, bytes, bool)) for v in row):
+                raise TypeError
+            lo, hi = row
+            pairs.append((float(lo), float(hi)))
     except (TypeError, ValueError):
-        raise AmpcError(f"policy spec: {label} must be a list of [low, high] pairs") from None
+        raise AmpcError(f"policy spec: {label} must be a list of [low, high] number pairs") from None
     if len(pairs) != n:
-        raise AmpcError(f"policy spec: {label} has {len(pairs)} rows, expected {n}")
+        raise AmpcError(f"policy spec: {label} has {len(pairs)} rows, expected {n} (one per name)")
+    if not all(math.isfinite(lo) and math.isfinite(hi) for lo, hi in pairs):
+        raise AmpcError(f"policy spec: every {label} row must be finite")
     if not all(lo < hi for lo, hi in pairs):
         raise AmpcError(f"policy spec: every {label} row must have low < high")
-    return pairs
+    return tuple(pairs)
+
+
+def _names(value: Any, label: str) -> tuple[str, ...]:
+    if isinstance(value, (str, bytes)) or not _iterable(value) or not all(isinstance(v, str) for v in value):
+        raise AmpcError(f"policy spec: {label} must be a list of strings")
+    return tuple(str(v) for v in value)
+
+
+def _iterable(value: Any) -> bool:
+    try:
+        iter(value)
+    except TypeError:
+        return False
+    return True
 
 
 @dataclass(frozen=True)
@@ -42,6 +80,11 @@ class PolicySpec:
         units, mapped back with these bounds and saturated to them.
     :param hidden: widths of the hidden layers, e.g. ``(512, 512)``.
     :param activation: hidden-layer activation, one of :data:`ACTIVATIONS`.
+    :param plant_ref: the plant's import path as ``ampc`` accepts it (a built-in name such as
+        ``"bicycle"``, or ``"module:function"`` such as ``"examples.pendulum_cart:make_plant"``);
+        ``None`` when not recorded (files written before it was).
+    :param state_units: one unit string per state (e.g. ``"m"``), or ``None`` when not recorded.
+    :param control_units: one unit string per control, or ``None`` when not recorded.
     """
 
     plant: str
@@ -51,22 +94,44 @@ class PolicySpec:
     control_bounds: tuple[tuple[float, float], ...]
     hidden: tuple[int, ...] = (512, 512)
     activation: str = "relu"
+    plant_ref: str | None = None
+    state_units: tuple[str, ...] | None = None
+    control_units: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         set_ = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
-        set_("state_names", tuple(str(s) for s in self.state_names))
-        set_("control_names", tuple(str(s) for s in self.control_names))
-        set_("state_box", _pairs(self.state_box, len(self.state_names), "state_box"))
-        set_("control_bounds", _pairs(self.control_bounds, len(self.control_names), "control_bounds"))
-        set_("hidden", tuple(int(h) for h in self.hidden))
+        if not isinstance(self.plant, str) or not self.plant:
+            raise AmpcError("policy spec: plant must be a non-empty string (the plant's name)")
+        set_("state_names", _names(self.state_names, "state_names"))
+        set_("control_names", _names(self.control_names, "control_names"))
         if not self.state_names or not self.control_names:
             raise AmpcError("policy spec: at least one state and one control are required")
+        for label, names in (("state_names", self.state_names), ("control_names", self.control_names)):
+            if len(set(names)) != len(names):
+                raise AmpcError(f"policy spec: {label} has repeated names {list(names)}")
+        set_("state_box", _pairs(self.state_box, len(self.state_names), "state_box"))
+        set_("control_bounds", _pairs(self.control_bounds, len(self.control_names), "control_bounds"))
+        try:
+            if isinstance(self.hidden, (str, bytes)) or any(isinstance(h, bool) for h in self.hidden):
+                raise TypeError
+            set_("hidden", tuple(operator.index(h) for h in self.hidden))
+        except TypeError:
+            raise AmpcError(f"policy spec: hidden must be a list of integer layer widths, got {self.hidden!r}") from None
         if any(h < 1 for h in self.hidden):
             raise AmpcError(f"policy spec: hidden layer widths must be positive, got {self.hidden}")
-        if self.activation not in ACTIVATIONS:
+        if not isinstance(self.activation, str) or self.activation not in ACTIVATIONS:
             raise AmpcError(
                 f"policy spec: unknown activation {self.activation!r}; use one of {', '.join(ACTIVATIONS)}"
             )
+        if self.plant_ref is not None and (not isinstance(self.plant_ref, str) or not self.plant_ref):
+            raise AmpcError("policy spec: plant_ref must be the plant's import path (a non-empty string) or null")
+        for label, units, n in (("state_units", self.state_units, self.nx), ("control_units", self.control_units, self.nu)):
+            if units is None:
+                continue
+            units = _names(units, label)
+            if len(units) != n:
+                raise AmpcError(f"policy spec: {label} has {len(units)} entries, expected {n} (one per name)")
+            set_(label, units)
 
     @property
     def nx(self) -> int:
@@ -82,19 +147,32 @@ class PolicySpec:
         """A JSON-ready dictionary (tuples become lists)."""
         return json.loads(json.dumps(asdict(self)))
 
+    def function_json(self) -> str:
+        """Canonical JSON (sorted keys, no spaces) of the :data:`FUNCTION_FIELDS`: what the
+        sidecar's digest covers.  Equal specs give equal text; a change of any field that alters
+        the computed controls changes it."""
+        view = {name: self.to_dict()[name] for name in FUNCTION_FIELDS}
+        return json.dumps(view, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "PolicySpec":
         """Rebuild a spec from :meth:`to_dict` output.
+
+        Keys added after the first file format (``plant_ref``, ``state_units``,
+        ``control_units``) may be missing (they become ``None``); the others are required.
 
         :param data: the dictionary; unknown keys are refused.
         :raises DataError: when keys are missing or unknown, or values are malformed.
         """
         if not isinstance(data, Mapping):
             raise DataError("policy spec must be a JSON object")
-        fields = set(cls.__dataclass_fields__)
-        missing, unknown = fields - set(data), set(data) - fields
+        names = {f.name for f in fields(cls)}
+        required = set(_FIRST_FIELDS)
+        missing, unknown = required - set(data), set(data) - names
         if missing or unknown:
-            raise DataError(f"policy spec: missing keys {sorted(missing)}, unknown keys {sorted(unknown)}")
+            parts = [f"missing keys {sorted(missing)}"] if missing else []
+            parts += [f"unknown keys {sorted(unknown)} (written by a newer ampc?)"] if unknown else []
+            raise DataError(f"policy spec: {', '.join(parts)}")
         try:
             return cls(**data)
         except DataError:
@@ -118,3 +196,8 @@ class PolicySpec:
         except json.JSONDecodeError as exc:
             raise DataError(f"policy spec is not valid JSON: {exc}") from None
         return cls.from_dict(data)
+
+
+#: The fields of the first sidecar format: required in a stored spec; later ones are optional.
+_FIRST_FIELDS: tuple[str, ...] = ("plant", "state_names", "control_names", "state_box", "control_bounds", "hidden",
+                                  "activation")

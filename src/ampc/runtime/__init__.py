@@ -1,52 +1,101 @@
 """Run a saved policy without PyTorch: NumPy or ONNX Runtime only.
 
-``load(directory, backend="numpy"|"onnx")`` reads a policy folder written by
-:func:`ampc.policy.save_policy` (``policy.json`` + ``policy.safetensors`` or ``policy.onnx``)
-and returns an object with ``act(states) -> controls``, float64 in and out, the same
-normalisation and saturation as the PyTorch policy.  This module imports neither torch nor
-CasADi, so it is what a deployment needs.
+``load(path, backend="numpy"|"onnx")`` reads a policy folder written by
+:func:`ampc.policy.save_policy` (``policy.json`` + ``policy.safetensors`` or ``policy.onnx``), or
+a run directory with such a folder in ``policy/``, and returns an object with
+``act(states) -> controls``, float64 in and out, the same normalisation and saturation as the
+PyTorch policy.  The sidecar is checked as :func:`ampc.policy.load_policy` checks it (fields,
+file names inside the folder, the digest over spec and weights, the file's sha256; see
+:mod:`ampc.policy.sidecar`); any problem is one :class:`PolicyError` line.  This module imports
+neither torch nor CasADi, so it is what a deployment needs.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 from pathlib import Path
 
 import numpy as np
 
+from ampc.policy.sidecar import PolicyError, check_file, load_sidecar, member_path, resolve_policy_dir
+from ampc.policy.spec import PolicySpec
+
+#: The backends :func:`load` takes.
+BACKENDS: tuple[str, ...] = ("numpy", "onnx")
+
 
 class _Base:
     def __init__(self, sidecar: dict) -> None:
-        spec = sidecar["spec"]
-        self.spec = spec
-        self.state_names = tuple(spec["state_names"])
-        self.control_names = tuple(spec["control_names"])
-        xbox = np.asarray(spec["state_box"], dtype=np.float64)
-        ubox = np.asarray(spec["control_bounds"], dtype=np.float64)
+        spec = PolicySpec.from_dict(sidecar["spec"])
+        self.spec = spec.to_dict()
+        self.state_names = spec.state_names
+        self.control_names = spec.control_names
+        self.state_units = spec.state_units
+        self.control_units = spec.control_units
+        self.plant_ref = spec.plant_ref
+        self.nx, self.nu = spec.nx, spec.nu
+        xbox = np.asarray(spec.state_box, dtype=np.float64)
+        ubox = np.asarray(spec.control_bounds, dtype=np.float64)
         self.u_low, self.u_high = ubox[:, 0], ubox[:, 1]
         self._xc, self._xh = xbox.mean(axis=1), (xbox[:, 1] - xbox[:, 0]) / 2
         self._uc, self._uh = ubox.mean(axis=1), (ubox[:, 1] - ubox[:, 0]) / 2
+
+    def _batch(self, states: np.ndarray) -> tuple[np.ndarray, bool]:
+        x = np.asarray(states, dtype=np.float64)
+        single = x.ndim == 1
+        batch = np.atleast_2d(x)
+        if batch.ndim != 2 or batch.shape[1] != self.nx:
+            raise PolicyError(f"policy expects states of shape (n, {self.nx}) or ({self.nx},) "
+                              f"({', '.join(self.state_names)}), got {x.shape}")
+        return batch, single
 
     def __call__(self, states: np.ndarray) -> np.ndarray:
         return self.act(states)
 
 
 class NumpyPolicy(_Base):
-    """The MLP evaluated with NumPy matrix products (float32 weights, as trained)."""
+    """The MLP evaluated with NumPy matrix products (float32 weights, as trained).
+
+    :param sidecar: a sidecar (at least ``{"spec": ...}``).
+    :param tensors: the state dict's arrays (``net.<i>.weight`` / ``net.<i>.bias``, and
+        optionally the normalisation buffers, which must then agree with the spec's boxes).
+    :raises PolicyError: when the tensors do not fit the spec.
+    """
 
     def __init__(self, sidecar: dict, tensors: dict[str, np.ndarray]) -> None:
         super().__init__(sidecar)
-        idx = sorted({int(k.split(".")[1]) for k in tensors if k.startswith("net.") and k.endswith(".weight")})
-        self.layers = [(np.ascontiguousarray(tensors[f"net.{i}.weight"].T), tensors[f"net.{i}.bias"]) for i in idx]
-        act = self.spec.get("activation", "relu")
+        spec = self.spec
+        idx = sorted({int(k.split(".")[1]) for k in tensors
+                      if k.startswith("net.") and k.endswith(".weight") and k.split(".")[1].isdigit()})
+        widths = (self.nx, *spec["hidden"], self.nu)
+        try:
+            self.layers = [(np.ascontiguousarray(tensors[f"net.{i}.weight"].T), tensors[f"net.{i}.bias"]) for i in idx]
+        except KeyError as exc:
+            raise PolicyError(f"policy weights lack tensor {exc.args[0]}: the weights file does not fit its spec") from None
+        shapes = [(w.shape, b.shape) for w, b in self.layers]
+        wanted = [((n_in, n_out), (n_out,)) for n_in, n_out in zip(widths[:-1], widths[1:])]
+        if shapes != wanted:
+            raise PolicyError(f"policy weights have layers {shapes} (weight^T, bias), the spec "
+                              f"({self.nx} states, hidden {spec['hidden']}, {self.nu} controls) needs {wanted}")
+        # the buffers hold the boxes in float32: compare to float32 precision of the box's magnitude
+        xscale = np.max(np.abs(np.asarray(spec["state_box"], dtype=np.float64)), axis=1)
+        uscale = np.max(np.abs(np.asarray(spec["control_bounds"], dtype=np.float64)), axis=1)
+        expected = {"state_centre": (self._xc, xscale), "state_half": (self._xh, xscale),
+                    "control_centre": (self._uc, uscale), "control_half": (self._uh, uscale),
+                    "control_low": (self.u_low, uscale), "control_high": (self.u_high, uscale)}
+        for name, (ref, scale) in expected.items():
+            if name not in tensors:
+                continue
+            value = np.asarray(tensors[name], dtype=np.float64)
+            if value.shape != ref.shape or np.any(np.abs(value - ref) > 1e-6 * scale):
+                raise PolicyError(f"policy weights: normalisation tensor {name} disagrees with the boxes in the spec")
+        act = spec["activation"]
         self._act = {"relu": lambda z: np.maximum(z, 0, out=z), "tanh": np.tanh,
                      "elu": lambda z: np.where(z > 0, z, np.expm1(np.minimum(z, 0)))}[act]
 
     def act(self, states: np.ndarray) -> np.ndarray:
-        x = np.asarray(states, dtype=np.float64)
-        single = x.ndim == 1
-        z = ((np.atleast_2d(x) - self._xc) / self._xh).astype(np.float32)
+        """Controls for states ``(n, nx)`` (or one state ``(nx,)``), float64, within the bounds."""
+        batch, single = self._batch(states)
+        z = ((batch - self._xc) / self._xh).astype(np.float32)
         for i, (w, b) in enumerate(self.layers):
             z = z @ w + b
             if i < len(self.layers) - 1:
@@ -56,52 +105,66 @@ class NumpyPolicy(_Base):
 
 
 class OnnxPolicy(_Base):
-    """The exported ONNX graph (normalisation and saturation inside) in ONNX Runtime."""
+    """The exported ONNX graph (normalisation and saturation inside) in ONNX Runtime.
+
+    :param sidecar: the checked sidecar.
+    :param path: the ``.onnx`` file.
+    :param threads: ONNX Runtime's intra-op threads.
+    """
 
     def __init__(self, sidecar: dict, path: Path, threads: int = 1) -> None:
         super().__init__(sidecar)
-        import onnxruntime as ort
+        try:
+            import onnxruntime as ort
+        except ImportError:
+            raise PolicyError("the onnx backend needs onnxruntime: pip install onnxruntime "
+                              "(or use backend='numpy')") from None
 
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
-        self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        try:
+            self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own exception types
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            raise PolicyError(f"ONNX Runtime cannot load {path}: {first}") from None
 
     def act(self, states: np.ndarray) -> np.ndarray:
-        x = np.asarray(states, dtype=np.float64)
-        single = x.ndim == 1
-        out = self.session.run(["control"], {"state": np.atleast_2d(x).astype(np.float32)})[0]
+        """Controls for states ``(n, nx)`` (or one state ``(nx,)``), float64, within the bounds."""
+        batch, single = self._batch(states)
+        out = self.session.run(["control"], {"state": batch.astype(np.float32)})[0]
         u = np.clip(out.astype(np.float64), self.u_low, self.u_high)
         return u[0] if single else u
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def load(directory: str | Path, backend: str = "numpy", *, threads: int = 1) -> NumpyPolicy | OnnxPolicy:
-    """Load a policy folder for inference with ``backend`` ``numpy`` or ``onnx``.
+    """Load a policy for inference with ``backend`` ``numpy`` or ``onnx``.
 
-    The file's SHA-256 is checked against the sidecar; a mismatch is refused.
+    :param directory: a policy folder, or a run directory (with ``policy/policy.json``), the rule
+        of ``ampc evaluate --policy`` and ``ampc export``.
+    :param backend: ``"numpy"`` (reads ``policy.safetensors``) or ``"onnx"`` (``policy.onnx``).
+    :param threads: ONNX Runtime's intra-op threads (the onnx backend only).
+    :raises PolicyError: on a missing, malformed or tampered policy (the sidecar's fields, a file
+        name leaving the folder, a digest or sha256 mismatch), or an unknown backend.
     """
-    directory = Path(directory)
-    sidecar_path = directory / "policy.json"
-    if not sidecar_path.is_file():
-        raise FileNotFoundError(f"no policy.json in {directory}")
-    sidecar = json.loads(sidecar_path.read_text())
+    if backend not in BACKENDS:
+        raise PolicyError(f"unknown backend {backend!r}: use numpy or onnx")
+    directory = resolve_policy_dir(directory)
+    sidecar, _ = load_sidecar(directory)
     if backend == "numpy":
+        from safetensors import SafetensorError
         from safetensors.numpy import load_file
 
-        path = directory / sidecar["weights"]["file"]
-        if _sha256(path) != sidecar["weights"]["sha256"]:
-            raise ValueError(f"{path} does not match the sha256 in {sidecar_path}")
-        return NumpyPolicy(sidecar, load_file(str(path)))
-    if backend == "onnx":
-        path = directory / sidecar["onnx"]["file"]
-        if _sha256(path) != sidecar["onnx"]["sha256"]:
-            raise ValueError(f"{path} does not match the sha256 in {sidecar_path}")
-        return OnnxPolicy(sidecar, path, threads=threads)
-    raise ValueError(f"unknown backend {backend!r}: use numpy or onnx")
+        path = member_path(directory, sidecar, "weights")
+        check_file(path, sidecar, "weights")
+        try:
+            tensors = load_file(str(path))
+        except (SafetensorError, OSError, ValueError) as exc:
+            raise PolicyError(f"cannot read {path}: {exc}") from None
+        return NumpyPolicy(sidecar, tensors)
+    path = member_path(directory, sidecar, "onnx")
+    check_file(path, sidecar, "onnx")
+    return OnnxPolicy(sidecar, path, threads=threads)
 
 
-__all__ = ["NumpyPolicy", "OnnxPolicy", "load"]
+__all__ = ["BACKENDS", "NumpyPolicy", "OnnxPolicy", "PolicyError", "load", "resolve_policy_dir"]
