@@ -67,7 +67,7 @@ def _iterable(value: Any) -> bool:
     return True
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class PolicySpec:
     """Plant interface, normalisation and architecture of a policy network.
 

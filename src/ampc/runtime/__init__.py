@@ -128,6 +128,12 @@ class OnnxPolicy(_Base):
         except Exception as exc:  # onnxruntime raises its own exception types
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
             raise PolicyError(f"ONNX Runtime cannot load {path}: {first}") from None
+        inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
+        shapes = ([i.name for i in inputs], [o.name for o in outputs],
+                  [i.shape[-1] for i in inputs], [o.shape[-1] for o in outputs])
+        if shapes != (["state"], ["control"], [self.nx], [self.nu]):
+            raise PolicyError(f"{path} maps {shapes[0]} {shapes[2]} to {shapes[1]} {shapes[3]}, the spec needs "
+                              f"['state'] [{self.nx}] to ['control'] [{self.nu}]: the ONNX file does not fit its spec")
 
     def act(self, states: np.ndarray) -> np.ndarray:
         """Controls for states ``(n, nx)`` (or one state ``(nx,)``), float64, within the bounds."""
