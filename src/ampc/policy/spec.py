@@ -54,17 +54,20 @@ def _pairs(value: Any, n: int, label: str) -> tuple[tuple[float, float], ...]:
 
 
 def _names(value: Any, label: str) -> tuple[str, ...]:
-    if isinstance(value, (str, bytes)) or not _iterable(value) or not all(isinstance(v, str) for v in value):
+    items = _items(value)
+    if items is None or not all(isinstance(v, str) for v in items):
         raise AmpcError(f"policy spec: {label} must be a list of strings")
-    return tuple(str(v) for v in value)
+    return tuple(str(v) for v in items)
 
 
-def _iterable(value: Any) -> bool:
+def _items(value: Any) -> tuple | None:
+    """``value`` as a tuple, or ``None`` when it is a string or not iterable."""
+    if isinstance(value, (str, bytes)):
+        return None
     try:
-        iter(value)
+        return tuple(value)
     except TypeError:
-        return False
-    return True
+        return None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -112,9 +115,10 @@ class PolicySpec:
         set_("state_box", _pairs(self.state_box, len(self.state_names), "state_box"))
         set_("control_bounds", _pairs(self.control_bounds, len(self.control_names), "control_bounds"))
         try:
-            if isinstance(self.hidden, (str, bytes)) or any(isinstance(h, bool) for h in self.hidden):
+            hidden = _items(self.hidden)
+            if hidden is None or any(isinstance(h, bool) for h in hidden):
                 raise TypeError
-            set_("hidden", tuple(operator.index(h) for h in self.hidden))
+            set_("hidden", tuple(operator.index(h) for h in hidden))
         except TypeError:
             raise AmpcError(f"policy spec: hidden must be a list of integer layer widths, got {self.hidden!r}") from None
         if any(h < 1 for h in self.hidden):
@@ -151,7 +155,8 @@ class PolicySpec:
         """Canonical JSON (sorted keys, no spaces) of the :data:`FUNCTION_FIELDS`: what the
         sidecar's digest covers.  Equal specs give equal text; a change of any field that alters
         the computed controls changes it."""
-        view = {name: self.to_dict()[name] for name in FUNCTION_FIELDS}
+        data = self.to_dict()
+        view = {name: data[name] for name in FUNCTION_FIELDS}
         return json.dumps(view, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
 
     @classmethod
