@@ -72,15 +72,9 @@ def new_policy_factory(plant, config: ExperimentConfig):
 
         torch.manual_seed(config.seed)
         return Policy.from_plant(plant, hidden=tuple(config.policy.hidden), activation=config.policy.activation,
-                                 **({"plant_ref": config.teacher or config.plant} if _accepts_plant_ref() else {}))
+                                 plant_ref=None if config.teacher else config.plant)
 
     return make
-
-
-def _accepts_plant_ref() -> bool:
-    import inspect
-
-    return "plant_ref" in inspect.signature(Policy.from_plant).parameters
 
 
 # ---------------------------------------------------------------------- evaluation into a folder
