@@ -12,6 +12,9 @@ from ampc.teacher import MPCConfig
 
 SMALL = EvaluationConfig(episodes_inside=3, episodes_outside=2, steps=60, workers=1, timing_samples=4)
 
+# one worker runs this module (pytest -n N --dist loadgroup): its module fixtures are evaluations
+pytestmark = pytest.mark.xdist_group("evaluate-run")
+
 
 @pytest.fixture(scope="module")
 def plant():

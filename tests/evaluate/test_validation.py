@@ -104,6 +104,7 @@ def mpc_runs(bicycle):
                            executor=SerialExecutor()) for seed in (0, 1)}
 
 
+@pytest.mark.xdist_group("validation-mpc-runs")  # one worker builds the module fixture mpc_runs
 def test_validate_the_mpc(bicycle, mpc_runs):
     ok = mpc_runs[1]
     assert (ok.samples, ok.successes, ok.success_rate) == (20, 20, 1.0)
@@ -116,6 +117,7 @@ def test_validate_the_mpc(bicycle, mpc_runs):
     assert d["mpc_label_failures"] == 0
 
 
+@pytest.mark.xdist_group("validation-mpc-runs")
 def test_validate_matches_an_independent_closed_loop(bicycle, mpc_runs):
     """Seed 0 has one MPC failure (the MPC's state bounds are soft): the same episodes simulated
     by the evaluator's reference code fail in the same place, for the reason given."""

@@ -33,7 +33,8 @@ from ampc.errors import AmpcError, PlantError
 HAVE_RAY = importlib.util.find_spec("ray") is not None
 needs_ray = pytest.mark.skipif(not HAVE_RAY, reason="Ray is not installed (pip install 'ampc[ray]')")
 needs_proc = pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="finds Ray's processes through /proc (Linux)")
-pytestmark = pytest.mark.ray
+# one worker runs every test here, in order (pytest -n N --dist loadgroup): they share one Ray head
+pytestmark = [pytest.mark.ray, pytest.mark.xdist_group("ray")]
 
 EPISODES, STEPS, SEED = 8, 300, 3  # 8 chunks of ~0.6 s each: long enough to kill a worker mid-chunk
 RAY_BIN = Path(sys.executable).with_name("ray")

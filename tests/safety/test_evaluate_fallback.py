@@ -19,6 +19,10 @@ def zeros(x):
     return np.zeros((len(x), 2))
 
 
+# one worker runs this module (pytest -n N --dist loadgroup): its module fixture is two evaluations
+pytestmark = pytest.mark.xdist_group("evaluate-fallback")
+
+
 @pytest.fixture(scope="module")
 def evaluations(bicycle, tmp_path_factory):
     cache = tmp_path_factory.mktemp("cache")
