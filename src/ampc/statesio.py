@@ -13,12 +13,23 @@ from ampc.errors import DataError
 from ampc.plants import Plant
 
 
-def read_states(path: str | Path, plant: Plant) -> np.ndarray:
+MAX_BOX_MULTIPLE = 1e6
+"""States beyond this multiple of the box (per component) are refused as bad input."""
+
+
+def read_states(path: str | Path, plant: Plant, *, plant_given: bool = True) -> np.ndarray:
     """States ``(n, nx)`` from a file whose columns are named as the plant's states.
 
     ``.csv`` and ``.parquet`` need a column per state name (other columns are ignored); ``.npy``
     must hold a plain float array of shape ``(n, nx)`` in state order (loaded without pickle).
-    Raises :class:`DataError` for a missing or malformed file, missing columns, or NaN/inf values.
+    Raises :class:`DataError` for a missing or malformed file, missing columns, NaN/inf values,
+    or a component of magnitude beyond :data:`MAX_BOX_MULTIPLE` times the box's (one line that
+    names the row).
+
+    :param plant_given: whether the user named ``plant`` (``False``: it is the default plant).
+        The default plant is assumed only for a ``.csv``/``.parquet`` whose columns hold its
+        state names; anything else (other columns, a ``.npy`` without names) is refused with a
+        line asking for ``--plant``.
     """
     path = Path(path)
     if not path.is_file():
@@ -26,6 +37,10 @@ def read_states(path: str | Path, plant: Plant) -> np.ndarray:
     suffix = path.suffix.lower()
     try:
         if suffix == ".npy":
+            if not plant_given:
+                raise DataError(f"{path} is a .npy file (no column names), so its states' plant is unknown; "
+                                f"pass --plant (the default, {plant.name!r}, is only assumed for a .csv or "
+                                f".parquet with the columns {', '.join(plant.state_names)})")
             arr = np.load(path, allow_pickle=False)
             if arr.ndim != 2 or arr.shape[1] != plant.nx:
                 raise DataError(f"{path} holds an array of shape {arr.shape}; expected (n, {plant.nx}) "
@@ -39,6 +54,9 @@ def read_states(path: str | Path, plant: Plant) -> np.ndarray:
             else:
                 table = pq.read_table(path)
             missing = [n for n in plant.state_names if n not in table.column_names]
+            if missing and not plant_given:
+                raise DataError(f"{path} has the columns {', '.join(table.column_names)}, not the states of the "
+                                f"default plant {plant.name!r} ({', '.join(plant.state_names)}); pass --plant")
             if missing:
                 raise DataError(f"{path} lacks column(s) {', '.join(missing)}; plant {plant.name!r} "
                                 f"needs {', '.join(plant.state_names)}")
@@ -58,8 +76,19 @@ def read_states(path: str | Path, plant: Plant) -> np.ndarray:
     bad = ~np.all(np.isfinite(states), axis=1)
     if bad.any():
         rows = np.flatnonzero(bad)
-        raise DataError(f"{path} has {bad.sum()} row(s) with NaN or inf states (first at row {rows[0]}); "
-                        "remove or fix them")
+        col = int(np.flatnonzero(~np.isfinite(states[rows[0]]))[0])
+        raise DataError(f"{path} has {bad.sum()} row(s) with NaN or inf states (first at row {rows[0]}, "
+                        f"{plant.state_names[col]} = {states[rows[0], col]}); remove or fix them")
+    box = np.asarray(plant.state_box, dtype=float)
+    scale = np.abs(box).max(axis=1)
+    limit = MAX_BOX_MULTIPLE * np.where(np.isfinite(scale) & (scale > 0), scale, 1.0)
+    beyond = np.abs(states) > limit
+    if beyond.any():
+        row = int(np.flatnonzero(beyond.any(axis=1))[0])
+        col = int(np.flatnonzero(beyond[row])[0])
+        raise DataError(f"{path} row {row}: {plant.state_names[col]} = {states[row, col]:g} is beyond "
+                        f"{MAX_BOX_MULTIPLE:g} x the box (|{plant.state_names[col]}| <= {limit[col]:g}), "
+                        f"in {int(beyond.any(axis=1).sum())} row(s) in all; remove or fix them")
     return states
 
 

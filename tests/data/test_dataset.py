@@ -46,7 +46,8 @@ def test_round_trip_and_append(tmp_path, bicycle):
     assert manifest["config"] == {"job": "test"}
     # append a second source, as DAgger does
     extra = sample_initial_states(bicycle, 4, "outside", np.random.default_rng(2))
-    jobs.label_into(bicycle, MPCConfig(), again, extra, source="dagger", seed=1, iteration=1, key_prefix="dagger-it001")
+    writer = Dataset.create(tmp_path / "ds", bicycle, config={"job": "test"})  # a reader does not write
+    jobs.label_into(bicycle, MPCConfig(), writer, extra, source="dagger", seed=1, iteration=1, key_prefix="dagger-it001")
     t2 = Dataset.open(tmp_path / "ds").table()
     assert t2.num_rows == 19
     assert sorted(set(zip(t2.column("source").to_pylist(), t2.column("iteration").to_pylist()))) == [("dagger", 1), ("mpc_rollout", 0)]
@@ -73,8 +74,10 @@ def test_orphan_chunk_is_adopted_and_partial_file_ignored(tmp_path, bicycle):
     del manifest["chunks"][key]
     manifest_path.write_text(json.dumps(manifest))
     (tmp_path / "ds" / "chunks" / ".half-written.parquet.abc.tmp").write_bytes(b"garbage")
-    again = Dataset.open(tmp_path / "ds")
+    assert Dataset.open(tmp_path / "ds").rows == 3  # a reader adopts nothing
+    again = Dataset.create(tmp_path / "ds", bicycle)  # a writer adopts the chunk of this data set
     assert again.rows == 6 and again.content_hash == full_hash
+    assert not list((tmp_path / "ds" / "chunks").glob("*.tmp"))
 
 
 def _run_collect(out: Path, *extra: str) -> subprocess.Popen:

@@ -2,30 +2,49 @@
 
 A data set is a directory::
 
-    DIR/manifest.json            what it is: plant, config, versions, counts, content hash
+    DIR/manifest.json            what it is: plant, config, versions, counts, content hash, chunks
     DIR/chunks/<key>.parquet     one chunk per unit of work (e.g. 50 episodes), written atomically
+    DIR/.lock                    the advisory lock a writer holds (``fcntl.flock``)
 
 Each row is one labelled state: the state columns, the control columns, and provenance
 (``episode``, ``step``, ``source``, ``iteration``, ``solver_status``, ``solver_iterations``,
 ``solve_time_s``, ``seed``, plus ``solver`` and ``cost``).  A chunk is written to a temporary file
 and renamed into place, then the manifest is rewritten the same way, so a killed job leaves only
-complete chunks; :meth:`Dataset.open` adopts any complete chunk the manifest missed.  A job that
-resumes skips the chunks that exist (:meth:`Dataset.has_chunk`), so nothing is lost or duplicated.
-Appending (DAgger) is writing more chunks.
+complete chunks.
+
+Writers and readers:
+
+* :meth:`Dataset.create` opens a folder for writing.  It takes the folder's lock (a second writer
+  is refused at once, with a line naming the folder), removes stale ``*.tmp`` files, checks the
+  plant and configuration, verifies every chunk in full (SHA-256 of the file) and drops a chunk
+  that is missing or altered from the manifest and the folder, so that the job that resumes
+  collects it again.  It adopts a complete chunk the manifest missed (a kill between the chunk and
+  the manifest) only if the chunk's provenance digest (plant, configuration -- seed included --
+  recorded in its Parquet metadata) is the manifest's; a chunk of another data set in the folder
+  is refused, with what to do.
+* :meth:`Dataset.open` opens for reading only: it never writes (it works on a read-only folder),
+  adopts nothing, and checks each chunk's size on open; :meth:`Dataset.table` checks each chunk's
+  SHA-256 as it reads it, and :meth:`Dataset.verify` checks them all before training.
 
 Rows are read in chunk-key order, so the same chunks give the same table whatever order they
-were written in.  The content hash covers every column except ``solve_time_s`` (wall-clock
-timing, which differs between runs); equal hashes mean equal data.
+were written in.  The content hash is a hash of the rows -- every column except ``solve_time_s``
+(wall-clock timing, which differs between runs) -- that does not depend on how they are split
+into chunks or in what order the chunks were written (see :func:`table_hash`); equal hashes mean
+equal rows.
 """
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import hashlib
 import json
+import logging
 import os
 import platform
 import tempfile
-from dataclasses import dataclass
+import threading
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -36,7 +55,10 @@ import pyarrow.parquet as pq
 from ampc.errors import DataError
 from ampc.plants import Plant
 
-FORMAT = "ampc-dataset/1"
+log = logging.getLogger(__name__)
+
+FORMAT = "ampc-dataset/2"
+OLD_FORMATS = ("ampc-dataset/1",)
 SOURCES = ("mpc_rollout", "perturbed", "dagger", "falsifier", "label")
 PROVENANCE: dict[str, pa.DataType] = {
     "episode": pa.int64(),
@@ -51,6 +73,10 @@ PROVENANCE: dict[str, pa.DataType] = {
     "cost": pa.float64(),
 }
 UNHASHED = ("solve_time_s",)
+PROVENANCE_KEY = b"ampc.provenance"
+"""The Parquet metadata key of a chunk's provenance digest (see :func:`provenance_digest`)."""
+
+_MOD = 1 << 256
 
 
 def schema_for(plant: Plant) -> pa.Schema:
@@ -86,19 +112,62 @@ def labelled_table(
     return pa.table(cols, schema=schema_for(plant))
 
 
-def table_hash(table: pa.Table) -> str:
-    """SHA-256 of a table's content, column by column, ignoring ``solve_time_s``."""
-    h = hashlib.sha256()
-    for name in table.column_names:
-        if name in UNHASHED:
-            continue
+# ---------------------------------------------------------------------- content hash
+def _hashed_columns(table: pa.Table) -> list[str]:
+    return [n for n in table.column_names if n not in UNHASHED]
+
+
+def _row_records(table: pa.Table, names: Sequence[str]) -> np.ndarray:
+    """One fixed-width byte record per row (``(n, width)`` uint8) of the columns ``names``."""
+    n = table.num_rows
+    parts = []
+    for name in names:
         col = table.column(name).combine_chunks()
-        h.update(name.encode())
-        if pa.types.is_string(col.type):
-            h.update("\x1f".join(col.to_pylist()).encode())
+        if pa.types.is_string(col.type) or pa.types.is_large_string(col.type):
+            values = col.to_pylist()
+            codes = {v: hashlib.sha256(b"s" + str(v).encode()).digest()[:16] for v in set(values)}
+            parts.append(np.frombuffer(b"".join(codes[v] for v in values), dtype=np.uint8).reshape(n, 16))
         else:
-            h.update(np.ascontiguousarray(col.to_numpy(zero_copy_only=False)).tobytes())
+            arr = np.asarray(col.to_numpy(zero_copy_only=False))
+            arr = arr.astype(np.float64 if arr.dtype.kind == "f" else np.int64)
+            parts.append(np.ascontiguousarray(arr).view(np.uint8).reshape(n, 8))
+    return np.ascontiguousarray(np.concatenate(parts, axis=1)) if parts else np.empty((n, 0), np.uint8)
+
+
+def rows_digest(table: pa.Table) -> int:
+    """The sum (mod 2**256) of a BLAKE2b digest of each row: a hash of the multiset of rows.
+
+    Splitting rows into chunks and adding the chunks' digests gives the digest of all rows, so a
+    data set's hash does not depend on its chunking.  Duplicated rows count twice.
+    """
+    records = _row_records(table, _hashed_columns(table))
+    width = records.shape[1]
+    view = memoryview(records.tobytes())
+    total = 0
+    for i in range(records.shape[0]):
+        total += int.from_bytes(hashlib.blake2b(view[i * width:(i + 1) * width], digest_size=32).digest(), "little")
+    return total % _MOD
+
+
+def _finish_hash(columns: Sequence[str], digest: int) -> str:
+    h = hashlib.sha256(b"ampc-rows/1\x1f" + "\x1f".join(columns).encode() + b"\x1e")
+    h.update(digest.to_bytes(32, "little"))
     return h.hexdigest()
+
+
+def table_hash(table: pa.Table) -> str:
+    """SHA-256 content hash of a table's rows, ignoring ``solve_time_s``.
+
+    It depends on the rows and the column names only, not on the rows' order or on how they were
+    split into chunks: a data set's :attr:`Dataset.content_hash` is the ``table_hash`` of its table.
+    """
+    return _finish_hash(_hashed_columns(table), rows_digest(table))
+
+
+def provenance_digest(plant_description: dict, config: object) -> str:
+    """The digest that ties a chunk to its data set: plant, configuration (seed included), format."""
+    text = json.dumps({"format": FORMAT, "plant": plant_description, "config": config}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def versions() -> dict[str, str]:
@@ -113,19 +182,66 @@ def versions() -> dict[str, str]:
     }
 
 
+# ---------------------------------------------------------------------- writing files
+_UMASK_GUARD = threading.Lock()
+
+
+def file_mode() -> int:
+    """The mode a new file gets under the process's umask (``0o666 & ~umask``)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return 0o666 & ~int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    with _UMASK_GUARD:
+        mask = os.umask(0o22)
+        os.umask(mask)
+    return 0o666 & ~mask
+
+
+def write_error(path: Path, exc: OSError) -> DataError:
+    """A one-line :class:`DataError` for a failed write of ``path``, saying what to do."""
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        hint = "free some disk space and rerun the same command (finished work is kept)"
+    elif exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        hint = "the folder is not writable: make it writable or choose another --out"
+    elif exc.errno in (errno.ENOTDIR, errno.EEXIST):
+        hint = "a part of the path is a file, not a folder: choose another --out"
+    elif exc.errno == errno.EISDIR:
+        hint = "it is a folder: choose a file name"
+    else:
+        hint = "choose another --out"
+    return DataError(f"cannot write {path}: {reason}; {hint}")
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename.
+
+    The file gets the umask's mode (as any other new file), not the temporary file's 0600.  A
+    failure to write (no such folder possible, not writable, disk full) raises a one-line
+    :class:`DataError` and leaves no temporary file behind.
+    """
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise write_error(path, exc) from None
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, file_mode())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise write_error(path, exc) from None
         raise
 
 
@@ -133,136 +249,387 @@ def atomic_write_text(path: Path, text: str) -> None:
     atomic_write_bytes(path, text.encode())
 
 
-@dataclass
+# ---------------------------------------------------------------------- the writers' lock
+_LOCKS: dict[str, list] = {}  # real path -> [fd, holders, pid]
+_LOCKS_GUARD = threading.Lock()
+
+
+def _acquire_lock(path: Path) -> str:
+    """Take ``path/.lock`` (exclusive, not waiting); several holders in one process share it."""
+    key = os.path.realpath(path)
+    with _LOCKS_GUARD:
+        held = _LOCKS.get(key)
+        if held is not None and held[2] == os.getpid():
+            held[1] += 1
+            return key
+        lock = path / ".lock"
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, file_mode())
+        except OSError as exc:
+            raise DataError(f"cannot write to {path} ({exc.strerror or exc}): writing or resuming a data set "
+                            "needs a writable folder; make it writable, or choose another --out") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            os.close(fd)
+            if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                raise DataError(f"{path} is being written by another ampc process (it holds {lock}); "
+                                "wait for it to finish, or choose another --out") from None
+            raise DataError(f"cannot lock {lock} ({exc.strerror or exc}); choose another --out") from None
+        _LOCKS[key] = [fd, 1, os.getpid()]
+        return key
+
+
+def _release_lock(key: str) -> None:
+    with _LOCKS_GUARD:
+        held = _LOCKS.get(key)
+        if held is None or held[2] != os.getpid():
+            return
+        held[1] -= 1
+        if held[1] <= 0:
+            del _LOCKS[key]
+            try:
+                fcntl.flock(held[0], fcntl.LOCK_UN)
+            finally:
+                os.close(held[0])
+
+
+# ---------------------------------------------------------------------- the manifest
+def _damaged(mf: Path, reason: str) -> DataError:
+    return DataError(f"{mf} is damaged ({reason}); move {mf.parent} away (or delete it) and rerun the "
+                     "command that made it to collect the data set again")
+
+
+_CHUNK_FIELDS = {"rows": int, "failed": int, "rows_digest": str, "bytes": int, "sha256": str}
+
+
+def _read_manifest(path: Path) -> dict:
+    """The manifest of the data set at ``path``, checked for shape; one-line errors otherwise."""
+    mf = path / "manifest.json"
+    if not mf.is_file():
+        if path.exists() and not path.is_dir():
+            raise DataError(f"{path} is a file, not an ampc data set folder")
+        raise DataError(f"{path} is not an ampc data set (no manifest.json); run `ampc collect` first")
+    try:
+        raw = mf.read_bytes()
+    except OSError as exc:
+        raise DataError(f"cannot read {mf} ({exc.strerror or exc}); check the folder's permissions") from None
+    try:
+        manifest = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise _damaged(mf, "not JSON text") from None
+    if not isinstance(manifest, dict):
+        raise _damaged(mf, f"a JSON {type(manifest).__name__}, not an object")
+    fmt = manifest.get("format")
+    if fmt in OLD_FORMATS:
+        raise DataError(f"{path} was written by an older ampc (format {fmt}, without chunk checksums); "
+                        "collect it again into a new folder")
+    if fmt != FORMAT:
+        if "format" not in manifest:
+            raise _damaged(mf, "no 'format'")
+        raise DataError(f"{mf} has format {fmt!r}, expected {FORMAT!r}: it was written by another ampc version")
+    for key, kind in (("plant", dict), ("config", (dict, list, str, int, float, bool, type(None))),
+                      ("schema", list), ("chunks", dict), ("provenance", str)):
+        if key not in manifest:
+            raise _damaged(mf, f"no {key!r}")
+        if not isinstance(manifest[key], kind):
+            raise _damaged(mf, f"{key!r} is a JSON {type(manifest[key]).__name__}")
+    plant = manifest["plant"]
+    for part in ("states", "controls"):
+        if not isinstance(plant.get(part), list) or not all(isinstance(s, dict) and isinstance(s.get("name"), str)
+                                                          for s in plant[part]):
+            raise _damaged(mf, f"'plant' has no list of {part}")
+    if not all(isinstance(n, str) for n in manifest["schema"]):
+        raise _damaged(mf, "'schema' is not a list of column names")
+    for name, entry in manifest["chunks"].items():
+        if not isinstance(entry, dict) or any(not isinstance(entry.get(f), t) or isinstance(entry.get(f), bool)
+                                              for f, t in _CHUNK_FIELDS.items()):
+            raise _damaged(mf, f"the entry of chunk {name!r} lacks {', '.join(_CHUNK_FIELDS)}")
+        if not _valid_key(name):
+            raise _damaged(mf, f"chunk name {name!r} is not a chunk key")
+    return manifest
+
+
+def _valid_key(key: str) -> bool:
+    return bool(key) and key.replace("-", "").replace("_", "").isalnum() and key.isascii()
+
+
+def _first_difference(old: object, new: object, where: str = "") -> tuple[str, object, object] | None:
+    """The first key (dotted) at which two JSON values differ, with both values."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        for key in [*old, *(k for k in new if k not in old)]:
+            sub = f"{where}.{key}" if where else str(key)
+            if key not in old:
+                return sub, "(not set)", new[key]
+            if key not in new:
+                return sub, old[key], "(not set)"
+            found = _first_difference(old[key], new[key], sub)
+            if found:
+                return found
+        return None
+    return None if old == new else (where or "(the whole configuration)", old, new)
+
+
+def _short(value: object) -> str:
+    text = value if isinstance(value, str) and value == "(not set)" else json.dumps(value, default=str)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+# ---------------------------------------------------------------------- the data set
+@dataclass(eq=False)
 class Dataset:
-    """A data set directory; create with :meth:`create`, open with :meth:`open`."""
+    """A data set directory; create (for writing) with :meth:`create`, read with :meth:`open`.
+
+    :param path: the data set's folder.
+    :param manifest: its manifest (plant, config, versions, schema, chunks, counts, content hash).
+    :param writable: whether this object may write (made by :meth:`create`, holding the lock).
+    :param dropped: chunks a writer found missing or altered and removed, to be collected again,
+        as ``(key, reason)``.
+    """
 
     path: Path
     manifest: dict
+    writable: bool = False
+    dropped: list[tuple[str, str]] = field(default_factory=list)
+    _lock: str | None = field(default=None, repr=False)
 
     # ------------------------------------------------------------------ opening
     @classmethod
     def create(cls, path: str | Path, plant: Plant, *, config: dict | None = None) -> "Dataset":
-        """Open ``path`` for writing, creating it if needed.
+        """Open ``path`` for writing, creating it if needed; the caller holds the folder's lock.
 
         An existing data set is reopened (to resume or append) if it is of the same plant;
-        ``config`` must then equal the recorded one, else :class:`DataError` says so.
+        ``config`` must then equal the recorded one, else :class:`DataError` names the first key
+        that differs.  A second writer of the same folder (another process) is refused at once.
+        Each chunk is verified in full; a missing or altered one is removed (see :attr:`dropped`)
+        so that the job that resumes collects it again.  Call :meth:`close` (or use ``with``) to
+        release the lock early; it is released when the object is garbage collected otherwise.
         """
         path = Path(path)
-        if (path / "manifest.json").exists():
-            ds = cls.open(path)
-            if ds.manifest["plant"]["name"] != plant.name or ds.manifest["plant"] != plant.describe():
-                raise DataError(f"{path} holds a data set of another plant; choose another --out")
-            if config is not None and ds.manifest.get("config") != _jsonable(config):
-                raise DataError(
-                    f"{path} holds a data set made with another configuration; "
-                    "rerun with the same options to resume, or choose another --out"
-                )
-            return ds
         if path.exists() and not path.is_dir():
             raise DataError(f"{path} exists and is not a directory; choose another --out")
         try:
             (path / "chunks").mkdir(parents=True, exist_ok=True)
-            probe = path / ".write-test"
-            probe.write_text("")
-            probe.unlink()
         except OSError as exc:
-            raise DataError(f"cannot write to {path}: {exc.strerror or exc}; choose a writable --out") from None
-        manifest = {
-            "format": FORMAT, "plant": plant.describe(), "config": _jsonable(config or {}),
-            "versions": versions(), "schema": [f.name for f in schema_for(plant)], "chunks": {},
-        }
-        ds = cls(path=path, manifest=manifest)
-        ds._write_manifest()
-        return ds
+            raise write_error(path, exc) from None
+        lock = _acquire_lock(path)
+        try:
+            _probe_writable(path)
+            _remove_stale_temporaries(path)
+            if (path / "manifest.json").exists():
+                ds = cls(path=path, manifest=_read_manifest(path), writable=True, _lock=lock)
+                ds._check_same(plant, config)
+                ds._repair()
+                return ds
+            manifest = {
+                "format": FORMAT, "plant": plant.describe(), "config": _jsonable(config or {}),
+                "versions": versions(), "schema": [f.name for f in schema_for(plant)], "chunks": {},
+            }
+            manifest["provenance"] = provenance_digest(manifest["plant"], manifest["config"])
+            ds = cls(path=path, manifest=manifest, writable=True, _lock=lock)
+            ds._write_manifest()
+            return ds
+        except BaseException:
+            _release_lock(lock)
+            raise
 
     @classmethod
     def open(cls, path: str | Path) -> "Dataset":
-        """Open an existing data set; adopts complete chunks the manifest does not list yet."""
+        """Open an existing data set for reading; writes nothing, so works on a read-only folder.
+
+        Each chunk's file must exist with the size recorded at write (a cheap check); its SHA-256
+        is checked when it is read (:meth:`table`) and by :meth:`verify`.
+        """
         path = Path(path)
-        mf = path / "manifest.json"
-        if not mf.exists():
-            raise DataError(f"{path} is not an ampc data set (no manifest.json); run `ampc collect` first")
-        try:
-            manifest = json.loads(mf.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise DataError(f"{mf} is unreadable ({exc}); the data set is damaged") from None
-        if manifest.get("format") != FORMAT:
-            raise DataError(f"{mf} has format {manifest.get('format')!r}, expected {FORMAT!r}")
-        ds = cls(path=path, manifest=manifest)
-        ds._adopt_orphans()
+        ds = cls(path=path, manifest=_read_manifest(path))
+        for key in ds.manifest["chunks"]:
+            problem = ds._size_problem(key)
+            if problem:
+                raise ds._damaged_chunk(key, problem)
         return ds
 
-    def _adopt_orphans(self) -> None:
+    def close(self) -> None:
+        """Release the writer's lock (nothing to do for a reader); the object can no longer write."""
+        if self._lock is not None:
+            lock, self._lock = self._lock, None
+            self.writable = False
+            _release_lock(lock)
+
+    def __enter__(self) -> "Dataset":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def _check_same(self, plant: Plant, config: dict | None) -> None:
+        recorded = self.manifest["plant"]
+        if recorded.get("name") != plant.name or recorded != _jsonable(plant.describe()):
+            found = _first_difference(recorded, _jsonable(plant.describe()))
+            what = f" ({found[0]} was {_short(found[1])}, now {_short(found[2])})" if found else ""
+            raise DataError(f"{self.path} holds a data set of another plant{what}; choose another --out")
+        if config is not None and self.manifest["config"] != _jsonable(config):
+            key, old, new = _first_difference(self.manifest["config"], _jsonable(config)) or ("?", None, None)
+            raise DataError(
+                f"{self.path} holds a data set made with another configuration ({key} was {_short(old)}, "
+                f"now {_short(new)}); rerun with the same options to resume, or choose another --out"
+            )
+
+    def _repair(self) -> None:
+        """Verify every chunk (dropping a bad one) and adopt the complete chunks of this data set."""
         changed = False
+        for key in list(self.manifest["chunks"]):
+            problem = self._size_problem(key) or self._hash_problem(key)
+            if problem:
+                file = self._file(key)
+                if file.exists():
+                    file.unlink()
+                del self.manifest["chunks"][key]
+                self.dropped.append((key, problem))
+                log.warning("ampc: chunk %s of %s %s; removed, to be collected again", key, self.path, problem)
+                changed = True
+        foreign = []
         for file in sorted((self.path / "chunks").glob("*.parquet")):
             key = file.stem
             if key in self.manifest["chunks"]:
                 continue
-            try:
-                table = pq.read_table(file)
-            except Exception:
-                file.unlink()  # a chunk that cannot be read was never complete
+            entry = self._adoptable(file) if _valid_key(key) else None
+            if entry is None:
+                foreign.append(file.name)
                 continue
-            self.manifest["chunks"][key] = self._chunk_entry(table, extra={})
+            self.manifest["chunks"][key] = entry
             changed = True
+        if foreign:
+            raise DataError(
+                f"{self.path / 'chunks'} holds {len(foreign)} chunk file(s) that are not part of this data set "
+                f"(another plant, configuration or seed, or unreadable; first: {foreign[0]}); move them out of "
+                "that folder and rerun"
+            )
         if changed:
             self._write_manifest()
+
+    def _adoptable(self, file: Path) -> dict | None:
+        """The manifest entry of an orphan chunk if it belongs to this data set, else ``None``."""
+        try:
+            data = file.read_bytes()
+            table = pq.read_table(pa.BufferReader(data))
+        except Exception:
+            return None
+        meta = table.schema.metadata or {}
+        if meta.get(PROVENANCE_KEY, b"").decode(errors="replace") != self.manifest["provenance"]:
+            return None
+        if table.column_names != self.manifest["schema"]:
+            return None
+        return self._chunk_entry(table, data, extra={})
+
+    # ------------------------------------------------------------------ verifying
+    def _file(self, key: str) -> Path:
+        return self.path / "chunks" / f"{key}.parquet"
+
+    def _size_problem(self, key: str) -> str | None:
+        try:
+            size = self._file(key).stat().st_size
+        except FileNotFoundError:
+            return "is missing"
+        except OSError as exc:
+            return f"cannot be read ({exc.strerror or exc})"
+        expected = self.manifest["chunks"][key]["bytes"]
+        return None if size == expected else f"has {size} bytes, not the {expected} written (truncated or replaced)"
+
+    def _hash_problem(self, key: str, data: bytes | None = None) -> str | None:
+        try:
+            data = self._file(key).read_bytes() if data is None else data
+        except OSError as exc:
+            return f"cannot be read ({exc.strerror or exc})"
+        if hashlib.sha256(data).hexdigest() != self.manifest["chunks"][key]["sha256"]:
+            return "is not the file that was written (its SHA-256 differs: altered or replaced)"
+        return None
+
+    def _damaged_chunk(self, key: str, problem: str) -> DataError:
+        return DataError(f"chunk {self._file(key)} {problem}; rerun the command that wrote {self.path} with the "
+                         "same options to collect it again (it verifies every chunk and replaces a bad one)")
+
+    def verify(self) -> None:
+        """Check every chunk in full (size and SHA-256 of the file) before training on the data.
+
+        Raises :class:`DataError`, one line naming the first bad chunk and what to do.
+        """
+        for key in self.manifest["chunks"]:
+            problem = self._size_problem(key) or self._hash_problem(key)
+            if problem:
+                raise self._damaged_chunk(key, problem)
 
     # ------------------------------------------------------------------ writing
     def has_chunk(self, key: str) -> bool:
         return key in self.manifest["chunks"]
 
+    def _check_writable(self) -> None:
+        if not self.writable:
+            raise DataError(f"{self.path} was opened for reading; open it with Dataset.create to write")
+
     def write_chunk(self, key: str, table: pa.Table, *, extra: dict | None = None) -> None:
-        """Write one chunk atomically and record it in the manifest."""
-        if not key.replace("-", "").replace("_", "").isalnum():
+        """Write one chunk atomically and record it (size, SHA-256, row digest) in the manifest."""
+        self._check_writable()
+        if not _valid_key(key):
             raise ValueError(f"chunk key {key!r} must be alphanumeric with - or _")
         expected = self.manifest["schema"]
         if table.column_names != expected:
             raise DataError(f"chunk {key} has columns {table.column_names}, expected {expected}")
+        meta = dict(table.schema.metadata or {})
+        meta[PROVENANCE_KEY] = self.manifest["provenance"].encode()
         sink = pa.BufferOutputStream()
-        pq.write_table(table, sink, compression="zstd")
-        atomic_write_bytes(self.path / "chunks" / f"{key}.parquet", sink.getvalue().to_pybytes())
-        self.manifest["chunks"][key] = self._chunk_entry(table, extra=extra or {})
+        pq.write_table(table.replace_schema_metadata(meta), sink, compression="zstd")
+        data = sink.getvalue().to_pybytes()
+        atomic_write_bytes(self._file(key), data)
+        self.manifest["chunks"][key] = self._chunk_entry(table, data, extra=extra or {})
         self._write_manifest()
 
-    def _chunk_entry(self, table: pa.Table, extra: dict) -> dict:
+    def _chunk_entry(self, table: pa.Table, data: bytes, extra: dict) -> dict:
         status = table.column("solver_status").to_numpy(zero_copy_only=False)
-        return {"rows": table.num_rows, "failed": int(np.sum(status != "ok")), "hash": table_hash(table), **extra}
+        return {"rows": table.num_rows, "failed": int(np.sum(status != "ok")),
+                "rows_digest": f"{rows_digest(table):064x}", "bytes": len(data),
+                "sha256": hashlib.sha256(data).hexdigest(), **extra}
 
     def _write_manifest(self) -> None:
-        chunks = self.manifest["chunks"]
-        self.manifest["chunks"] = dict(sorted(chunks.items()))
+        chunks = self.manifest["chunks"] = dict(sorted(self.manifest["chunks"].items()))
         self.manifest["counts"] = {
             "rows": int(sum(c["rows"] for c in chunks.values())),
             "failed": int(sum(c["failed"] for c in chunks.values())),
             "chunks": len(chunks),
         }
-        h = hashlib.sha256()
-        for key, c in self.manifest["chunks"].items():
-            h.update(f"{key}:{c['hash']};".encode())
-        self.manifest["content_hash"] = h.hexdigest()
+        self.manifest["content_hash"] = self.content_hash
         atomic_write_text(self.path / "manifest.json", json.dumps(self.manifest, indent=2, sort_keys=False))
 
     def set_info(self, **info: object) -> None:
         """Record extra top-level information in the manifest (e.g. wall time)."""
+        self._check_writable()
         self.manifest.setdefault("info", {}).update(_jsonable(info))
         self._write_manifest()
 
     # ------------------------------------------------------------------ reading
     @property
     def rows(self) -> int:
-        return int(self.manifest.get("counts", {}).get("rows", 0))
+        return int(sum(c["rows"] for c in self.manifest["chunks"].values()))
 
     @property
     def content_hash(self) -> str:
-        return self.manifest["content_hash"]
+        """The :func:`table_hash` of all rows, from the chunks' row digests (no chunk is read)."""
+        total = sum(int(c["rows_digest"], 16) for c in self.manifest["chunks"].values()) % _MOD
+        return _finish_hash([n for n in self.manifest["schema"] if n not in UNHASHED], total)
 
     def chunk_keys(self, prefix: str = "") -> list[str]:
         return [k for k in self.manifest["chunks"] if k.startswith(prefix)]
 
     def table(self, *, keys: Sequence[str] | None = None) -> pa.Table:
-        """All rows (or those of ``keys``) as one Arrow table, in chunk-key order."""
+        """All rows (or those of ``keys``) as one Arrow table, in chunk-key order.
+
+        Each chunk's SHA-256 is checked as it is read; a bad chunk is one :class:`DataError`.
+        """
         keys = list(self.manifest["chunks"]) if keys is None else sorted(keys)
         names = self.manifest["schema"]
         if not keys:
@@ -270,11 +637,21 @@ class Dataset:
                 [pa.field(n, PROVENANCE.get(n, pa.float64())) for n in names]))
         tables = []
         for key in keys:
-            file = self.path / "chunks" / f"{key}.parquet"
+            if key not in self.manifest["chunks"]:
+                raise DataError(f"{self.path} has no chunk {key!r}")
+            problem = self._size_problem(key)
+            data = None
+            if problem is None:
+                data = self._file(key).read_bytes()
+                problem = self._hash_problem(key, data)
+            if problem:
+                raise self._damaged_chunk(key, problem)
             try:
-                tables.append(pq.read_table(file))
+                table = pq.read_table(pa.BufferReader(data))
             except Exception as exc:
-                raise DataError(f"chunk {file} is unreadable ({exc}); delete it and rerun to recollect") from None
+                raise self._damaged_chunk(key, f"is unreadable ({str(exc).splitlines()[0] if str(exc) else exc})") from None
+            meta = {k: v for k, v in (table.schema.metadata or {}).items() if k != PROVENANCE_KEY}
+            tables.append(table.replace_schema_metadata(meta or None))
         return pa.concat_tables(tables)
 
     def arrays(self, *, successful_only: bool = True, keys: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -289,6 +666,29 @@ class Dataset:
     @property
     def control_names(self) -> list[str]:
         return [s["name"] for s in self.manifest["plant"]["controls"]]
+
+
+def _probe_writable(path: Path) -> None:
+    probe = path / ".write-test"
+    try:
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise DataError(f"cannot write to {path} ({exc.strerror or exc}): writing or resuming a data set "
+                        "needs a writable folder; make it writable, or choose another --out") from None
+
+
+def _remove_stale_temporaries(path: Path) -> None:
+    """Temporary files of a writer that was killed (the caller holds the lock: none is live)."""
+    for tmp in [*path.glob(".manifest.json.*.tmp"), *(path / "chunks").glob("*.tmp")]:
+        if tmp.is_file():
+            try:
+                tmp.unlink()
+            except FileNotFoundError:
+                pass
+            except OSError as exc:
+                raise write_error(tmp, exc) from None
 
 
 def table_arrays(

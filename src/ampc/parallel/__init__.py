@@ -4,6 +4,13 @@ Work is a list of tasks, each a picklable argument to a module-level function.  
 back *as they finish* together with the task's index, so a caller can write each one to disk at
 once: a killed run loses only the tasks in flight.  Workers build their teacher once and reuse
 it (see :func:`cached_teacher`).
+
+Faults of the local pool (:class:`LocalExecutor`): its workers end with the main process, even
+one killed with ``kill -9`` (Linux's parent-death signal, and a thread that watches the parent in
+every worker); they ignore Ctrl-C (SIGINT to the process group), so only the main process raises
+:class:`KeyboardInterrupt`, and the pool is then stopped at once, without tracebacks.  Tasks lost
+with a worker that died are run again once in a fresh pool; a second loss is one
+:class:`~ampc.errors.AmpcError` line.
 """
 
 from __future__ import annotations
@@ -11,9 +18,16 @@ from __future__ import annotations
 import itertools
 import multiprocessing as mp
 import os
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Iterable, Iterator, Protocol
 
+from ampc.errors import AmpcError
 from ampc.plants import Plant
 from ampc.teacher import MPCConfig, MPCTeacher
 
@@ -89,28 +103,147 @@ class SerialExecutor(_Closing):
         pass
 
 
+PARENT_POLL_S = 0.5
+"""How often a pool worker checks that the process that started it is alive."""
+
+
+def _die_with_parent(parent: int, pdeathsig: bool) -> None:
+    """End this worker when ``parent`` ends (at once on Linux; else within :data:`PARENT_POLL_S`)."""
+    if pdeathsig and sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            PR_SET_PDEATHSIG = 1
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent:  # the parent died before the signal was asked for
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(PARENT_POLL_S)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="ampc-parent-watch", daemon=True).start()
+
+
+def _pool_worker_init(parent: int, pdeathsig: bool) -> None:
+    """Initializer of a local pool worker: one thread of BLAS, no Ctrl-C, dies with its parent."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _single_thread()
+    _die_with_parent(parent, pdeathsig)
+
+
 class LocalExecutor(_Closing):
     """A pool of ``workers`` processes on this machine (the default backend).
 
+    Workers end with this process (also when it is killed), and ignore Ctrl-C: an interrupt
+    raises :class:`KeyboardInterrupt` here only, and the pool is stopped at once.  Tasks lost
+    with a worker that died (killed, out of memory) run again in a fresh pool, ``retries`` times;
+    then :meth:`run` raises one :class:`~ampc.errors.AmpcError` line.
+
     :param workers: number of processes; each solves one task at a time on one core.
     :param max_in_flight: tasks submitted ahead of the results (default ``2 * workers``).
+    :param retries: how many times a task lost with a dead worker is run again.
     """
 
-    def __init__(self, workers: int, *, max_in_flight: int | None = None) -> None:
+    def __init__(self, workers: int, *, max_in_flight: int | None = None, retries: int = 1) -> None:
         self.workers = workers
         self.max_in_flight = max_in_flight or 2 * workers
-        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
-        self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_single_thread)
+        self.retries = retries
+        self._ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
+        self._pool: ProcessPoolExecutor | None = None
+        self._pending: dict[Future, tuple[int, Any]] = {}
+
+    def _start_pool(self) -> ProcessPoolExecutor:
+        # the parent-death signal follows the thread that forks the workers (the one that submits,
+        # for a fork pool): ask for it only from the main thread, whose end is the process's end
+        pdeathsig = threading.current_thread() is threading.main_thread()
+        self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=self._ctx,
+                                         initializer=_pool_worker_init, initargs=(os.getpid(), pdeathsig))
+        return self._pool
 
     def run(self, fn: Callable[[Any], Any], tasks: Iterable[Any]) -> Iterator[tuple[int, Any]]:
-        yield from run_bounded(
-            tasks, submit=lambda task: self._pool.submit(fn, task),
-            wait_any=lambda handles: wait(handles, return_when=FIRST_COMPLETED)[0],
-            result=lambda fut, i: fut.result(), max_in_flight=self.max_in_flight, pending={},
-        )
+        it = enumerate(tasks)
+        again: deque[tuple[int, Any]] = deque()
+        lost_count: dict[int, int] = {}
+        pending = self._pending = {}
+        pool = self._pool or self._start_pool()
+
+        def fill() -> None:
+            nonlocal pool
+            while len(pending) < self.max_in_flight:
+                item = again.popleft() if again else next(it, None)
+                if item is None:
+                    return
+                try:
+                    pending[pool.submit(fn, item[1])] = item
+                except BrokenProcessPool:  # a worker died after its task was done
+                    again.appendleft(item)
+                    if pending:
+                        return  # those tasks come back lost, and a fresh pool takes over then
+                    self._stop(pool)
+                    pool = self._start_pool()
+
+        try:
+            fill()
+            while pending:
+                done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
+                lost: list[tuple[int, Any]] = []
+                for fut in sorted(done, key=lambda f: pending[f][0]):
+                    item = pending.pop(fut)
+                    try:
+                        value = fut.result()
+                    except BrokenProcessPool:
+                        lost.append(item)
+                        continue
+                    yield item[0], value
+                if lost:  # a worker died: the pool is broken, and every task in it is lost
+                    for fut, item in sorted(pending.items(), key=lambda kv: kv[1][0]):
+                        exc = fut.exception() if fut.done() and not fut.cancelled() else BrokenProcessPool()
+                        if exc is None:
+                            yield item[0], fut.result()
+                        elif isinstance(exc, BrokenProcessPool):
+                            lost.append(item)
+                        else:
+                            raise exc
+                    pending.clear()
+                    for i, _task in lost:
+                        lost_count[i] = lost_count.get(i, 0) + 1
+                        if lost_count[i] > self.retries:
+                            raise AmpcError(
+                                f"a pool worker died {lost_count[i]} times while running work item {i} (was it "
+                                "killed, or out of memory?); finished chunks are saved: rerun the same command "
+                                "to resume, or use --workers 1 to see an error of the work itself"
+                            ) from None
+                    self._stop(pool)
+                    pool = self._start_pool()
+                    again.extendleft(sorted(lost, reverse=True))
+                fill()
+        except BaseException:  # an interrupt, an error of the work, or the caller stopped early
+            if self._pool is pool:
+                self._stop(pool, kill=True)
+            raise
+
+    def _stop(self, pool: ProcessPoolExecutor, *, kill: bool = False) -> None:
+        """Shut ``pool`` down; ``kill``: end its workers first rather than wait for their tasks."""
+        if kill:
+            for process in list((getattr(pool, "_processes", None) or {}).values()):
+                try:
+                    process.kill()
+                except (OSError, AttributeError, ValueError):
+                    pass
+        pool.shutdown(wait=True, cancel_futures=True)
+        if self._pool is pool:
+            self._pool = None
 
     def close(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        """Stop the pool: at once if tasks are still running (an interrupted run), else cleanly."""
+        if self._pool is not None:
+            self._stop(self._pool, kill=any(not f.done() for f in self._pending))
+        self._pending = {}
 
 
 def make_executor(workers: int | None = None, backend: str = "local", address: str | None = None) -> Executor:
@@ -119,8 +252,6 @@ def make_executor(workers: int | None = None, backend: str = "local", address: s
     ``workers=None`` uses every core.  ``backend='ray'`` connects to a Ray cluster at ``address``
     (or starts a local one) -- see :mod:`ampc.parallel.ray_backend`.
     """
-    from ampc.errors import AmpcError
-
     if workers is not None and workers < 1:
         raise AmpcError(f"--workers must be at least 1, got {workers}")
     if backend == "local":
