@@ -10,6 +10,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -281,7 +282,7 @@ def test_content_hash_does_not_depend_on_the_chunking(tmp_path, bicycle):
     # solve times differ between runs; they are not hashed, but everything else is
     table = one.table()
     other = table.set_column(table.column_names.index("solve_time_s"), "solve_time_s",
-                             table.column("solve_time_s").to_numpy()[::-1].copy().reshape(-1))
+                             pa.array(table.column("solve_time_s").to_numpy()[::-1].copy()))
     assert table_hash(other) == one.content_hash
     altered = _episodes(bicycle, 0, 4, offset=1e-9)
     assert table_hash(altered) != one.content_hash

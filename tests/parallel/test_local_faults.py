@@ -1,0 +1,151 @@
+"""The local pool under faults (issue 14, section 2): each test fails without its fix."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from ampc.errors import AmpcError
+from ampc.parallel import LocalExecutor
+
+SRC = str(Path(__file__).resolve().parents[2] / "src")
+
+
+def _die_once(args):
+    """Kill this worker the first time task ``i`` runs (a marker file remembers), else square it."""
+    i, folder, victims = args
+    marker = Path(folder) / f"died-{i}"
+    if i in victims and not marker.exists():
+        marker.write_text("")
+        os.kill(os.getpid(), signal.SIGKILL)
+    return i * i
+
+
+def _die_always(args):
+    i, victim = args
+    if i == victim:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return i * i
+
+
+def _fail(i):
+    if i == 2:
+        raise AmpcError("the work itself failed")
+    return i
+
+
+def test_killed_worker_is_retried_in_a_fresh_pool(tmp_path):
+    with LocalExecutor(2) as ex:
+        results = dict(ex.run(_die_once, [(i, str(tmp_path), {3, 6}) for i in range(8)]))
+    assert results == {i: i * i for i in range(8)}
+
+
+def test_worker_killed_again_is_one_line(tmp_path):
+    with LocalExecutor(2) as ex:
+        with pytest.raises(AmpcError, match="worker died 2 times") as exc:
+            dict(ex.run(_die_always, [(i, 3) for i in range(6)]))
+    assert "\n" not in str(exc.value) and "rerun the same command" in str(exc.value)
+    assert exc.value.__cause__ is None and exc.value.__suppress_context__
+
+
+def test_an_error_of_the_work_is_not_retried():
+    with LocalExecutor(2) as ex:
+        with pytest.raises(AmpcError, match="the work itself failed"):
+            dict(ex.run(_fail, range(6)))
+
+
+SCRIPT = """
+import os, sys, time
+sys.path.insert(0, {src!r})
+from ampc.parallel import LocalExecutor
+
+def work(i):
+    print("worker", os.getpid(), flush=True)
+    time.sleep({sleep})
+    return i
+
+if __name__ == "__main__":
+    ex = LocalExecutor(2)
+    try:
+        for i, _ in ex.run(work, range(4)):
+            print("done", i, flush=True)
+        print("finished", flush=True)
+        time.sleep(600)
+    except KeyboardInterrupt:
+        print("interrupted: finished chunks are saved; rerun", flush=True)
+        sys.exit(130)
+    finally:
+        ex.close()
+"""
+
+
+def _start(tmp_path, sleep: float) -> tuple[subprocess.Popen, list[int]]:
+    script = tmp_path / "pool.py"
+    script.write_text(textwrap.dedent(SCRIPT.format(src=SRC, sleep=sleep)))
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    workers: set[int] = set()
+    wanted = "finished" if sleep < 1 else None
+    while True:
+        line = proc.stdout.readline()
+        assert line, f"the script ended early: {proc.stderr.read()}"
+        if line.startswith("worker"):
+            workers.add(int(line.split()[1]))
+        if (wanted and line.startswith(wanted)) or (not wanted and len(workers) == 2):
+            return proc, sorted(workers)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return "\nState:\tZ" not in f.read()  # a zombie has ended
+    except FileNotFoundError:
+        return False
+
+
+def _gone(pids, within: float = 10.0) -> bool:
+    deadline = time.time() + within
+    while time.time() < deadline:
+        if not any(_alive(p) for p in pids):
+            return True
+        time.sleep(0.1)
+    return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_workers_end_with_a_killed_main_process(tmp_path, sig):
+    proc, workers = _start(tmp_path, sleep=0.01)  # the workers wait for work, blocked on a pipe
+    try:
+        os.kill(proc.pid, sig)
+        proc.wait(timeout=30)
+        assert _gone(workers), "pool workers outlived the main process"
+    finally:
+        for pid in workers:
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_ctrl_c_of_the_process_group_is_quiet_and_prompt(tmp_path):
+    proc, workers = _start(tmp_path, sleep=300)  # both workers busy for minutes
+    try:
+        t0 = time.time()
+        os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does
+        out, err = proc.communicate(timeout=60)
+        assert time.time() - t0 < 30, "the interrupt waited for the running tasks"
+        assert proc.returncode == 130, err
+        assert "finished chunks are saved; rerun" in out
+        assert "Traceback" not in err and "Error" not in err, err
+        assert _gone(workers)
+    finally:
+        for pid in workers:
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
