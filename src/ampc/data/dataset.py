@@ -124,9 +124,11 @@ def _row_records(table: pa.Table, names: Sequence[str]) -> np.ndarray:
     for name in names:
         col = table.column(name).combine_chunks()
         if pa.types.is_string(col.type) or pa.types.is_large_string(col.type):
-            values = col.to_pylist()
-            codes = {v: hashlib.sha256(b"s" + str(v).encode()).digest()[:16] for v in set(values)}
-            parts.append(np.frombuffer(b"".join(codes[v] for v in values), dtype=np.uint8).reshape(n, 16))
+            encoded = col.dictionary_encode()
+            codes = np.frombuffer(b"".join(hashlib.sha256(b"s" + str(v).encode()).digest()[:16]
+                                           for v in encoded.dictionary.to_pylist()) or b"\0" * 16,
+                                  dtype=np.uint8).reshape(-1, 16)
+            parts.append(codes[np.asarray(encoded.indices.to_numpy(zero_copy_only=False), dtype=np.int64)])
         else:
             arr = np.asarray(col.to_numpy(zero_copy_only=False))
             arr = arr.astype(np.float64 if arr.dtype.kind == "f" else np.int64)
@@ -135,18 +137,20 @@ def _row_records(table: pa.Table, names: Sequence[str]) -> np.ndarray:
 
 
 def rows_digest(table: pa.Table) -> int:
-    """The sum (mod 2**256) of a BLAKE2b digest of each row: a hash of the multiset of rows.
+    """The sum (mod 2**256) of a SHA-256 digest of each row: a hash of the multiset of rows.
 
     Splitting rows into chunks and adding the chunks' digests gives the digest of all rows, so a
     data set's hash does not depend on its chunking.  Duplicated rows count twice.
     """
     records = _row_records(table, _hashed_columns(table))
-    width = records.shape[1]
-    view = memoryview(records.tobytes())
-    total = 0
-    for i in range(records.shape[0]):
-        total += int.from_bytes(hashlib.blake2b(view[i * width:(i + 1) * width], digest_size=32).digest(), "little")
-    return total % _MOD
+    n, width = records.shape
+    if n == 0:
+        return 0
+    data = records.tobytes()
+    sha = hashlib.sha256
+    digests = b"".join([sha(data[i:i + width]).digest() for i in range(0, len(data), width)])
+    limbs = np.frombuffer(digests, dtype="<u4").reshape(n, 8).astype(np.uint64).sum(axis=0)  # < 2**64 each
+    return sum(int(v) << (32 * k) for k, v in enumerate(limbs)) % _MOD
 
 
 def _finish_hash(columns: Sequence[str], digest: int) -> str:
