@@ -1,6 +1,7 @@
 """Data sets under faults (issue 14, section 2): each test fails without its fix."""
 
 import errno
+import gc
 import json
 import os
 import subprocess
@@ -197,6 +198,9 @@ def test_second_writer_is_refused_at_once(tmp_path, bicycle):
             "except DataError as e:\n    print(e); sys.exit(3)\n")
     run = lambda: subprocess.run([sys.executable, "-c", code, str(tmp_path / "ds")], capture_output=True,  # noqa: E731
                                  text=True, timeout=120, env={**os.environ, "PYTHONPATH": SRC})
+    with pytest.raises(DataError, match="another configuration"):  # refused: must not release ds's lock
+        Dataset.create(tmp_path / "ds", bicycle, config={"job": "test", "seed": 1})
+    gc.collect()
     second = run()
     assert second.returncode == 3, second.stderr
     assert "being written by another ampc process" in second.stdout and str(tmp_path / "ds") in second.stdout

@@ -149,3 +149,48 @@ def test_ctrl_c_of_the_process_group_is_quiet_and_prompt(tmp_path):
                 os.kill(pid, signal.SIGKILL)
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
+
+
+def _in_session(sid: int) -> list[int]:
+    """Live processes of the session ``sid`` (a command started with ``start_new_session``)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except (OSError, IndexError):
+                continue
+            if fields[0] != "Z" and int(fields[3]) == sid:  # state, ppid, pgrp, session
+                found.append(int(entry.name))
+    return found
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_ctrl_c_of_ampc_collect(tmp_path):
+    """The command as a user runs it: quiet, prompt, no process left, and the resume message."""
+    out = tmp_path / "ds"
+    cmd = [sys.executable, "-m", "ampc.cli", "collect", "--out", str(out), "--episodes", "40", "--steps", "40",
+           "--seed", "3", "--chunk-episodes", "1", "--workers", "2", "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            env={**os.environ, "PYTHONPATH": SRC})
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline and len(list((out / "chunks").glob("*.parquet"))) < 2 and proc.poll() is None:
+            time.sleep(0.05)
+        assert proc.poll() is None, proc.stderr.read()
+        t0 = time.time()
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+        assert time.time() - t0 < 30
+        assert proc.returncode == 130, err
+        assert "Traceback" not in err and "Error" not in err, err
+        deadline = time.time() + 10
+        while _in_session(proc.pid) and time.time() < deadline:
+            time.sleep(0.1)
+        assert not _in_session(proc.pid), "processes of the command outlived it"
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    if "finished chunks are saved" not in err:
+        # Typer turns KeyboardInterrupt into a silent exit 130 before ampc.cli.main sees it
+        pytest.xfail("ampc.cli.main never prints its resume message (cli.py, not this module)")

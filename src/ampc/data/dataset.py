@@ -307,8 +307,13 @@ def _damaged(mf: Path, reason: str) -> DataError:
 _CHUNK_FIELDS = {"rows": int, "failed": int, "rows_digest": str, "bytes": int, "sha256": str}
 
 
-def _read_manifest(path: Path) -> dict:
-    """The manifest of the data set at ``path``, checked for shape; one-line errors otherwise."""
+def read_manifest(path: str | Path) -> dict:
+    """The manifest of the data set at ``path``, checked for shape (nothing is written).
+
+    Raises :class:`DataError`, one line: no data set there, a damaged manifest (not JSON, not an
+    object, keys missing) with what to do, or a format of another ampc version.
+    """
+    path = Path(path)
     mf = path / "manifest.json"
     if not mf.is_file():
         if path.exists() and not path.is_dir():
@@ -400,7 +405,7 @@ class Dataset:
     # ------------------------------------------------------------------ opening
     @classmethod
     def create(cls, path: str | Path, plant: Plant, *, config: dict | None = None) -> "Dataset":
-        """Open ``path`` for writing, creating it if needed; the caller holds the folder's lock.
+        """Open ``path`` for writing, creating it if needed; the object holds the folder's lock.
 
         An existing data set is reopened (to resume or append) if it is of the same plant;
         ``config`` must then equal the recorded one, else :class:`DataError` names the first key
@@ -421,17 +426,18 @@ class Dataset:
             _probe_writable(path)
             _remove_stale_temporaries(path)
             if (path / "manifest.json").exists():
-                ds = cls(path=path, manifest=_read_manifest(path), writable=True, _lock=lock)
+                ds = cls(path=path, manifest=read_manifest(path), writable=True)
                 ds._check_same(plant, config)
                 ds._repair()
-                return ds
-            manifest = {
-                "format": FORMAT, "plant": plant.describe(), "config": _jsonable(config or {}),
-                "versions": versions(), "schema": [f.name for f in schema_for(plant)], "chunks": {},
-            }
-            manifest["provenance"] = provenance_digest(manifest["plant"], manifest["config"])
-            ds = cls(path=path, manifest=manifest, writable=True, _lock=lock)
-            ds._write_manifest()
+            else:
+                manifest = {
+                    "format": FORMAT, "plant": plant.describe(), "config": _jsonable(config or {}),
+                    "versions": versions(), "schema": [f.name for f in schema_for(plant)], "chunks": {},
+                }
+                manifest["provenance"] = provenance_digest(manifest["plant"], manifest["config"])
+                ds = cls(path=path, manifest=manifest, writable=True)
+                ds._write_manifest()
+            ds._lock = lock  # released by close(), or when the object is collected
             return ds
         except BaseException:
             _release_lock(lock)
@@ -445,7 +451,7 @@ class Dataset:
         is checked when it is read (:meth:`table`) and by :meth:`verify`.
         """
         path = Path(path)
-        ds = cls(path=path, manifest=_read_manifest(path))
+        ds = cls(path=path, manifest=read_manifest(path))
         for key in ds.manifest["chunks"]:
             problem = ds._size_problem(key)
             if problem:
@@ -485,19 +491,13 @@ class Dataset:
             )
 
     def _repair(self) -> None:
-        """Verify every chunk (dropping a bad one) and adopt the complete chunks of this data set."""
-        changed = False
-        for key in list(self.manifest["chunks"]):
-            problem = self._size_problem(key) or self._hash_problem(key)
-            if problem:
-                file = self._file(key)
-                if file.exists():
-                    file.unlink()
-                del self.manifest["chunks"][key]
-                self.dropped.append((key, problem))
-                log.warning("ampc: chunk %s of %s %s; removed, to be collected again", key, self.path, problem)
-                changed = True
-        foreign = []
+        """Adopt the complete chunks of this data set the manifest missed, and drop bad chunks.
+
+        A chunk file of another data set in the folder is refused before anything changes.  A
+        chunk of the manifest that is missing, of another size or another SHA-256 is removed from
+        the manifest and the folder (with a warning), so that the job that resumes collects it.
+        """
+        adopted, foreign = {}, []
         for file in sorted((self.path / "chunks").glob("*.parquet")):
             key = file.stem
             if key in self.manifest["chunks"]:
@@ -505,15 +505,27 @@ class Dataset:
             entry = self._adoptable(file) if _valid_key(key) else None
             if entry is None:
                 foreign.append(file.name)
-                continue
-            self.manifest["chunks"][key] = entry
-            changed = True
+            else:
+                adopted[key] = entry
         if foreign:
             raise DataError(
                 f"{self.path / 'chunks'} holds {len(foreign)} chunk file(s) that are not part of this data set "
                 f"(another plant, configuration or seed, or unreadable; first: {foreign[0]}); move them out of "
                 "that folder and rerun"
             )
+        changed = bool(adopted)
+        for key in list(self.manifest["chunks"]):
+            problem = self._size_problem(key) or self._hash_problem(key)
+            if problem is None:
+                continue
+            if problem.startswith("cannot be read"):
+                raise self._damaged_chunk(key, problem)
+            self._file(key).unlink(missing_ok=True)
+            del self.manifest["chunks"][key]
+            self.dropped.append((key, problem))
+            log.warning("ampc: chunk %s of %s %s; removed, to be collected again", key, self.path, problem)
+            changed = True
+        self.manifest["chunks"].update(adopted)
         if changed:
             self._write_manifest()
 
@@ -555,6 +567,8 @@ class Dataset:
         return None
 
     def _damaged_chunk(self, key: str, problem: str) -> DataError:
+        if problem.startswith("cannot be read"):
+            return DataError(f"chunk {self._file(key)} {problem}; check the permissions of {self.path}")
         return DataError(f"chunk {self._file(key)} {problem}; rerun the command that wrote {self.path} with the "
                          "same options to collect it again (it verifies every chunk and replaces a bad one)")
 
