@@ -106,6 +106,8 @@ def write_parquet(table: pa.Table, path: str | Path) -> None:
 def check_writable(path: str | Path) -> None:
     """Fail early, before any work, if ``path`` cannot be created."""
     path = Path(path)
+    if path.is_dir():
+        raise DataError(f"{path} is a folder; --out must name a file (choose another --out)")
     parent = path.parent if str(path.parent) else Path(".")
     try:
         parent.mkdir(parents=True, exist_ok=True)

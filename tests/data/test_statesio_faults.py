@@ -37,3 +37,12 @@ def test_default_plant_only_for_its_own_column_names(tmp_path, bicycle):
     own = tmp_path / "bicycle.csv"
     own.write_text("y,v,theta,gamma\n0.1,1,0,0\n")
     assert read_states(own, bicycle, plant_given=False).shape == (1, 4)
+
+
+def test_output_that_is_a_folder_is_refused_before_any_work(tmp_path):
+    from ampc.statesio import check_writable
+
+    (tmp_path / "out.parquet").mkdir()
+    with pytest.raises(DataError, match="is a folder"):
+        check_writable(tmp_path / "out.parquet")
+    check_writable(tmp_path / "new.parquet")
