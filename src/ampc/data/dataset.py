@@ -385,7 +385,7 @@ def _short(value: object) -> str:
 
 
 # ---------------------------------------------------------------------- the data set
-@dataclass(eq=False)
+@dataclass(eq=False, kw_only=True)
 class Dataset:
     """A data set directory; create (for writing) with :meth:`create`, read with :meth:`open`.
 
@@ -394,6 +394,7 @@ class Dataset:
     :param writable: whether this object may write (made by :meth:`create`, holding the lock).
     :param dropped: chunks a writer found missing or altered and removed, to be collected again,
         as ``(key, reason)``.
+    :param _lock: the lock this writer holds (internal; released by :meth:`close`).
     """
 
     path: Path
