@@ -8,8 +8,14 @@
   folder loads with ``ampc.runtime.load(out_dir, "onnx")``;
 * ``c`` -- ``ampc_policy.h`` / ``ampc_policy.c`` (one entry point
   ``void ampc_policy(const float state[AMPC_NX], float control[AMPC_NU])``, see
-  :mod:`ampc.export.c`), an example ``main.c`` (stdin states -> controls, ``--bench N``) and a
-  ``Makefile`` (``make``, ``make bench``, ``make shared``, ``make clean``).
+  :mod:`ampc.export.c`) at ``precision`` ``float32`` (as trained), ``int16`` or ``int8``
+  (post-training quantized, integer-only inner loops: see :mod:`ampc.export.quantized`, whose
+  NumPy reference the C equals bit for bit); ``test_vectors.h`` / ``test_vectors.csv`` (states
+  and the controls of that precision) and ``manifest.json`` (see :mod:`ampc.export.manifest`);
+  an example ``main.c`` that checks the test vectors at start (stdin states -> controls,
+  ``--bench N``; bare metal with ``-DAMPC_BARE_METAL``); a ``Makefile`` (``make``, ``make bench``,
+  ``make shared``, ``make m4``, ``make m0plus``, ``make qemu``, ``make clean``) with the
+  bare-metal start-up ``ampc_startup.c`` and linker script ``ampc_cortexm.ld``.
 """
 
 from __future__ import annotations
@@ -19,10 +25,14 @@ import os
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 from ampc.data.dataset import atomic_write_bytes, atomic_write_text
 from ampc.errors import AmpcError, DataError
-from ampc.export.c import CExport, c_export
-from ampc.export.templates import MAIN_C, MAKEFILE
+from ampc.export import manifest as _manifest
+from ampc.export.c import CExport, c_export, c_export_quantized
+from ampc.export.quantized import PRECISIONS, QuantizedPolicy, quantize
+from ampc.export.templates import LINKER_SCRIPT, MAIN_C, MAKEFILE, STARTUP_C
 from ampc.plants import Plant, load_plant
 from ampc.policy import export_onnx, load_policy, read_sidecar, sha256_file
 from ampc.policy.io import ONNX_FILE, SIDECAR_FILE
@@ -31,8 +41,11 @@ from ampc.policy.io import ONNX_FILE, SIDECAR_FILE
 FORMATS: tuple[str, ...] = ("onnx", "c")
 #: Permissions of the written files (the atomic writer's temporary files are private).
 _FILE_MODE = 0o644
-#: The files of a C export, in the order they are written.
-C_FILES: tuple[str, ...] = ("ampc_policy.h", "ampc_policy.c", "main.c", "Makefile")
+#: The files of a C export, in the order they are written (the manifest, which hashes the others, last).
+C_FILES: tuple[str, ...] = ("ampc_policy.h", "ampc_policy.c", "test_vectors.h", "test_vectors.csv", "main.c",
+                            "ampc_startup.c", "ampc_cortexm.ld", "Makefile", "manifest.json")
+#: The source policy files hashed into the manifest, where present.
+_SOURCE_FILES = ("policy.safetensors", SIDECAR_FILE, ONNX_FILE)
 
 
 def resolve_policy_dir(path: str | Path) -> Path:
@@ -53,21 +66,30 @@ def resolve_policy_dir(path: str | Path) -> Path:
                     f"(with {SIDECAR_FILE})")
 
 
-def export_policy(policy_dir: str | Path, out_dir: str | Path, *, format: str,
-                  plant: Plant | None = None) -> list[Path]:
+def export_policy(policy_dir: str | Path, out_dir: str | Path, *, format: str, plant: Plant | None = None,
+                  precision: str = "float32", calibration: np.ndarray | None = None) -> list[Path]:
     """Write a deployable copy of a saved policy into ``out_dir`` (created if needed).
 
     :param policy_dir: a policy folder or a run directory (see :func:`resolve_policy_dir`).
     :param out_dir: the folder to write; files of the same names there are replaced.
     :param format: ``"onnx"`` or ``"c"`` (see the module docstring for what each writes).
-    :param plant: the plant, for the state and control units in the C header; ``None`` looks the
-        spec's plant name up among the built-in plants (units are written as ``?`` if it is not one).
+    :param plant: the plant, for the state and control units in the C header when the sidecar's
+        spec has none; ``None`` looks the spec's plant name up among the built-in plants (units
+        are written as ``?`` if it is not one).
+    :param precision: ``"float32"``, ``"int16"`` or ``"int8"`` (C only; ONNX is float32).
+    :param calibration: states ``(n, nx)`` to calibrate the integer precisions' activation
+        ranges on (e.g. the run's data set); ``None``: uniform samples over 1.5x the training
+        box, seeded (the manifest says which).
     :returns: the paths written, in order.
-    :raises AmpcError: on an unknown format, a missing or inconsistent policy, or an ``out_dir``
-        that cannot be written.
+    :raises AmpcError: on an unknown format or precision, a missing or inconsistent policy, or
+        an ``out_dir`` that cannot be written.
     """
     if format not in FORMATS:
         raise AmpcError(f"unknown export format {format!r}: use one of {', '.join(FORMATS)}")
+    if precision not in PRECISIONS:
+        raise AmpcError(f"unknown precision {precision!r}: use one of {', '.join(PRECISIONS)}")
+    if format == "onnx" and precision != "float32":
+        raise AmpcError(f"the ONNX export is float32 only: use --format c for precision {precision}")
     source = resolve_policy_dir(policy_dir)
     policy = load_policy(source)  # checks the weights against the sidecar
     out = Path(out_dir)
@@ -83,24 +105,75 @@ def export_policy(policy_dir: str | Path, out_dir: str | Path, *, format: str,
         return _write_onnx(policy, source, out)
     sidecar = read_sidecar(source)
     training = (sidecar.get("training_data") or {}).get("content_hash")
-    files = c_export(policy, units=_units(policy.spec, plant), weights_sha256=sidecar["weights"]["sha256"],
-                     training_data=training)
-    return write_c(files, out)
+    units = _units(policy.spec, plant)
+    weights = sidecar["weights"]["sha256"]
+    states = _manifest.vector_states(policy.spec)
+    if precision == "float32":
+        quantized = None
+        files = c_export(policy, units=units, weights_sha256=weights, training_data=training)
+        import torch
+
+        with torch.no_grad():
+            controls = policy.to("cpu", torch.float32)(torch.from_numpy(states)).numpy()
+    else:
+        quantized = quantize(policy, precision, calibration)
+        files = c_export_quantized(quantized, units=units, weights_sha256=weights, training_data=training)
+        controls = quantized.forward(states)
+    sources = {name: sha256_file(source / name) for name in _SOURCE_FILES if (source / name).is_file()}
+    return write_c(files, out, precision=precision, spec=policy.spec, states=states, controls=controls,
+                   quantized=quantized, normalisation=_normalisation(policy), source_files=sources, units=units,
+                   extra={"training_data": training} if training else None)
 
 
-def write_c(files: CExport, out_dir: str | Path) -> list[Path]:
-    """Write a generated C policy with its example program and Makefile into ``out_dir``.
+def write_c(files: CExport, out_dir: str | Path, *, precision: str, spec, states: np.ndarray, controls: np.ndarray,
+            quantized: QuantizedPolicy | None, normalisation: dict, source_files: dict,
+            units: tuple | None, extra: dict | None = None) -> list[Path]:
+    """Write a generated C policy with its test vectors, example program, build files and manifest.
 
-    :param files: the output of :func:`ampc.export.c.c_export`.
+    :param files: the output of :func:`ampc.export.c.c_export` or :func:`~ampc.export.c.c_export_quantized`.
     :param out_dir: an existing, writable folder.
-    :returns: the paths of ``ampc_policy.h``, ``ampc_policy.c``, ``main.c`` and ``Makefile``.
+    :param precision: the precision ``files`` computes at.
+    :param spec: the policy's spec.
+    :param states: the test vectors' states (float32 ``(n, nx)``).
+    :param controls: the controls the export computes for them at ``precision``.
+    :param quantized: the quantized policy, or ``None`` at float32.
+    :param normalisation: the float32 normalisation vectors, by name (for the manifest).
+    :param source_files: sha256 of the source policy files, by name.
+    :param units: the state and control units, or ``None``.
+    :param extra: further manifest entries.
+    :returns: the paths of :data:`C_FILES`, in order.
     """
     out = Path(out_dir)
-    texts = (files.header, files.source, MAIN_C, MAKEFILE.format(ldlibs="-lm" if files.needs_libm else ""))
+    texts = {
+        "ampc_policy.h": files.header,
+        "ampc_policy.c": files.source,
+        "test_vectors.h": _manifest.vectors_header(spec, precision, states, controls),
+        "test_vectors.csv": _manifest.vectors_csv(spec, states, controls),
+        "main.c": MAIN_C,
+        "ampc_startup.c": STARTUP_C,
+        "ampc_cortexm.ld": LINKER_SCRIPT,
+        "Makefile": MAKEFILE.format(ldlibs="-lm" if files.needs_libm else ""),
+    }
+    hashes = {name: _sha256_text(text) for name, text in texts.items()}
+    texts["manifest.json"] = json.dumps(_manifest.manifest(
+        spec=spec, precision=precision, source_files=source_files, normalisation=normalisation,
+        quantization=quantized.describe() if quantized is not None else None, files=hashes,
+        vectors=len(states), units=units, extra={"stack_bytes": files.stack_bytes, **(extra or {})}), indent=2) + "\n"
     paths = [out / name for name in C_FILES]
-    for path, text in zip(paths, texts):
-        atomic_write_text(path, text)
+    for path in paths:
+        atomic_write_text(path, texts[path.name])
     return _public(paths)
+
+
+def _sha256_text(text: str) -> str:
+    import hashlib
+
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _normalisation(policy) -> dict:
+    """The float32 normalisation and saturation vectors of ``policy``, by buffer name."""
+    return {name: buf.detach().cpu().float().numpy().tolist() for name, buf in policy.named_buffers()}
 
 
 def _write_onnx(policy, source: Path, out: Path) -> list[Path]:
@@ -138,7 +211,12 @@ def _public(paths: list[Path]) -> list[Path]:
 
 
 def _units(spec, plant: Plant | None) -> tuple[tuple[str, ...], tuple[str, ...]] | None:
-    """The plant's (state units, control units), or ``None`` when the plant is not known."""
+    """The (state units, control units): the spec's (the sidecar's) where it has them, else the
+    plant's, or ``None`` when neither is known."""
+    state_units, control_units = getattr(spec, "state_units", None), getattr(spec, "control_units", None)
+    if state_units is not None and control_units is not None:
+        if len(state_units) == spec.nx and len(control_units) == spec.nu:
+            return tuple(map(str, state_units)), tuple(map(str, control_units))
     if plant is None:
         try:
             plant = load_plant(spec.plant)
@@ -152,4 +230,5 @@ def _units(spec, plant: Plant | None) -> tuple[tuple[str, ...], tuple[str, ...]]
     return tuple(plant.state_units), tuple(plant.control_units)
 
 
-__all__ = ["C_FILES", "FORMATS", "CExport", "c_export", "export_policy", "resolve_policy_dir", "write_c"]
+__all__ = ["C_FILES", "FORMATS", "PRECISIONS", "CExport", "QuantizedPolicy", "c_export", "c_export_quantized",
+           "export_policy", "quantize", "resolve_policy_dir", "write_c"]
