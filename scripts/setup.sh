@@ -15,4 +15,12 @@ if ! command -v chromium >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1 &
   (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \
     || echo "warning: could not install chromium; the report rendering test will be skipped"
 fi
+# The Cortex-M cross compiler, newlib and QEMU build and emulate the bare-metal C export in one test
+# (Debian packages; skipped where apt is missing).
+if ! { command -v arm-none-eabi-gcc && command -v qemu-system-arm; } >/dev/null 2>&1 \
+    && command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq gcc-arm-none-eabi \
+    libnewlib-arm-none-eabi qemu-system-arm >/dev/null) \
+    || echo "warning: could not install gcc-arm-none-eabi / qemu-system-arm; the emulated Cortex-M test will be skipped"
+fi
 .venv/bin/python -c "import ampc, casadi, torch; print('ampc', ampc.__version__, '| casadi', casadi.__version__, '| torch', torch.__version__)"
