@@ -33,8 +33,9 @@ once in IEEE float32 (C compiled without FMA contraction, ``-ffp-contract=off``,
 ``-std=c99`` implies), which NumPy float32 reproduces exactly.
 
 Precisions: ``int8`` stores int8 weights, an int8 input and uint8 hidden activations (ReLU
-outputs use all 256 levels); ``int16`` stores int16 weights and input and uint16 hidden
-activations, but on a wide layer the int32 bound leaves fewer levels than the type holds
+outputs use all 256 levels); ``int16`` stores int16 weights, input and hidden activations
+(non-negative, at most 32767, so that the Cortex-M4's dual 16-bit multiply-accumulate ``SMLAD``
+can take them), but on a wide layer the int32 bound leaves fewer levels than the type holds
 (about 12 bits each for weights and activations on a 512-wide layer): the levels are balanced
 between the two and recorded in the manifest (``activation_levels``, ``weight_levels``).
 
@@ -62,9 +63,9 @@ PRECISIONS: tuple[str, ...] = ("float32", *INTEGER_PRECISIONS)
 #: How many default calibration states, their seed, and the multiple of the training box they cover.
 DEFAULT_CALIBRATION: dict[str, Any] = {"count": 10_000, "seed": 0, "box_scale": 1.5}
 #: The largest level each stored type holds: (input, hidden activations, weights) per precision.
-_TYPE_LEVELS = {"int8": (127, 255, 127), "int16": (32767, 65535, 32767)}
+_TYPE_LEVELS = {"int8": (127, 255, 127), "int16": (32767, 32767, 32767)}
 #: C types of (input, hidden activations, weights) per precision.
-C_TYPES = {"int8": ("int8_t", "uint8_t", "int8_t"), "int16": ("int16_t", "uint16_t", "int16_t")}
+C_TYPES = {"int8": ("int8_t", "uint8_t", "int8_t"), "int16": ("int16_t", "int16_t", "int16_t")}
 _INT32_MAX = 2**31 - 1
 _F32 = np.float32
 
