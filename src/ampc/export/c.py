@@ -25,6 +25,15 @@ Design choices, for a controller that runs in a loop on a small computer:
 
 Float32 sums are formed in another order than PyTorch's, so outputs differ from the PyTorch
 policy by float32 rounding only (about ``1e-6`` of the control range).
+
+:func:`c_export_quantized` writes the int8 / int16 policy of :mod:`ampc.export.quantized`
+instead: the same header interface (``AMPC_PRECISION`` says which), 32-bit integer
+accumulation, a fixed-point requantisation per output, and no ``<math.h>``. The first layer is
+one dot product per output (weights output-major; ``SMLAD``, two 16-bit products per instruction,
+where the core has the DSP extension: Cortex-M4, M7, M33); the layers after a ReLU skip the zero
+inputs as the float code does (weights input-major, four nonzero inputs per pass over the int32
+accumulators), which on the M4 takes fewer instructions than a dense ``SMLAD`` loop (441k
+against 810k per call for the int8 4-512-512-2 network).
 """
 
 from __future__ import annotations
@@ -322,6 +331,8 @@ def c_export(policy, *, units: tuple[Sequence[str], Sequence[str]] | None = None
     return CExport(header=header, source="\n".join(src), needs_libm=needs_libm, stack_bytes=stack_bytes)
 
 
+#: How many nonzero inputs one pass over a hidden layer's int32 accumulators takes.
+_INT_GROUP = 4
 #: The dot-product helper of each (precision, first layer) pair.
 _DOT_NAME = {("int8", True): "ampc_dot_s8s8", ("int8", False): "ampc_dot_s8u8",
              ("int16", True): "ampc_dot_s16", ("int16", False): "ampc_dot_s16"}
@@ -396,9 +407,10 @@ def c_export_quantized(quantized, *, units: tuple[Sequence[str], Sequence[str]] 
     The arithmetic is :meth:`ampc.export.quantized.QuantizedPolicy.forward`'s, operation for
     operation (see :mod:`ampc.export.quantized` for the scheme), so the outputs are equal bit for
     bit when the C is compiled without FMA contraction of the float boundary (``-std=c99`` and
-    ``-ffp-contract=off`` do that; the test vectors check it at start). Weights are stored
-    output-major (``w[i][j]`` multiplies input ``j`` into output ``i``), one dot product per
-    output with a 32-bit accumulator; the 64-bit product of the requantisation is one per output.
+    ``-ffp-contract=off`` do that; the test vectors check it at start). Integer sums do not
+    depend on their order, and every partial sum stays within the layer's proven int32 bound, so
+    the loop structure (see the module docstring) is free; the 64-bit product of the
+    requantisation is one per output.
 
     :param quantized: a :class:`ampc.export.quantized.QuantizedPolicy`.
     :param units: ``(state_units, control_units)`` for the header comment; ``None``: unknown.
@@ -412,12 +424,14 @@ def c_export_quantized(quantized, *, units: tuple[Sequence[str], Sequence[str]] 
     size = {"int8_t": 1, "uint8_t": 1, "int16_t": 2, "uint16_t": 2}
     widths = (spec.nx, *spec.hidden, spec.nu)
     stack_bytes = size[t_in] * spec.nx + size[t_hidden] * sum(spec.hidden)
+    if spec.hidden:  # the accumulators, the nonzero inputs' indices, a group's pointers and values
+        stack_bytes += 4 * max((*spec.hidden[1:], spec.nu)) + 4 * max(spec.hidden) + 8 * min(_INT_GROUP, max(spec.hidden))
     n_weights = sum(layer.weight.size + layer.bias.size for layer in layers)
     header = _header(
         spec, units, weights_sha256, training_data, precision=precision,
         network=f"relu hidden layers, {precision} weights ({n_weights:,} parameters), int32 accumulation",
         formula=[" * Post-training quantized (see ampc.export.quantized and manifest.json): the state is scaled",
-                 " * and rounded to integers, each layer is an integer dot product with a 32-bit accumulator",
+                 " * and rounded to integers, each layer multiplies and adds in integers with 32-bit accumulators",
                  " * (no overflow for any input, by construction), requantised by a fixed-point multiplier and",
                  " * shift, and the output is scaled back to float and saturated to the control bounds.",
                  " * Compile without FMA contraction (-std=c99 or -ffp-contract=off) for bit-exact results."],
@@ -436,10 +450,14 @@ def c_export_quantized(quantized, *, units: tuple[Sequence[str], Sequence[str]] 
         src.append(f"static const float ampc_{name}[{spec.nu}] = {{{_floats(getattr(quantized, name), per_line=8)}}};")
     for k, layer in enumerate(layers):
         n_out, n_in = layer.weight.shape
-        src += ["", f"/* layer {k}: {n_in} -> {n_out}; w[i][j] multiplies input j into output i (output-major);",
+        if k == 0:
+            layout, shape, values = "w[i][j] multiplies input j into output i (output-major)", (n_out, n_in), layer.weight
+        else:
+            layout, shape, values = "w[j][i] multiplies input j into output i (input-major)", (n_in, n_out), layer.weight.T
+        src += ["", f"/* layer {k}: {n_in} -> {n_out}; {layout};",
                 f" * weight scale {layer.weight_scale:.9g}, input scale {layer.input_scale:.9g}, "
                 f"|partial sums| <= {layer.accumulator_bound}. */",
-                f"static const {t_weight} ampc_w{k}[{n_out}][{n_in}] = {{\n    {_ints(layer.weight)}}};",
+                f"static const {t_weight} ampc_w{k}[{shape[0]}][{shape[1]}] = {{\n    {_ints(values)}}};",
                 f"static const int32_t ampc_b{k}[{n_out}] = {{\n    {_ints(layer.bias)}}};"]
     src += ["",
             "/* clamp((acc * multiplier + 2^(shift-1)) >> shift, 0, levels): requantisation to the next",
@@ -453,6 +471,12 @@ def c_export_quantized(quantized, *, units: tuple[Sequence[str], Sequence[str]] 
     body += [f"    {t_hidden} h{k + 1}[{w}];" for k, w in enumerate(spec.hidden)]
     a0 = f"{float(layers[0].input_levels):.1f}f"
     used: set[str] = set()
+    helpers: dict[tuple[int, int], None] = {}
+    widest = max((layer.weight.shape[0] for layer in layers[1:]), default=0)
+    if len(layers) > 1:
+        group = min(_INT_GROUP, max(layer.weight.shape[1] for layer in layers[1:]))
+        body += [f"    int32_t accs[{widest}];", f"    int nz[{max(spec.hidden)}], n, g;",
+                 f"    const {t_weight} *w[{group}];", f"    int32_t x[{group}];"]
     body += ["    int32_t acc;", "    int i, j;", "",
              "    for (i = 0; i < AMPC_NX; ++i) {",
              "        if (state[i] != state[i]) { /* a NaN state gives NaN controls */",
@@ -468,12 +492,30 @@ def c_export_quantized(quantized, *, units: tuple[Sequence[str], Sequence[str]] 
              "    }"]
     for k, layer in enumerate(layers):
         n_out, n_in = layer.weight.shape
-        dot = _DOT_NAME[(precision, k == 0)]
-        used.add(dot)
-        body += [f"    /* layer {k}: {n_in} -> {n_out} */",
-                 f"    for (i = 0; i < {n_out}; ++i) {{",
-                 f"        acc = {dot}(ampc_w{k}[i], h{k}, {n_in}, ampc_b{k}[i]);"]
-        if k + 1 < len(layers):
+        last = k + 1 == len(layers)
+        body.append(f"    /* layer {k}: {n_in} -> {n_out} */")
+        if k == 0:
+            dot = _DOT_NAME[(precision, True)]
+            used.add(dot)
+            body += [f"    for (i = 0; i < {n_out}; ++i) {{",
+                     f"        acc = {dot}(ampc_w{k}[i], h{k}, {n_in}, ampc_b{k}[i]);"]
+        else:
+            group = min(_INT_GROUP, n_in)
+            helpers[(group, n_out)] = None
+            body += [f"    for (i = 0; i < {n_out}; ++i) accs[i] = ampc_b{k}[i];",
+                     "    n = 0;  /* the nonzero inputs, compacted without branches; zeros add nothing */",
+                     f"    for (j = 0; j < {n_in}; ++j) {{ nz[n] = j; n += h{k}[j] != 0; }}",
+                     f"    for (j = 0; j < n; j += {group}) {{",
+                     f"        for (g = 0; g < {group}; ++g) {{",
+                     "            const int in = j + g < n;",
+                     f"            w[g] = ampc_w{k}[in ? nz[j + g] : 0];",
+                     f"            x[g] = in ? h{k}[nz[j + g]] : 0;",
+                     "        }",
+                     f"        ampc_iaxpy{group}_{n_out}(accs, w, x);",
+                     "    }",
+                     f"    for (i = 0; i < {n_out}; ++i) {{",
+                     "        acc = accs[i];"]
+        if not last:
             body.append(f"        h{k + 1}[i] = ({t_hidden})ampc_requantize(acc, {layer.multiplier}, {layer.shift}, "
                         f"{layer.output_levels});")
         else:
@@ -485,5 +527,31 @@ def c_export_quantized(quantized, *, units: tuple[Sequence[str], Sequence[str]] 
         body.append("    }")
     for name in sorted(used):
         src += ["", *_DOT_C[name]]
+    if helpers:
+        src += ["", "#if defined(__GNUC__)", "#define AMPC_NOINLINE __attribute__((noinline))", "#else",
+                "#define AMPC_NOINLINE", "#endif"]
+    for group, n_out in helpers:
+        src += ["", *_int_helper(group, n_out, t_weight)]
     src += ["", "void ampc_policy(const float state[AMPC_NX], float control[AMPC_NU])", "{", *body, "}", ""]
     return CExport(header=header, source="\n".join(src), needs_libm=False, stack_bytes=stack_bytes)
+
+
+def _int_helper(group: int, n_out: int, t_weight: str) -> list[str]:
+    """C of ``acc[0..n_out) += sum_g w[g][i] * x[g]`` in int32, one pass over the accumulators per group.
+
+    Every intermediate is a sum of a subset of the layer's products (plus the bias), so it stays
+    within the layer's proven bound, whatever the order.
+    """
+    terms = " + ".join(f"w{g}[i] * x{g}" for g in range(group))
+    return [
+        f"/* acc[i] += w[0][i] * x[0] + ... + w[{group - 1}][i] * x[{group - 1}] for i < {n_out}, in int32 */",
+        f"static AMPC_NOINLINE void ampc_iaxpy{group}_{n_out}(int32_t *restrict acc, "
+        f"const {t_weight} *const *restrict w, const int32_t *restrict x)",
+        "{",
+        *[f"    const {t_weight} *const w{g} = w[{g}];" for g in range(group)],
+        *[f"    const int32_t x{g} = x[{g}];" for g in range(group)],
+        "    int i;",
+        f"    for (i = 0; i < {n_out}; ++i)",
+        f"        acc[i] += {terms};",
+        "}",
+    ]
