@@ -25,8 +25,9 @@ calibration) and measured:
    int precisions through the NumPy reference (bit-exact with the C), float32 through the C
    compiled for this machine.
 3. **Instructions per call** of the M4 build on QEMU (``make qemu``: ``-M mps2-an386
-   -icount shift=0``, SysTick ticks converted to instructions with a spin loop of known length),
-   and the time a 170 MHz Cortex-M4 would need at one instruction per cycle: a lower bound, not a
+   -icount shift=0``, SysTick ticks converted to instructions with a spin loop of known length)
+   and of the M0+ build (``make qemu-m0plus``: on ``mps2-an385``, whose Cortex-M3 runs the
+   ARMv6-M code unchanged; QEMU has no M0+ board with the memory), and the time a 170 MHz Cortex-M4 would need at one instruction per cycle: a lower bound, not a
    prediction (loads, taken branches, multiplies and flash wait states cost more cycles).
 
 Output: a Rich table and ``benchmarks/results/embedded.json``.
@@ -78,7 +79,9 @@ def _host_controls(folder: Path, states: np.ndarray) -> np.ndarray:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parser(__doc__, "a 4-64-64-2 network instead of 4-512-512-2").parse_args(argv)
+    p = parser(__doc__, "a 4-64-64-2 network instead of 4-512-512-2")
+    p.add_argument("--calls", type=int, default=10, help="timed calls per QEMU run (default 10)")
+    args = p.parse_args(argv)
     import torch
 
     from ampc.export import export_policy
@@ -129,14 +132,17 @@ def main(argv: list[str] | None = None) -> int:
                     row[target] = {"policy": _size(folder / "build" / target / "ampc_policy.o"),
                                    "firmware": _size(folder / "build" / target / "ampc_policy.elf")}
             if have_qemu:
-                out = _make(folder, "qemu", "QEMU_CALLS=10", timeout=900)
-                match = re.search(r"ampc_policy: (\d+) instructions per call", out.stdout)
-                passed = f"32 of 32 pass ({precision})" in out.stdout
-                row["qemu"] = {"test_vectors_pass": passed, "returncode": out.returncode,
-                               "instructions_per_call": int(match.group(1)) if match else None,
-                               "output": out.stdout.strip().splitlines()[-3:]}
-                if match:
-                    row["qemu"]["lower_bound_us_at_170MHz"] = int(match.group(1)) / CLOCK_HZ * 1e6
+                row["qemu"] = {}
+                for target, make_target in (("m4", "qemu"), ("m0plus", "qemu-m0plus")):
+                    out = _make(folder, make_target, f"QEMU_CALLS={args.calls}", timeout=1800)
+                    match = re.search(r"ampc_policy: (\d+) instructions per call", out.stdout)
+                    passed = f"32 of 32 pass ({precision})" in out.stdout
+                    entry = {"test_vectors_pass": passed, "returncode": out.returncode, "calls": args.calls,
+                             "instructions_per_call": int(match.group(1)) if match else None,
+                             "output": out.stdout.strip().splitlines()[-3:]}
+                    if match:
+                        entry["lower_bound_us_at_170MHz"] = int(match.group(1)) / CLOCK_HZ * 1e6
+                    row["qemu"][target] = entry
             rows.append(row)
             print(f"{precision}: done", flush=True)
     results = {"network": "-".join(map(str, (spec.nx, *hidden, spec.nu))), "precisions": rows,
@@ -165,18 +171,21 @@ def _show(results: dict) -> None:
     for r in results["precisions"]:
         m4, m0 = r.get("m4") or {}, r.get("m0plus") or {}
         q = r.get("qemu") or {}
+        q4, q0 = q.get("m4") or {}, q.get("m0plus") or {}
+        bound = q4.get("lower_bound_us_at_170MHz")
         rows.append([r["precision"], _kib(m4.get("policy"), "flash"), _kib(m0.get("policy"), "flash"),
                      _kib(m4.get("firmware"), "flash"), _kib(m4.get("firmware"), "ram"),
                      _kib(m0.get("firmware"), "flash"), f"{r['stack_bytes'] / 1024:.1f}",
                      f"{r['error_vs_float']['max']:.2e}", f"{r['error_vs_float']['rms']:.2e}",
                      f"{r['error_vs_float']['inside_box_max']:.2e}",
-                     q.get("test_vectors_pass"), q.get("instructions_per_call"),
-                     None if q.get("lower_bound_us_at_170MHz") is None else f"{q['lower_bound_us_at_170MHz']:.0f}"])
+                     q4.get("test_vectors_pass") and q0.get("test_vectors_pass"),
+                     q4.get("instructions_per_call"), None if bound is None else f"{bound:.0f}",
+                     q0.get("instructions_per_call")])
     console().print(table(
-        f"C export of the {results['network']} policy on Cortex-M (arm-none-eabi-gcc -O2; KiB)",
+        f"C export of the {results['network']} policy on Cortex-M (arm-none-eabi-gcc -O2; sizes in KiB)",
         ["precision", "policy flash M4", "policy flash M0+", "firmware flash M4", "firmware RAM M4",
-         "firmware flash M0+", "stack", "error max 2x box", "error RMS 2x box", "error max in box", "QEMU vectors", "insns/call M4",
-         ">= us @170MHz"], rows))
+         "firmware flash M0+", "stack", "error max 2x box", "error RMS 2x box", "error max in box", "QEMU vectors",
+         "insns/call M4", ">= us @170MHz M4", "insns/call M0+"], rows))
 
 
 if __name__ == "__main__":

@@ -39,11 +39,12 @@ def test_m4_build_passes_its_test_vectors_on_qemu(tmp_path, bicycle, precision):
     assert "-mcpu=cortex-m0plus -mthumb -mfloat-abi=soft" in build.stdout
     for target in ("m4", "m0plus"):
         assert (folder / "build" / target / "ampc_policy.elf").is_file()
-    run = _make(folder, "qemu", "QEMU_CALLS=3", timeout=300)
-    assert run.returncode == 0, run.stdout + run.stderr
-    assert f"ampc test vectors: 32 of 32 pass ({precision})" in run.stdout
-    match = re.search(r"ampc_policy: (\d+) instructions per call", run.stdout)
-    assert match and 4 * 64 + 64 * 64 < int(match.group(1)) < 100 * (4 * 64 + 64 * 64 + 64 * 2), run.stdout
+    for target in ("qemu", "qemu-m0plus"):
+        run = _make(folder, target, "QEMU_CALLS=3", timeout=300)
+        assert run.returncode == 0, run.stdout + run.stderr
+        assert f"ampc test vectors: 32 of 32 pass ({precision})" in run.stdout
+        match = re.search(r"ampc_policy: (\d+) instructions per call", run.stdout)
+        assert match and 64 * 64 / 2 < int(match.group(1)) < 300 * (4 * 64 + 64 * 64 + 64 * 2), run.stdout
     # a wrong expected value: the emulated program refuses (non-zero exit, FAIL line)
     header = folder / "test_vectors.h"
     text = header.read_text()

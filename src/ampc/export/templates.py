@@ -355,11 +355,15 @@ MAKEFILE = """\
 #                      test vectors at start
 #   make bench         an optimised build for this machine (BENCH_CFLAGS), then times BENCH_N calls
 #   make shared        libampc_policy.so (CFLAGS plus -fPIC), e.g. for ctypes or another language's FFI
-#   make m4            build/m4/ampc_policy.elf: bare metal, Cortex-M4F (arm-none-eabi-gcc, newlib's
-#                      semihosting rdimon.specs), and build/m4/ampc_policy.o (the policy alone)
+#   make m4            build/m4/ampc_policy.elf: bare metal, Cortex-M4F (arm-none-eabi-gcc, newlib-nano
+#                      with printf's floats, semihosting rdimon.specs), and build/m4/ampc_policy.o
+#                      (the policy alone)
 #   make m0plus        the same for a Cortex-M0+ without FPU (soft float): build/m0plus/
 #   make qemu          runs the M4 build on QEMU's mps2-an386 board: the test vectors, then
 #                      QEMU_CALLS timed calls (-icount shift=0: instructions per call, not cycles)
+#   make qemu-m0plus   the same for the M0+ build, on QEMU's mps2-an385 board (QEMU has no M0+
+#                      board with enough memory; its Cortex-M3 runs the ARMv6-M code unchanged, so
+#                      the instruction count is the M0+ code's)
 #   make clean         removes what was built
 # Every build compiles without FMA contraction (-std=c99 implies -ffp-contract=off): the integer
 # precisions' float boundary is then bit-exact with ampc's reference.
@@ -375,7 +379,7 @@ QEMU_CALLS ?= 20
 ARM_CFLAGS ?= -O2 -Wall -Wextra -Werror -std=c99 -ffp-contract=off -ffunction-sections -fdata-sections
 M4_FLAGS = -mcpu=cortex-m4 -mthumb -mfpu=fpv4-sp-d16 -mfloat-abi=hard
 M0PLUS_FLAGS = -mcpu=cortex-m0plus -mthumb -mfloat-abi=soft
-ARM_LDFLAGS = --specs=rdimon.specs -T ampc_cortexm.ld -Wl,--gc-sections
+ARM_LDFLAGS = --specs=nano.specs --specs=rdimon.specs -u _printf_float -T ampc_cortexm.ld -Wl,--gc-sections
 ARM_SOURCES = main.c ampc_policy.c ampc_startup.c
 ARM_DEPS = $(ARM_SOURCES) ampc_policy.h test_vectors.h ampc_cortexm.ld
 
@@ -416,9 +420,14 @@ qemu: build/m4/ampc_policy.elf
 \t  -semihosting-config enable=on,target=native,arg=ampc_policy,arg=--calls,arg=$(QEMU_CALLS) \\
 \t  -kernel build/m4/ampc_policy.elf
 
+qemu-m0plus: build/m0plus/ampc_policy.elf
+\t$(QEMU) -M mps2-an385 -nographic -monitor none -serial none -icount shift=0 \\
+\t  -semihosting-config enable=on,target=native,arg=ampc_policy,arg=--calls,arg=$(QEMU_CALLS) \\
+\t  -kernel build/m0plus/ampc_policy.elf
+
 clean:
 \trm -f ampc_policy_example ampc_policy_bench libampc_policy.so
 \trm -rf build
 
-.PHONY: all bench shared m4 m0plus qemu clean
+.PHONY: all bench shared m4 m0plus qemu qemu-m0plus clean
 """
