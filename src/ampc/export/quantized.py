@@ -70,7 +70,7 @@ _INT32_MAX = 2**31 - 1
 _F32 = np.float32
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class QuantizedLayer:
     """One dense layer in integers: ``acc = bias + weight @ a`` with ``a`` in ``[-A, A]`` or ``[0, A]``.
 
@@ -100,7 +100,7 @@ class QuantizedLayer:
     output_levels: int
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class QuantizedPolicy:
     """A policy in integer arithmetic; :meth:`forward` is what the generated C computes.
 
