@@ -32,8 +32,8 @@ accumulation, a fixed-point requantisation per output, and no ``<math.h>``. The 
 one dot product per output (weights output-major; ``SMLAD``, two 16-bit products per instruction,
 where the core has the DSP extension: Cortex-M4, M7, M33); the layers after a ReLU skip the zero
 inputs as the float code does (weights input-major, four nonzero inputs per pass over the int32
-accumulators), which on the M4 takes fewer instructions than a dense ``SMLAD`` loop (441k
-against 810k per call for the int8 4-512-512-2 network).
+accumulators), which on the M4 takes fewer instructions than a dense ``SMLAD`` loop (about
+450k against 810k per call for the int8 4-512-512-2 network with random weights).
 """
 
 from __future__ import annotations
