@@ -25,6 +25,15 @@ Design choices, for a controller that runs in a loop on a small computer:
 
 Float32 sums are formed in another order than PyTorch's, so outputs differ from the PyTorch
 policy by float32 rounding only (about ``1e-6`` of the control range).
+
+:func:`c_export_quantized` writes the int8 / int16 policy of :mod:`ampc.export.quantized`
+instead: the same header interface (``AMPC_PRECISION`` says which), 32-bit integer
+accumulation, a fixed-point requantisation per output, and no ``<math.h>``. The first layer is
+one dot product per output (weights output-major; ``SMLAD``, two 16-bit products per instruction,
+where the core has the DSP extension: Cortex-M4, M7, M33); the layers after a ReLU skip the zero
+inputs as the float code does (weights input-major, four nonzero inputs per pass over the int32
+accumulators), which on the M4 takes fewer instructions than a dense ``SMLAD`` loop (about
+450k against 810k per call for the int8 4-512-512-2 network with random weights).
 """
 
 from __future__ import annotations
@@ -163,27 +172,11 @@ def _dense(k: int, layer: _Layer, sparse_input: bool) -> list[str]:
     return lines
 
 
-def c_export(policy, *, units: tuple[Sequence[str], Sequence[str]] | None = None,
-             weights_sha256: str = "unknown", training_data: str | None = None) -> CExport:
-    """Generate the C header and source of ``policy``.
-
-    :param policy: an :class:`ampc.policy.Policy` (its float32 state dict is what is written).
-    :param units: ``(state_units, control_units)`` for the header comment; ``None``: unknown.
-    :param weights_sha256: sha256 of the ``policy.safetensors`` the weights came from (it goes
-        into the header comment and the ``AMPC_WEIGHTS_SHA256`` macro).
-    :param training_data: content hash of the training data set, for the header comment.
-    :returns: the files' text; write them with :func:`write_c`.
-    """
-    spec = policy.spec
-    state = {k: v.detach().to("cpu").float().numpy() for k, v in policy.state_dict().items()}
-    layers = _layers(state, len(spec.hidden) + 1)
-    act_stmt, needs_libm = _ACTIVATION_C[spec.activation]
+def _header(spec, units, weights_sha256: str, training_data: str | None, *, precision: str, network: str,
+            formula: list[str], stack_bytes: int, link: str, extra_defines: Sequence[str] = ()) -> str:
+    """The text of ``ampc_policy.h`` (the same interface for every precision)."""
     widths = (spec.nx, *spec.hidden, spec.nu)
     sunits, cunits = units if units is not None else (("?",) * spec.nx, ("?",) * spec.nu)
-    n_hidden = len(spec.hidden)
-    group = max(_group(n_in) for n_in in widths[:-1])
-    sparse = spec.activation == "relu" and n_hidden > 0
-    stack_bytes = 4 * sum(widths) + (4 * max(spec.hidden) if sparse else 0) + (8 + 4) * group
 
     def rows(names, unit_list, box, what):
         out = []
@@ -192,12 +185,13 @@ def c_export(policy, *, units: tuple[Sequence[str], Sequence[str]] | None = None
         return out
 
     arch = "-".join(str(w) for w in widths)
-    header_comment = [
-        f"/* ampc_policy.h: a neural-network policy exported by ampc {ampc.__version__} (`ampc export --format c`).",
+    comment = [
+        f"/* ampc_policy.h: a neural-network policy exported by ampc {ampc.__version__} "
+        f"(`ampc export --format c --precision {precision}`).",
         " * Generated file: regenerate it from the policy folder rather than editing it.",
         " *",
         f" * Plant: {_comment(spec.plant)}",
-        f" * Network: {arch}, {spec.activation} hidden layers, float32 ({policy.parameter_count():,} weights)",
+        f" * Network: {arch}, {network}",
         f" * Weights: policy.safetensors sha256 {weights_sha256}",
         *([f" * Training data: content hash {_comment(training_data)}"] if training_data else []),
         " *",
@@ -206,14 +200,13 @@ def c_export(policy, *, units: tuple[Sequence[str], Sequence[str]] | None = None
         " * Output control[AMPC_NU], saturated to the bounds:",
         *rows(spec.control_names, cunits, spec.control_bounds, "bounds"),
         " *",
-        " * u = min(max(c_u + h_u * mlp((x - c_x) / h_x), u_low), u_high), with c and h the centres",
-        " * and half-widths of the training box and of the control bounds.",
+        *formula,
         f" * No dynamic allocation, reentrant; one call uses {stack_bytes} bytes of stack for work arrays.",
-        f" * Link with {'-lm (tanhf / expm1f from <math.h>)' if needs_libm else 'nothing: the code needs no library'}.",
+        f" * Link with {link}.",
         " */",
     ]
-    header = "\n".join([
-        *header_comment,
+    return "\n".join([
+        *comment,
         "#ifndef AMPC_POLICY_H",
         "#define AMPC_POLICY_H",
         "",
@@ -223,7 +216,9 @@ def c_export(policy, *, units: tuple[Sequence[str], Sequence[str]] | None = None
         "",
         f"#define AMPC_NX {spec.nx}  /* states (network inputs) */",
         f"#define AMPC_NU {spec.nu}  /* controls (network outputs) */",
+        f'#define AMPC_PRECISION "{precision}"',
         f'#define AMPC_WEIGHTS_SHA256 "{weights_sha256}"',
+        *extra_defines,
         "",
         "/* Names, in input / output order. */",
         "extern const char *const ampc_state_names[AMPC_NX];",
@@ -244,20 +239,63 @@ def c_export(policy, *, units: tuple[Sequence[str], Sequence[str]] | None = None
         "",
     ])
 
-    src = [f"/* ampc_policy.c: generated by ampc {ampc.__version__} from policy.safetensors sha256",
-           f" * {weights_sha256}; see ampc_policy.h. */",
-           '#include "ampc_policy.h"', ""]
-    if needs_libm:
-        src += ["#include <math.h>", ""]
-    src += [
+
+def _interface_tables(spec) -> list[str]:
+    """C definitions of the names, the training box and the control bounds."""
+    return [
         "const char *const ampc_state_names[AMPC_NX] = {" + ", ".join(map(_c_string, spec.state_names)) + "};",
         "const char *const ampc_control_names[AMPC_NU] = {" + ", ".join(map(_c_string, spec.control_names)) + "};",
         "const float ampc_state_box[AMPC_NX][2] = {\n    " + _floats(np.asarray(spec.state_box), per_line=2) + "};",
         "const float ampc_control_bounds[AMPC_NU][2] = {\n    "
         + _floats(np.asarray(spec.control_bounds), per_line=2) + "};",
-        "",
-        "/* Normalisation and saturation, the float32 values PyTorch uses. */",
     ]
+
+
+def _ints(values: np.ndarray, per_line: int = 16, indent: str = "    ") -> str:
+    """C integer literals, comma separated; a 2-D array gives one brace-enclosed row per first index."""
+    values = np.asarray(values)
+    if values.ndim == 2:
+        inner = indent + "    "
+        return (",\n" + indent).join("{" + ("\n" + inner if len(row) > per_line else "")
+                                      + _ints(row, per_line, inner) + "}" for row in values)
+    text = [str(int(v)) for v in values.ravel()]
+    return (",\n" + indent).join(", ".join(text[i:i + per_line]) for i in range(0, len(text), per_line))
+
+
+def c_export(policy, *, units: tuple[Sequence[str], Sequence[str]] | None = None,
+             weights_sha256: str = "unknown", training_data: str | None = None) -> CExport:
+    """Generate the C header and source of ``policy``.
+
+    :param policy: an :class:`ampc.policy.Policy` (its float32 state dict is what is written).
+    :param units: ``(state_units, control_units)`` for the header comment; ``None``: unknown.
+    :param weights_sha256: sha256 of the ``policy.safetensors`` the weights came from (it goes
+        into the header comment and the ``AMPC_WEIGHTS_SHA256`` macro).
+    :param training_data: content hash of the training data set, for the header comment.
+    :returns: the files' text; write them with :func:`write_c`.
+    """
+    spec = policy.spec
+    state = {k: v.detach().to("cpu").float().numpy() for k, v in policy.state_dict().items()}
+    layers = _layers(state, len(spec.hidden) + 1)
+    act_stmt, needs_libm = _ACTIVATION_C[spec.activation]
+    widths = (spec.nx, *spec.hidden, spec.nu)
+    n_hidden = len(spec.hidden)
+    group = max(_group(n_in) for n_in in widths[:-1])
+    sparse = spec.activation == "relu" and n_hidden > 0
+    stack_bytes = 4 * sum(widths) + (4 * max(spec.hidden) if sparse else 0) + (8 + 4) * group
+
+    header = _header(spec, units, weights_sha256, training_data, precision="float32",
+                     network=f"{spec.activation} hidden layers, float32 ({policy.parameter_count():,} weights)",
+                     formula=[" * u = min(max(c_u + h_u * mlp((x - c_x) / h_x), u_low), u_high), with c and h the centres",
+                              " * and half-widths of the training box and of the control bounds."],
+                     stack_bytes=stack_bytes,
+                     link='-lm (tanhf / expm1f from <math.h>)' if needs_libm else 'nothing: the code needs no library')
+
+    src = [f"/* ampc_policy.c: generated by ampc {ampc.__version__} from policy.safetensors sha256",
+           f" * {weights_sha256}; see ampc_policy.h. */",
+           '#include "ampc_policy.h"', ""]
+    if needs_libm:
+        src += ["#include <math.h>", ""]
+    src += [*_interface_tables(spec), "", "/* Normalisation and saturation, the float32 values PyTorch uses. */"]
     for name in ("state_centre", "state_half"):
         src.append(f"static const float ampc_{name}[{spec.nx}] = {{{_floats(state[name], per_line=8)}}};")
     for name in ("control_centre", "control_half", "control_low", "control_high"):
@@ -291,3 +329,229 @@ def c_export(policy, *, units: tuple[Sequence[str], Sequence[str]] | None = None
              "    }"]
     src += ["", "void ampc_policy(const float state[AMPC_NX], float control[AMPC_NU])", "{", *body, "}", ""]
     return CExport(header=header, source="\n".join(src), needs_libm=needs_libm, stack_bytes=stack_bytes)
+
+
+#: How many nonzero inputs one pass over a hidden layer's int32 accumulators takes.
+_INT_GROUP = 4
+#: The dot-product helper of each (precision, first layer) pair.
+_DOT_NAME = {("int8", True): "ampc_dot_s8s8", ("int8", False): "ampc_dot_s8u8",
+             ("int16", True): "ampc_dot_s16", ("int16", False): "ampc_dot_s16"}
+_DSP_NOTE = ("/* Where the core has the DSP extension, four (int8) or two (int16) products per step with",
+             " * SMLAD; integer sums do not depend on their order and no partial sum can leave int32, so",
+             " * the result is the same as the plain loop's. */")
+#: C of the dot-product helpers: acc + sum_j w[j] * x[j] in 32 bits.
+_DOT_C = {
+    "ampc_dot_s8u8": [
+        *_DSP_NOTE,
+        "static int32_t ampc_dot_s8u8(const int8_t *w, const uint8_t *x, int n, int32_t acc)",
+        "{",
+        "    int j = 0;",
+        "#if defined(__ARM_FEATURE_DSP)",
+        "    const int blocks = n / 4;",
+        "    for (; j < 4 * blocks; j += 4) {",
+        "        uint32_t wv, xv;",
+        "        memcpy(&wv, w + j, 4);",
+        "        memcpy(&xv, x + j, 4);",
+        "        acc = __smlad(__sxtb16(wv), __uxtb16(xv), acc);",
+        "        acc = __smlad(__sxtb16((wv >> 8) | (wv << 24)), __uxtb16((xv >> 8) | (xv << 24)), acc);",
+        "    }",
+        "#endif",
+        "    for (; j < n; ++j) acc += (int32_t)w[j] * (int32_t)x[j];",
+        "    return acc;",
+        "}"],
+    "ampc_dot_s8s8": [
+        *_DSP_NOTE,
+        "static int32_t ampc_dot_s8s8(const int8_t *w, const int8_t *x, int n, int32_t acc)",
+        "{",
+        "    int j = 0;",
+        "#if defined(__ARM_FEATURE_DSP)",
+        "    const int blocks = n / 4;",
+        "    for (; j < 4 * blocks; j += 4) {",
+        "        uint32_t wv, xv;",
+        "        memcpy(&wv, w + j, 4);",
+        "        memcpy(&xv, x + j, 4);",
+        "        acc = __smlad(__sxtb16(wv), __sxtb16(xv), acc);",
+        "        acc = __smlad(__sxtb16((wv >> 8) | (wv << 24)), __sxtb16((xv >> 8) | (xv << 24)), acc);",
+        "    }",
+        "#endif",
+        "    for (; j < n; ++j) acc += (int32_t)w[j] * (int32_t)x[j];",
+        "    return acc;",
+        "}"],
+    "ampc_dot_s16": [
+        *_DSP_NOTE,
+        "static int32_t ampc_dot_s16(const int16_t *w, const int16_t *x, int n, int32_t acc)",
+        "{",
+        "    int j = 0;",
+        "#if defined(__ARM_FEATURE_DSP)",
+        "    const int blocks = n / 4;",
+        "    for (; j < 4 * blocks; j += 4) {",
+        "        uint32_t w0, w1, x0, x1;",
+        "        memcpy(&w0, w + j, 4);",
+        "        memcpy(&w1, w + j + 2, 4);",
+        "        memcpy(&x0, x + j, 4);",
+        "        memcpy(&x1, x + j + 2, 4);",
+        "        acc = __smlad(w0, x0, acc);",
+        "        acc = __smlad(w1, x1, acc);",
+        "    }",
+        "#endif",
+        "    for (; j < n; ++j) acc += (int32_t)w[j] * (int32_t)x[j];",
+        "    return acc;",
+        "}"],
+}
+
+
+def c_export_quantized(quantized, *, units: tuple[Sequence[str], Sequence[str]] | None = None,
+                       weights_sha256: str = "unknown", training_data: str | None = None) -> CExport:
+    """Generate the C header and source of an int8 / int16 policy: integer-only inner loops.
+
+    The arithmetic is :meth:`ampc.export.quantized.QuantizedPolicy.forward`'s, operation for
+    operation (see :mod:`ampc.export.quantized` for the scheme), so the outputs are equal bit for
+    bit when the C is compiled without FMA contraction of the float boundary (``-std=c99`` and
+    ``-ffp-contract=off`` do that; the test vectors check it at start). Integer sums do not
+    depend on their order, and every partial sum stays within the layer's proven int32 bound, so
+    the loop structure (see the module docstring) is free; the 64-bit product of the
+    requantisation is one per output.
+
+    :param quantized: a :class:`ampc.export.quantized.QuantizedPolicy`.
+    :param units: ``(state_units, control_units)`` for the header comment; ``None``: unknown.
+    :param weights_sha256: sha256 of the float ``policy.safetensors`` it was quantized from.
+    :param training_data: content hash of the training data set, for the header comment.
+    """
+    from ampc.export.quantized import C_TYPES
+
+    spec, layers, precision = quantized.spec, quantized.layers, quantized.precision
+    t_in, t_hidden, t_weight = C_TYPES[precision]
+    size = {"int8_t": 1, "uint8_t": 1, "int16_t": 2, "uint16_t": 2}
+    widths = (spec.nx, *spec.hidden, spec.nu)
+    stack_bytes = size[t_in] * spec.nx + size[t_hidden] * sum(spec.hidden)
+    if spec.hidden:  # the accumulators, the nonzero inputs' indices, a group's pointers and values
+        stack_bytes += 4 * max((*spec.hidden[1:], spec.nu)) + 4 * max(spec.hidden) + 8 * min(_INT_GROUP, max(spec.hidden))
+    n_weights = sum(layer.weight.size + layer.bias.size for layer in layers)
+    header = _header(
+        spec, units, weights_sha256, training_data, precision=precision,
+        network=f"relu hidden layers, {precision} weights ({n_weights:,} parameters), int32 accumulation",
+        formula=[" * Post-training quantized (see ampc.export.quantized and manifest.json): the state is scaled",
+                 " * and rounded to integers, each layer multiplies and adds in integers with 32-bit accumulators",
+                 " * (no overflow for any input, by construction), requantised by a fixed-point multiplier and",
+                 " * shift, and the output is scaled back to float and saturated to the control bounds.",
+                 " * Compile without FMA contraction (-std=c99 or -ffp-contract=off) for bit-exact results."],
+        stack_bytes=stack_bytes, link="nothing: the code needs no library (no libm)")
+    src = [f"/* ampc_policy.c: generated by ampc {ampc.__version__} ({precision}) from policy.safetensors sha256",
+           f" * {weights_sha256}; see ampc_policy.h. */",
+           '#include "ampc_policy.h"', "", "#include <stdint.h>", "#include <string.h>",
+           "#if defined(__ARM_FEATURE_DSP) /* Cortex-M4 / M7 / M33: dual 16-bit multiply-accumulate (SMLAD) */",
+           "#include <arm_acle.h>", "#endif", "",
+           *_interface_tables(spec), "",
+           "/* Input: v = (x - centre) * gain, clamped to the input levels and rounded; output:",
+           " * u = centre + float(acc) * gain, saturated to the bounds (float32). */"]
+    for name in ("state_centre", "input_gain"):
+        src.append(f"static const float ampc_{name}[{spec.nx}] = {{{_floats(getattr(quantized, name), per_line=8)}}};")
+    for name in ("control_centre", "output_gain", "control_low", "control_high"):
+        src.append(f"static const float ampc_{name}[{spec.nu}] = {{{_floats(getattr(quantized, name), per_line=8)}}};")
+    for k, layer in enumerate(layers):
+        n_out, n_in = layer.weight.shape
+        if k == 0:
+            layout, shape, values = "w[i][j] multiplies input j into output i (output-major)", (n_out, n_in), layer.weight
+        else:
+            layout, shape, values = "w[j][i] multiplies input j into output i (input-major)", (n_in, n_out), layer.weight.T
+        src += ["", f"/* layer {k}: {n_in} -> {n_out}; {layout};",
+                f" * weight scale {layer.weight_scale:.9g}, input scale {layer.input_scale:.9g}, "
+                f"|partial sums| <= {layer.accumulator_bound}. */",
+                f"static const {t_weight} ampc_w{k}[{shape[0]}][{shape[1]}] = {{\n    {_ints(values)}}};",
+                f"static const int32_t ampc_b{k}[{n_out}] = {{\n    {_ints(layer.bias)}}};"]
+    src += ["",
+            "/* clamp((acc * multiplier + 2^(shift-1)) >> shift, 0, levels): requantisation to the next",
+            " * layer's scale with one rounding (half up), and the ReLU. */",
+            "static int32_t ampc_requantize(int32_t acc, int32_t multiplier, int shift, int32_t levels)",
+            "{",
+            "    const int64_t v = ((int64_t)acc * multiplier + ((int64_t)1 << (shift - 1))) >> shift;",
+            "    return (int32_t)(v < 0 ? 0 : v > levels ? levels : v);",
+            "}"]
+    body = [f"    {t_in} h0[{spec.nx}];"]
+    body += [f"    {t_hidden} h{k + 1}[{w}];" for k, w in enumerate(spec.hidden)]
+    a0 = f"{float(layers[0].input_levels):.1f}f"
+    used: set[str] = set()
+    helpers: dict[tuple[int, int], None] = {}
+    widest = max((layer.weight.shape[0] for layer in layers[1:]), default=0)
+    if len(layers) > 1:
+        group = min(_INT_GROUP, max(layer.weight.shape[1] for layer in layers[1:]))
+        body += [f"    int32_t accs[{widest}];", f"    int nz[{max(spec.hidden)}], n, g;",
+                 f"    const {t_weight} *w[{group}];", f"    int32_t x[{group}];"]
+    body += ["    int32_t acc;", "    int i, j;", "",
+             "    for (i = 0; i < AMPC_NX; ++i) {",
+             "        if (state[i] != state[i]) { /* a NaN state gives NaN controls */",
+             "            for (j = 0; j < AMPC_NU; ++j) control[j] = state[i];",
+             "            return;",
+             "        }",
+             "    }",
+             "    /* quantize the state: scale, clamp to the input levels, round half away from zero */",
+             f"    for (i = 0; i < {spec.nx}; ++i) {{",
+             "        float v = (state[i] - ampc_state_centre[i]) * ampc_input_gain[i];",
+             f"        v = v > {a0} ? {a0} : (v < -{a0} ? -{a0} : v);",
+             f"        h0[i] = ({t_in})(int32_t)(v >= 0.0f ? v + 0.5f : v - 0.5f);",
+             "    }"]
+    for k, layer in enumerate(layers):
+        n_out, n_in = layer.weight.shape
+        last = k + 1 == len(layers)
+        body.append(f"    /* layer {k}: {n_in} -> {n_out} */")
+        if k == 0:
+            dot = _DOT_NAME[(precision, True)]
+            used.add(dot)
+            body += [f"    for (i = 0; i < {n_out}; ++i) {{",
+                     f"        acc = {dot}(ampc_w{k}[i], h{k}, {n_in}, ampc_b{k}[i]);"]
+        else:
+            group = min(_INT_GROUP, n_in)
+            helpers[(group, n_out)] = None
+            body += [f"    for (i = 0; i < {n_out}; ++i) accs[i] = ampc_b{k}[i];",
+                     "    n = 0;  /* the nonzero inputs, compacted without branches; zeros add nothing */",
+                     f"    for (j = 0; j < {n_in}; ++j) {{ nz[n] = j; n += h{k}[j] != 0; }}",
+                     f"    for (j = 0; j < n; j += {group}) {{",
+                     f"        for (g = 0; g < {group}; ++g) {{",
+                     "            const int in = j + g < n;",
+                     f"            w[g] = ampc_w{k}[in ? nz[j + g] : 0];",
+                     f"            x[g] = in ? h{k}[nz[j + g]] : 0;",
+                     "        }",
+                     f"        ampc_iaxpy{group}_{n_out}(accs, w, x);",
+                     "    }",
+                     f"    for (i = 0; i < {n_out}; ++i) {{",
+                     "        acc = accs[i];"]
+        if not last:
+            body.append(f"        h{k + 1}[i] = ({t_hidden})ampc_requantize(acc, {layer.multiplier}, {layer.shift}, "
+                        f"{layer.output_levels});")
+        else:
+            body += ["        {",
+                     "            float u = ampc_control_centre[i] + (float)acc * ampc_output_gain[i];",
+                     "            u = u < ampc_control_low[i] ? ampc_control_low[i] : u;",
+                     "            control[i] = u > ampc_control_high[i] ? ampc_control_high[i] : u;",
+                     "        }"]
+        body.append("    }")
+    for name in sorted(used):
+        src += ["", *_DOT_C[name]]
+    if helpers:
+        src += ["", "#if defined(__GNUC__)", "#define AMPC_NOINLINE __attribute__((noinline))", "#else",
+                "#define AMPC_NOINLINE", "#endif"]
+    for group, n_out in helpers:
+        src += ["", *_int_helper(group, n_out, t_weight)]
+    src += ["", "void ampc_policy(const float state[AMPC_NX], float control[AMPC_NU])", "{", *body, "}", ""]
+    return CExport(header=header, source="\n".join(src), needs_libm=False, stack_bytes=stack_bytes)
+
+
+def _int_helper(group: int, n_out: int, t_weight: str) -> list[str]:
+    """C of ``acc[0..n_out) += sum_g w[g][i] * x[g]`` in int32, one pass over the accumulators per group.
+
+    Every intermediate is a sum of a subset of the layer's products (plus the bias), so it stays
+    within the layer's proven bound, whatever the order.
+    """
+    terms = " + ".join(f"w{g}[i] * x{g}" for g in range(group))
+    return [
+        f"/* acc[i] += w[0][i] * x[0] + ... + w[{group - 1}][i] * x[{group - 1}] for i < {n_out}, in int32 */",
+        f"static AMPC_NOINLINE void ampc_iaxpy{group}_{n_out}(int32_t *restrict acc, "
+        f"const {t_weight} *const *restrict w, const int32_t *restrict x)",
+        "{",
+        *[f"    const {t_weight} *const w{g} = w[{g}];" for g in range(group)],
+        *[f"    const int32_t x{g} = x[{g}];" for g in range(group)],
+        "    int i;",
+        f"    for (i = 0; i < {n_out}; ++i)",
+        f"        acc[i] += {terms};",
+        "}",
+    ]
