@@ -150,6 +150,8 @@ def collect(
     else:
         config["mpc"] = _plain_mpc(mpc)
     ds = Dataset.create(out, t.plant, config=config)
+    for key in getattr(ds, "dropped", None) or ():
+        err_console.print(f"chunk {key} failed its check and is collected again")
     executor = make_executor(workers, backend, address)
     t0 = time.perf_counter()
     try:
@@ -204,10 +206,11 @@ def label(
         raise AmpcError(f"--out must be a .parquet file, got {out}")
     if out.exists():
         raise AmpcError(f"--out {out} exists: choose another file, or remove it first")
-    if plant is None and teacher is None and states.suffix.lower() == ".npy":
-        raise AmpcError(f"{states} is an .npy array without column names: pass --plant (or --teacher) to say "
-                        "whose states they are")
     check_writable(out)
+    if plant is None and teacher is None:  # the default plant only for its own column names
+        from ampc.plants import load_plant
+
+        read_states(states, load_plant("bicycle"), plant_given=False)
     mpc = _mpc_config(solver, horizon, max_iter, guesses, jit, fallback)
     t, ref = _teacher(teacher, plant, mpc, quiet=quiet)
     x = read_states(states, t.plant)
@@ -529,8 +532,16 @@ def main() -> None:
                           "then rerun (finished chunks are kept)", highlight=False, soft_wrap=True)
         sys.exit(2)
     except KeyboardInterrupt:
-        err_console.print("[bold red]interrupted[/]: finished chunks are saved; rerun the same command to resume")
-        sys.exit(130)
+        _interrupted()
+    except SystemExit as exc:  # Typer turns Ctrl-C into a silent exit 130
+        if exc.code == 130:
+            _interrupted()
+        raise
+
+
+def _interrupted() -> None:
+    err_console.print("[bold red]interrupted[/]: finished chunks are saved; rerun the same command to resume")
+    sys.exit(130)
 
 
 if __name__ == "__main__":

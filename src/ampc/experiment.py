@@ -127,15 +127,17 @@ def _run_data_config(path: Path, job: str, config: ExperimentConfig) -> dict:
     data set written before a defaulted key existed, or under another run name, resumes."""
     from ampc.config import parse_config
 
+    from ampc.data import read_manifest
+
     wanted = {"job": job, "config": config.to_dict()}
     manifest = path / "manifest.json"
     if manifest.is_file():
+        recorded = read_manifest(path).get("config") or {}  # a damaged manifest: one line, what to do
         try:
-            recorded = json.loads(manifest.read_text()).get("config") or {}
             same = (recorded.get("job") == job
                     and parse_config(recorded["config"]).with_updates(name=config.name) == config)
         except (AmpcError, KeyError, TypeError, AttributeError, ValueError):
-            same, recorded = False, {}
+            same = False
         if same:
             return recorded
     return wanted
