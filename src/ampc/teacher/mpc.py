@@ -115,12 +115,13 @@ from ampc.ocp import OCP
 from ampc.plants import Plant
 from ampc.teacher import jit as _jit
 from ampc.teacher.base import Labels, SharedTeacher, TeacherError
+from ampc.teacher.problem import (  # noqa: F401 (re-exported: the construction's constants)
+    BOUND_RELAX, REFINE_FATROP_OPTIONS, REFINE_SLACK, SCALING_MAX_GRADIENT, NLP, TeacherProblem, pushed_bounds,
+)
 
 SolverName = Literal["fatrop", "ipopt", "sqpmethod"]
 SOLVERS: tuple[str, ...] = ("fatrop", "ipopt", "sqpmethod")
 GUESSES: tuple[str, ...] = ("lqr", "zero")
-#: Largest objective gradient at the guess after scaling (IPOPT's ``nlp_scaling_max_gradient``).
-SCALING_MAX_GRADIENT = 100.0
 #: fatrop options of step 1b (the OCP without state bounds, whose guess is good): a smaller initial
 #: barrier parameter and a faster decrease (mu <- mu^2 instead of mu^1.5) save ~1.5 of its ~7
 #: iterations.  (Step 1a has no inequality, hence no barrier parameter.)
@@ -131,30 +132,19 @@ PRESOLVE_FATROP_OPTIONS: dict = {"mu_init": 1e-3, "mu_superlinear_decrease_power
 FULL_FATROP_OPTIONS: dict = {"acceptable_iter": 3}
 #: fatrop's return flag for "stopped at an acceptable point" (fatrop::IpSolverReturnFlag).
 FATROP_ACCEPTABLE = 2
-#: IPOPT's and fatrop's ``bound_relax_factor``: both solvers relax every bound ``b`` by
-#: ``BOUND_RELAX * max(1, |b|)``, so their solutions sit that far outside active bounds.  The
-#: refine step (step 3) reproduces this, so that its first controls equal theirs to ~1e-9 rather
-#: than ~1e-7 (medians on random states).
-BOUND_RELAX = 1e-8
-#: fatrop options of the refine step (step 3): it starts within ``refine_tol`` of a solution, so a
-#: small initial barrier parameter and a start barely moved off its bounds (~5 iterations; with
-#: fatrop's default push of 1e-2, ~6.5; ``mu_init`` 1e-3 or 1e-7 take as many as 1e-5).
-REFINE_FATROP_OPTIONS: dict = {"mu_init": 1e-5, "bound_push": 1e-6, "bound_frac": 1e-6}
 #: At most this many refine solves per label: after each one whose active set was wrong (a
 #: coordinate assumed violated that ends inside, or one held at its bound whose multiplier exceeds
 #: the penalty ``slack_linear``), those coordinates switch sides and it solves again.
 REFINE_ROUNDS = 3
-#: A slack larger than this at fatrop's point at ``refine_tol`` counts as a violation even where
-#: its bound multiplier is larger still: there a held coordinate's slack is ~mu / multiplier, far
-#: below it, while a small violation's multiplier need not have shrunk yet.
-REFINE_SLACK = 1e-3
 #: IPOPT options of the polish (step 3): start at the given primal-dual point, barely moved.
 POLISH_IPOPT_OPTIONS: dict = {
     "warm_start_init_point": "yes", "mu_init": 1e-9, "warm_start_bound_push": 1e-9,
     "warm_start_bound_frac": 1e-9, "warm_start_slack_bound_push": 1e-9,
     "warm_start_slack_bound_frac": 1e-9, "warm_start_mult_bound_push": 1e-9,
 }
-
+#: MPCConfig's fields that describe the OCP rather than how it is solved: they build the default
+#: OCP of a plant (:meth:`MPCConfig.default_ocp`) and must keep their defaults when an OCP is given.
+OCP_FIELDS: tuple[str, ...] = ("horizon", "q", "r", "slack_quadratic", "slack_linear")
 
 @dataclass(frozen=True)
 class MPCConfig:
@@ -233,6 +223,24 @@ class MPCConfig:
         return OCP(plant, horizon=self.horizon, Q=self.q, R=self.r, slack_quadratic=self.slack_quadratic,
                    slack_linear=self.slack_linear)
 
+    def check_ocp(self, ocp: OCP) -> None:
+        """Raise :class:`TeacherError` unless this config's OCP fields (:data:`OCP_FIELDS`) are
+        at their defaults or agree with ``ocp``: given an OCP, the OCP says what is optimised."""
+        default = MPCConfig()
+        ocp_value = {"horizon": ocp.horizon, "q": ocp.Q, "r": ocp.R, "slack_quadratic": ocp.slack_quadratic,
+                     "slack_linear": ocp.slack_linear}
+        differ = []
+        for name in OCP_FIELDS:
+            value = getattr(self, name)
+            if value == getattr(default, name):
+                continue
+            mine = np.diag(value) if name in ("q", "r") else value
+            if np.shape(mine) != np.shape(ocp_value[name]) or not np.array_equal(mine, ocp_value[name]):
+                differ.append(f"{name}={value!r}")
+        if differ:
+            raise TeacherError(f"the MPC settings give {', '.join(differ)}, but an OCP was given: set the horizon, "
+                               "weights and slack penalties on the OCP (ampc.ocp.OCP), not on MPCConfig")
+
     def __post_init__(self) -> None:
         from ampc.errors import AmpcError
 
@@ -276,22 +284,6 @@ class Solution:
     stage: str = "full"
 
 
-def _pushed_bounds(lbx: np.ndarray, ubx: np.ndarray, push: float = 1e-2, frac: float = 1e-2,
-                   relax: float = 1e-8) -> tuple[np.ndarray, np.ndarray]:
-    """The box IPOPT projects a starting point into (its defaults ``bound_push``, ``bound_frac``,
-    ``bound_relax_factor``; IpDefaultIterateInitializer::push_variables): ``lo_p <= x <= hi_p``."""
-    low = np.where(np.isfinite(lbx), lbx - relax * np.maximum(1, np.abs(lbx)), -np.inf)
-    high = np.where(np.isfinite(ubx), ubx + relax * np.maximum(1, np.abs(ubx)), np.inf)
-    both = np.isfinite(low) & np.isfinite(high)
-    with np.errstate(invalid="ignore"):
-        width = np.where(both, high - low, np.inf)
-        pl = np.minimum(push * np.maximum(1, np.abs(low)), frac * width)
-        pu = np.minimum(push * np.maximum(1, np.abs(high)), frac * width)
-        lo_p = np.where(np.isfinite(low), low + pl, -np.inf)
-        hi_p = np.where(np.isfinite(high), high - pu, np.inf)
-    return lo_p, hi_p
-
-
 def lqr(plant: Plant, q: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Discrete LQR of the linearisation at the origin: gain K (u = -K x) and Riccati matrix P."""
     a, b = plant.linearise()
@@ -320,21 +312,6 @@ class _Buffered:
         self._eval()
         return self.res
 
-
-class _Problem:
-    """One NLP with its bounds, and the nlpsol instances that solve it (built on demand)."""
-
-    def __init__(self, nlp: dict, lbx, ubx, lbg, ubg, equality: list[bool]) -> None:
-        self.nlp, self.equality = nlp, equality
-        self.lbx, self.ubx, self.lbg, self.ubg = (ca.DM(np.asarray(v, dtype=float)) for v in (lbx, ubx, lbg, ubg))
-        self.lam_x0, self.lam_g0 = ca.DM.zeros(self.lbx.numel()), ca.DM.zeros(self.lbg.numel())
-        self.solvers: dict[str, ca.Function] = {}
-
-    def bounds(self) -> list[np.ndarray | None]:
-        """nlpsol's inputs as arrays: x0 and p to be filled in, then lbx, ubx, lbg, ubg."""
-        return [None, None] + [np.array(b.nonzeros()) for b in (self.lbx, self.ubx, self.lbg, self.ubg)]
-
-
 class MPCTeacher(SharedTeacher):
     """ampc's MPC on an OCP as a teacher: ``label(states)`` and ``solve(x0)``.
 
@@ -346,17 +323,25 @@ class MPCTeacher(SharedTeacher):
     def __init__(self, problem: OCP | Plant, config: MPCConfig | None = None) -> None:
         self.config = config = config or MPCConfig()
         self._recipe = ((problem, config), {})
-        ocp = problem if isinstance(problem, OCP) else config.default_ocp(problem)
-        if not ocp.is_standard or ocp.stage_cost is not None or ocp.terminal_cost is not None:
-            raise TeacherError("this OCP is not of SPEC section 2's form; the general solve path is not built yet")
+        if isinstance(problem, OCP):
+            ocp = problem
+            config.check_ocp(ocp)
+        elif isinstance(problem, Plant):
+            ocp = config.default_ocp(problem)
+        else:
+            raise TeacherError(f"an MPCTeacher needs an ampc.ocp.OCP or an ampc.plants.Plant, got a "
+                               f"{type(problem).__name__}")
         self.ocp = ocp
-        self.plant = plant = ocp.plant
+        #: the plant whose states are labelled: the OCP's plant, or with an input-rate term that
+        #: plant with its previous control as more states (``ocp.label_plant``)
+        self.plant = ocp.label_plant
         self.name = f"mpc-{config.solver}"
         # the OCP is the truth for what is optimised
         self.config = config = dataclasses.replace(config, horizon=ocp.horizon, slack_quadratic=ocp.slack_quadratic,
                                                    slack_linear=ocp.slack_linear)
         self.q, self.r, self.P = ocp.Q, ocp.R, ocp.P
-        self.K = ocp.lqr_gain
+        # u = -K x on the labelled states (the previous controls, if any, get zero gain)
+        self.K = np.hstack([ocp.lqr_gain, np.zeros((ocp.nu, self.plant.nx - ocp.nx))])
         self._build()
 
     def fingerprint(self) -> str:
@@ -376,100 +361,23 @@ class MPCTeacher(SharedTeacher):
 
     # ------------------------------------------------------------------ problem
     def _build(self) -> None:
-        plant, cfg = self.plant, self.config
-        nx, nu, n = plant.nx, plant.nu, cfg.horizon
-        f = plant.discrete
-        lo, hi = plant.state_low, plant.state_high
-        inf = np.full(nx, np.inf)
-        x0 = ca.SX.sym("x0", nx)
-        sigma = ca.SX.sym("sigma")  # objective scaling (1 for IPOPT and sqpmethod)
-        xs = [ca.SX.sym(f"x{k}", nx) for k in range(n + 1)]
-        us = [ca.SX.sym(f"u{k}", nu) for k in range(n)]
-        ss = [ca.SX.sym(f"s{k + 1}", nx) for k in range(n)]
-
-        # The full OCP: stages (x_k, u_k, s_{k+1}), then x_N.
-        w, lbw, ubw, g, lbg, ubg, equality = [], [], [], [], [], [], []
-        w1, lbw1, ubw1, g1 = [], [], [], []  # the bounds-free OCP: stages (x_k, u_k), then x_N
-        # The refine OCP (step 3): the bounds-free OCP's variables, the state bounds as inequalities
-        # on F(x_k, u_k) (their bounds are inputs), and the penalty on the coordinates that the
-        # masks say violate their bound (then that bound is dropped: lbg/ubg infinite).
-        mask_high, mask_low = ca.SX.sym("mask_high", n * nx), ca.SX.sym("mask_low", n * nx)
-        g2, equality2, penalty = [], [], 0
-        high_r, low_r = hi + BOUND_RELAX * np.maximum(1, np.abs(hi)), lo - BOUND_RELAX * np.maximum(1, np.abs(lo))
-        cost = cost1 = 0
-        for k in range(n):
-            w += [xs[k], us[k], ss[k]]
-            lbw += [-inf, plant.u_low, np.zeros(nx)]
-            ubw += [inf, plant.u_high, inf]
-            w1 += [xs[k], us[k]]
-            lbw1 += [-inf, plant.u_low]
-            ubw1 += [inf, plant.u_high]
-            x_next = f(xs[k], us[k])
-            if k == 0:
-                g.append(xs[0] - x0), g1.append(xs[0] - x0), g2.append(xs[0] - x0)
-                lbg.append(np.zeros(nx)), ubg.append(np.zeros(nx))
-                equality += [True] * nx
-                equality2 += [True] * nx
-            g.append(xs[k + 1] - x_next), g1.append(xs[k + 1] - x_next), g2.append(xs[k + 1] - x_next)
-            lbg.append(np.zeros(nx)), ubg.append(np.zeros(nx))
-            equality += [True] * nx
-            g2.append(x_next)
-            equality2 += [True] * nx + [False] * nx
-            # the slack the full OCP would have on a violated coordinate (relaxed like its bounds)
-            above, below = x_next - ca.DM(high_r), ca.DM(low_r) - x_next
-            penalty += (ca.dot(mask_high[k * nx:(k + 1) * nx], cfg.slack_quadratic * above ** 2 + cfg.slack_linear * above)
-                        + ca.dot(mask_low[k * nx:(k + 1) * nx], cfg.slack_quadratic * below ** 2 + cfg.slack_linear * below))
-            g.append(x_next - ss[k])
-            lbg.append(-inf), ubg.append(hi)
-            equality += [False] * nx
-            g.append(x_next + ss[k])
-            lbg.append(lo), ubg.append(inf)
-            equality += [False] * nx
-            stage = ca.bilin(self.q, xs[k]) + ca.bilin(self.r, us[k])
-            cost += stage + cfg.slack_quadratic * ca.sumsqr(ss[k]) + cfg.slack_linear * ca.sum1(ss[k])
-            cost1 += stage
-        w.append(xs[n]), w1.append(xs[n])
-        lbw.append(-inf), ubw.append(inf), lbw1.append(-inf), ubw1.append(inf)
-        cost += ca.bilin(self.P, xs[n])
-        cost1 += ca.bilin(self.P, xs[n])
-        wv, w1v = ca.vertcat(*w), ca.vertcat(*w1)
-        self._cost = ca.Function("ocp_cost", [wv, x0], [cost])
-        nlp = {"x": wv, "p": ca.vertcat(x0, sigma), "f": sigma * cost, "g": ca.vertcat(*g)}
-        self._full = _Problem(nlp, np.concatenate(lbw), np.concatenate(ubw),
-                              np.concatenate(lbg), np.concatenate(ubg), equality)
-        nlp1 = {"x": w1v, "p": x0, "f": cost1, "g": ca.vertcat(*g1)}
-        ng1 = nlp1["g"].numel()
-        self._bounds_free = _Problem(nlp1, np.concatenate(lbw1), np.concatenate(ubw1),
-                                     np.zeros(ng1), np.zeros(ng1), [True] * ng1)
-        self._refine = cfg.refine and cfg.solver == "fatrop"
-        self._refined = None
+        plant, cfg, ocp = self.plant, self.config, self.ocp
+        prob = self.problem = TeacherProblem(ocp, cfg, ocp.lqr_gain)
+        self._full, self._bounds_free, self._refined = prob.full, prob.bounds_free, prob.refined
+        self._cost, self._sigma = prob.cost, prob.sigma
+        self._guess = dict(prob.guesses)
+        # the fast teacher's steps 1 and 3 assume SPEC section 2's form (see the module docstring)
+        self._presolve = cfg.presolve and cfg.solver == "fatrop" and prob.bounds_free is not None
+        self._refine = cfg.refine and cfg.solver == "fatrop" and prob.refined is not None
         if self._refine:
-            p2 = ca.vertcat(x0, sigma, mask_high, mask_low)
-            nlp2 = {"x": w1v, "p": p2, "f": sigma * (cost1 + penalty), "g": ca.vertcat(*g2)}
-            ng2 = nlp2["g"].numel()
-            self._refined = _Problem(nlp2, np.concatenate(lbw1), np.concatenate(ubw1),
-                                     np.zeros(ng2), np.zeros(ng2), equality2)
-            self._r_ineq = np.flatnonzero(~np.array(equality2))
-            # the kink of a coordinate held at its bound: where IPOPT puts it on the full OCP (its
-            # relaxed bound on x - s, with s at its own relaxed bound -BOUND_RELAX), given that
-            # fatrop relaxes the refine problem's bound once more
-            self._r_low_t, self._r_high_t = np.tile(lo + BOUND_RELAX, n), np.tile(hi - BOUND_RELAX, n)
-            self._r_low_v, self._r_high_v = np.tile(low_r, n), np.tile(high_r, n)
-        self._stage = 2 * nx + nu
-        self._low, self._high = np.array(lo, dtype=float), np.array(hi, dtype=float)
-        self._u_low, self._u_high = np.array(plant.u_low, dtype=float), np.array(plant.u_high, dtype=float)
-        self._presolve = cfg.presolve and cfg.solver == "fatrop"
-        # positions of x_1..x_N in the bounds-free decision vector, and the box repeated N times
-        self._later = np.concatenate([np.arange(k * (nx + nu), k * (nx + nu) + nx) for k in range(1, n + 1)])
-        self._low_t, self._high_t = np.tile(self._low, n), np.tile(self._high, n)
-        # sigma(w, x0): IPOPT's gradient-based objective scaling factor at the point w.
-        grad = ca.gradient(cost, wv)
-        self._sigma = ca.Function("ocp_sigma", [wv, x0],
-                                  [ca.fmin(1, SCALING_MAX_GRADIENT / ca.mmax(ca.fabs(grad)))])
-        self._guess = {name: self._guess_function(name) for name in cfg.guesses}
-        guesses = [f for pair in self._guess.values() for f in pair]
+            self._refine_start = prob.refine_start
+            self._r_ineq, self._r_low_t, self._r_high_t = prob.r_ineq, prob.r_low_t, prob.r_high_t
+            self._r_low_v, self._r_high_v = prob.r_low_v, prob.r_high_v
+        if self._presolve:
+            self._later, self._low_t, self._high_t = prob.later, prob.low_t, prob.high_t
+        self._u_low, self._u_high = prob.u_low, prob.u_high
+        guesses = [f for pair in self._guess.values() for f in pair if f is not None]
         if self._refine:
-            self._refine_start = self._refine_start_function(cost1 + penalty, w1v, p2)
             guesses.append(self._refine_start)
 
         # Main solver and IPOPT's fallback and polish (compiled when jit allows: IPOPT's ~45
@@ -493,16 +401,16 @@ class MPCTeacher(SharedTeacher):
             self._full.solvers["polish"] = self._nlpsol(self._full, "polish", self._ipopt_library)
         self._buffers()
 
-    def _main_problems(self) -> list[_Problem]:
+    def _main_problems(self) -> list[NLP]:
         """The NLPs the main solver solves: the full OCP, then the presolve's and refine's."""
         return ([self._full] + ([self._bounds_free] if self._presolve else [])
                 + ([self._refined] if self._refine else []))
 
-    def _kind(self, problem: _Problem) -> str:
+    def _kind(self, problem: NLP) -> str:
         """``full``, ``free`` or ``refine``: which of the NLPs ``problem`` is."""
         return {id(self._full): "full", id(self._bounds_free): "free"}.get(id(problem), "refine")
 
-    def _nlpsol(self, problem: _Problem, solver: str, library: str | None = None,
+    def _nlpsol(self, problem: NLP, solver: str, library: str | None = None,
                 kind: str | None = None) -> ca.Function:
         """``solver`` on ``problem`` (from its compiled ``library`` if given); ``kind`` as in
         :meth:`_solver_options` (default: the problem's own)."""
@@ -556,7 +464,7 @@ class MPCTeacher(SharedTeacher):
             return False
         try:
             loaded = [self._nlpsol(problem, solver, str(lib)) for problem, lib in zip(problems, libraries)]
-            guess = {name: tuple(ca.external(g.name(), str(libraries[-1])) for g in pair)
+            guess = {name: tuple(None if g is None else ca.external(g.name(), str(libraries[-1])) for g in pair)
                      for name, pair in self._guess.items()}
         except RuntimeError as exc:  # e.g. a library from an incompatible machine in a shared cache
             warnings.warn(f"ampc: cannot load the compiled MPC functions ({exc}); using CasADi's "
@@ -601,93 +509,11 @@ class MPCTeacher(SharedTeacher):
             )
         return opts
 
-    def _guess_function(self, name: str) -> tuple[ca.Function, ca.Function]:
-        """Two functions of x0 evaluating the guess (each one call from Python):
-
-        ``guess_<name>_free``: ``w1`` (OCP without state bounds), ``x0``, ``inside`` (1 if the
-        guess's states x_1..x_N lie in the box, else 0) and ``unsaturated`` (1 if its controls lie
-        strictly inside their bounds);
-        ``guess_<name>_full``: the main solver's start ``w0_main`` and parameters ``p`` = (x0,
-        sigma) -- for fatrop the guess moved into the interior of the variable bounds the way
-        IPOPT moves a starting point, and IPOPT's objective scaling there; the guess itself and
-        1 otherwise -- and the fallback's start ``w0`` (the guess itself) and ``p1`` = (x0, 1).
-        """
-        plant, n = self.plant, self.config.horizon
-        x0 = ca.SX.sym("x0", plant.nx)
-        lo, hi = ca.DM(plant.state_low), ca.DM(plant.state_high)
-        ulo, uhi = ca.DM(plant.u_low), ca.DM(plant.u_high)
-        parts, parts1, slacks, margins, x = [], [], [], [], x0
-        for _ in range(n):
-            if name == "lqr":
-                u = ca.fmin(ca.fmax(-ca.DM(self.K) @ x, ulo), uhi)
-            else:
-                u = ca.DM.zeros(plant.nu)
-            x_next = plant.discrete(x, u)
-            s = ca.fmax(0, ca.fmax(x_next - hi, lo - x_next))
-            parts += [x, u, s]
-            parts1 += [x, u]
-            slacks.append(s)
-            margins += [u - ulo, uhi - u]
-            x = x_next
-        parts.append(x)
-        parts1.append(x)
-        # Move the guess into the interior of the variable bounds exactly as IPOPT does before its
-        # first iteration (fatrop leaves the variables and pushes only its internal slacks): the
-        # two solvers then start from the same point, and fatrop reaches IPOPT's local minimum
-        # more often.  (IPOPT itself leaves a point pushed this way unchanged.)
-        w0 = ca.vertcat(*parts)
-        w1 = ca.vertcat(*parts1)
-        inside = ca.mmax(ca.vertcat(*slacks)) <= 0
-        unsaturated = ca.mmin(ca.vertcat(*margins)) > 0
-        free = ca.Function(f"guess_{name}_free", [x0], [w1, x0, inside, unsaturated])
-        if self.config.solver == "fatrop":
-            lo_p, hi_p = _pushed_bounds(self._full.lbx.full().ravel(), self._full.ubx.full().ravel())
-            w0_main = ca.fmin(ca.fmax(w0, lo_p), hi_p)
-            sigma = self._sigma(w0_main, x0)
-        else:  # IPOPT and sqpmethod get the guess as it is (IPOPT pushes and scales itself)
-            w0_main, sigma = w0, 1
-        full = ca.Function(f"guess_{name}_full", [x0], [w0_main, ca.vertcat(x0, sigma), w0, ca.vertcat(x0, 1)])
-        return free, full
-
-    def _refine_start_function(self, cost: ca.SX, w1: ca.SX, p2: ca.SX) -> ca.Function:
-        """``refine_start(w, lam_x, x0) -> (w_r, p_r)``: the refine problem's start and parameters
-        from a point ``w`` of the full OCP and its bound multipliers ``lam_x``.
-
-        ``w_r``: the states and controls of ``w``, moved off the control bounds by fatrop's push
-        of the refine step.  ``p_r`` = (x0, sigma, mask_high, mask_low): a coordinate of x_k
-        (k = 1..N) counts as violated where the slack of ``w`` is larger than its bound multiplier
-        (the usual interior-point test of which of the two is zero at the solution) or than
-        ``REFINE_SLACK``, and ``x_k`` is beyond the box; sigma is IPOPT's objective scaling at
-        ``w_r``.
-        """
-        plant, n = self.plant, self.config.horizon
-        nx, nu, stride = plant.nx, plant.nu, self._stage
-        w = ca.SX.sym("w", self._full.lbx.numel())
-        lam = ca.SX.sym("lam_x", self._full.lbx.numel())
-        x0 = ca.SX.sym("x0", nx)
-        parts, high, low = [], [], []
-        for k in range(n):
-            parts += [w[k * stride:k * stride + nx + nu]]
-            slack = w[k * stride + nx + nu:(k + 1) * stride]
-            x_next = w[(k + 1) * stride:(k + 1) * stride + nx]
-            violated = (slack > ca.fabs(lam[k * stride + nx + nu:(k + 1) * stride])) + (slack > REFINE_SLACK) > 0
-            high.append(violated * (x_next > ca.DM(plant.state_high)))
-            low.append(violated * (x_next < ca.DM(plant.state_low)))
-        parts.append(w[n * stride:])
-        # moved off the control bounds as fatrop will move its own slacks (REFINE_FATROP_OPTIONS)
-        lo_p, hi_p = _pushed_bounds(self._bounds_free.lbx.full().ravel(), self._bounds_free.ubx.full().ravel(),
-                                    REFINE_FATROP_OPTIONS["bound_push"], REFINE_FATROP_OPTIONS["bound_frac"])
-        w_r = ca.fmin(ca.fmax(ca.vertcat(*parts), lo_p), hi_p)
-        masks = ca.vertcat(*high, *low)
-        grad = ca.Function("refine_grad", [w1, p2], [ca.gradient(cost, w1)])
-        scale = ca.fmin(1, SCALING_MAX_GRADIENT / ca.mmax(ca.fabs(grad(w_r, ca.vertcat(x0, 1, masks)))))
-        return ca.Function("refine_start", [w, lam, x0], [w_r, ca.vertcat(x0, scale, masks)])
-
-    # ------------------------------------------------------------------ solving
     def _buffers(self) -> None:
         """FunctionBuffers of the guesses and of fatrop's NLPs: one evaluation from Python
         costs ~10 us less than a ``Function.call`` with DMs, and the stats come with it."""
-        self._gbuf = {name: (_Buffered(free), _Buffered(full)) for name, (free, full) in self._guess.items()}
+        self._gbuf = {name: (None if free is None else _Buffered(free), _Buffered(full))
+                      for name, (free, full) in self._guess.items()}
         self._main = _Buffered(self._full.solvers[self.config.solver], self._full.bounds())
         self._lmain = _Buffered(self._loose, self._full.bounds()) if self._refine else None
         self._pre = self._unb = None
@@ -701,7 +527,7 @@ class MPCTeacher(SharedTeacher):
             self._ref = _Buffered(self._refined.solvers[self.config.solver], self._refined.bounds())
             self._ref_start = _Buffered(self._refine_start)
 
-    def _solve_from(self, x0: np.ndarray, guess: str) -> Solution:
+    def _solve_from(self, x0: np.ndarray, guess: str, par: np.ndarray) -> Solution:
         cfg = self.config
         free, full = self._gbuf[guess]
         attempts = []
@@ -718,7 +544,7 @@ class MPCTeacher(SharedTeacher):
                 if first.success:
                     return first if not attempts else self._merged(first, attempts)
                 attempts.append(first)
-        full.args[0][:] = x0
+        full.args[0][:], full.args[1][:] = x0, par
         w0_main, p, w0, p1 = full()
         sol = self._solve_main(x0, w0_main, p, attempts)
         if not sol.success and cfg.fallback in self._full.solvers and cfg.fallback != cfg.solver:
@@ -779,7 +605,7 @@ class MPCTeacher(SharedTeacher):
             return None
         # fatrop's multipliers are those of the objective scaled by sigma; IPOPT's of the unscaled one
         lam = (ca.DM(buf.res[3] / p[-1]), ca.DM(buf.res[4] / p[-1]))
-        again = self._solve_with("polish", ca.DM(np.append(x0, 1.0)), ca.DM(buf.res[0]), stage="polish", lam=lam)
+        again = self._solve_with("polish", ca.DM(np.append(p[:-1], 1.0)), ca.DM(buf.res[0]), stage="polish", lam=lam)
         attempts.append(again)
         return again if again.success else None
 
@@ -888,10 +714,8 @@ class MPCTeacher(SharedTeacher):
         success = bool(stats.get("success", False)) and finite
         raw = stats.get("return_status", "unknown")
         status = "ok" if success else f"{solver}:{raw if finite else 'non_finite'}"
-        nx, nu, n, stride = self.plant.nx, self.plant.nu, self.config.horizon, self._stage
-        body = w[: n * stride].reshape(n, stride)
-        states = np.concatenate([body[:, :nx], w[None, n * stride :]])
-        controls = body[:, nx : nx + nu]
+        nu = self.plant.nu
+        states, controls = self.problem.trajectory(w)
         control = np.minimum(np.maximum(controls[0], self._u_low), self._u_high) if finite else np.full(nu, np.nan)
         return Solution(
             control=control, success=success, status=status,
@@ -900,7 +724,7 @@ class MPCTeacher(SharedTeacher):
         )
 
     def resolve_from(self, x0: Sequence[float], solution: Solution, *, solver: str | None = None,
-                     mu_init: float | None = None) -> Solution:
+                     mu_init: float | None = None, params: Sequence[float] | None = None) -> Solution:
         """Solve the full OCP again from another solution's trajectory (a local-optimum check).
 
         Not used for labels (those start from deterministic guesses only); used by tests and
@@ -911,10 +735,13 @@ class MPCTeacher(SharedTeacher):
             (``bound_push`` = ``bound_frac`` = 1e-9).  By default IPOPT starts as from a guess
             (``mu_init`` 0.1, push 1e-2), which can carry it from a shallow local minimum into
             another one; 1e-6 makes the restart a check that the solution is a local minimum.
+        :param params: the OCP's parameters (default: their nominal values).
         """
         from ampc.errors import AmpcError
 
         x0 = np.asarray(x0, dtype=float).reshape(self.plant.nx)
+        par = self._params(params, 1)[0]
+        w0 = self._full_vector(solution.states, solution.controls, par)
         solver = solver or self.config.solver
         if mu_init is not None:
             if solver != "ipopt" or not mu_init > 0:
@@ -924,41 +751,59 @@ class MPCTeacher(SharedTeacher):
                 opts = self._solver_options("ipopt", self._full.equality)
                 opts["ipopt"].update(mu_init=mu_init, bound_push=1e-9, bound_frac=1e-9)
                 self._full.solvers[name] = ca.nlpsol("mpc_ipopt_restart", "ipopt", self._full.nlp, opts)
-            w0 = self._full_vector(solution.states, solution.controls)
-            return self._solve_with(name, ca.DM(np.append(x0, 1.0)), ca.DM(w0))
+            return self._solve_with(name, ca.DM(self.problem.parameters(x0, par)), ca.DM(w0))
         if solver not in self._full.solvers:
             self._full.solvers[solver] = self._nlpsol(self._full, solver)
-        w0 = self._full_vector(solution.states, solution.controls)
-        sigma = float(self._sigma(w0, x0)) if solver == "fatrop" else 1.0
+        sigma = float(self._sigma(w0, x0, par)) if solver == "fatrop" else 1.0
         if solver == self.config.solver and self._refine:  # the main solver's steps 2-4
             attempts: list[Solution] = []
-            sol = self._solve_main(x0, w0, np.append(x0, sigma), attempts)
+            sol = self._solve_main(x0, w0, self.problem.parameters(x0, par, sigma), attempts)
             return self._merged(sol, attempts)
-        return self._solve_with(solver, ca.DM(np.append(x0, sigma)), ca.DM(w0))
+        return self._solve_with(solver, ca.DM(self.problem.parameters(x0, par, sigma)), ca.DM(w0))
 
-    def _full_vector(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+    def _full_vector(self, states: np.ndarray, controls: np.ndarray, par: np.ndarray) -> np.ndarray:
         """The full OCP's decision vector of a trajectory, slacks at their optimal values."""
-        lo, hi = self.plant.state_low, self.plant.state_high
-        parts = []
-        for k in range(self.config.horizon):
-            nxt = states[k + 1]
-            parts += [states[k], controls[k], np.maximum(0, np.maximum(nxt - hi, lo - nxt))]
-        parts.append(states[-1])
-        return np.concatenate(parts)
+        return self.problem.full_vector(states, controls, par)
 
-    def cost(self, x0: Sequence[float], states: np.ndarray, controls: np.ndarray) -> float:
+    def _params(self, params: np.ndarray | Sequence[float] | None, n: int) -> np.ndarray:
+        """``params`` as an ``(n, np)`` array (``None``: the OCP's nominal values); else one line."""
+        m = self.ocp.n_params
+        if params is None:
+            return np.tile(self.ocp.nominal_parameters, (n, 1))
+        if m == 0:
+            if np.size(params):
+                raise TeacherError("this OCP declares no parameters, but params were given")
+            return np.zeros((n, 0))
+        try:
+            out = np.asarray(params, dtype=float)
+        except (TypeError, ValueError):
+            raise TeacherError(f"params must be numbers, got a {type(params).__name__}") from None
+        if out.ndim == 1 and out.shape == (m,):
+            out = np.tile(out, (n, 1))
+        if out.shape != (n, m):
+            raise TeacherError(f"params must have shape ({n}, {m}) for {n} states and the parameters "
+                               f"{', '.join(self.ocp.parameter_names)}; got {np.shape(params)}")
+        if not np.all(np.isfinite(out)):
+            raise TeacherError("params must be finite")
+        return out
+
+    def cost(self, x0: Sequence[float], states: np.ndarray, controls: np.ndarray,
+             params: Sequence[float] | None = None) -> float:
         """The full OCP's objective of a trajectory (slacks at their optimal values)."""
-        return float(self._cost(self._full_vector(states, controls), np.asarray(x0, dtype=float)))
+        par = self._params(params, 1)[0]
+        return float(self._cost(self._full_vector(states, controls, par), np.asarray(x0, dtype=float), par))
 
-    def solve(self, x0: Sequence[float]) -> Solution:
-        """Solve the MPC from ``x0`` from every configured guess; keep the cheapest success."""
+    def solve(self, x0: Sequence[float], params: Sequence[float] | None = None) -> Solution:
+        """Solve the MPC from ``x0`` (a state of :attr:`plant`) from every configured guess; keep
+        the cheapest success.  ``params``: the OCP's parameters (default: their nominal values)."""
         x0 = np.asarray(x0, dtype=float).reshape(self.plant.nx)
+        par = self._params(params, 1)[0]
         if len(self.config.guesses) == 1:
-            return self._solve_from(x0, self.config.guesses[0])
+            return self._solve_from(x0, self.config.guesses[0], par)
         best: Solution | None = None
         total_time, total_iter = 0.0, 0
         for guess in self.config.guesses:
-            sol = self._solve_from(x0, guess)
+            sol = self._solve_from(x0, guess, par)
             total_time += sol.solve_time_s
             total_iter += max(sol.iterations, 0)
             if best is None or (sol.success and (not best.success or sol.cost < best.cost - 1e-12)):
@@ -967,11 +812,14 @@ class MPCTeacher(SharedTeacher):
         return Solution(**{**best.__dict__, "solve_time_s": total_time, "iterations": total_iter})
 
     def label(self, states: np.ndarray, params: np.ndarray | None = None) -> Labels:
-        """Label each row of ``states`` (n, nx) with the MPC's first control (sequentially)."""
-        if params is not None and np.size(params):
-            raise TeacherError("this OCP declares no parameters, but params were given")
+        """Label each row of ``states`` (n, nx) with the MPC's first control (sequentially);
+        ``params`` (n, np): the OCP's parameters per state (default: their nominal values)."""
         states = np.atleast_2d(np.asarray(states, dtype=float))
-        sols = [self.solve(x) for x in states]
+        if states.ndim != 2 or states.shape[1] != self.plant.nx:
+            raise TeacherError(f"states must have shape (n, {self.plant.nx}) ({', '.join(self.plant.state_names)}); "
+                               f"got {states.shape}")
+        par = self._params(params, len(states))
+        sols = [self.solve(x, p) for x, p in zip(states, par)]
         return Labels(
             controls=np.array([s.control for s in sols]).reshape(len(sols), self.plant.nu),
             success=np.array([s.success for s in sols], dtype=bool),
