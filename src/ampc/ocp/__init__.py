@@ -83,6 +83,9 @@ class Parameter:
 class PathConstraint:
     """``h(x_k, u_k, p) <= 0`` at every stage k = 0..N-1 (and on ``x_N`` with ``terminal``).
 
+    A row of ``h`` that does not depend on ``x`` is a constraint on the control and holds at
+    every k = 0..N-1; a row on the state holds where ``stages`` says (``x_0`` is measured).
+
     :param h: the constraint function; its output may have several rows.
     :param name: for messages and labels.
     :param soft: penalise a violation ``s >= 0`` by ``slack_quadratic * s^2 + slack_linear * s``
@@ -92,6 +95,9 @@ class PathConstraint:
         constraint's multiplier; soft only).
     :param stages: ``"path"`` (k = 1..N-1 for the state, 0..N-1 for the control; default, as the
         state box: ``x_0`` is measured and cannot be helped) or ``"all"`` (also k = 0).
+    :param terminal: also on ``x_N``: the rows that do not depend on ``u``, as ``h(x_N, 0, p) <= 0``
+        (default True; with ``stages="path"`` a state constraint then holds at k = 1..N, as the
+        state box does).
     """
 
     h: ConstraintFunction
@@ -100,6 +106,15 @@ class PathConstraint:
     slack_quadratic: float = 1e3
     slack_linear: float = 1e2
     stages: Literal["path", "all"] = "path"
+    terminal: bool = True
+
+    def __post_init__(self) -> None:
+        if not callable(self.h):
+            raise OCPError(f"constraint {self.name!r}: h must be a callable h(x, u, p), got a {type(self.h).__name__}")
+        if self.stages not in ("path", "all"):
+            raise OCPError(f"constraint {self.name!r}: stages must be path or all, got {self.stages!r}")
+        if not (self.slack_quadratic >= 0 and self.slack_linear >= 0):
+            raise OCPError(f"constraint {self.name!r}: slack weights must be non-negative")
 
 
 @dataclass(frozen=True)
@@ -142,8 +157,11 @@ def _symbolic(fn: Callable, args: list[ca.SX], rows: int | None, what: str) -> c
     try:
         out = fn(*args)
     except Exception as exc:
-        raise OCPError(f"{what} raised {type(exc).__name__}: {exc}; write it with CasADi operations "
-                       "on its symbolic arguments") from None
+        # CasADi's messages span lines (the call site, then the reason): keep the reason
+        lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+        raise OCPError(f"{what} raised {type(exc).__name__}: {lines[-1] if lines else ''}; write it with CasADi "
+                       f"operations on its symbolic arguments (x has {args[0].numel()} entries, u "
+                       f"{args[1].numel() if len(args) > 2 else 0}, p {args[-1].numel()})") from None
     try:
         out = ca.vertcat(*ca.vertsplit(ca.SX(out) if not isinstance(out, (ca.SX, ca.MX)) else out))
     except Exception:
@@ -350,7 +368,8 @@ class OCP:
             "slack_linear": self.slack_linear, "stage_cost": "quadratic" if self.stage_cost is None else "custom",
             "terminal_cost": "quadratic" if self.terminal_cost is None else "custom",
             "constraints": [{"name": c.name, "soft": c.soft, "slack_quadratic": c.slack_quadratic,
-                             "slack_linear": c.slack_linear, "stages": c.stages} for c in self.constraints],
+                             "slack_linear": c.slack_linear, "stages": c.stages, "terminal": c.terminal}
+                            for c in self.constraints],
             "terminal_set": None if self.terminal_set is None else {
                 "kind": self.terminal_set.kind, "level": self.terminal_set.level},
             "input_rate": None if self.input_rate is None else {
