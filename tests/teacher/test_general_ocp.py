@@ -194,8 +194,8 @@ def test_a_general_teacher_crosses_processes_with_lambdas_in_its_ocp(bicycle):
     t = teacher(ocp)
     want = t.label(STATES[:2], np.array([[0.5], [-0.5]]))
     code = ("import pickle, sys, numpy as np; t = pickle.loads(sys.stdin.buffer.read()); "
-            "l = t.label(np.array(%r), np.array([[0.5], [-0.5]])); print(repr(l.controls.tolist())); "
-            "print(t.fingerprint())" % STATES[:2].tolist())
+            f"l = t.label(np.array({STATES[:2].tolist()!r}), np.array([[0.5], [-0.5]])); "
+            "print(repr(l.controls.tolist())); print(t.fingerprint())")
     out = subprocess.run([sys.executable, "-c", code], input=pickle.dumps(t), capture_output=True, check=True)
     controls, fingerprint = out.stdout.decode().strip().splitlines()
     np.testing.assert_allclose(eval(controls), want.controls, atol=0)

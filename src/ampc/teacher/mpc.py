@@ -1,6 +1,8 @@
-"""The teacher: the nonlinear MPC of SPEC section 2, built in CasADi.
+"""The teacher: ampc's nonlinear MPC on an :class:`ampc.ocp.OCP`, built in CasADi.
 
-The optimal control problem (OCP), for a measured state ``x0``::
+The OCP (:mod:`ampc.ocp`) says what is optimised; :mod:`ampc.teacher.problem` transcribes it
+into NLPs; this module holds the solvers and the solve sequence.  The default OCP of a plant is
+SPEC section 2's, for a measured state ``x0``::
 
     minimise   sum_{k=0}^{N-1} (x_k' Q x_k + u_k' R u_k) + x_N' P x_N
                + sum_{k=1}^{N} (rho2 * |s_k|^2 + rho1 * sum(s_k))
@@ -14,6 +16,19 @@ Decision variables are ordered stage by stage, ``(x_k, u_k, s_{k+1})`` for k = 0
 ``x_N``, and each stage's constraints use only that stage's variables (the bound on ``x_{k+1}`` is
 written on ``F(x_k, u_k)``), so the structure-exploiting solver fatrop can detect the optimal
 control structure; IPOPT and sqpmethod solve the very same NLP.
+
+**Two paths.**  The steps below are those of the *fast path*, for an OCP of SPEC section 2's form
+(:attr:`ampc.ocp.OCP.is_standard`: any costs of ``x`` and ``u``, full ``Q`` and ``R`` included, the
+soft box and the control bounds as the only inequalities).  Its presolve (step 1) and refine
+(step 3) rest on that form: a solution of the OCP without bounds is one of the full OCP if its
+states stay in the box, and the refine step's test compares the box's multipliers with
+``slack_linear``; neither needs a quadratic cost.  Every other OCP (path constraints, a hard or
+no box, a terminal set, an input rate, parameters) takes the *general path*: steps 2 (without
+refine), 4 and 5 on the full NLP of :mod:`ampc.teacher.problem` -- fatrop from the pushed, scaled
+guess, IPOPT's polish where fatrop stalls near a solution, IPOPT's fallback from the guess.  With
+an input-rate term the labelled state is ``(x, u_prev)`` (:attr:`ampc.ocp.OCP.label_plant`, the
+teacher's :attr:`MPCTeacher.plant`); with parameters, ``label(states, params)`` takes one row of
+parameters per state (default: their nominal values).
 
 **The label is a function of the state alone.**  Every solve starts from a deterministic initial
 guess computed from ``x0`` only, never from a previous solve.  The guesses (``MPCConfig.guesses``):
@@ -116,7 +131,13 @@ from ampc.plants import Plant
 from ampc.teacher import jit as _jit
 from ampc.teacher.base import Labels, SharedTeacher, TeacherError
 from ampc.teacher.problem import (  # noqa: F401 (re-exported: the construction's constants)
-    BOUND_RELAX, REFINE_FATROP_OPTIONS, REFINE_SLACK, SCALING_MAX_GRADIENT, NLP, TeacherProblem, pushed_bounds,
+    BOUND_RELAX,
+    NLP,
+    REFINE_FATROP_OPTIONS,
+    REFINE_SLACK,
+    SCALING_MAX_GRADIENT,
+    TeacherProblem,
+    pushed_bounds,
 )
 
 SolverName = Literal["fatrop", "ipopt", "sqpmethod"]
@@ -150,10 +171,16 @@ OCP_FIELDS: tuple[str, ...] = ("horizon", "q", "r", "slack_quadratic", "slack_li
 class MPCConfig:
     """Settings of the MPC teacher (SPEC section 2); every default lives here.
 
-    :param horizon: prediction horizon N (control intervals).
-    :param q: diagonal of the state weight Q; ``None`` takes the plant's default.
-    :param r: diagonal of the control weight R; ``None`` takes the plant's default.
-    :param slack_quadratic: weight of the squared slack of the soft state bounds.
+    The first five fields (:data:`OCP_FIELDS`) describe the OCP, not its solution: they build a
+    plant's default OCP (:meth:`default_ocp`, used by ``MPCTeacher(plant, config)``).  Given an
+    OCP (``MPCTeacher(ocp, config)``) the OCP is the truth: these fields must then keep their
+    defaults or agree with the OCP (else :class:`TeacherError`), and the teacher's ``config``
+    carries the OCP's horizon and slack weights.
+
+    :param horizon: prediction horizon N (control intervals) of the default OCP.
+    :param q: diagonal of the state weight Q of the default OCP; ``None`` takes the plant's default.
+    :param r: diagonal of the control weight R of the default OCP; ``None`` takes the plant's default.
+    :param slack_quadratic: weight of the squared slack of the default OCP's soft state bounds.
     :param slack_linear: weight of the slack itself (an exact L1 penalty).
     :param solver: ``fatrop`` (default, structure-exploiting interior point), ``ipopt``
         (the reference) or ``sqpmethod`` (SQP with the qrqp QP solver).
@@ -361,7 +388,7 @@ class MPCTeacher(SharedTeacher):
 
     # ------------------------------------------------------------------ problem
     def _build(self) -> None:
-        plant, cfg, ocp = self.plant, self.config, self.ocp
+        cfg, ocp = self.config, self.ocp
         prob = self.problem = TeacherProblem(ocp, cfg, ocp.lqr_gain)
         self._full, self._bounds_free, self._refined = prob.full, prob.bounds_free, prob.refined
         self._cost, self._sigma = prob.cost, prob.sigma

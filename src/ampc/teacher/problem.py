@@ -111,7 +111,7 @@ class TeacherProblem:
     :param gain: the LQR gain of the ``lqr`` guess, ``u = clip(-K x)`` on the plant's states.
     """
 
-    def __init__(self, ocp: OCP, config: "MPCConfig", gain: np.ndarray) -> None:
+    def __init__(self, ocp: OCP, config: MPCConfig, gain: np.ndarray) -> None:
         self.ocp, self.config, self.gain = ocp, config, np.asarray(gain, dtype=float)
         self.model = model = ocp.label_plant
         self.standard = ocp.is_standard
