@@ -349,12 +349,16 @@ class OCP:
 
     def closed_loop_cost(self, states: np.ndarray, controls: np.ndarray, params: np.ndarray | None = None) -> np.ndarray:
         """Sum over the steps of ``l(x_t, u_t, p)`` per episode: ``states`` (n, T+1, nx) of the
-        label plant (its first ``nx`` columns are the plant's), ``controls`` (n, T, nu)."""
+        label plant (its first ``nx`` columns are the plant's), ``controls`` (n, T, nu), ``params``
+        (n, np) one row per episode (default: the nominal values)."""
         states, controls = np.asarray(states, dtype=float), np.asarray(controls, dtype=float)
         n, t = controls.shape[:2]
         x = states[:, :t, : self.nx].reshape(-1, self.nx)
         u = controls.reshape(-1, self.nu)
-        p = np.zeros((len(x), self.n_params)) if params is None else np.repeat(np.atleast_2d(params), t, axis=0)
+        if params is None:  # the nominal values
+            p = np.tile(self.nominal_parameters, (len(x), 1))
+        else:  # one row per episode
+            p = np.repeat(np.asarray(params, dtype=float).reshape(n, self.n_params), t, axis=0)
         with np.errstate(all="ignore"):
             values = np.asarray(self.functions["stage_cost"](x.T, u.T, p.T)).reshape(-1)
         return values.reshape(n, t).sum(axis=1)

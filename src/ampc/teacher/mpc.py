@@ -382,9 +382,10 @@ class MPCTeacher(SharedTeacher):
         return {"kind": "mpc", "name": self.name, "ocp": self.ocp.describe(),
                 "solver": dataclasses.asdict(self.config)}
 
-    def closed_loop_cost(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
-        """Closed-loop cost per episode under the OCP's stage cost."""
-        return self.ocp.closed_loop_cost(states, controls)
+    def closed_loop_cost(self, states: np.ndarray, controls: np.ndarray, params: np.ndarray | None = None) -> np.ndarray:
+        """Closed-loop cost per episode under the OCP's stage cost (``params``: one row per
+        episode, default the nominal values)."""
+        return self.ocp.closed_loop_cost(states, controls, params)
 
     # ------------------------------------------------------------------ problem
     def _build(self) -> None:
