@@ -7,7 +7,8 @@ An :class:`OCP` is built from a :class:`~ampc.plants.Plant` (its model and boxes
     subject to x_0 = the measured state,  x_{k+1} = F(x_k, u_k)      (the plant's discrete map)
                u_low <= u_k <= u_high                                  (hard)
                the state box at k = 1..N                               (soft, hard or none)
-               h_i(x_k, u_k, p) <= 0 at k = 0..N-1                     (each hard or soft)
+               h_i(x_k, u_k, p) <= 0 at k = 0..N-1, and on x_N         (each hard or soft; rows on
+                                                                       the state skip the measured x_0)
                x_N in a terminal set                                   (optional)
                |u_k - u_{k-1}| <= du_max                               (optional)
 

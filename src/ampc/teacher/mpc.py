@@ -34,7 +34,9 @@ parameters per state (default: their nominal values).
 guess computed from ``x0`` only, never from a previous solve.  The guesses (``MPCConfig.guesses``):
 
 * ``"lqr"`` (default): the LQR law ``u = clip(-K x)`` of the linearisation, rolled out through
-  ``F`` from ``x0``; slacks set to the bound violations of that rollout.
+  ``F`` from ``x0``; slacks set to the bound violations of that rollout (of the box and of the
+  soft path constraints).  ``K`` is :attr:`ampc.ocp.OCP.lqr_gain`, from the OCP's ``Q`` and ``R``
+  also where a custom cost replaces ``x'Qx + u'Ru`` (it is only a starting point).
 * ``"zero"``: ``u = 0`` rolled out from ``x0``.
 
 From a guess the label is the first success of these steps (``MPCConfig`` defaults;

@@ -98,7 +98,8 @@ class _Rows:
         self.first = list(range(rows)) if c.stages == "all" else [i for i in range(rows) if not on_x[i]]
         self.terminal = [i for i in range(rows) if not on_u[i]] if c.terminal else []
 
-    def at(self, k: int, n: int) -> list[int]:
+    def at(self, k: int) -> list[int]:
+        """The rows imposed on ``(x_k, u_k)``."""
         return self.first if k == 0 else list(range(self.rows))
 
 
@@ -144,7 +145,7 @@ class TeacherProblem:
         for r in self.rows:
             if r.constraint.soft != soft:
                 continue
-            rows = r.at(k, self.n)
+            rows = r.at(k)
             if rows:
                 h = r.fn(self._base(x), u, p)
                 out.append(ca.vertcat(*[h[i] for i in rows]))
@@ -159,7 +160,7 @@ class TeacherProblem:
         for r in self.rows:
             if not r.constraint.soft:
                 continue
-            m = len(r.at(k, self.n)) + (len(r.terminal) if k == self.n - 1 else 0)
+            m = len(r.at(k)) + (len(r.terminal) if k == self.n - 1 else 0)
             quad += [r.constraint.slack_quadratic] * m
             lin += [r.constraint.slack_linear] * m
         return np.array(quad, dtype=float), np.array(lin, dtype=float)
