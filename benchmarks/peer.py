@@ -296,7 +296,7 @@ def dompc_act(approx: Any, nu: int) -> Callable[[np.ndarray], np.ndarray]:
 # ---------------------------------------------------------------------------- evaluation
 def closed_loop(policy_act: Any, plant: Plant, config: MPCConfig, ev_cfg: EvaluationConfig, executor: Any) -> dict:
     """The evaluator's metrics that the table shows (and the full metrics for the JSON)."""
-    m = evaluate(policy_act, plant, config, ev_cfg, executor=executor)
+    m = evaluate(policy_act, MPCTeacher.shared(plant, config), ev_cfg, executor=executor)
     pol, mpc = m["policy"], m["mpc"]
     get = lambda region, *keys: _dig(pol.get(region, {}), keys)  # noqa: E731
     return {

@@ -108,9 +108,9 @@ def plants(plant_ref: Optional[str] = typer.Option(None, "--plant", help="Descri
     from ampc.plants import BUILTIN, load_plant
 
     chosen = {plant_ref: lambda: load_plant(plant_ref)} if plant_ref else BUILTIN
-    for name, factory in chosen.items():
+    for factory in chosen.values():
         plant = factory()
-        table = Table(title=f"{name}: {plant.description} (dt = {plant.dt} s)", title_justify="left")
+        table = Table(title=f"{plant.name}: {plant.description} (dt = {plant.dt} s)", title_justify="left")
         for col in ("kind", "name", "unit", "low", "high"):
             table.add_column(col)
         for s in plant.describe()["states"]:
@@ -338,8 +338,8 @@ def _round_learner_command(name: str):
         columns = {spec.round_name: spec.round_name, **{c: c.replace("_", " ") for c in spec.round_columns},
                    "labels": "labels", "rmse_inside": "RMSE inside", "rmse_outside": "RMSE outside",
                    "success_inside": "success inside", "success_outside": "success outside"}
-        console.print(_rows_table(f"{name}: control RMSE on the policy's own states per {spec.round_name}",
-                                  metrics[name], columns))
+        console.print(_rows_table(spec.title or f"{name}: control RMSE on the policy's own states per "
+                                  f"{spec.round_name}", metrics[name], columns))
         stopped = metrics["run"].get("stopped_at")
         if stopped is not None:
             console.print(f"stopped at {spec.round_name} {stopped}: the learner found nothing to add")
@@ -453,11 +453,21 @@ def export(
     policy: Path = typer.Option(..., "--policy", help="A run directory (with policy/) or a policy folder."),
     format: str = typer.Option(..., "--format", help="onnx (policy.onnx + policy.json) or c (C99 source, header, example main.c, Makefile)."),
     out: Path = typer.Option(..., "--out", help="Directory to write the exported files into (created if needed)."),
+    precision: str = typer.Option("float32", "--precision", help="C only: float32, or int16 / int8 (post-training quantized, integer-only inner loops; calibrated on states of 1.5x the box unless --calibration)."),
+    calibration: Optional[Path] = typer.Option(None, "--calibration", help="A data set (from `ampc collect`) whose states calibrate the quantized activations."),
 ) -> None:
-    """Export a trained policy for deployment: ONNX, or dependency-free C99 with an example and a Makefile."""
-    from ampc.export import export_policy
+    """Export a trained policy for deployment: ONNX, or dependency-free C99 (float or quantized) with test vectors, an example, a Makefile and Cortex-M targets."""
+    from ampc.export import PRECISIONS, export_policy
 
-    for path in export_policy(policy, out, format=format.lower()):
+    if precision not in PRECISIONS:
+        raise AmpcError(f"unknown precision {precision!r}: use one of {', '.join(PRECISIONS)}")
+    states = None
+    if calibration is not None:
+        from ampc.data import Dataset
+
+        ds = Dataset.open(calibration)
+        states, _ = ds.arrays(successful_only=False)
+    for path in export_policy(policy, out, format=format.lower(), precision=precision, calibration=states):
         console.print(f"wrote {path} ({path.stat().st_size:,} bytes)")
 
 

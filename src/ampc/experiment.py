@@ -205,13 +205,13 @@ def _rounds_report_table(spec: LearnerSpec, rows: list[dict]) -> tuple:
     from ampc.evaluate import REPORT_TABLE1
 
     if spec.name == "falsify":
-        return falsify_report_table(rows)
+        return falsify_report_table(rows, spec.title)
     cols = ["iteration", "labels", *spec.round_columns, "rmse_inside", "rmse_outside", "success_inside",
             "success_outside"]
     body = [[r.get(c) for c in cols] + ([REPORT_TABLE1.get(r["iteration"])] if spec.name == "dagger" else [])
             for r in rows]
     head = [c.replace("_", " ") for c in cols] + (["report (Table 1)"] if spec.name == "dagger" else [])
-    return (f"{spec.name}: RMSE on the policy's own states per {spec.round_name}", head, body)
+    return (spec.title or f"{spec.name}: RMSE on the policy's own states per {spec.round_name}", head, body)
 
 
 def _merge_train_logs(out: Path, last: int) -> None:

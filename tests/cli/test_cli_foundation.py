@@ -83,7 +83,7 @@ def test_unknown_plant(tmp_path):
 
 @pytest.mark.parametrize("content, suffix, pattern", [
     (None, ".csv", "does not exist"),
-    ("y,v,theta\n1,2,3\n", ".csv", "lacks column(s) gamma"),
+    ("y,v,theta\n1,2,3\n", ".csv", "pass --plant"),  # not the default plant's columns
     ("y,v,theta,gamma\n1,2,nan,0\n", ".csv", "NaN or inf"),
     ("y,v,theta,gamma\n1,2,inf,0\n", ".csv", "NaN or inf"),
     ("y,v,theta,gamma\n1,2,x,0\n", ".csv", "numeric"),
@@ -101,9 +101,9 @@ def test_bad_states_files(tmp_path, content, suffix, pattern):
 
 def test_npy_of_wrong_shape_and_pickled_npy_are_refused(tmp_path):
     np.save(tmp_path / "wrong.npy", np.zeros((3, 5)))
-    one_line_error(*_rc_err(ampc("label", "--states", tmp_path / "wrong.npy", "--out", tmp_path / "o.parquet")), "shape")
+    one_line_error(*_rc_err(ampc("label", "--states", tmp_path / "wrong.npy", "--plant", "bicycle", "--out", tmp_path / "o.parquet")), "shape")
     np.save(tmp_path / "obj.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
-    one_line_error(*_rc_err(ampc("label", "--states", tmp_path / "obj.npy", "--out", tmp_path / "o.parquet")), "cannot read")
+    one_line_error(*_rc_err(ampc("label", "--states", tmp_path / "obj.npy", "--plant", "bicycle", "--out", tmp_path / "o.parquet")), "cannot read")
 
 
 def _rc_err(result):
@@ -114,7 +114,7 @@ def test_unwritable_output(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
     np.save(tmp_path / "s.npy", np.zeros((2, 4)))
-    one_line_error(*_rc_err(ampc("label", "--states", tmp_path / "s.npy", "--out", blocker / "o.parquet")), "cannot write")
+    one_line_error(*_rc_err(ampc("label", "--states", tmp_path / "s.npy", "--plant", "bicycle", "--out", blocker / "o.parquet")), "cannot write")
     one_line_error(*_rc_err(ampc("collect", "--out", blocker / "ds", "--episodes", "1", "--steps", "2")), "cannot write")
     one_line_error(*_rc_err(ampc("collect", "--out", blocker, "--episodes", "1", "--steps", "2")), "not a directory")
 
@@ -122,14 +122,15 @@ def test_unwritable_output(tmp_path):
 def test_failed_solves_are_kept_and_exit_non_zero(tmp_path):
     np.save(tmp_path / "s.npy", np.array([[1.9, 1.9, 0.9, 0.9], [0.0, 0.0, 0.0, 0.0]]))
     out = tmp_path / "o.parquet"
-    rc, _, err = ampc("label", "--states", tmp_path / "s.npy", "--out", out, "--max-iter", "1", "--fallback", "none", "--quiet")
+    rc, _, err = ampc("label", "--states", tmp_path / "s.npy", "--plant", "bicycle", "--out", out, "--max-iter", "1",
+                      "--fallback", "none", "--quiet")
     one_line_error(rc, err, "of 2 MPC solves failed")
     table = pq.read_table(out)
     status = table.column("solver_status").to_pylist()
     assert len(status) == 2 and status[0].startswith("fatrop:")  # recorded with its status, not replaced
     assert table.column("solver_iterations").to_pylist()[0] >= 1
-    rc, _, err = ampc("label", "--states", tmp_path / "s.npy", "--out", out, "--max-iter", "1", "--fallback", "none",
-                      "--allow-failures", "--quiet")
+    rc, _, err = ampc("label", "--states", tmp_path / "s.npy", "--plant", "bicycle", "--out", tmp_path / "o2.parquet",
+                      "--max-iter", "1", "--fallback", "none", "--allow-failures", "--quiet")
     assert rc == 0, err
 
 

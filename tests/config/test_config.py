@@ -101,7 +101,10 @@ def test_a_run_data_set_recorded_before_a_defaulted_key_or_under_another_name_re
     old = config.to_dict()
     old["name"] = "old-name"
     del old["falsify"]  # as written before the [falsify] section existed
-    (tmp_path / "manifest.json").write_text(json.dumps({"config": {"job": "dagger", "config": old}}))
+    from ampc.data import Dataset
+    from ampc.plants import load_plant
+
+    Dataset.create(tmp_path, load_plant("bicycle"), config={"job": "dagger", "config": old}).close()
     assert _run_data_config(tmp_path, "dagger", config) == {"job": "dagger", "config": old}
     other = config.with_updates(seed=5)
     assert _run_data_config(tmp_path, "dagger", other) == {"job": "dagger", "config": other.to_dict()}

@@ -296,7 +296,7 @@ def test_label_on_ray_equals_local(head, bicycle, tmp_path):
     for backend in ("local", "ray"):
         outs[backend] = tmp_path / f"{backend}.parquet"
         extra = ["--address", head.address] if backend == "ray" else []
-        done = _ampc("label", "--states", str(tmp_path / "states.npy"), "--out", str(outs[backend]),
+        done = _ampc("label", "--states", str(tmp_path / "states.npy"), "--plant", "bicycle", "--out", str(outs[backend]),
                      "--workers", "2", "--quiet", "--backend", backend, *extra)
         assert done.returncode == 0, done.stderr
     a, b = pq.read_table(outs["local"]), pq.read_table(outs["ray"])

@@ -19,26 +19,26 @@ def lqr_law(states):
 def test_a_callable_teacher_labels_with_a_record():
     plant = make_double_integrator()
     teacher = CallableTeacher(plant, lqr_law, name="lqr")
-    labels = teacher.label(np.array([[0.5, 0.0], [100.0, 0.0]]))
-    assert isinstance(labels, Labels) and labels.controls.shape == (2, 1) and labels.success.all()
+    labels = teacher.label(np.array([[0.5, 0.0, 0.0, 0.0], [100.0, 0.0, 0.0, 0.0]]))
+    assert isinstance(labels, Labels) and labels.controls.shape == (2, 2) and labels.success.all()
     assert labels.controls[1, 0] == plant.u_low[0]  # saturated at the bound
     assert list(labels.solver) == ["lqr", "lqr"] and list(labels.status) == ["ok", "ok"]
     assert teacher.fingerprint() == CallableTeacher(plant, lqr_law, name="lqr").fingerprint()
     assert teacher.fingerprint() != CallableTeacher(plant, lqr_law, version="2").fingerprint()
-    nan = CallableTeacher(plant, lambda x: np.full((len(x), 1), np.nan)).label(np.zeros((1, 2)))
+    nan = CallableTeacher(plant, lambda x: np.full((len(x), 2), np.nan)).label(np.zeros((1, 4)))
     assert not nan.success[0] and nan.status[0].endswith("non_finite")
 
 
 def test_a_callable_teacher_of_the_wrong_shape_or_that_raises_is_one_error():
     plant = make_double_integrator()
     with pytest.raises(TeacherError, match="must return controls of shape"):
-        CallableTeacher(plant, lambda x: np.zeros((len(x), 3))).label(np.zeros((2, 2)))
+        CallableTeacher(plant, lambda x: np.zeros((len(x), 3))).label(np.zeros((2, 4)))
 
     def broken(x):
         raise KeyError("mass")
 
     with pytest.raises(TeacherError, match="raised KeyError"):
-        CallableTeacher(plant, broken).label(np.zeros((1, 2)))
+        CallableTeacher(plant, broken).label(np.zeros((1, 4)))
 
 
 def test_an_mpc_teacher_pickles_as_its_recipe_and_is_built_once_per_process(double_integrator):
@@ -50,7 +50,7 @@ def test_an_mpc_teacher_pickles_as_its_recipe_and_is_built_once_per_process(doub
     del _TEACHERS[key]
     rebuilt = pickle.loads(blob)  # a fresh process: built from the recipe, then reused
     assert rebuilt is not teacher and rebuilt.fingerprint() == key and pickle.loads(blob) is rebuilt
-    x = np.array([[0.3, -0.2]])
+    x = np.array([[0.3, -0.2, 0.1, 0.0]])
     np.testing.assert_array_equal(rebuilt.label(x).controls, teacher.label(x).controls)
     assert cached_teacher(rebuilt) is rebuilt
 
@@ -58,14 +58,14 @@ def test_an_mpc_teacher_pickles_as_its_recipe_and_is_built_once_per_process(doub
 def test_the_fingerprint_follows_what_is_optimised(double_integrator):
     base = MPCTeacher.shared(double_integrator, MPCConfig(horizon=6)).fingerprint()
     assert base == MPCTeacher._key(OCP(double_integrator, horizon=6), MPCConfig(horizon=6))
-    assert base != MPCTeacher._key(OCP(double_integrator, horizon=6, Q=[1.0, 2.0]), MPCConfig(horizon=6))
+    assert base != MPCTeacher._key(OCP(double_integrator, horizon=6, Q=[1.0, 2.0, 1.0, 1.0]), MPCConfig(horizon=6))
     assert base != MPCTeacher._key(OCP(double_integrator, horizon=6), MPCConfig(horizon=6, solver="ipopt"))
     # compiled or interpreted, the same label map
     assert base == MPCTeacher._key(OCP(double_integrator, horizon=6), MPCConfig(horizon=6, jit=False))
 
 
 def test_ocp_errors_are_one_line(double_integrator):
-    with pytest.raises(OCPError, match="Q must be 2 x 2"):
+    with pytest.raises(OCPError, match="Q must be 4 x 4"):
         OCP(double_integrator, Q=[1.0, 2.0, 3.0])
     with pytest.raises(OCPError, match="not a CasADi expression"):
         OCP(double_integrator, stage_cost=lambda x, u, p: "cost")

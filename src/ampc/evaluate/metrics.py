@@ -6,7 +6,6 @@ from typing import Sequence
 
 import numpy as np
 
-from ampc.plants import Plant
 from ampc.success import diverged, episode_success, target_half_widths  # noqa: F401  (part of this module's API)
 
 

@@ -422,7 +422,6 @@ def c_export_quantized(quantized, *, units: tuple[Sequence[str], Sequence[str]] 
     spec, layers, precision = quantized.spec, quantized.layers, quantized.precision
     t_in, t_hidden, t_weight = C_TYPES[precision]
     size = {"int8_t": 1, "uint8_t": 1, "int16_t": 2, "uint16_t": 2}
-    widths = (spec.nx, *spec.hidden, spec.nu)
     stack_bytes = size[t_in] * spec.nx + size[t_hidden] * sum(spec.hidden)
     if spec.hidden:  # the accumulators, the nonzero inputs' indices, a group's pointers and values
         stack_bytes += 4 * max((*spec.hidden[1:], spec.nu)) + 4 * max(spec.hidden) + 8 * min(_INT_GROUP, max(spec.hidden))

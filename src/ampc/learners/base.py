@@ -90,6 +90,7 @@ class LearnerSpec:
     :param rounds: ``rounds(config) -> N``: the rounds after D0 of a round learner (``None``: a
         one-shot learner, whose finished run is not redone).
     :param evaluate_every: ``evaluate_every(config) -> k``: evaluate every k-th round (and the last).
+    :param title: the caption of its per-round table (CLI and report).
     :param round_columns: keys of its rounds' records (``state.json``) shown in its per-round
         table beside the evaluation's numbers.
     """
@@ -103,6 +104,7 @@ class LearnerSpec:
     round_name: str = "iteration"
     rounds: Callable[[Any], int] | None = None
     evaluate_every: Callable[[Any], int] | None = None
+    title: str = ""
     round_columns: tuple[str, ...] = ()
 
 

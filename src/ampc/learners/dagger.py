@@ -194,5 +194,6 @@ def _run(ctx: RunContext) -> LearnerResult:
 LEARNER = LearnerSpec(name="dagger", command="dagger", run=_run, section="dagger", settings=DaggerConfig,
                       summary="DAgger with the teacher as expert: D0, then rounds of rollout, label, aggregate, "
                               "retrain (settings: the TOML table dagger).",
+                      title="DAgger: control RMSE on the policy's own states per iteration",
                       rounds=lambda cfg: cfg.dagger.iterations,
                       evaluate_every=lambda cfg: cfg.dagger.evaluate_every)

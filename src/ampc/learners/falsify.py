@@ -30,7 +30,6 @@ and, per round, what the falsifier found, so an interrupted run continues where 
 
 from __future__ import annotations
 
-import json
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -38,7 +37,6 @@ from pathlib import Path
 from typing import Callable, Iterator, Literal, Sequence
 
 import numpy as np
-import pyarrow as pa
 import torch
 
 from ampc.data import Dataset, sample_initial_states
@@ -540,6 +538,7 @@ def _run(ctx: RunContext) -> LearnerResult:
 LEARNER = LearnerSpec(name="falsify", command="falsify", run=_run, section="falsify", settings=FalsifyConfig,
                       summary="Counterexample-guided learning: D0, then rounds of falsify the policy, label the "
                               "counterexamples, retrain ([falsify]).",
+                      title="Counterexample-guided learning: counterexamples found per round",
                       round_name="round", rounds=lambda cfg: cfg.falsify.rounds,
                       evaluate_every=lambda cfg: cfg.falsify.evaluate_every,
                       round_columns=("counterexamples", "by_gradient", "candidates_tried", "labels_added"))

@@ -13,11 +13,11 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-if TYPE_CHECKING:
-    from ampc.policy.io import export_onnx, load_policy, numpy_runtime, save_policy
-    from ampc.policy.mlp import Policy
-    from ampc.policy.sidecar import PolicyError, read_sidecar, sha256_file
-    from ampc.policy.spec import ACTIVATIONS, PolicySpec
+if TYPE_CHECKING:  # for type checkers; at run time the names load on first use (__all__ is _HOMES)
+    from ampc.policy.io import export_onnx, load_policy, numpy_runtime, save_policy  # noqa: F401
+    from ampc.policy.mlp import Policy  # noqa: F401
+    from ampc.policy.sidecar import PolicyError, read_sidecar, sha256_file  # noqa: F401
+    from ampc.policy.spec import ACTIVATIONS, PolicySpec  # noqa: F401
 
 #: Where each public name lives.
 _HOMES = {

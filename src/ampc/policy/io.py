@@ -26,7 +26,7 @@ import ampc
 from ampc.errors import AmpcError
 from ampc.policy.mlp import Policy
 from ampc.policy.sidecar import (FORMAT, FORMAT_VERSION, SIDECAR_FILE, PolicyError, check_file, digest_record,
-                                 load_sidecar, member_path, read_sidecar, resolve_policy_dir, sha256_file)
+                                 load_sidecar, member_path, resolve_policy_dir, sha256_file)
 
 WEIGHTS_FILE = "policy.safetensors"
 ONNX_FILE = "policy.onnx"
