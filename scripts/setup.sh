@@ -9,7 +9,7 @@ PY=${PYTHON:-python3}
 # The CPU build of torch first: on this kind of machine pip finds torch 2.13.0 (CPU) on local disk.
 # Elsewhere, install a CPU (or CUDA) build of torch as PyTorch's install page says, then rerun.
 .venv/bin/python -c "import torch" 2>/dev/null || .venv/bin/python -m pip install -q "torch==2.13.0"
-.venv/bin/python -m pip install -q -e ".[test,ray]"
+.venv/bin/python -m pip install -q -e ".[test,ray,do-mpc]"
 # Headless Chromium renders report.html in one test (Debian package; skipped where apt is missing).
 if ! command -v chromium >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
   (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \

@@ -7,8 +7,9 @@ from ampc.teacher.base import (
     CallableTeacher, Labels, SharedTeacher, Teacher, TeacherError, cached_teacher, check_teacher, load_teacher,
     lqr_gain, stage_cost,
 )
+from ampc.teacher.do_mpc import DoMPCProblem, DoMPCTeacher, from_do_mpc
 from ampc.teacher.mpc import GUESSES, SOLVERS, MPCConfig, MPCTeacher, Solution, lqr
 
-__all__ = ["GUESSES", "SOLVERS", "CallableTeacher", "Labels", "MPCConfig", "MPCTeacher", "SharedTeacher", "Solution",
-           "Teacher", "TeacherError", "cached_teacher", "check_teacher", "load_teacher", "lqr", "lqr_gain",
-           "stage_cost"]
+__all__ = ["GUESSES", "SOLVERS", "CallableTeacher", "DoMPCProblem", "DoMPCTeacher", "Labels", "MPCConfig", "MPCTeacher",
+           "SharedTeacher", "Solution", "Teacher", "TeacherError", "cached_teacher", "check_teacher", "from_do_mpc",
+           "load_teacher", "lqr", "lqr_gain", "stage_cost"]
