@@ -1,0 +1,233 @@
+"""The do-mpc adapter: labels equal do-mpc's own make_step, the teacher travels to workers, bad input."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import pickle
+import warnings
+
+import numpy as np
+import pytest
+
+do_mpc = pytest.importorskip("do_mpc")
+
+import casadi as ca  # noqa: E402
+
+from ampc.teacher import DoMPCTeacher, TeacherError, check_teacher, from_do_mpc  # noqa: E402
+from ampc.teacher import base  # noqa: E402
+
+
+@contextlib.contextmanager
+def quiet():
+    with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        yield
+
+
+def make_step_controls(mpc, states: np.ndarray, nx: int) -> np.ndarray:
+    """do-mpc's labels under its fresh-guess rule (that of its AMPCSampler): per state
+    ``mpc.x0 = x; mpc.u0 = u_prev; mpc.set_initial_guess(); mpc.make_step(x)``."""
+    out = []
+    with quiet():
+        for s in states:
+            mpc.x0 = s[:nx]
+            if len(s) > nx:
+                mpc.u0 = s[nx:]
+            mpc.set_initial_guess()
+            out.append(np.asarray(mpc.make_step(s[:nx])).ravel())
+    return np.array(out)
+
+
+@pytest.fixture(scope="module")
+def cstr():
+    from examples.cstr_do_mpc import make_mpc, make_teacher
+
+    with quiet():
+        return make_teacher(), make_mpc()
+
+
+def small_model(*, tvp: bool = False, p: bool = False, discrete: bool = False):
+    """A damped oscillator with one input (optionally a tvp or a parameter in its damping)."""
+    model = do_mpc.model.Model("discrete" if discrete else "continuous")
+    pos = model.set_variable("_x", "pos")
+    vel = model.set_variable("_x", "vel")
+    force = model.set_variable("_u", "force")
+    damping = 0.5
+    if tvp:
+        damping = model.set_variable("_tvp", "damping")
+    if p:
+        damping = model.set_variable("_p", "damping")
+    if discrete:
+        model.set_rhs("pos", pos + 0.1 * vel)
+        model.set_rhs("vel", vel + 0.1 * (-pos - damping * vel + force))
+    else:
+        model.set_rhs("pos", vel)
+        model.set_rhs("vel", -pos - damping * vel + ca.sin(pos) + force)
+    model.setup()
+    return model
+
+
+def small_mpc(model, *, rterm: bool = False, setup: bool = True, u_bounds: bool = True,
+              p_values: tuple[float, ...] = (0.5,)):
+    mpc = do_mpc.controller.MPC(model)
+    mpc.set_param(n_horizon=10, t_step=0.1, store_full_solution=False)
+    mpc.settings.supress_ipopt_output()
+    x = model.x
+    mpc.set_objective(mterm=x["pos"] ** 2 + x["vel"] ** 2, lterm=x["pos"] ** 2 + 0.1 * x["vel"] ** 2)
+    mpc.set_rterm(force=0.1 if rterm else 0.0)
+    if u_bounds:
+        mpc.bounds["lower", "_u", "force"] = -1.0
+        mpc.bounds["upper", "_u", "force"] = 1.0
+    mpc.bounds["upper", "_x", "vel"] = 1.5
+    if "damping" in model.tvp.keys():
+        template = mpc.get_tvp_template()
+        template["_tvp", :, "damping"] = 0.5
+        mpc.set_tvp_fun(lambda t: template)
+    if "damping" in model.p.keys():
+        mpc.set_uncertainty_values(damping=np.array(p_values))
+    with quiet():
+        if setup:
+            mpc.setup()
+    return mpc
+
+
+BOX = [[-1.0, 1.0], [-1.0, 1.0]]
+
+
+# ---------------------------------------------------------------------- labels equal make_step
+def test_cstr_labels_equal_make_step_on_50_states(cstr):
+    teacher, mpc = cstr
+    assert teacher.input_rate and teacher.plant.state_names[-2:] == ("F_prev", "Q_dot_prev")
+    box = teacher.plant.state_box
+    states = np.random.default_rng(1).uniform(box[:, 0], box[:, 1], (50, teacher.plant.nx))
+    labels = teacher.label(states)
+    reference = make_step_controls(mpc, states, teacher.plant.base_nx)
+    assert labels.success.all(), labels.status[~labels.success]
+    # within 1e-5 of each input's range (Q_dot spans 8500 kW): no row needs the local-minimum clause
+    scale = teacher.plant.u_high - teacher.plant.u_low
+    assert np.max(np.abs(labels.controls - reference) / scale) <= 1e-5
+    assert np.all(labels.iterations > 0) and np.all(np.isfinite(labels.cost)) and np.all(labels.solve_time_s > 0)
+    assert set(labels.solver) == {"do-mpc:ipopt"} and set(labels.status) == {"ok"}
+    # the label is a function of the state alone: relabelling in another order gives the same controls
+    again = teacher.label(states[::-1])
+    np.testing.assert_allclose(again.controls[::-1], labels.controls, rtol=0, atol=1e-9)
+
+
+def test_no_rterm_labels_equal_make_step_with_fixed_parameter():
+    mpc = small_mpc(small_model(p=True))
+    teacher = from_do_mpc(mpc, state_box=BOX, name="osc")
+    assert not teacher.input_rate and teacher.plant.state_names == ("pos", "vel")
+    states = np.random.default_rng(0).uniform(-1, 1, (20, 2))
+    labels = teacher.label(states)
+    reference = make_step_controls(small_mpc(small_model(p=True)), states, 2)
+    assert labels.success.all()
+    np.testing.assert_allclose(labels.controls, reference, rtol=0, atol=1e-5 * 2)
+    assert not np.allclose(labels.controls, 0.0)
+
+
+def test_rterm_makes_the_previous_control_a_state():
+    mpc = small_mpc(small_model(), rterm=True)
+    teacher = from_do_mpc(mpc, state_box=BOX)
+    assert teacher.plant.state_names == ("pos", "vel", "force_prev")
+    np.testing.assert_array_equal(teacher.plant.state_box[2], [-1.0, 1.0])
+    x = np.array([[0.5, 0.0, -1.0], [0.5, 0.0, 1.0]])
+    labels = teacher.label(x)
+    assert labels.success.all()
+    assert labels.controls[0, 0] < labels.controls[1, 0] - 1e-3  # u_prev pulls the first control
+    np.testing.assert_allclose(labels.controls, make_step_controls(small_mpc(small_model(), rterm=True), x, 2),
+                               atol=2e-5)
+    # the augmented plant carries u_prev forward
+    np.testing.assert_allclose(teacher.plant.step(x, labels.controls)[:, 2], labels.controls[:, 0])
+
+
+# ---------------------------------------------------------------------- the simulation plant
+def test_plant_integrates_the_model_rhs(cstr):
+    teacher, _ = cstr
+    plant = teacher.problem.plant
+    assert plant.dt == 0.005 and plant.substeps == 4
+    assert plant.state_names == ("C_a", "C_b", "T_R", "T_K") and plant.control_names == ("F", "Q_dot")
+    np.testing.assert_array_equal(plant.control_bounds, [[5.0, 100.0], [-8500.0, 0.0]])
+    x, u = np.array([0.8, 0.5, 134.14, 130.0]), np.array([5.0, 0.0])
+    xdot = np.asarray(plant.continuous(x, u)).ravel()
+    # dT_K/dt = (Q_dot + K_w A_R (T_R - T_K)) / (m_k Cp_k)
+    assert xdot[3] == pytest.approx((0.0 + 4032.0 * 0.215 * (134.14 - 130.0)) / 10.0)
+
+
+def test_discrete_model_uses_its_map():
+    mpc = small_mpc(small_model(discrete=True))
+    teacher = from_do_mpc(mpc, state_box=BOX)
+    x, u = np.array([[0.5, -0.2]]), np.array([[0.3]])
+    expect = [0.5 + 0.1 * -0.2, -0.2 + 0.1 * (-0.5 + 0.5 * 0.2 + 0.3)]
+    np.testing.assert_allclose(teacher.plant.step(x, u)[0], expect, atol=1e-12)
+    np.testing.assert_allclose(teacher.label(x).controls, make_step_controls(
+        small_mpc(small_model(discrete=True)), x, 2), atol=2e-5)
+
+
+# ---------------------------------------------------------------------- workers
+def test_teacher_pickles_as_data_and_rebuilds_without_the_mpc(cstr, monkeypatch):
+    teacher, _ = cstr
+    check_teacher(teacher, "cstr")
+    blob = pickle.dumps(teacher)
+    assert b"do_mpc.controller" not in blob and len(blob) < 2_000_000
+    monkeypatch.setattr(base, "_TEACHERS", {})  # as in a fresh worker process
+    other = pickle.loads(blob)
+    assert other is not teacher and isinstance(other, DoMPCTeacher)
+    assert other.fingerprint() == teacher.fingerprint()
+    states = teacher.plant.state_box.mean(axis=1)[None, :]
+    np.testing.assert_array_equal(other.label(states).controls, teacher.label(states).controls)
+    assert pickle.loads(pickle.dumps(teacher.plant)).step(states, [[10.0, -100.0]]).shape == (1, 6)
+
+
+def test_fingerprint_changes_with_the_mpc():
+    a = from_do_mpc(small_mpc(small_model()), state_box=BOX)
+    b = from_do_mpc(small_mpc(small_model(), rterm=True), state_box=BOX)
+    c = from_do_mpc(small_mpc(small_model()), state_box=BOX)
+    assert a.fingerprint() != b.fingerprint() and a.fingerprint() == c.fingerprint()
+    assert a.describe()["kind"] == "do-mpc"
+
+
+# ---------------------------------------------------------------------- bad input
+def test_mpc_not_set_up():
+    mpc = small_mpc(small_model(), setup=False)
+    with pytest.raises(TeacherError, match=r"not set up: call mpc.setup\(\)"):
+        from_do_mpc(mpc, state_box=BOX)
+
+
+def test_not_an_mpc():
+    with pytest.raises(TeacherError, match="takes a do_mpc.controller.MPC, got a dict"):
+        from_do_mpc({}, state_box=BOX)
+
+
+def test_wrong_state_box_shape():
+    mpc = small_mpc(small_model())
+    with pytest.raises(TeacherError, match=r"state_box must have shape \(2, 2\).*\(pos, vel\), got \(3, 2\)"):
+        from_do_mpc(mpc, state_box=[[-1, 1]] * 3)
+
+
+def test_time_varying_parameters_are_refused():
+    mpc = small_mpc(small_model(tvp=True))
+    with pytest.raises(TeacherError, match=r"time-varying parameters \(damping\)"):
+        from_do_mpc(mpc, state_box=BOX)
+
+
+def test_several_uncertain_parameter_values_are_refused():
+    mpc = small_mpc(small_model(p=True), p_values=(0.5, 0.6, 0.4))
+    with pytest.raises(TeacherError, match=r"uncertain parameters \(damping\) with 3 value combinations"):
+        from_do_mpc(mpc, state_box=BOX)
+
+
+def test_unbounded_inputs_need_control_bounds():
+    mpc = small_mpc(small_model(), u_bounds=False)
+    with pytest.raises(TeacherError, match="no finite bounds on input.*force.*control_bounds="):
+        from_do_mpc(mpc, state_box=BOX)
+    teacher = from_do_mpc(mpc, state_box=BOX, control_bounds=[[-2.0, 2.0]])
+    np.testing.assert_array_equal(teacher.plant.control_bounds, [[-2.0, 2.0]])
+
+
+def test_label_bad_states_and_params():
+    teacher = from_do_mpc(small_mpc(small_model()), state_box=BOX)
+    with pytest.raises(TeacherError, match=r"labels states of 2 columns \(pos, vel\), got shape \(1, 3\)"):
+        teacher.label(np.zeros((1, 3)))
+    with pytest.raises(TeacherError, match="takes no parameters"):
+        teacher.label(np.zeros((1, 2)), params=np.zeros((1, 1)))
