@@ -47,9 +47,9 @@ def cstr():
         return make_teacher(), make_mpc()
 
 
-def small_model(*, tvp: bool = False, p: bool = False, discrete: bool = False):
+def small_model(*, tvp: bool = False, p: bool = False, discrete: bool = False, symvar_type: str = "SX"):
     """A damped oscillator with one input (optionally a tvp or a parameter in its damping)."""
-    model = do_mpc.model.Model("discrete" if discrete else "continuous")
+    model = do_mpc.model.Model("discrete" if discrete else "continuous", symvar_type)
     pos = model.set_variable("_x", "pos")
     vel = model.set_variable("_x", "vel")
     force = model.set_variable("_u", "force")
@@ -114,13 +114,14 @@ def test_cstr_labels_equal_make_step_on_50_states(cstr):
     np.testing.assert_allclose(again.controls[::-1], labels.controls, rtol=0, atol=1e-9)
 
 
-def test_no_rterm_labels_equal_make_step_with_fixed_parameter():
-    mpc = small_mpc(small_model(p=True))
+@pytest.mark.parametrize("symvar_type", ["SX", "MX"])
+def test_no_rterm_labels_equal_make_step_with_fixed_parameter(symvar_type):
+    mpc = small_mpc(small_model(p=True, symvar_type=symvar_type))
     teacher = from_do_mpc(mpc, state_box=BOX, name="osc")
     assert not teacher.input_rate and teacher.plant.state_names == ("pos", "vel")
     states = np.random.default_rng(0).uniform(-1, 1, (20, 2))
     labels = teacher.label(states)
-    reference = make_step_controls(small_mpc(small_model(p=True)), states, 2)
+    reference = make_step_controls(small_mpc(small_model(p=True, symvar_type=symvar_type)), states, 2)
     assert labels.success.all()
     np.testing.assert_allclose(labels.controls, reference, rtol=0, atol=1e-5 * 2)
     assert not np.allclose(labels.controls, 0.0)
@@ -231,3 +232,33 @@ def test_label_bad_states_and_params():
         teacher.label(np.zeros((1, 3)))
     with pytest.raises(TeacherError, match="takes no parameters"):
         teacher.label(np.zeros((1, 2)), params=np.zeros((1, 1)))
+
+
+def test_failed_solves_are_kept_and_marked(cstr):
+    teacher, mpc = cstr
+    # T_R near its hard lower bound of 50 degC and falling: no feasible plan (do-mpc's make_step agrees)
+    state = np.array([[1.31, 0.613, 53.688, 51.487, 82.261, -741.578]])
+    labels = teacher.label(state)
+    assert not labels.success[0] and labels.status[0] == "ipopt:Infeasible_Problem_Detected"
+    make_step_controls(mpc, state, 4)
+    assert not mpc.solver_stats["success"]
+
+
+def test_a_worker_process_labels_without_do_mpc(cstr, tmp_path):
+    """The pickled teacher is rebuilt in a fresh interpreter that never imports do-mpc."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    teacher, _ = cstr
+    state = teacher.plant.state_box.mean(axis=1)[None, :]
+    script = ("import json, pickle, sys, numpy as np\n"
+              "teacher = pickle.loads(sys.stdin.buffer.read())\n"
+              f"u = teacher.label(np.array({state.tolist()})).controls\n"
+              "assert 'do_mpc' not in sys.modules\n"
+              "print(json.dumps(u.tolist()))\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    out = subprocess.run([sys.executable, "-c", script], input=pickle.dumps(teacher), capture_output=True,
+                         env=env, timeout=120, check=True)
+    np.testing.assert_array_equal(json.loads(out.stdout), teacher.label(state).controls)

@@ -196,8 +196,13 @@ class DoMPCTeacher(SharedTeacher):
         for i, s in enumerate(states):
             x, u_prev = s[:nx], (s[nx:] if pb.input_rate else pb.u0)
             t0 = time.perf_counter()
-            r = self._solver(x0=self.initial_guess(x, u_prev), p=self.parameters(x, u_prev),
-                             lbx=pb.lbx, ubx=pb.ubx, lbg=pb.lbg, ubg=pb.ubg)
+            try:
+                r = self._solver(x0=self.initial_guess(x, u_prev), p=self.parameters(x, u_prev),
+                                 lbx=pb.lbx, ubx=pb.ubx, lbg=pb.lbg, ubg=pb.ubg)
+            except RuntimeError as exc:  # a solver set to raise on failure (error_on_fail), or NaN input
+                out.solve_time_s[i] = time.perf_counter() - t0
+                out.status[i] = f"{pb.solver_name}:error:{str(exc).strip().splitlines()[-1][:80]}"
+                continue
             wall = time.perf_counter() - t0
             stats = self._solver.stats()
             w = np.asarray(r["x"]).ravel()
