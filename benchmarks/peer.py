@@ -5,6 +5,14 @@ Run from the repository root::
     python -m benchmarks.peer            # 5000 labels each, evaluation 50 + 50 episodes (a few minutes)
     python -m benchmarks.peer --quick    # smoke run (about a minute)
     python -m benchmarks.peer --help     # budget, epochs, networks, evaluation size, workers
+    python -m benchmarks.peer cstr [--quick] [--policy MODULE:FUNCTION]   # a do-mpc MPC as the teacher
+
+``cstr``: do-mpc's own CSTR MPC (``examples/cstr_do_mpc.py``) and its ``approximateMPC`` (open-loop
+``AMPCSampler`` on the teacher's box, ``--labels`` samples), against the MPC through
+:func:`ampc.teacher.from_do_mpc` and, with ``--policy``, any ampc policy (a function returning a
+callable states -> controls), on the same seeded starts (:func:`closed_loop_on_starts`: success =
+``|C_b - 0.6| <= 0.01`` at the end and never outside 1.05 x the box; control RMSE over the
+policy's visited states).  JSON in ``benchmarks/results/peer-cstr.json``.
 
 Needs do-mpc 5.1.2 with PyTorch (``pip install -e '.[bench]'``).  Everything but the final
 evaluation runs in this process on one core (BLAS, OpenMP and torch pinned to one thread).
@@ -431,5 +439,181 @@ def main(argv: list[str] | None = None) -> dict:
     return results
 
 
+# ---------------------------------------------------------------------------- CSTR: a do-mpc MPC as the teacher
+#: The CSTR's target set: C_b within 0.01 mol/l of the MPC's set-point 0.6 (the other states free).
+CSTR_TARGET: dict[str, tuple[float, float]] = {"C_b": (0.6, 0.01)}
+
+
+def closed_loop_on_starts(policy_act: Callable[[np.ndarray], np.ndarray] | None, teacher: Any, starts: np.ndarray, *,
+                          steps: int, target: dict[str, tuple[float, float]],
+                          exit_scale: float = 1.05) -> dict:
+    """Closed-loop success and control RMSE of a policy (or, with ``policy_act=None``, the teacher's MPC).
+
+    Simulates ``steps`` steps of ``teacher.plant`` (for an input-rate MPC its states carry
+    ``u_prev``) from each of ``starts`` under ``policy_act(states) -> controls`` (clipped to the
+    control bounds), and labels every visited state with the teacher.
+
+    :param policy_act: any callable from ``(n, nx)`` states to ``(n, nu)`` controls, e.g. an ampc
+        ``Policy.act``; ``None``: the teacher's own labels (its RMSE is 0).
+    :param teacher: an ampc teacher (e.g. ``examples.cstr_do_mpc.make_teacher()``).
+    :param starts: ``(n, nx)`` initial states.
+    :param steps: control steps per episode.
+    :param target: state name -> (centre, half-width) that the final state must be within; states
+        not named are free.
+    :param exit_scale: an episode fails once it leaves this multiple of the training box.
+    :returns: success rate, RMSE of the controls over the policy's visited states (raw per
+        control and over each control's range), failed labels, and the trajectories.
+    """
+    plant = teacher.plant
+    n = len(starts)
+    states = np.empty((n, steps + 1, plant.nx))
+    states[:, 0] = starts
+    u_pol = np.empty((n, steps, plant.nu))
+    u_mpc = np.empty((n, steps, plant.nu))
+    ok = np.empty((n, steps), bool)
+    for k in range(steps):
+        x = states[:, k]
+        labels = teacher.label(x)
+        u_mpc[:, k], ok[:, k] = labels.controls, labels.success
+        u = labels.controls if policy_act is None else np.asarray(policy_act(x), dtype=float).reshape(n, plant.nu)
+        u_pol[:, k] = np.clip(np.nan_to_num(u, nan=0.0), plant.u_low, plant.u_high)
+        states[:, k + 1] = plant.step(x, u_pol[:, k])
+    names = list(plant.state_names)
+    final = states[:, -1]
+    with np.errstate(invalid="ignore"):
+        in_target = np.ones(n, bool)
+        for name, (centre, half) in target.items():
+            in_target &= np.abs(final[:, names.index(name)] - centre) <= half
+        stays = plant.in_box(states, exit_scale).all(axis=1)
+    success = np.all(np.isfinite(states), axis=(1, 2)) & in_target & stays
+    du = (u_mpc - u_pol)[ok]
+    span = plant.u_high - plant.u_low
+    return {"episodes": n, "steps": steps, "success_rate": float(success.mean()), "success": success.tolist(),
+            "rmse_policy_states": np.sqrt(np.mean(du ** 2, axis=0)).tolist() if len(du) else None,
+            "rmse_policy_states_over_range": float(np.sqrt(np.mean((du / span) ** 2))) if len(du) else None,
+            "failed_labels": int((~ok).sum()), "states": states, "controls": u_pol}
+
+
+def dompc_approx_mpc(mpc: Any, teacher: Any, *, budget: int, epochs: int, seed: int, scratch: Path,
+                     net: str = "default", batch_size: int | None = None) -> dict:
+    """do-mpc's own approximate MPC of ``mpc``: ``AMPCSampler`` open loop (``budget`` uniform
+    ``(x0, u_prev)`` in the teacher's box, one fresh ``make_step`` each), ``ApproxMPC`` + ``Trainer``.
+
+    :returns: ``act`` (batch states incl. u_prev -> controls, through ``ApproxMPC.make_step``),
+        and the sampling and training records.
+    """
+    import torch
+
+    with _quiet():
+        from do_mpc.approximateMPC import AMPCSampler, ApproxMPC, Trainer
+
+    plant, nx = teacher.plant, teacher.plant.base_nx
+    lo, hi = plant.state_low[:nx].reshape(-1, 1), plant.state_high[:nx].reshape(-1, 1)
+    timed = _TimedSteps(mpc)
+    np.random.seed(seed)  # do-mpc's sampling plan draws from NumPy's global generator
+    sampler = AMPCSampler(mpc)
+    sampler.settings.n_samples = budget
+    sampler.settings.dataset_name = "cstr"
+    sampler.settings.data_dir = str(scratch / "dompc-cstr-sampling")
+    sampler.settings.lbx, sampler.settings.ubx = lo, hi
+    t0 = time.perf_counter()
+    with _quiet():
+        sampler.setup()
+        sampler.default_sampling()
+    sampling = time.perf_counter() - t0
+    layers, neurons, act_fn = NETS[net]
+    torch.manual_seed(seed)
+    approx = ApproxMPC(mpc)
+    s = approx.settings
+    s.n_hidden_layers, s.n_neurons, s.act_fn, s.device = layers, neurons, act_fn, "cpu"
+    s.lbx, s.ubx = torch.tensor(lo), torch.tensor(hi)
+    trainer = Trainer(approx)
+    ts = trainer.settings
+    ts.dataset_name, ts.data_dir, ts.n_epochs = "cstr", str(scratch / "dompc-cstr-sampling"), epochs
+    if batch_size is not None:
+        ts.batch_size = batch_size
+    ts.results_dir = str(scratch / "dompc-cstr-training")
+    with _quiet():
+        approx.setup()
+        trainer.setup()
+    trainer.generator.manual_seed(seed)
+    t0 = time.perf_counter()
+    with _quiet():
+        trainer.default_training()
+    trained = time.perf_counter() - t0
+    _torch_default_device(None)
+
+    def act(states: np.ndarray) -> np.ndarray:
+        _torch_default_device("cpu")
+        try:
+            with torch.no_grad():
+                return np.array([np.asarray(approx.make_step(x[:nx].reshape(-1, 1), u_prev=x[nx:].reshape(-1, 1)))
+                                 .ravel() for x in np.asarray(states, dtype=float)])
+        finally:
+            _torch_default_device(None)
+
+    n = len(timed.wall)
+    return {"act": act, "sampling": {
+        "how": f"AMPCSampler open loop: {budget} uniform (x0, u_prev), one fresh make_step each",
+        "requested": budget, "labels": n, "failures": int(n - sum(timed.success)), "sampling_s": sampling,
+        "mean_make_step_s": float(np.mean(timed.wall)) if n else float("nan")},
+        "training": {"network": f"{plant.nx}-{'-'.join([str(neurons)] * layers)}-{plant.nu} {act_fn}",
+                     "epochs": epochs, "batch_size": ts.batch_size, "train_s": trained,
+                     "train_loss": trainer.history["train_loss"][-1]}}
+
+
+def cstr_main(argv: list[str] | None = None) -> dict:
+    """do-mpc's approximate MPC of the CSTR (``examples/cstr_do_mpc.py``) against its MPC, and any
+    ampc policy given by ``--policy MODULE:FUNCTION`` (returning a callable states -> controls),
+    on the same seeded starts: ``python -m benchmarks.peer cstr [--quick]``."""
+    from ampc.imports import import_object
+    from examples.cstr_do_mpc import make_mpc, make_teacher
+
+    p = parser(cstr_main.__doc__, "smoke run: 60 labels, 2 epochs, 2 starts of 10 steps; writes peer-cstr-quick.json")
+    p.add_argument("--labels", type=int, default=2000, help="MPC labels of each approximation (default 2000)")
+    p.add_argument("--epochs", type=int, default=200, help="training epochs of do-mpc's network (default 200)")
+    p.add_argument("--net", choices=list(NETS), default="default", help="do-mpc network (default: its default)")
+    p.add_argument("--starts", type=int, default=20, help="closed-loop episodes (default 20)")
+    p.add_argument("--steps", type=int, default=60, help="steps per episode (default 60: 0.3 h)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the samples, the network and the starts")
+    p.add_argument("--policy", default=None, help="MODULE:FUNCTION returning an ampc policy's act (optional)")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.labels, args.epochs, args.starts, args.steps = 60, 2, 2, 10
+    run = Run("peer-cstr-quick" if args.quick else "peer-cstr", args.results_dir)
+    teacher = make_teacher()
+    box = teacher.plant.state_box
+    starts = np.random.default_rng(args.seed).uniform(box[:, 0], box[:, 1], (args.starts, teacher.plant.nx))
+    policies: dict[str, Any] = {"MPC (do-mpc, through from_do_mpc)": None}
+    with scratch_cwd() as scratch:
+        print(f"[do-mpc] AMPCSampler {args.labels} samples, train {args.net} for {args.epochs} epochs", flush=True)
+        dompc = dompc_approx_mpc(make_mpc(), teacher, budget=args.labels, epochs=args.epochs, seed=args.seed,
+                                 scratch=scratch, net=args.net)
+        policies[f"do-mpc ApproxMPC {args.net}"] = dompc["act"]
+        if args.policy:
+            policies[f"ampc {args.policy}"] = import_object(args.policy, what="policy")()
+        closed = {}
+        for name, act in policies.items():
+            print(f"[closed loop] {name}", flush=True)
+            r = closed_loop_on_starts(act, teacher, starts, steps=args.steps, target=CSTR_TARGET)
+            r.pop("states"), r.pop("controls")
+            closed[name] = r
+    results = {"teacher": teacher.describe(), "budget": args.labels, "args": vars(args), "target": CSTR_TARGET,
+               "do-mpc": {k: v for k, v in dompc.items() if k != "act"}, "closed_loop": closed}
+
+    def show(res: dict) -> None:
+        rows = [[name, _f(r["success_rate"]), _f(r["rmse_policy_states_over_range"], ".4g"),
+                 " / ".join(_f(v, ".4g") for v in r["rmse_policy_states"] or []), r["failed_labels"]]
+                for name, r in res["closed_loop"].items()]
+        console().print(table(f"CSTR closed loop: {args.starts} starts x {args.steps} steps, target |C_b - 0.6| <= 0.01",
+                              ["policy", "success", "RMSE / range", "RMSE F / Q_dot", "failed labels"], rows))
+
+    run.finish(results, show)
+    return results
+
+
 if __name__ == "__main__":
-    main()
+    if sys.argv[1:2] == ["cstr"]:
+        cstr_main(sys.argv[2:])
+    else:
+        main()
