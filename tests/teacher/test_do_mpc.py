@@ -262,3 +262,17 @@ def test_a_worker_process_labels_without_do_mpc(cstr, tmp_path):
     out = subprocess.run([sys.executable, "-c", script], input=pickle.dumps(teacher), capture_output=True,
                          env=env, timeout=120, check=True)
     np.testing.assert_array_equal(json.loads(out.stdout), teacher.label(state).controls)
+
+
+def test_benchmark_closed_loop_scores_the_mpc_and_a_poor_policy():
+    from benchmarks.peer import closed_loop_on_starts
+
+    teacher = from_do_mpc(small_mpc(small_model(), rterm=True), state_box=BOX)
+    starts = np.array([[0.8, 0.0, 0.0], [-0.6, 0.3, 0.5]])
+    target = {"pos": (0.0, 0.05), "vel": (0.0, 0.05)}
+    mpc = closed_loop_on_starts(None, teacher, starts, steps=40, target=target)
+    assert mpc["success_rate"] == 1.0 and mpc["rmse_policy_states_over_range"] < 1e-6
+    push = closed_loop_on_starts(lambda x: np.full((len(x), 1), 5.0), teacher, starts, steps=40, target=target)
+    assert push["success_rate"] == 0.0 and push["rmse_policy_states"][0] > 0.05
+    np.testing.assert_array_equal(push["controls"], 1.0)  # clipped to the bound
+    np.testing.assert_array_equal(push["states"][:, 1:, 2], 1.0)  # u_prev carries the applied control

@@ -8,7 +8,8 @@
 **What a label is.**  The NLP is do-mpc's own (``mpc.S``, its bounds and constraint bounds, as
 ``setup()`` built them: same discretisation, scaling, soft constraints, solver options).  For
 each state the adapter fills do-mpc's parameter vector exactly as ``make_step`` does (``_x0`` the
-state, ``_u_prev`` the previous control, ``_tvp`` and ``_p`` from ``tvp_fun``/``p_fun``) and
+state, ``_u_prev`` the previous control, ``_p`` from ``p_fun`` evaluated once, at ``mpc.t0``
+when ``from_do_mpc`` is called: one value per parameter; time-varying parameters are refused) and
 starts the solver from the guess ``set_initial_guess()`` makes after ``mpc.x0 = x`` (and, with
 an input-rate term, ``mpc.u0 = u_prev``): every state, algebraic state and control of the
 horizon set to ``x``, ``u0`` and ``z0``, slacks zero -- the rule of do-mpc's own
@@ -26,8 +27,8 @@ guess are the MPC's ``u0`` when ``from_do_mpc`` was called (do-mpc's default: ze
 nlpsol serialised by CasADi (``Function.serialize``: the NLP's expression graph and the solver's
 options) and the numeric layout (bounds, where ``x0``/``u_prev`` go in the parameter vector,
 which entries of the initial guess copy which variable, where the first control sits).  That
-is :class:`DoMPCProblem`, a frozen dataclass of strings and arrays; the teacher pickles as it and
-rebuilds (deserialises the solver, about 0.05 s) once per worker process.  Workers need CasADi,
+is :class:`DoMPCProblem`, a frozen dataclass of bytes and arrays; the teacher pickles as it and
+rebuilds (deserialises the solver, about 0.05 s) once per worker process (the CSTR's: 0.27 MB).  Workers need CasADi,
 not do-mpc.  The alternative, rebuilding the MPC from a ``module:function`` import path in
 each worker, would tie a teacher to a module on disk and re-run ``setup()`` (seconds) per worker.
 
