@@ -158,17 +158,27 @@ def make_step_labels(mpc, states: np.ndarray, nx: int) -> tuple[np.ndarray, np.n
 
 def measure(n: int = 30, seed: int = 0) -> dict:
     """Time per label (adapter vs ``make_step``), label agreement, plant-vs-prediction mismatch."""
+    from ampc.teacher import Labels
+
     teacher = make_teacher()
     mpc = make_mpc()
     states = sample_states(teacher, n, seed)
     nx = teacher.plant.base_nx
-    labels = teacher.label(states)
-    reference, seconds, predicted = make_step_labels(mpc, states, nx)
+    # alternate the two per state, so that a change in the machine's load hits both alike
+    parts, adapter_s, reference, seconds, predicted = [], [], [], [], []
+    for s in states:
+        t0 = time.perf_counter()
+        parts.append(teacher.label(s[None, :]))
+        adapter_s.append(time.perf_counter() - t0)
+        u, sec, pred = make_step_labels(mpc, s[None, :], nx)
+        reference.append(u[0]), seconds.append(sec[0]), predicted.append(pred[0])
+    labels = Labels.concatenate(parts)
+    reference, seconds, predicted = np.array(reference), np.array(seconds), np.array(predicted)
     ok = labels.success
     diff = np.abs(labels.controls - reference)[ok]
     out = {"states": n, "seed": seed, "adapter_success": float(ok.mean()),
-           "adapter_s_per_label": float(labels.solve_time_s.mean()),
-           "make_step_s_per_label": float(seconds.mean()),
+           "adapter_s_per_label": float(np.mean(adapter_s)), "make_step_s_per_label": float(seconds.mean()),
+           "adapter_over_make_step_median": float(np.median(np.array(adapter_s) / seconds)),
            "max_abs_control_difference": diff.max(axis=0).tolist() if ok.any() else None,
            "max_control_difference_over_range":
                float((diff / (teacher.plant.u_high - teacher.plant.u_low)).max()) if ok.any() else None}
