@@ -217,14 +217,11 @@ class _TimedSteps:
 
 def dompc_pipeline(plant: Plant, config: MPCConfig, args: argparse.Namespace, scratch: Path) -> dict:
     """do-mpc's sampler, then its trainer for each network of ``--nets``."""
-    import torch
-
     from ampc.teacher import MPCTeacher
     from benchmarks.teacher import build_dompc
 
     with _quiet():
         import do_mpc
-        from do_mpc.approximateMPC import AMPCSampler, ApproxMPC, Trainer
 
     lo, hi = plant.state_low.reshape(-1, 1), plant.state_high.reshape(-1, 1)
     t0 = time.perf_counter()
@@ -237,17 +234,7 @@ def dompc_pipeline(plant: Plant, config: MPCConfig, args: argparse.Namespace, sc
     mpc.set_initial_guess()
 
     data_dir, name = scratch / "dompc-sampling", "bicycle"
-    np.random.seed(args.seed)  # do-mpc's sampling plan draws from NumPy's global generator
-    sampler = AMPCSampler(mpc)
-    sampler.settings.n_samples = args.budget
-    sampler.settings.dataset_name = name
-    sampler.settings.data_dir = str(data_dir)
-    sampler.settings.lbx, sampler.settings.ubx = lo, hi
-    t0 = time.perf_counter()
-    with _quiet():
-        sampler.setup()
-        sampler.default_sampling()
-    sampling = time.perf_counter() - t0
+    sampling = _dompc_sample(mpc, args.budget, args.seed, lo, hi, data_dir, name)
     n = len(timed.wall)
     out: dict[str, Any] = {"version": do_mpc.__version__, "sampling": {
         "how": f"AMPCSampler open loop: {args.budget} uniform inside states, one cold make_step each",
@@ -259,25 +246,10 @@ def dompc_pipeline(plant: Plant, config: MPCConfig, args: argparse.Namespace, sc
 
     for net in args.nets:
         layers, neurons, act = NETS[net]
-        torch.manual_seed(args.seed)
-        approx = ApproxMPC(mpc)
-        s = approx.settings
-        s.n_hidden_layers, s.n_neurons, s.act_fn, s.device = layers, neurons, act, "cpu"
-        s.lbx, s.ubx = torch.tensor(lo), torch.tensor(hi)
-        trainer = Trainer(approx)
+        approx, trainer, trained = _dompc_train(mpc, net, lo, hi, epochs=args.epochs, batch_size=args.dompc_batch_size,
+                                                seed=args.seed, data_dir=data_dir, name=name,
+                                                results_dir=scratch / f"dompc-training-{net}")
         ts = trainer.settings
-        ts.dataset_name, ts.data_dir, ts.n_epochs = name, str(data_dir), args.epochs
-        if args.dompc_batch_size is not None:
-            ts.batch_size = args.dompc_batch_size
-        ts.results_dir = str(scratch / f"dompc-training-{net}")
-        with _quiet():
-            approx.setup()
-            trainer.setup()
-        trainer.generator.manual_seed(args.seed)
-        t0 = time.perf_counter()
-        with _quiet():
-            trainer.default_training()
-        trained = time.perf_counter() - t0
         n_ok = int(sum(timed.success))
         n_train = int(round(n_ok * (1 - ts.val)))
         out["nets"][net] = {
@@ -289,6 +261,55 @@ def dompc_pipeline(plant: Plant, config: MPCConfig, args: argparse.Namespace, sc
                          "val_loss": trainer.history.get("val_loss", [None])[-1]},
         }
     return out
+
+
+def _dompc_sample(mpc: Any, budget: int, seed: int, lo: np.ndarray, hi: np.ndarray, data_dir: Path, name: str) -> float:
+    """do-mpc's ``AMPCSampler`` open loop: ``budget`` uniform states in ``[lo, hi]``; its wall seconds."""
+    with _quiet():
+        from do_mpc.approximateMPC import AMPCSampler
+
+    np.random.seed(seed)  # do-mpc's sampling plan draws from NumPy's global generator
+    sampler = AMPCSampler(mpc)
+    sampler.settings.n_samples = budget
+    sampler.settings.dataset_name = name
+    sampler.settings.data_dir = str(data_dir)
+    sampler.settings.lbx, sampler.settings.ubx = lo, hi
+    t0 = time.perf_counter()
+    with _quiet():
+        sampler.setup()
+        sampler.default_sampling()
+    return time.perf_counter() - t0
+
+
+def _dompc_train(mpc: Any, net: str, lo: np.ndarray, hi: np.ndarray, *, epochs: int, batch_size: int | None,
+                 seed: int, data_dir: Path, name: str, results_dir: Path) -> tuple[Any, Any, float]:
+    """An ``ApproxMPC`` of network ``net`` trained by do-mpc's ``Trainer`` on the sampler's data set
+    ``name``; returns it, the trainer and the training's wall seconds."""
+    import torch
+
+    with _quiet():
+        from do_mpc.approximateMPC import ApproxMPC, Trainer
+
+    layers, neurons, act = NETS[net]
+    torch.manual_seed(seed)
+    approx = ApproxMPC(mpc)
+    s = approx.settings
+    s.n_hidden_layers, s.n_neurons, s.act_fn, s.device = layers, neurons, act, "cpu"
+    s.lbx, s.ubx = torch.tensor(lo), torch.tensor(hi)
+    trainer = Trainer(approx)
+    ts = trainer.settings
+    ts.dataset_name, ts.data_dir, ts.n_epochs = name, str(data_dir), epochs
+    if batch_size is not None:
+        ts.batch_size = batch_size
+    ts.results_dir = str(results_dir)
+    with _quiet():
+        approx.setup()
+        trainer.setup()
+    trainer.generator.manual_seed(seed)
+    t0 = time.perf_counter()
+    with _quiet():
+        trainer.default_training()
+    return approx, trainer, time.perf_counter() - t0
 
 
 def dompc_act(approx: Any, nu: int) -> Callable[[np.ndarray], np.ndarray]:
@@ -504,43 +525,15 @@ def dompc_approx_mpc(mpc: Any, teacher: Any, *, budget: int, epochs: int, seed: 
     """
     import torch
 
-    with _quiet():
-        from do_mpc.approximateMPC import AMPCSampler, ApproxMPC, Trainer
-
     plant, nx = teacher.plant, teacher.plant.base_nx
     lo, hi = plant.state_low[:nx].reshape(-1, 1), plant.state_high[:nx].reshape(-1, 1)
     timed = _TimedSteps(mpc)
-    np.random.seed(seed)  # do-mpc's sampling plan draws from NumPy's global generator
-    sampler = AMPCSampler(mpc)
-    sampler.settings.n_samples = budget
-    sampler.settings.dataset_name = "cstr"
-    sampler.settings.data_dir = str(scratch / "dompc-cstr-sampling")
-    sampler.settings.lbx, sampler.settings.ubx = lo, hi
-    t0 = time.perf_counter()
-    with _quiet():
-        sampler.setup()
-        sampler.default_sampling()
-    sampling = time.perf_counter() - t0
+    data_dir = scratch / "dompc-cstr-sampling"
+    sampling = _dompc_sample(mpc, budget, seed, lo, hi, data_dir, "cstr")
     layers, neurons, act_fn = NETS[net]
-    torch.manual_seed(seed)
-    approx = ApproxMPC(mpc)
-    s = approx.settings
-    s.n_hidden_layers, s.n_neurons, s.act_fn, s.device = layers, neurons, act_fn, "cpu"
-    s.lbx, s.ubx = torch.tensor(lo), torch.tensor(hi)
-    trainer = Trainer(approx)
+    approx, trainer, trained = _dompc_train(mpc, net, lo, hi, epochs=epochs, batch_size=batch_size, seed=seed,
+                                            data_dir=data_dir, name="cstr", results_dir=scratch / "dompc-cstr-training")
     ts = trainer.settings
-    ts.dataset_name, ts.data_dir, ts.n_epochs = "cstr", str(scratch / "dompc-cstr-sampling"), epochs
-    if batch_size is not None:
-        ts.batch_size = batch_size
-    ts.results_dir = str(scratch / "dompc-cstr-training")
-    with _quiet():
-        approx.setup()
-        trainer.setup()
-    trainer.generator.manual_seed(seed)
-    t0 = time.perf_counter()
-    with _quiet():
-        trainer.default_training()
-    trained = time.perf_counter() - t0
     _torch_default_device(None)
 
     def act(states: np.ndarray) -> np.ndarray:
@@ -605,8 +598,8 @@ def cstr_main(argv: list[str] | None = None) -> dict:
         rows = [[name, _f(r["success_rate"]), _f(r["rmse_policy_states_over_range"], ".4g"),
                  " / ".join(_f(v, ".4g") for v in r["rmse_policy_states"] or []), r["failed_labels"]]
                 for name, r in res["closed_loop"].items()]
-        console().print(table(f"CSTR closed loop: {args.starts} starts x {args.steps} steps, target |C_b - 0.6| <= 0.01",
-                              ["policy", "success", "RMSE / range", "RMSE F / Q_dot", "failed labels"], rows))
+        title = f"CSTR closed loop: {args.starts} starts x {args.steps} steps, target |C_b - 0.6| <= 0.01"
+        console().print(table(title, ["policy", "success", "RMSE / range", "RMSE F / Q_dot", "failed labels"], rows))
 
     run.finish(results, show)
     return results

@@ -290,7 +290,7 @@ def from_do_mpc(mpc: Any, *, state_box: Sequence[Sequence[float]], name: str | N
         raise TeacherError(f"from_do_mpc takes a do_mpc.controller.MPC, got a {type(mpc).__name__}")
     if not mpc.flags.get("setup"):
         raise TeacherError("the do-mpc MPC is not set up: call mpc.setup() after configuring it, then from_do_mpc")
-    model, settings = mpc.model, mpc.settings
+    model = mpc.model
     label = name or "do_mpc"
     if model.n_tvp > 0:
         raise TeacherError(f"the do-mpc model has time-varying parameters ({', '.join(_names(model._tvp))}), "
