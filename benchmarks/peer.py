@@ -9,7 +9,8 @@ Run from the repository root::
 
 ``cstr``: do-mpc's own CSTR MPC (``examples/cstr_do_mpc.py``) and its ``approximateMPC`` (open-loop
 ``AMPCSampler`` on the teacher's box, ``--labels`` samples), against the MPC through
-:func:`ampc.teacher.from_do_mpc` and, with ``--policy``, any ampc policy (a function returning a
+:func:`ampc.teacher.from_do_mpc`, ampc's policy and trainer on as many uniform labels of that
+teacher (``ampc uniform``) and, with ``--policy``, any ampc policy (a function returning a
 callable states -> controls), on the same seeded starts (:func:`closed_loop_on_starts`: success =
 ``|C_b - 0.6| <= 0.01`` at the end and never outside 1.05 x the box; control RMSE over the
 policy's visited states).  JSON in ``benchmarks/results/peer-cstr.json``.
@@ -555,6 +556,26 @@ def dompc_approx_mpc(mpc: Any, teacher: Any, *, budget: int, epochs: int, seed: 
                      "train_loss": trainer.history["train_loss"][-1]}}
 
 
+def ampc_uniform(teacher: Any, *, budget: int, epochs: int, seed: int) -> dict:
+    """ampc's default ``Policy`` and trainer on ``budget`` uniform states of the teacher's box (with
+    u_prev), labelled by the teacher: do-mpc's kind of data, ampc's tools (DAgger comes with
+    ``ampc dagger --teacher``).  Failed labels are dropped."""
+    plant = teacher.plant
+    states = np.random.default_rng(seed).uniform(plant.state_low, plant.state_high, (budget, plant.nx))
+    t0 = time.perf_counter()
+    labels = teacher.label(states)
+    sampling = time.perf_counter() - t0
+    policy = Policy.from_plant(plant, seed=seed)
+    config = TrainConfig(epochs=epochs, seed=seed)
+    t0 = time.perf_counter()
+    result = train(policy, states[labels.success], labels.controls[labels.success], config, progress=False)
+    return {"policy": policy, "sampling": {"labels": budget, "failures": int((~labels.success).sum()),
+                                           "sampling_s": sampling, "mean_label_s": float(labels.solve_time_s.mean())},
+            "training": {"network": f"{plant.nx}-512-512-{plant.nu} relu", "epochs": epochs,
+                         "batch_size": config.batch_size, "train_s": time.perf_counter() - t0,
+                         "train_loss": result.train_loss, "val_loss": result.val_loss}}
+
+
 def cstr_main(argv: list[str] | None = None) -> dict:
     """do-mpc's approximate MPC of the CSTR (``examples/cstr_do_mpc.py``) against its MPC, and any
     ampc policy given by ``--policy MODULE:FUNCTION`` (returning a callable states -> controls),
@@ -569,10 +590,12 @@ def cstr_main(argv: list[str] | None = None) -> dict:
     p.add_argument("--starts", type=int, default=20, help="closed-loop episodes (default 20)")
     p.add_argument("--steps", type=int, default=60, help="steps per episode (default 60: 0.3 h)")
     p.add_argument("--seed", type=int, default=0, help="seed of the samples, the network and the starts")
+    p.add_argument("--ampc-epochs", type=int, default=50,
+                   help="epochs of ampc uniform: ampc's Policy and trainer on uniform labels of the teacher (default 50)")
     p.add_argument("--policy", default=None, help="MODULE:FUNCTION returning an ampc policy's act (optional)")
     args = p.parse_args(argv)
     if args.quick:
-        args.labels, args.epochs, args.starts, args.steps = 60, 2, 2, 10
+        args.labels, args.epochs, args.ampc_epochs, args.starts, args.steps = 60, 2, 2, 2, 10
     run = Run("peer-cstr-quick" if args.quick else "peer-cstr", args.results_dir)
     teacher = make_teacher()
     box = teacher.plant.state_box
@@ -583,6 +606,10 @@ def cstr_main(argv: list[str] | None = None) -> dict:
         dompc = dompc_approx_mpc(make_mpc(), teacher, budget=args.labels, epochs=args.epochs, seed=args.seed,
                                  scratch=scratch, net=args.net)
         policies[f"do-mpc ApproxMPC {args.net}"] = dompc["act"]
+        print(f"[ampc uniform] label {args.labels} uniform states with the teacher, train {args.ampc_epochs} epochs",
+              flush=True)
+        uniform = ampc_uniform(teacher, budget=args.labels, epochs=args.ampc_epochs, seed=args.seed)
+        policies["ampc uniform (same budget)"] = uniform.pop("policy").act
         if args.policy:
             policies[f"ampc {args.policy}"] = import_object(args.policy, what="policy")()
         closed = {}
@@ -592,7 +619,8 @@ def cstr_main(argv: list[str] | None = None) -> dict:
             r.pop("states"), r.pop("controls")
             closed[name] = r
     results = {"teacher": teacher.describe(), "budget": args.labels, "args": vars(args), "target": CSTR_TARGET,
-               "do-mpc": {k: v for k, v in dompc.items() if k != "act"}, "closed_loop": closed}
+               "do-mpc": {k: v for k, v in dompc.items() if k != "act"}, "ampc uniform": uniform,
+               "closed_loop": closed}
 
     def show(res: dict) -> None:
         rows = [[name, _f(r["success_rate"]), _f(r["rmse_policy_states_over_range"], ".4g"),
