@@ -148,7 +148,7 @@ class DoMPCTeacher(SharedTeacher):
     """A do-mpc MPC's NLP as a teacher (build it with :func:`from_do_mpc`).
 
     :param problem: the NLP and its layout.
-    :param name: a name for reports and the ``solver`` column.
+    :param name: a name for reports (the ``solver`` column says ``do-mpc:<nlp solver>``).
     """
 
     def __init__(self, problem: DoMPCProblem, *, name: str = "do-mpc") -> None:
@@ -274,7 +274,7 @@ def from_do_mpc(mpc: Any, *, state_box: Sequence[Sequence[float]], name: str | N
     :param mpc: a ``do_mpc.controller.MPC`` after ``mpc.setup()``; later changes to it (bounds,
         settings) are not seen by the teacher: call ``from_do_mpc`` again.
     :param state_box: ``(nx, 2)`` training box of the model's states (without ``u_prev``).
-    :param name: the plant's and teacher's name (default ``"do_mpc"``).
+    :param name: the plant's and the teacher's name (default: plant ``"do_mpc"``, teacher ``"do-mpc"``).
     :param control_bounds: ``(nu, 2)`` control bounds of the plant, if the MPC's input bounds are
         not all finite (default: the MPC's).
     :param substeps: RK4 steps per ``t_step`` of the simulation plant (continuous models).
@@ -357,7 +357,7 @@ def from_do_mpc(mpc: Any, *, state_box: Sequence[Sequence[float]], name: str | N
         guess_source=source, guess_scaling=scaling, u0=np.asarray(mpc._u0.cat, dtype=float).ravel(),
         z0=np.asarray(mpc._z0.cat, dtype=float).ravel(), u_first=u_first,
         u_scaling=np.asarray(mpc._u_scaling.cat, dtype=float).ravel(), input_rate=rterm, plant=plant)
-    return DoMPCTeacher(problem, name=f"do-mpc:{label}" if name is None else name)
+    return DoMPCTeacher(problem, name=name or "do-mpc")
 
 
 def _plant(mpc: Any, name: str, state_names: list[str], control_names: list[str], box: np.ndarray,
