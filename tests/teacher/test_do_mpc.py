@@ -74,7 +74,8 @@ def small_mpc(model, *, rterm: bool = False, setup: bool = True, u_bounds: bool 
     mpc.set_param(n_horizon=10, t_step=0.1, store_full_solution=False)
     mpc.settings.supress_ipopt_output()
     x = model.x
-    mpc.set_objective(mterm=x["pos"] ** 2 + x["vel"] ** 2, lterm=x["pos"] ** 2 + 0.1 * x["vel"] ** 2)
+    mpc.set_objective(mterm=x["pos"] ** 2 + x["vel"] ** 2,
+                      lterm=x["pos"] ** 2 + 0.1 * x["vel"] ** 2 + 0.2 * model.u["force"] ** 2)
     mpc.set_rterm(force=0.1 if rterm else 0.0)
     if u_bounds:
         mpc.bounds["lower", "_u", "force"] = -1.0
@@ -104,9 +105,9 @@ def test_cstr_labels_equal_make_step_on_50_states(cstr):
     labels = teacher.label(states)
     reference = make_step_controls(mpc, states, teacher.plant.base_nx)
     assert labels.success.all(), labels.status[~labels.success]
-    # within 1e-5 of each input's range (Q_dot spans 8500 kW): no row needs the local-minimum clause
-    scale = teacher.plant.u_high - teacher.plant.u_low
-    assert np.max(np.abs(labels.controls - reference) / scale) <= 1e-5
+    # the same NLP from the same guess: equal to 1e-5 in the inputs' own units (F in 1/h, Q_dot in kW;
+    # in practice bit for bit), so no row needs the distinct-local-minimum clause
+    np.testing.assert_allclose(labels.controls, reference, rtol=0, atol=1e-5)
     assert np.all(labels.iterations > 0) and np.all(np.isfinite(labels.cost)) and np.all(labels.solve_time_s > 0)
     assert set(labels.solver) == {"do-mpc:ipopt"} and set(labels.status) == {"ok"}
     # the label is a function of the state alone: relabelling in another order gives the same controls
@@ -123,8 +124,11 @@ def test_no_rterm_labels_equal_make_step_with_fixed_parameter(symvar_type):
     labels = teacher.label(states)
     reference = make_step_controls(small_mpc(small_model(p=True, symvar_type=symvar_type)), states, 2)
     assert labels.success.all()
-    np.testing.assert_allclose(labels.controls, reference, rtol=0, atol=1e-5 * 2)
+    np.testing.assert_allclose(labels.controls, reference, rtol=0, atol=1e-5)
     assert not np.allclose(labels.controls, 0.0)
+    # the parameter's value is in the NLP: another value, other labels
+    other = from_do_mpc(small_mpc(small_model(p=True, symvar_type=symvar_type), p_values=(2.0,)), state_box=BOX)
+    assert np.abs(other.label(states).controls - labels.controls).max() > 1e-3
 
 
 def test_rterm_makes_the_previous_control_a_state():
@@ -270,9 +274,9 @@ def test_benchmark_closed_loop_scores_the_mpc_and_a_poor_policy():
     teacher = from_do_mpc(small_mpc(small_model(), rterm=True), state_box=BOX)
     starts = np.array([[0.8, 0.0, 0.0], [-0.6, 0.3, 0.5]])
     target = {"pos": (0.0, 0.05), "vel": (0.0, 0.05)}
-    mpc = closed_loop_on_starts(None, teacher, starts, steps=40, target=target)
+    mpc = closed_loop_on_starts(None, teacher, starts, steps=60, target=target)
     assert mpc["success_rate"] == 1.0 and mpc["rmse_policy_states_over_range"] < 1e-6
-    push = closed_loop_on_starts(lambda x: np.full((len(x), 1), 5.0), teacher, starts, steps=40, target=target)
+    push = closed_loop_on_starts(lambda x: np.full((len(x), 1), 5.0), teacher, starts, steps=60, target=target)
     assert push["success_rate"] == 0.0 and push["rmse_policy_states"][0] > 0.05
     np.testing.assert_array_equal(push["controls"], 1.0)  # clipped to the bound
     np.testing.assert_array_equal(push["states"][:, 1:, 2], 1.0)  # u_prev carries the applied control
