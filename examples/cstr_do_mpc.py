@@ -125,8 +125,15 @@ def make_teacher(substeps: int = 4):
     """
     from ampc.teacher import from_do_mpc
 
+    box = np.asarray(STATE_BOX, dtype=float)
+    # SPEC section 5's target set, moved to the set-point (SPEC section 7): C_b within 0.01 of 0.6, the
+    # other states free (half-widths of the whole box around its middle)
+    centre = tuple(float(c) for c in box.mean(axis=1))
+    centre = (centre[0], 0.6, *centre[2:])
+    half = tuple(float(w) for w in box[:, 1] - box[:, 0])
+    half = (half[0], 0.01, *half[2:])
     return from_do_mpc(make_mpc(), state_box=STATE_BOX, name="cstr", substeps=substeps, state_units=STATE_UNITS,
-                       control_units=CONTROL_UNITS,
+                       control_units=CONTROL_UNITS, target_centre=centre, target_set=half,
                        description="do-mpc's continuous stirred-tank reactor (alpha = beta = 1), tracking C_b = 0.6")
 
 

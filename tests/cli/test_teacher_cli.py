@@ -194,3 +194,85 @@ def test_the_readme_plant_example_resolves_from_the_repository_root():
                           capture_output=True, text=True, cwd=root, env=env, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert "cart_pendulum" in proc.stdout
+
+
+DOMPC_CONFIG = textwrap.dedent('''
+    name = "tiny-cstr-{learner}"
+    learner = "{learner}"
+    teacher = "examples.cstr_do_mpc:make_teacher"
+
+    [data]
+    episodes = 3
+    steps = 8
+    chunk_episodes = 3
+
+    [dagger]
+    d0_episodes = 3
+    iterations = 1
+    episodes_per_iteration = 2
+    steps = 8
+
+    [falsify]
+    d0_episodes = 3
+    rounds = 1
+    budget = 4
+    top_k = 2
+    steps = 8
+    max_counterexamples = 1
+
+    [policy]
+    hidden = [16]
+
+    [train]
+    epochs = 2
+
+    [evaluation]
+    episodes_inside = 2
+    episodes_outside = 0
+    steps = 8
+    timing_samples = 2
+    holdable_horizon = 0
+''')
+
+NOT_SET_UP = textwrap.dedent('''
+    def make_teacher():
+        import do_mpc
+
+        from ampc.teacher import from_do_mpc
+        from examples.cstr_do_mpc import template_model
+
+        return from_do_mpc(do_mpc.controller.MPC(template_model()), state_box=[[0, 1]] * 4)
+''')
+
+
+def _repo_root():
+    from pathlib import Path
+
+    import ampc as package
+
+    return Path(package.__file__).resolve().parents[2]
+
+
+@pytest.mark.parametrize("learner", sorted(registry()))
+def test_every_learner_runs_with_a_do_mpc_teacher_through_the_cli(tmp_path, learner):
+    """do-mpc's CSTR (examples/cstr_do_mpc.py) as the teacher, by import path, at a tiny size."""
+    pytest.importorskip("do_mpc")
+    (tmp_path / "c.toml").write_text(DOMPC_CONFIG.format(learner=learner))
+    rc, _, err = ampc(registry()[learner].command, "--config", tmp_path / "c.toml", "--out", tmp_path / "run",
+                      "--workers", "1", "--quiet", cwd=_repo_root())
+    assert rc == 0, err[-2000:]
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert metrics["plant"] == "cstr" and metrics["teacher"]["kind"] == "do-mpc"
+    names = json.loads((tmp_path / "run" / "policy" / "policy.json").read_text())["policy"]["state_names"]
+    assert names[-2:] == ["F_prev", "Q_dot_prev"]  # do-mpc's rterm makes the previous control an input
+
+
+def test_a_do_mpc_mpc_that_is_not_set_up_is_one_line(tmp_path):
+    pytest.importorskip("do_mpc")
+    (tmp_path / "notsetup.py").write_text(NOT_SET_UP)
+    env = {**__import__("os").environ, "PYTHONPATH": str(_repo_root())}
+    proc = subprocess.run([sys.executable, "-m", "ampc", "collect", "--teacher", "notsetup:make_teacher",
+                           "--episodes", "1", "--steps", "2", "--out", "d"], capture_output=True, text=True,
+                          cwd=tmp_path, env=env, timeout=300)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr and "setup()" in proc.stderr, proc.stderr
+    assert not (tmp_path / "d").exists()

@@ -121,29 +121,12 @@ class Plant:
             raise PlantError(f"plant {self.name!r}: " + "; ".join(problems))
 
     # ------------------------------------------------------------------ sizes and boxes
-    @property
-    def nx(self) -> int:
-        return len(self.state_names)
-
-    @property
-    def nu(self) -> int:
-        return len(self.control_names)
-
-    @property
-    def state_low(self) -> np.ndarray:
-        return self.state_box[:, 0]
-
-    @property
-    def state_high(self) -> np.ndarray:
-        return self.state_box[:, 1]
-
-    @property
-    def u_low(self) -> np.ndarray:
-        return self.control_bounds[:, 0]
-
-    @property
-    def u_high(self) -> np.ndarray:
-        return self.control_bounds[:, 1]
+    nx = property(lambda self: len(self.state_names), doc="Number of states.")
+    nu = property(lambda self: len(self.control_names), doc="Number of controls.")
+    state_low = property(lambda self: self.state_box[:, 0], doc="Lower corner of the training box B.")
+    state_high = property(lambda self: self.state_box[:, 1], doc="Upper corner of the training box B.")
+    u_low = property(lambda self: self.control_bounds[:, 0], doc="Lower control bounds.")
+    u_high = property(lambda self: self.control_bounds[:, 1], doc="Upper control bounds.")
 
     def in_box(self, states: np.ndarray, scale: float = 1.0) -> np.ndarray:
         """Boolean mask: which rows of ``states`` lie in ``scale`` x the training box."""
@@ -281,8 +264,8 @@ class PreviousControl:
     def __init__(self, plant: Plant, *, continuous: bool = False) -> None:
         self.plant, self.continuous = plant, continuous
         inner = getattr(plant.dynamics, "__qualname__", "")
-        #: identifies the dynamics in cache keys
-        self.name = f"PreviousControl[{'continuous' if continuous else 'discrete'}]({inner})"
+        #: identifies the dynamics in cache keys (which read ``__qualname__``)
+        self.name = self.__qualname__ = f"PreviousControl[{'continuous' if continuous else 'discrete'}]({inner})"
 
     def __call__(self, x: object, u: object, params: Mapping[str, float]) -> object:
         nx = self.plant.nx

@@ -22,17 +22,8 @@ def double_integrator_dynamics(x: ca.SX, u: ca.SX, p: Mapping[str, float]) -> ca
 
 def make_double_integrator(*, dt: float = 0.1) -> Plant:
     """Two double integrators in a box of +-2 (positions) and +-2 (speeds), |a| <= 10."""
-    return Plant(
-        name="double_integrator",
-        state_names=("p1", "v1", "p2", "v2"),
-        state_units=("m", "m/s", "m", "m/s"),
-        control_names=("a1", "a2"),
-        control_units=("m/s^2", "m/s^2"),
-        state_box=[[-2.0, 2.0], [-2.0, 2.0], [-2.0, 2.0], [-2.0, 2.0]],
-        control_bounds=[[-10.0, 10.0], [-10.0, 10.0]],
-        dt=dt,
-        dynamics=double_integrator_dynamics,
-        cost_q=(1.0, 0.1, 1.0, 0.1),
-        cost_r=(0.01, 0.01),
-        description="two decoupled double integrators (linear; MPC = LQR when unconstrained)",
-    )
+    axes = {"state_names": ("p1", "v1", "p2", "v2"), "state_units": ("m", "m/s") * 2,
+            "control_names": ("a1", "a2"), "control_units": ("m/s^2",) * 2}
+    return Plant(name="double_integrator", **axes, state_box=[[-2.0, 2.0]] * 4, control_bounds=[[-10.0, 10.0]] * 2,
+                 dt=dt, dynamics=double_integrator_dynamics, cost_q=(1.0, 0.1) * 2, cost_r=(0.01, 0.01),
+                 description="two decoupled double integrators (linear; MPC = LQR when unconstrained)")

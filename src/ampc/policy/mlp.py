@@ -91,20 +91,14 @@ class Policy(nn.Module):
 
         :param x: states ``(..., nx)``.
         """
-        if isinstance(x, np.ndarray):
-            box = np.asarray(self.spec.state_box)
-            return (x - box.mean(axis=1)) / ((box[:, 1] - box[:, 0]) / 2)
-        return (x - self.state_centre) / self.state_half
+        return _scaled(x, self.spec.state_box, self.state_centre, self.state_half)
 
     def normalise_controls(self, u: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
         """Controls in normalised units (the bounds map to -1 and +1); NumPy in, NumPy out.
 
         :param u: controls ``(..., nu)``.
         """
-        if isinstance(u, np.ndarray):
-            box = np.asarray(self.spec.control_bounds)
-            return (u - box.mean(axis=1)) / ((box[:, 1] - box[:, 0]) / 2)
-        return (u - self.control_centre) / self.control_half
+        return _scaled(u, self.spec.control_bounds, self.control_centre, self.control_half)
 
     def denormalise_controls(self, z: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
         """Inverse of :meth:`normalise_controls` (no saturation).
@@ -164,3 +158,11 @@ class Policy(nn.Module):
     def parameter_count(self) -> int:
         """Number of trainable weights."""
         return sum(p.numel() for p in self.parameters())
+
+
+def _scaled(v, box, centre: torch.Tensor, half: torch.Tensor):
+    """``(v - centre) / half`` of a box: from the box in NumPy for an array, the buffers for a tensor."""
+    if isinstance(v, np.ndarray):
+        box = np.asarray(box)
+        return (v - box.mean(axis=1)) / ((box[:, 1] - box[:, 0]) / 2)
+    return (v - centre) / half
