@@ -11,14 +11,14 @@ repos:
         language: system
         types_or: [python, pyi]
         require_serial: true
-      # Enable when the modules pass: mypy, strict on ampc.runtime, ampc.export and ampc.data
-      # ([tool.mypy] in pyproject.toml; `.venv/bin/mypy` reports 25 errors there now).
-      # - id: mypy
-      #   name: mypy ([tool.mypy] in pyproject.toml)
-      #   entry: .venv/bin/mypy
-      #   language: system
-      #   types: [python]
-      #   pass_filenames: false
+      # mypy, strict on ampc.runtime, ampc.export and ampc.data ([tool.mypy] in pyproject.toml); it checks
+      # the configured packages, not the staged files, so it runs once per commit that touches Python.
+      - id: mypy
+        name: mypy ([tool.mypy] in pyproject.toml)
+        entry: .venv/bin/mypy
+        language: system
+        types: [python]
+        pass_filenames: false
       - id: mkdocs
         name: mkdocs build --strict (when docs, the README, the CLI or the config change)
         entry: .venv/bin/mkdocs build --strict --quiet

@@ -46,7 +46,7 @@ import tempfile
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import TYPE_CHECKING, Any, Iterable, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -54,6 +54,9 @@ import pyarrow.parquet as pq
 
 from ampc.errors import DataError
 from ampc.plants import Plant
+
+if TYPE_CHECKING:
+    from ampc.teacher.base import Labels
 
 log = logging.getLogger(__name__)
 
@@ -87,7 +90,7 @@ def schema_for(plant: Plant) -> pa.Schema:
 
 
 def labelled_table(
-    plant: Plant, states: np.ndarray, labels, *, source: str, seed: int,
+    plant: Plant, states: np.ndarray, labels: Labels, *, source: str, seed: int,
     episode: np.ndarray | int = -1, step: np.ndarray | int = -1, iteration: np.ndarray | int = 0,
 ) -> pa.Table:
     """Rows for ``states`` and their teacher ``labels`` (:class:`ampc.teacher.Labels`)."""
@@ -101,7 +104,10 @@ def labelled_table(
     controls = np.asarray(labels.controls, dtype=float).reshape(n, plant.nu)
     for j, name in enumerate(plant.control_names):
         cols[name] = controls[:, j]
-    full = lambda v: np.broadcast_to(np.asarray(v, dtype=np.int64), (n,))  # noqa: E731
+
+    def full(v: np.ndarray | int) -> np.ndarray:
+        return np.broadcast_to(np.asarray(v, dtype=np.int64), (n,))
+
     cols.update(
         episode=full(episode), step=full(step), source=[source] * n, iteration=full(iteration),
         solver_status=[str(s) for s in labels.status],
@@ -168,7 +174,7 @@ def table_hash(table: pa.Table) -> str:
     return _finish_hash(_hashed_columns(table), rows_digest(table))
 
 
-def provenance_digest(plant_description: dict, config: object) -> str:
+def provenance_digest(plant_description: dict[str, Any], config: object) -> str:
     """The digest that ties a chunk to its data set: plant, configuration (seed included), format."""
     text = json.dumps({"format": FORMAT, "plant": plant_description, "config": config}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()
@@ -180,8 +186,10 @@ def versions() -> dict[str, str]:
 
     import ampc
 
+    # casadi's stubs (casadi/__init__.pyi) leave out the __version__ that its __init__.py sets
+    casadi_version: str = casadi.__version__  # type: ignore[attr-defined]
     return {
-        "ampc": ampc.__version__, "casadi": casadi.__version__, "numpy": np.__version__,
+        "ampc": ampc.__version__, "casadi": casadi_version, "numpy": np.__version__,
         "pyarrow": pa.__version__, "python": platform.python_version(),
     }
 
@@ -254,7 +262,7 @@ def atomic_write_text(path: Path, text: str) -> None:
 
 
 # ---------------------------------------------------------------------- the writers' lock
-_LOCKS: dict[str, list] = {}  # real path -> [fd, holders, pid]
+_LOCKS: dict[str, list[int]] = {}  # real path -> [fd, holders, pid]
 _LOCKS_GUARD = threading.Lock()
 
 
@@ -307,7 +315,7 @@ def _damaged(mf: Path, reason: str) -> DataError:
 _CHUNK_FIELDS = {"rows": int, "failed": int, "rows_digest": str, "bytes": int, "sha256": str}
 
 
-def read_manifest(path: str | Path) -> dict:
+def read_manifest(path: str | Path) -> dict[str, Any]:
     """The manifest of the data set at ``path``, checked for shape (nothing is written).
 
     Raises :class:`DataError`, one line: no data set there, a damaged manifest (not JSON, not an
@@ -398,14 +406,14 @@ class Dataset:
     """
 
     path: Path
-    manifest: dict
+    manifest: dict[str, Any]
     writable: bool = False
     dropped: list[tuple[str, str]] = field(default_factory=list)
     _lock: str | None = field(default=None, repr=False)
 
     # ------------------------------------------------------------------ opening
     @classmethod
-    def create(cls, path: str | Path, plant: Plant, *, config: dict | None = None) -> "Dataset":
+    def create(cls, path: str | Path, plant: Plant, *, config: dict[str, Any] | None = None) -> "Dataset":
         """Open ``path`` for writing, creating it if needed; the object holds the folder's lock.
 
         An existing data set is reopened (to resume or append) if it is of the same plant;
@@ -431,7 +439,7 @@ class Dataset:
                 ds._check_same(plant, config)
                 ds._repair()
             else:
-                manifest = {
+                manifest: dict[str, Any] = {
                     "format": FORMAT, "plant": plant.describe(), "config": _jsonable(config or {}),
                     "versions": versions(), "schema": [f.name for f in schema_for(plant)], "chunks": {},
                 }
@@ -478,7 +486,7 @@ class Dataset:
         except Exception:
             pass
 
-    def _check_same(self, plant: Plant, config: dict | None) -> None:
+    def _check_same(self, plant: Plant, config: dict[str, Any] | None) -> None:
         recorded = self.manifest["plant"]
         if recorded.get("name") != plant.name or recorded != _jsonable(plant.describe()):
             found = _first_difference(recorded, _jsonable(plant.describe()))
@@ -530,7 +538,7 @@ class Dataset:
         if changed:
             self._write_manifest()
 
-    def _adoptable(self, file: Path) -> dict | None:
+    def _adoptable(self, file: Path) -> dict[str, Any] | None:
         """The manifest entry of an orphan chunk if it belongs to this data set, else ``None``."""
         try:
             data = file.read_bytes()
@@ -591,7 +599,7 @@ class Dataset:
         if not self.writable:
             raise DataError(f"{self.path} was opened for reading; open it with Dataset.create to write")
 
-    def write_chunk(self, key: str, table: pa.Table, *, extra: dict | None = None) -> None:
+    def write_chunk(self, key: str, table: pa.Table, *, extra: dict[str, Any] | None = None) -> None:
         """Write one chunk atomically and record it (size, SHA-256, row digest) in the manifest."""
         self._check_writable()
         if not _valid_key(key):
@@ -608,7 +616,7 @@ class Dataset:
         self.manifest["chunks"][key] = self._chunk_entry(table, data, extra=extra or {})
         self._write_manifest()
 
-    def _chunk_entry(self, table: pa.Table, data: bytes, extra: dict) -> dict:
+    def _chunk_entry(self, table: pa.Table, data: bytes, extra: dict[str, Any]) -> dict[str, Any]:
         status = table.column("solver_status").to_numpy(zero_copy_only=False)
         return {"rows": table.num_rows, "failed": int(np.sum(status != "ok")),
                 "rows_digest": f"{rows_digest(table):064x}", "bytes": len(data),

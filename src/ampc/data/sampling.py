@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
+from numpy.typing import NDArray
 
 from ampc.plants import Plant
 
@@ -33,8 +34,8 @@ def sample_initial_states(
         raise AmpcError(f"unknown region {region!r}: use inside or outside")
     if n < 0:
         raise AmpcError(f"number of states must be non-negative, got {n}")
-    centre = plant.state_box.mean(axis=1)
-    half = (plant.state_box[:, 1] - plant.state_box[:, 0]) / 2
+    centre: NDArray[np.float64] = plant.state_box.mean(axis=1)
+    half: NDArray[np.float64] = (plant.state_box[:, 1] - plant.state_box[:, 0]) / 2
     if region == "inside":
         return centre + rng.uniform(-1.0, 1.0, size=(n, plant.nx)) * half
     out = np.empty((0, plant.nx))

@@ -24,6 +24,7 @@ import json
 import os
 import tempfile
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 
@@ -34,8 +35,13 @@ from ampc.export.c import CExport, c_export, c_export_quantized
 from ampc.export.quantized import PRECISIONS, QuantizedPolicy, quantize
 from ampc.export.templates import LINKER_SCRIPT, MAIN_C, MAKEFILE, STARTUP_C
 from ampc.plants import Plant, load_plant
-from ampc.policy import export_onnx, load_policy, read_sidecar, sha256_file
-from ampc.policy.io import ONNX_FILE, SIDECAR_FILE
+# from the modules that define them: ``ampc.policy`` re-exports them lazily, with an ``__all__`` mypy cannot read
+from ampc.policy.io import ONNX_FILE, export_onnx, load_policy
+from ampc.policy.sidecar import SIDECAR_FILE, read_sidecar, sha256_file
+
+if TYPE_CHECKING:
+    from ampc.policy.mlp import Policy
+    from ampc.policy.spec import PolicySpec
 
 #: The formats :func:`export_policy` writes.
 FORMATS: tuple[str, ...] = ("onnx", "c")
@@ -125,9 +131,10 @@ def export_policy(policy_dir: str | Path, out_dir: str | Path, *, format: str, p
                    extra={"training_data": training} if training else None)
 
 
-def write_c(files: CExport, out_dir: str | Path, *, precision: str, spec, states: np.ndarray, controls: np.ndarray,
-            quantized: QuantizedPolicy | None, normalisation: dict, source_files: dict,
-            units: tuple | None, extra: dict | None = None) -> list[Path]:
+def write_c(files: CExport, out_dir: str | Path, *, precision: str, spec: PolicySpec, states: np.ndarray,
+            controls: np.ndarray, quantized: QuantizedPolicy | None, normalisation: Mapping[str, Sequence[float]],
+            source_files: Mapping[str, str], units: tuple[Sequence[str], Sequence[str]] | None,
+            extra: Mapping[str, Any] | None = None) -> list[Path]:
     """Write a generated C policy with its test vectors, example program, build files and manifest.
 
     :param files: the output of :func:`ampc.export.c.c_export` or :func:`~ampc.export.c.c_export_quantized`.
@@ -171,12 +178,12 @@ def _sha256_text(text: str) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def _normalisation(policy) -> dict:
+def _normalisation(policy: Policy) -> dict[str, list[float]]:
     """The float32 normalisation and saturation vectors of ``policy``, by buffer name."""
     return {name: buf.detach().cpu().float().numpy().tolist() for name, buf in policy.named_buffers()}
 
 
-def _write_onnx(policy, source: Path, out: Path) -> list[Path]:
+def _write_onnx(policy: Policy, source: Path, out: Path) -> list[Path]:
     """Copy ``policy.onnx`` and ``policy.json``; re-export the ONNX from the weights if it is missing."""
     sidecar = read_sidecar(source)
     onnx_path, recorded = source / ONNX_FILE, (sidecar.get("onnx") or {}).get("sha256")
@@ -210,7 +217,7 @@ def _public(paths: list[Path]) -> list[Path]:
     return paths
 
 
-def _units(spec, plant: Plant | None) -> tuple[tuple[str, ...], tuple[str, ...]] | None:
+def _units(spec: PolicySpec, plant: Plant | None) -> tuple[tuple[str, ...], tuple[str, ...]] | None:
     """The (state units, control units): the spec's (the sidecar's) where it has them, else the
     plant's, or ``None`` when neither is known."""
     state_units, control_units = getattr(spec, "state_units", None), getattr(spec, "control_units", None)

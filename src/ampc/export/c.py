@@ -40,12 +40,17 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
 import ampc
 from ampc.errors import AmpcError
+
+if TYPE_CHECKING:
+    from ampc.export.quantized import QuantizedPolicy
+    from ampc.policy.mlp import Policy
+    from ampc.policy.spec import PolicySpec
 
 #: How many inputs one pass over a layer's accumulators takes (at most).
 _GROUP = 8
@@ -108,7 +113,7 @@ def _comment(text: str) -> str:
     return text.replace("*/", "* /")
 
 
-def _layers(state_dict: dict, n_layers: int) -> list[_Layer]:
+def _layers(state_dict: dict[str, np.ndarray], n_layers: int) -> list[_Layer]:
     linear = sorted({int(m.group(1)) for k in state_dict if (m := re.fullmatch(r"net\.(\d+)\.weight", k))})
     if len(linear) != n_layers:
         raise AmpcError(f"the policy has {len(linear)} linear layers, its spec says {n_layers}")
@@ -172,13 +177,15 @@ def _dense(k: int, layer: _Layer, sparse_input: bool) -> list[str]:
     return lines
 
 
-def _header(spec, units, weights_sha256: str, training_data: str | None, *, precision: str, network: str,
-            formula: list[str], stack_bytes: int, link: str, extra_defines: Sequence[str] = ()) -> str:
+def _header(spec: PolicySpec, units: tuple[Sequence[str], Sequence[str]] | None, weights_sha256: str,
+            training_data: str | None, *, precision: str, network: str, formula: list[str], stack_bytes: int,
+            link: str, extra_defines: Sequence[str] = ()) -> str:
     """The text of ``ampc_policy.h`` (the same interface for every precision)."""
     widths = (spec.nx, *spec.hidden, spec.nu)
     sunits, cunits = units if units is not None else (("?",) * spec.nx, ("?",) * spec.nu)
 
-    def rows(names, unit_list, box, what):
+    def rows(names: Sequence[str], unit_list: Sequence[str], box: Sequence[tuple[float, float]],
+             what: str) -> list[str]:
         out = []
         for i, (name, unit, (lo, hi)) in enumerate(zip(names, unit_list, box)):
             out.append(f" *   [{i}] {_comment(name):<10} {_comment(unit):<8} {what} [{lo:g}, {hi:g}]")
@@ -240,7 +247,7 @@ def _header(spec, units, weights_sha256: str, training_data: str | None, *, prec
     ])
 
 
-def _interface_tables(spec) -> list[str]:
+def _interface_tables(spec: PolicySpec) -> list[str]:
     """C definitions of the names, the training box and the control bounds."""
     return [
         "const char *const ampc_state_names[AMPC_NX] = {" + ", ".join(map(_c_string, spec.state_names)) + "};",
@@ -262,7 +269,7 @@ def _ints(values: np.ndarray, per_line: int = 16, indent: str = "    ") -> str:
     return (",\n" + indent).join(", ".join(text[i:i + per_line]) for i in range(0, len(text), per_line))
 
 
-def c_export(policy, *, units: tuple[Sequence[str], Sequence[str]] | None = None,
+def c_export(policy: Policy, *, units: tuple[Sequence[str], Sequence[str]] | None = None,
              weights_sha256: str = "unknown", training_data: str | None = None) -> CExport:
     """Generate the C header and source of ``policy``.
 
@@ -400,7 +407,7 @@ _DOT_C = {
 }
 
 
-def c_export_quantized(quantized, *, units: tuple[Sequence[str], Sequence[str]] | None = None,
+def c_export_quantized(quantized: QuantizedPolicy, *, units: tuple[Sequence[str], Sequence[str]] | None = None,
                        weights_sha256: str = "unknown", training_data: str | None = None) -> CExport:
     """Generate the C header and source of an int8 / int16 policy: integer-only inner loops.
 

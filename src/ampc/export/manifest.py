@@ -18,12 +18,15 @@ import csv
 import io
 import json
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 
 import ampc
 from ampc.errors import DataError
+
+if TYPE_CHECKING:
+    from ampc.policy.spec import PolicySpec
 
 #: How many test vectors an export carries.
 TEST_VECTORS = 32
@@ -37,7 +40,7 @@ VECTORS_HEADER = "test_vectors.h"
 MANIFEST_FORMAT = "ampc-c-export"
 
 
-def vector_states(spec, count: int = TEST_VECTORS, seed: int = TEST_VECTOR_SEED) -> np.ndarray:
+def vector_states(spec: PolicySpec, count: int = TEST_VECTORS, seed: int = TEST_VECTOR_SEED) -> np.ndarray:
     """``count`` float32 states: the box centre, then half within 1.5x the box, the rest within 2.5x.
 
     The outer ones exercise the input clamp and the output saturation.
@@ -56,7 +59,7 @@ def vector_states(spec, count: int = TEST_VECTORS, seed: int = TEST_VECTOR_SEED)
     return states.astype(np.float32)
 
 
-def tolerance(spec, precision: str) -> np.ndarray:
+def tolerance(spec: PolicySpec, precision: str) -> np.ndarray:
     """The per-control tolerance of the test vectors at ``precision`` (float32 array)."""
     if precision != "float32":
         return np.zeros(spec.nu, dtype=np.float32)
@@ -69,7 +72,7 @@ def _g(value: float) -> str:
     return f"{float(np.float32(value)):.9g}"
 
 
-def vectors_csv(spec, states: np.ndarray, controls: np.ndarray) -> str:
+def vectors_csv(spec: PolicySpec, states: np.ndarray, controls: np.ndarray) -> str:
     """The text of ``test_vectors.csv``."""
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\n")
@@ -94,9 +97,9 @@ def read_vectors_csv(path: str | Path, nx: int) -> tuple[np.ndarray, np.ndarray]
     return values[:, :nx], values[:, nx:]
 
 
-def vectors_header(spec, precision: str, states: np.ndarray, controls: np.ndarray) -> str:
+def vectors_header(spec: PolicySpec, precision: str, states: np.ndarray, controls: np.ndarray) -> str:
     """The text of ``test_vectors.h``."""
-    def rows(array):
+    def rows(array: np.ndarray) -> str:
         return ",\n    ".join("{" + ", ".join(_c_float(v) for v in row) + "}" for row in array)
 
     tol = tolerance(spec, precision)
@@ -128,9 +131,10 @@ def _c_float(value: float) -> str:
     return (text if ("." in text or "e" in text) else text + ".0") + "f"
 
 
-def manifest(*, spec, precision: str, source_files: Mapping[str, str], normalisation: Mapping[str, Sequence[float]],
-             quantization: Mapping[str, Any] | None, files: Mapping[str, str], vectors: int,
-             units: tuple[Sequence[str], Sequence[str]] | None, extra: Mapping[str, Any] | None = None) -> dict:
+def manifest(*, spec: PolicySpec, precision: str, source_files: Mapping[str, str],
+             normalisation: Mapping[str, Sequence[float]], quantization: Mapping[str, Any] | None,
+             files: Mapping[str, str], vectors: int, units: tuple[Sequence[str], Sequence[str]] | None,
+             extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """The JSON-ready content of ``manifest.json``.
 
     :param spec: the policy's spec.
@@ -165,7 +169,7 @@ def manifest(*, spec, precision: str, source_files: Mapping[str, str], normalisa
     }
 
 
-def read_manifest(path: str | Path) -> dict:
+def read_manifest(path: str | Path) -> dict[str, Any]:
     """The parsed ``manifest.json`` of a C export.
 
     :raises DataError: when it is missing, not JSON or not an ampc C export manifest.

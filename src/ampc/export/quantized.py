@@ -50,11 +50,15 @@ from __future__ import annotations
 import hashlib
 import math
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping, cast
 
 import numpy as np
 
 from ampc.errors import AmpcError, DataError
+
+if TYPE_CHECKING:
+    from ampc.policy.mlp import Policy
+    from ampc.policy.spec import PolicySpec
 
 #: The integer precisions :func:`quantize` makes.
 INTEGER_PRECISIONS: tuple[str, ...] = ("int8", "int16")
@@ -117,7 +121,7 @@ class QuantizedPolicy:
     :param calibration: how the ranges were calibrated (source, count, seed, sha256 of the states).
     """
 
-    spec: Any
+    spec: PolicySpec
     precision: str
     layers: tuple[QuantizedLayer, ...]
     state_centre: np.ndarray
@@ -167,12 +171,12 @@ class QuantizedPolicy:
         if batch.ndim != 2 or batch.shape[1] != self.spec.nx:
             raise DataError(f"policy expects states of shape (n, {self.spec.nx}), got {states.shape}")
         u = self.forward(batch).astype(np.float64)
-        return u[0] if single else u
+        return np.asarray(u[0]) if single else u  # asarray: the row's static type (a view, not a copy)
 
     __call__ = act
 
     # ------------------------------------------------------------------ description
-    def describe(self) -> dict:
+    def describe(self) -> dict[str, Any]:
         """The JSON-ready quantization parameters (the manifest's ``quantization`` entry)."""
         return {
             "scheme": "post-training, symmetric (zero point 0), per-layer weight scales, int32 accumulation, "
@@ -203,7 +207,7 @@ def accumulate(layer: QuantizedLayer, a: np.ndarray) -> np.ndarray:
     Computed with a float64 matrix product, which is exact: every product and partial sum is an
     integer below 2^31 (the layer's bound) and float64 holds integers to 2^53.
     """
-    acc = np.rint(a.astype(np.float64) @ layer.weight.T.astype(np.float64)).astype(np.int64) + layer.bias
+    acc: np.ndarray = np.rint(a.astype(np.float64) @ layer.weight.T.astype(np.float64)).astype(np.int64) + layer.bias
     if acc.size and int(np.abs(acc).max()) > layer.accumulator_bound:  # cannot happen: the bound is sound
         raise AmpcError("internal error: an accumulator exceeded its proven bound")
     return acc
@@ -218,7 +222,8 @@ def requantize(acc: np.ndarray, multiplier: int, shift: int, levels: int) -> np.
     :param levels: the upper clamp (the next layer's activation levels); the lower is 0 (ReLU).
     """
     out = (acc.astype(np.int64) * np.int64(multiplier) + np.int64(1 << (shift - 1))) >> np.int64(shift)
-    return np.clip(out, 0, levels)
+    clamped: np.ndarray = np.clip(out, 0, levels)  # numpy's stubs give this clip no array type
+    return clamped
 
 
 def quantize_multiplier(real: float) -> tuple[int, int]:
@@ -240,7 +245,7 @@ def quantize_multiplier(real: float) -> tuple[int, int]:
     return m0, shift
 
 
-def calibration_states(spec, calibration: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+def calibration_states(spec: PolicySpec, calibration: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, Any]]:
     """The calibration states ``(n, nx)`` float64 and the manifest's description of them.
 
     :param spec: the policy's spec (its training box).
@@ -265,7 +270,7 @@ def calibration_states(spec, calibration: np.ndarray | None = None) -> tuple[np.
     return states, {"source": "the caller's states", "count": int(len(states)), "sha256_float64": digest}
 
 
-def _float_layers(policy) -> list[tuple[np.ndarray, np.ndarray]]:
+def _float_layers(policy: Policy) -> list[tuple[np.ndarray, np.ndarray]]:
     """``(weight (n_out, n_in), bias)`` float64 of each linear layer of ``policy``."""
     import torch
 
@@ -273,7 +278,7 @@ def _float_layers(policy) -> list[tuple[np.ndarray, np.ndarray]]:
     return [(m.weight.detach().cpu().double().numpy(), m.bias.detach().cpu().double().numpy()) for m in layers]
 
 
-def activation_ranges(policy, states: np.ndarray) -> tuple[float, ...]:
+def activation_ranges(policy: Policy, states: np.ndarray) -> tuple[float, ...]:
     """The largest magnitude of each layer's float input over ``states`` (float64 forward pass).
 
     A layer whose inputs are all zero gets range 1 (any scale represents zero exactly).
@@ -328,7 +333,7 @@ def _layer(w: np.ndarray, b: np.ndarray, value_range: float, precision: str, sig
                           multiplier=0, shift=0, output_levels=0)
 
 
-def quantize(policy, precision: str, calibration: np.ndarray | None = None, *,
+def quantize(policy: Policy, precision: str, calibration: np.ndarray | None = None, *,
              ranges: tuple[float, ...] | None = None) -> QuantizedPolicy:
     """Quantize a ReLU ``policy`` to ``precision`` (see the module docstring for the scheme).
 
@@ -376,7 +381,7 @@ def quantize(policy, precision: str, calibration: np.ndarray | None = None, *,
         activation_ranges=tuple(float(r) for r in ranges), calibration=described)
 
 
-def from_manifest(policy, manifest: Mapping[str, Any]) -> QuantizedPolicy:
+def from_manifest(policy: Policy, manifest: Mapping[str, Any]) -> QuantizedPolicy:
     """Rebuild the quantized policy a manifest describes from the float ``policy``'s weights.
 
     :param policy: the float policy the export was made from.
@@ -384,7 +389,8 @@ def from_manifest(policy, manifest: Mapping[str, Any]) -> QuantizedPolicy:
     :raises DataError: when the rebuilt parameters disagree with the manifest's.
     """
     quant = manifest.get("quantization") or {}
-    rebuilt = quantize(policy, manifest.get("precision"), ranges=tuple(quant.get("activation_ranges", ())))
+    precision = cast(str, manifest.get("precision"))  # quantize refuses anything but int8 / int16
+    rebuilt = quantize(policy, precision, ranges=tuple(quant.get("activation_ranges", ())))
     mine = rebuilt.describe()
     for key in ("input_gain", "output_gain", "layers"):
         if mine[key] != quant.get(key):

@@ -13,6 +13,7 @@ neither torch nor CasADi, so it is what a deployment needs.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 
@@ -24,7 +25,7 @@ BACKENDS: tuple[str, ...] = ("numpy", "onnx")
 
 
 class _Base:
-    def __init__(self, sidecar: dict) -> None:
+    def __init__(self, sidecar: dict[str, Any]) -> None:
         spec = PolicySpec.from_dict(sidecar["spec"])
         self.spec = spec.to_dict()
         self.state_names = spec.state_names
@@ -48,6 +49,10 @@ class _Base:
                               f"({', '.join(self.state_names)}), got {x.shape}")
         return batch, single
 
+    def act(self, states: np.ndarray) -> np.ndarray:
+        """Controls for states ``(n, nx)`` (or one state ``(nx,)``); each backend defines it."""
+        raise NotImplementedError
+
     def __call__(self, states: np.ndarray) -> np.ndarray:
         return self.act(states)
 
@@ -61,7 +66,7 @@ class NumpyPolicy(_Base):
     :raises PolicyError: when the tensors do not fit the spec.
     """
 
-    def __init__(self, sidecar: dict, tensors: dict[str, np.ndarray]) -> None:
+    def __init__(self, sidecar: dict[str, Any], tensors: dict[str, np.ndarray]) -> None:
         super().__init__(sidecar)
         spec = self.spec
         idx = sorted({int(k.split(".")[1]) for k in tensors
@@ -89,8 +94,10 @@ class NumpyPolicy(_Base):
             if value.shape != ref.shape or np.any(np.abs(value - ref) > 1e-6 * scale):
                 raise PolicyError(f"policy weights: normalisation tensor {name} disagrees with the boxes in the spec")
         act = spec["activation"]
-        self._act = {"relu": lambda z: np.maximum(z, 0, out=z), "tanh": np.tanh,
-                     "elu": lambda z: np.where(z > 0, z, np.expm1(np.minimum(z, 0)))}[act]
+        activations: dict[str, Callable[[np.ndarray], np.ndarray]] = {
+            "relu": lambda z: np.maximum(z, 0, out=z), "tanh": np.tanh,
+            "elu": lambda z: np.where(z > 0, z, np.expm1(np.minimum(z, 0)))}
+        self._act = activations[act]
 
     def act(self, states: np.ndarray) -> np.ndarray:
         """Controls for states ``(n, nx)`` (or one state ``(nx,)``), float64, within the bounds."""
@@ -101,7 +108,7 @@ class NumpyPolicy(_Base):
             if i < len(self.layers) - 1:
                 z = self._act(z)
         u = np.clip(self._uc + z.astype(np.float64) * self._uh, self.u_low, self.u_high)
-        return u[0] if single else u
+        return np.asarray(u[0]) if single else u  # asarray: the row's static type (a view, not a copy)
 
 
 class OnnxPolicy(_Base):
@@ -112,7 +119,7 @@ class OnnxPolicy(_Base):
     :param threads: ONNX Runtime's intra-op threads.
     """
 
-    def __init__(self, sidecar: dict, path: Path, threads: int = 1) -> None:
+    def __init__(self, sidecar: dict[str, Any], path: Path, threads: int = 1) -> None:
         super().__init__(sidecar)
         try:
             import onnxruntime as ort
@@ -138,9 +145,9 @@ class OnnxPolicy(_Base):
     def act(self, states: np.ndarray) -> np.ndarray:
         """Controls for states ``(n, nx)`` (or one state ``(nx,)``), float64, within the bounds."""
         batch, single = self._batch(states)
-        out = self.session.run(["control"], {"state": batch.astype(np.float32)})[0]
+        out: np.ndarray = self.session.run(["control"], {"state": batch.astype(np.float32)})[0]
         u = np.clip(out.astype(np.float64), self.u_low, self.u_high)
-        return u[0] if single else u
+        return np.asarray(u[0]) if single else u  # asarray: the row's static type (a view, not a copy)
 
 
 def load(directory: str | Path, backend: str = "numpy", *, threads: int = 1) -> NumpyPolicy | OnnxPolicy:
