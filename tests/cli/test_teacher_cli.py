@@ -263,7 +263,7 @@ def test_every_learner_runs_with_a_do_mpc_teacher_through_the_cli(tmp_path, lear
     assert rc == 0, err[-2000:]
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert metrics["plant"] == "cstr" and metrics["teacher"]["kind"] == "do-mpc"
-    names = json.loads((tmp_path / "run" / "policy" / "policy.json").read_text())["policy"]["state_names"]
+    names = json.loads((tmp_path / "run" / "policy" / "policy.json").read_text())["spec"]["state_names"]
     assert names[-2:] == ["F_prev", "Q_dot_prev"]  # do-mpc's rterm makes the previous control an input
 
 

@@ -92,7 +92,6 @@ def test_a_run_written_before_a_defaulted_section_existed_still_matches(tmp_path
 
 
 def test_a_run_data_set_recorded_before_a_defaulted_key_or_under_another_name_resumes(tmp_path):
-    import json
 
     from ampc.config import parse_config
     from ampc.experiment import _run_data_config
