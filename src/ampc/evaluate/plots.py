@@ -1,4 +1,4 @@
-"""The report's plots: MPC-vs-network state trajectories and RMSE per DAgger iteration."""
+"""The report's plots: MPC-vs-network closed loops (states and controls) and RMSE per DAgger iteration."""
 
 from __future__ import annotations
 
@@ -18,6 +18,18 @@ from ampc.sim import Rollout  # noqa: E402
 
 #: Table 1 of the report: ``rmse_policy_states`` per DAgger iteration.
 REPORT_TABLE1: dict[int, float] = {0: 0.3208, 2: 0.4332, 4: 0.2552, 6: 0.2539, 8: 0.2441, 10: 0.2324}
+
+#: The scale of the report's Table 1 (SPEC section 4): D0 of 50k labels, then 10 iterations of 10k.
+REPORT_TABLE1_SCALE: dict[str, int] = {"d0_labels": 50_000, "iterations": 10, "labels_per_iteration": 10_000}
+
+#: Episodes drawn over one another in a closed-loop figure (the first of a region).
+PLOTTED_EPISODES = 5
+
+#: Names of matplotlib's default colours ``C0``..``C9``, for the tables that list plotted episodes.
+COLOUR_NAMES = ("blue", "orange", "green", "red", "purple", "brown", "pink", "grey", "olive", "cyan")
+
+#: The box that an episode must not leave once in B (SPEC section 5), relative to B.
+EXIT_SCALE = 1.05
 
 Episode = Union[np.ndarray, Rollout]
 Series = Union[Sequence[float], np.ndarray, Mapping[str, Sequence[float]]]
@@ -53,15 +65,8 @@ def plot_state_comparison(
             continue
         ax.plot(np.arange(len(xm)) * plant.dt, xm[:, j], color="C0", lw=1.8, label="MPC")
         ax.plot(np.arange(len(xp)) * plant.dt, xp[:, j], color="C3", lw=1.4, ls="-.", label=policy_label)
-        for bound in plant.state_box[j]:
-            ax.axhline(bound, color="0.4", ls="--", lw=0.9)
-        lo, hi = plant.state_box[j]
-        pad = 0.6 * (hi - lo)
-        data = np.concatenate([xm[:, j], xp[:, j]])
-        data = data[np.isfinite(data)]
-        ymin = min(lo, data.min()) if data.size else lo
-        ymax = max(hi, data.max()) if data.size else hi
-        ax.set_ylim(max(ymin, lo - pad) - 0.05 * pad, min(ymax, hi + pad) + 0.05 * pad)
+        _box_lines(ax, plant, j)
+        _clip_ylim(ax, *_scaled_box(plant, j, EXIT_SCALE), [xm[:, j], xp[:, j]], 0.6)
         ax.set_ylabel(f"{plant.state_names[j]} [{plant.state_units[j]}]")
         ax.grid(alpha=0.3)
         if j >= plant.nx - cols:
@@ -70,6 +75,121 @@ def plot_state_comparison(
     if title:
         fig.suptitle(title)
     fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _scaled_box(plant: Plant, j: int, scale: float) -> tuple[float, float]:
+    lo, hi = plant.state_box[j]
+    centre, half = (lo + hi) / 2, (hi - lo) / 2 * scale
+    return centre - half, centre + half
+
+
+def _box_lines(ax, plant: Plant, j: int) -> None:
+    """State ``j``'s limits of the training box B (dashed) and of 1.05 x B (dotted), labelled."""
+    for scale, ls, label in ((1.0, "--", "box B"), (EXIT_SCALE, ":", f"{EXIT_SCALE:g} x B")):
+        for k, bound in enumerate(_scaled_box(plant, j, scale)):
+            ax.axhline(bound, color="0.35", ls=ls, lw=0.9, label=label if k == 0 else None)
+
+
+def _clip_ylim(ax, lo: float, hi: float, series: Sequence[np.ndarray], pad_fraction: float) -> None:
+    """Y limits over ``[lo, hi]`` and the data, the data clipped at ``pad_fraction`` of the range beyond."""
+    pad = pad_fraction * (hi - lo)
+    data = np.concatenate([np.ravel(v) for v in series]) if series else np.empty(0)
+    data = data[np.isfinite(data)]
+    ymin = min(lo, data.min()) if data.size else lo
+    ymax = max(hi, data.max()) if data.size else hi
+    margin = 0.06 * (hi - lo)
+    ax.set_ylim(max(ymin, lo - pad) - margin, min(ymax, hi + pad) + margin)
+
+
+def closed_loop_figure(
+    plant: Plant, mpc: Rollout, policy: Rollout, *, episodes: Sequence[int] = tuple(range(PLOTTED_EPISODES)),
+    title: str = "", policy_label: str = "network",
+):
+    """The figure of :func:`plot_closed_loop` (a matplotlib ``Figure``; the caller closes it)."""
+    episodes = [e for e in episodes if e < min(mpc.episodes, policy.episodes)]
+    cols = 1 if plant.nx + plant.nu <= 2 else 2
+    state_rows, control_rows = math.ceil(plant.nx / cols), math.ceil(plant.nu / cols)
+    rows = state_rows + control_rows
+    fig, axes = plt.subplots(rows, cols, figsize=(5.4 * cols, 2.4 * rows + 0.8), sharex=True, squeeze=False)
+    panels = [("state", j) for j in range(plant.nx)] + [None] * (state_rows * cols - plant.nx)
+    panels += [("control", j) for j in range(plant.nu)] + [None] * (control_rows * cols - plant.nu)
+    for ax, panel in zip(axes.flat, panels):
+        if panel is None:
+            ax.set_visible(False)
+            continue
+        kind, j = panel
+        for k, e in enumerate(episodes):
+            colour = f"C{k % 10}"
+            if kind == "state":
+                xm, xp = mpc.states[e, :, j], policy.states[e, :, j]
+                ax.plot(np.arange(len(xm)) * plant.dt, xm, color=colour, lw=1.5)
+                ax.plot(np.arange(len(xp)) * plant.dt, xp, color=colour, lw=1.2, ls="--")
+            else:
+                for run, ls, lw in ((mpc, "-", 1.5), (policy, "--", 1.2)):
+                    u = run.controls[e, :, j]
+                    ax.step(np.arange(len(u) + 1) * plant.dt, np.append(u, u[-1:]), where="post",
+                            color=colour, lw=lw, ls=ls)
+        if kind == "state":
+            _box_lines(ax, plant, j)
+            series = [mpc.states[episodes, :, j], policy.states[episodes, :, j]] if episodes else []
+            _clip_ylim(ax, *_scaled_box(plant, j, EXIT_SCALE), series, 0.6)
+            ax.set_ylabel(f"{plant.state_names[j]} [{plant.state_units[j]}]")
+        else:
+            for k, bound in enumerate(plant.control_bounds[j]):
+                ax.axhline(bound, color="k", ls="-", lw=1.0, alpha=0.75,
+                           label="control bounds" if k == 0 else None)
+            lo, hi = plant.control_bounds[j]
+            series = [mpc.controls[episodes, :, j], policy.controls[episodes, :, j]] if episodes else []
+            _clip_ylim(ax, lo, hi, series, 0.3)
+            ax.set_ylabel(f"{plant.control_names[j]} [{plant.control_units[j]}] (control)")
+        ax.grid(alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlabel("time [s]")
+    for ax in axes.flat:  # the bottom visible panel of each column carries the time axis
+        if ax.get_visible():
+            ax.xaxis.set_tick_params(labelbottom=True)
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color="0.2", lw=1.5, label="MPC (solid)"),
+               Line2D([], [], color="0.2", lw=1.2, ls="--", label=f"{policy_label} (dashed)"),
+               Line2D([], [], color="0.35", ls="--", lw=0.9, label="box B"),
+               Line2D([], [], color="0.35", ls=":", lw=0.9, label=f"{EXIT_SCALE:g} x B"),
+               Line2D([], [], color="k", lw=1.0, alpha=0.75, label="control bounds")]
+    handles += [Line2D([], [], color=f"C{k % 10}", lw=3, label=f"episode {e}") for k, e in enumerate(episodes)]
+    height = fig.get_figheight()
+    title_in, legend_in = (0.3 if title else 0.05), 0.18 * math.ceil(len(handles) / 5)
+    fig.legend(handles=handles, loc="upper center", ncol=min(len(handles), 5), fontsize=8, frameon=False,
+               bbox_to_anchor=(0.5, 1.0 - title_in / height))
+    if title:
+        fig.suptitle(title, y=1.0 - 0.05 / height, va="top")
+    fig.tight_layout(rect=(0, 0, 1, 1.0 - (title_in + legend_in) / height), pad=0.5, h_pad=0.6)
+    return fig
+
+
+def plot_closed_loop(
+    plant: Plant, mpc: Rollout, policy: Rollout, path: str | Path, title: str = "", *,
+    episodes: Sequence[int] = tuple(range(PLOTTED_EPISODES)), policy_label: str = "network",
+) -> Path:
+    """States and controls of several episodes of the MPC and of the policy, drawn over one another.
+
+    One panel per state, with the training box B (dashed) and 1.05 x B (dotted), the success
+    criterion's limits (SPEC section 5); then one panel per control, with its bounds (solid black)
+    so that saturation shows.  Each episode has its colour; the MPC is solid, the policy dashed.
+
+    :param plant: names, units, ``dt``, the box and the control bounds.
+    :param mpc: the MPC's rollouts of a region.
+    :param policy: the policy's rollouts from the same initial states.
+    :param path: PNG file to write.
+    :param title: figure title.
+    :param episodes: the episodes drawn (those beyond the rollouts are left out).
+    :param policy_label: legend entry of the policy.
+    :returns: ``path``.
+    """
+    fig = closed_loop_figure(plant, mpc, policy, episodes=episodes, title=title, policy_label=policy_label)
     path = Path(path)
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -97,7 +217,7 @@ def _band(values: Series) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | N
 def plot_rmse_by_iteration(
     iterations: Sequence[int], values_by_series: Mapping[str, Series], path: str | Path,
     reference: Mapping[int, float] | None = None, *, reference_label: str = "report (Table 1)",
-    title: str = "RMSE per DAgger iteration", ylabel: str = "rmse_policy_states",
+    title: str = "RMSE per DAgger iteration", ylabel: str = "RMSE (policy states) [control units]",
 ) -> Path:
     """RMSE (or any metric) against DAgger iteration, one line per series.
 
