@@ -80,13 +80,18 @@ def new_policy_factory(plant, config: ExperimentConfig):
 # ---------------------------------------------------------------------- evaluation into a folder
 def evaluate_policy(policy, teacher: Teacher, config: ExperimentConfig, out: Path, *, executor: Executor,
                     title: str, plots: bool = True, safety=None) -> dict:
-    """Evaluate with the one evaluator, write ``metrics.json`` and the state plots into ``out``.
+    """Evaluate with the one evaluator, write ``metrics.json`` and the closed-loop plots into ``out``.
 
     ``policy`` is a :class:`~ampc.policy.Policy` (its batch-1 latency is timed on the NumPy
     runtime of its weights, what a controller loop runs), a batch controller, or ``"mpc"``.
     ``safety`` (a :class:`ampc.safety.SafetyConfig`) also evaluates the policy with the MPC as fallback.
+    The metrics also record what the report page shows: ``plant_limits`` (names, units, box,
+    control bounds) and, with ``plots``, ``plotted_episodes`` (the starts each figure draws).
     """
-    from ampc.evaluate import evaluate, json_ready, plot_state_comparison
+    from ampc.evaluate import evaluate, json_ready
+    from ampc.evaluate.plots import PLOTTED_EPISODES, plot_closed_loop
+    from ampc.evaluate.report import plant_limits
+    from ampc.success import episode_success
 
     out.mkdir(parents=True, exist_ok=True)
     policy_act, timing_act = policy, None
@@ -95,30 +100,69 @@ def evaluate_policy(policy, teacher: Teacher, config: ExperimentConfig, out: Pat
     ev = evaluate(policy_act, teacher, config.evaluation_config(executor.workers), executor=executor,
                   safety=safety, timing_act=timing_act)
     metrics = json_ready(dict(ev))
-    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
+    plant = teacher.plant
+    metrics["plant_limits"] = plant_limits(plant)
     if plots:
         (out / "plots").mkdir(exist_ok=True)
-        for region in ev.rollouts:
-            plot_state_comparison(teacher.plant, ev.episode(region, "mpc"), ev.episode(region, "policy"),
-                                  out / "plots" / f"states_{region}.png",
-                                  title=f"{title}: MPC vs network from an {region} initial state")
+        target = (metrics.get("evaluation") or {}).get("target_set")
+        shown = {}
+        for region, runs in ev.rollouts.items():
+            episodes = list(range(min(PLOTTED_EPISODES, runs["mpc"].episodes, runs["policy"].episodes)))
+            if not episodes:
+                continue
+            plot_closed_loop(plant, runs["mpc"], runs["policy"], out / "plots" / f"states_{region}.png",
+                             title=f"{title}: MPC vs network from {region} initial states", episodes=episodes)
+            shown[region] = {
+                "episodes": episodes, "initial_states": runs["mpc"].states[episodes, 0].tolist(),
+                "mpc_success": episode_success(plant, runs["mpc"].states[episodes], target).tolist(),
+                "policy_success": episode_success(plant, runs["policy"].states[episodes], target).tolist()}
+        metrics["plotted_episodes"] = shown
+    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
     return metrics
 
 
-def _figures(run: Path) -> list[tuple[Path, str]]:
-    captions = {"states_inside": "MPC vs network, initial state inside the training box",
-                "states_outside": "MPC vs network, initial state outside the training box",
-                "rmse_by_iteration": "Control RMSE on the policy's own states per round"}
-    return [(p, captions.get(p.stem, p.stem)) for p in sorted((run / "plots").glob("*.png"))]
+def _figures(run: Path, metrics: dict | None = None, scale: str | None = None) -> list[tuple]:
+    """The run's plots with captions; a closed-loop figure with the table of the starts it draws."""
+    from ampc.evaluate.report import plotted_starts_table
+
+    metrics = metrics or {}
+    figures: list[tuple] = []
+    for p in sorted((run / "plots").glob("*.png")):
+        if p.stem.startswith("states_"):
+            region = p.stem[len("states_"):]
+            table = plotted_starts_table(metrics, region)
+            where = {"inside": "inside the training box B", "outside": "outside the training box B"}.get(region, region)
+            n = f"the first {len(table[2])} " if table else ""
+            caption = (f"MPC (solid) and network (dashed) from {n}initial states {where}, one colour per "
+                       f"episode: the states with the box B (dashed) and 1.05 x B (dotted), the controls with "
+                       f"their bounds (solid black)" + ("; the starts below" if table else ""))
+            figures.append((p, caption, table) if table else (p, caption))
+        elif p.stem == "rmse_by_iteration":
+            figures.append((p, "Control RMSE on the policy's own states per round"
+                            + (f" ({scale})" if scale else "")))
+        else:
+            figures.append((p, p.stem.replace("_", " ")))
+    return figures
 
 
 def write_run_report(run: Path, config: ExperimentConfig, metrics: dict, extra_tables: list | None = None) -> Path:
-    from ampc.evaluate import metrics_tables, write_report
+    """The run's ``report.html``: a verdict line, the success criterion, the tables (``extra_tables``
+    first), the figures and the configuration the run read (without other learners' tables)."""
+    from ampc.evaluate.report import (
+        dagger_scale, metrics_tables, readable_table, run_config_toml, success_criterion_html, verdict, write_report,
+    )
 
-    tables = list(extra_tables or []) + metrics_tables(metrics)
+    scale = dagger_scale(metrics.get("dagger")) if config.learner == "dagger" else None
+    tables = [readable_table(t, scale if any("Table 1" in str(h) for h in t[1]) else None)
+              for t in extra_tables or []] + metrics_tables(metrics)
     what = config.teacher or config.plant
+    full = config.to_toml()
+    shown = run_config_toml(full)
     return write_report(run, title=f"ampc: {config.name} ({config.learner}, {what})",
-                        config_toml_text=config.to_toml(), metrics=tables, figures=_figures(run))
+                        config_toml_text=shown, metrics=tables, figures=_figures(run, metrics, scale),
+                        summary=verdict(metrics), intro_html=success_criterion_html(metrics),
+                        config_note=None if shown == full else
+                        "the run's config.toml, without the tables of the other learners (the file holds them all)")
 
 
 def _run_data_config(path: Path, job: str, config: ExperimentConfig) -> dict:

@@ -1,5 +1,11 @@
 """A self-contained ``report.html``: configuration, metric tables and figures in one file.
 
+A run's page (:func:`ampc.experiment.write_run_report`) opens with a one-line verdict
+(:func:`verdict`) and the success criterion with the plant's numbers (:func:`success_criterion_html`),
+shows the tables with readable headers and units, the closed-loop figures with the starts they
+plot (:func:`plotted_starts_table`), and the run's configuration without the tables of the other
+learners (:func:`run_config_toml`).
+
 Figures are embedded as base64 ``data:`` URIs and the style sheet is inline, so the file shows
 the same anywhere, offline.  A small inline script records on ``<body>`` how many images were
 decoded (``data-images-loaded``) out of how many there are (``data-images``), for headless checks.
@@ -10,8 +16,11 @@ from __future__ import annotations
 import base64
 import html
 import math
+import tomllib
 from pathlib import Path
 from typing import Sequence, Union
+
+import tomli_w
 
 import ampc
 
@@ -33,6 +42,8 @@ tr:nth-child(even) td{background:#f8fafc}
 pre{background:#f4f6f8;border:1px solid #d8dee6;padding:.8rem;overflow:auto;font-size:.85rem}
 figure{margin:1rem 0 2rem}figure img{max-width:100%;border:1px solid #e1e6ec}
 figcaption{font-size:.85rem;color:#555}footer{margin-top:3rem;font-size:.8rem;color:#777}
+figcaption table{margin:.4rem 0 0}p.verdict{font-size:1.05rem;font-weight:600;background:#eef3f9;
+border-left:4px solid #3b6ea5;padding:.5rem .8rem}p.criterion,p.note{font-size:.9rem}
 """
 
 _SCRIPT = """
@@ -72,11 +83,28 @@ def _episodes(indices: list | None, shown: int = 10) -> str | None:
     return head + (f" (+{len(indices) - shown} more)" if len(indices) > shown else "") if indices else "none"
 
 
+def _state_units(metrics: dict) -> dict[str, str]:
+    limits = metrics.get("plant_limits") or {}
+    return dict(zip(limits.get("state_names", ()), limits.get("state_units", ())))
+
+
+def _with_unit(name: str, unit: str | None) -> str:
+    return f"{name} [{unit}]" if unit else name
+
+
+def _ms(value: object) -> object:
+    return value * 1e3 if isinstance(value, (int, float)) and not isinstance(value, bool) else value
+
+
 def metrics_tables(metrics: dict) -> list[Table]:
-    """The standard tables of one ``metrics.json``: success, RMSEs, cost ratio and timing."""
+    """The standard tables of one ``metrics.json``: success, RMSEs, cost ratio and timing.
+
+    Headers are words with units (``[control units]``: the RMSE of the control vector mixes the
+    controls' units; state units from ``metrics["plant_limits"]`` where recorded)."""
     regions = [r for r in ("inside", "outside") if r in metrics.get("policy", {})]
     pol = lambda r, *k: _get(metrics, "policy", r, *k)  # noqa: E731
     names = list(_get(metrics, "policy", regions[0], "state_rmse") or {}) if regions else []
+    units = _state_units(metrics)
     tables: list[Table] = [
         ("Success rate (policy beside the MPC on the same initial states; 'upper bound': the share "
          "of starts from which some control sequence stays in 1.05 x B, which no controller can beat; "
@@ -89,13 +117,14 @@ def metrics_tables(metrics: dict) -> list[Table]:
            _episodes(pol(r, "failed_holdable_episodes"))]
           for r in regions]),
         ("Control RMSE (report's formula) and state RMSE against the MPC trajectory",
-         ["region", "rmse_policy_states", "rmse_expert_states", "without worst 1%"]
-         + [f"state_rmse {n}" for n in names],
+         ["region", "RMSE (policy states) [control units]", "RMSE (MPC states) [control units]",
+          "RMSE (policy states) without worst 1% [control units]"]
+         + [_with_unit(f"state RMSE {n}", units.get(n)) for n in names],
          [[r, pol(r, "rmse_policy_states"), pol(r, "rmse_expert_states"),
            pol(r, "rmse_policy_states_without_worst_1pct")]
           + [pol(r, "state_rmse", n) for n in names] for r in regions]),
         ("Closed-loop cost of the policy over that of the MPC",
-         ["region", "median", "p95", "non-finite"],
+         ["region", "median [policy / MPC]", "p95 [policy / MPC]", "non-finite [episodes]"],
          [[r, pol(r, "cost_ratio", "median"), pol(r, "cost_ratio", "p95"),
            pol(r, "cost_ratio", "non_finite")] for r in regions]),
     ]
@@ -106,19 +135,190 @@ def metrics_tables(metrics: dict) -> list[Table]:
         tables.insert(1, (
             "Policy with the MPC as fallback (safety monitor): success, and how often the MPC acted",
             ["region", "episodes", "MPC", "policy", "with fallback", "fallback rate (steps)",
-             "episodes with fallback", "cost ratio (median)"] + [f"failed {n}" for n in reasons],
+             "episodes with fallback", "cost ratio (median) [policy / MPC]"]
+            + [f"failed {n.replace('_', ' ')}" for n in reasons],
             [[r, fb(r, "episodes"), _get(metrics, "mpc", r, "success_rate"), pol(r, "success_rate"),
               fb(r, "success_rate"), fb(r, "fallback_rate"), fb(r, "episodes_with_fallback"),
               fb(r, "cost_ratio", "median")] + [fb(r, "fallback_reasons", n) for n in reasons]
              for r in fb_regions]))
     t = metrics.get("time_per_step_s", {})
-    tables.append(("Time per control step, batch 1 [s]", ["controller", "median", "p95"],
-                   [["MPC", _get(t, "mpc", "median"), _get(t, "mpc", "p95")],
-                    ["policy", _get(t, "policy", "median"), _get(t, "policy", "p95")]]
-                   + ([["policy with fallback", _get(t, "policy_with_fallback", "median"),
-                        _get(t, "policy_with_fallback", "p95")]] if "policy_with_fallback" in t else [])
-                   + [["speedup (median)", t.get("speedup_median"), None]]))
+    ms = lambda *k: _ms(_get(t, *k))  # noqa: E731
+    tables.append(("Time per control step, batch 1", ["controller", "time per step, median [ms]",
+                                                      "time per step, p95 [ms]"],
+                   [["MPC", ms("mpc", "median"), ms("mpc", "p95")],
+                    ["policy", ms("policy", "median"), ms("policy", "p95")]]
+                   + ([["policy with fallback", ms("policy_with_fallback", "median"),
+                        ms("policy_with_fallback", "p95")]] if "policy_with_fallback" in t else [])
+                   + [["speedup, MPC / policy (median) [x]", t.get("speedup_median"), None]]))
     return tables
+
+
+#: Readable headers of the per-round tables (keys of their rows, with ``_`` as a space).
+ROUND_HEADERS = {
+    "labels": "labels (all so far)",
+    "labels added": "labels added",
+    "rmse inside": "RMSE inside (policy states) [control units]",
+    "rmse outside": "RMSE outside (policy states) [control units]",
+    "success inside": "success inside",
+    "success outside": "success outside",
+    "report (Table 1)": "report's RMSE (Table 1) [control units]",
+}
+
+
+def readable_table(table: Table, note: str | None = None) -> Table:
+    """``table`` with readable headers (no ``snake_case``: :data:`ROUND_HEADERS`, else ``_`` as
+    spaces) and ``note`` appended to its caption."""
+    caption, header, rows = table
+    head = [ROUND_HEADERS.get(str(h).replace("_", " "), str(h).replace("_", " ")) for h in header]
+    return (f"{caption} ({note})" if note else caption), head, rows
+
+
+def _count(n: float) -> str:
+    """A label count: 50000 -> 50k, 1500 -> 1.5k, 400 -> 400."""
+    if abs(n) >= 1000:
+        return f"{n / 1000:.3g}k"
+    return f"{n:.0f}"
+
+
+def dagger_scale(rows: Sequence[dict] | None) -> str | None:
+    """The scale of a DAgger run beside that of the report's Table 1, from its per-round rows
+    (:func:`ampc.experiment.dagger_table`: ``iteration`` and ``labels`` so far); ``None`` without rows."""
+    from ampc.evaluate.plots import REPORT_TABLE1_SCALE as ref
+
+    rows = [r for r in rows or () if isinstance(r, dict) and isinstance(r.get("labels"), (int, float))
+            and isinstance(r.get("iteration"), int)]
+    if not rows:
+        return None
+    by_iteration = {r["iteration"]: r["labels"] for r in rows}
+    first, last = min(by_iteration), max(by_iteration)
+    d0, total = by_iteration[first], by_iteration[last]
+    this = f"this run: D0 {_count(d0)} labels"
+    if last > first:
+        this += f" + {last - first} x {_count((total - d0) / (last - first))} ({_count(total)} in all)"
+    table = (f"Table 1: D0 {_count(ref['d0_labels'])} + {ref['iterations']} x {_count(ref['labels_per_iteration'])}"
+             f" ({_count(ref['d0_labels'] + ref['iterations'] * ref['labels_per_iteration'])} in all)")
+    return f"{this}; {table}"
+
+
+def _rate(value: object) -> str:
+    return f"{value:.3g}" if isinstance(value, (int, float)) and not isinstance(value, bool) else "\u2013"
+
+
+def verdict(metrics: dict) -> str | None:
+    """One line from the metrics: the policy's success inside / outside against the MPC's, its
+    RMSE on its own states, and (where timed) its speedup; ``None`` without policy metrics."""
+    regions = [r for r in ("inside", "outside") if r in metrics.get("policy", {})]
+    if not regions:
+        return None
+    each = lambda *k: " / ".join(_rate(_get(metrics, k[0], r, *k[1:])) for r in regions)  # noqa: E731
+    line = (f"policy success {each('policy', 'success_rate')} {' / '.join(regions)} against the MPC's "
+            f"{each('mpc', 'success_rate')}; RMSE (policy states) {each('policy', 'rmse_policy_states')} "
+            f"[control units]")
+    if any(r in metrics.get("policy_with_fallback", {}) for r in regions):
+        line += f"; with the MPC as fallback {each('policy_with_fallback', 'success_rate')}"
+    speedup = _get(metrics, "time_per_step_s", "speedup_median")
+    if isinstance(speedup, (int, float)) and not isinstance(speedup, bool):
+        line += f"; {speedup:.3g} x faster per step than the MPC (median)"
+    return line
+
+
+def _interval(lo: float, hi: float) -> str:
+    return f"[{lo:.4g}, {hi:.4g}]"
+
+
+def success_criterion_html(metrics: dict) -> str:
+    """The success criterion of SPEC section 5 with the numbers of the run's plant (its target
+    set from ``metrics["evaluation"]["target_set"]``, its box from ``metrics["plant_limits"]``)."""
+    ev = metrics.get("evaluation") or {}
+    limits = metrics.get("plant_limits") or {}
+    names = list(limits.get("state_names") or _get(metrics, "policy", "inside", "state_rmse")
+                 or _get(metrics, "policy", "outside", "state_rmse") or [])
+    units = list(limits.get("state_units") or [""] * len(names))
+    scale = limits.get("exit_scale", 1.05)
+    target = ev.get("target_set")
+    centre = limits.get("target_centre") or [0.0] * len(names)
+    e = html.escape
+    if target and len(target) == len(names):
+        parts = []
+        for n, u, c, w in zip(names, units, centre, target):
+            var = e(n) if not c else f"{e(n)} \u2212 {c:.4g}" if c > 0 else f"{e(n)} + {-c:.4g}"
+            parts.append(f"|{var}| \u2264 {w:.4g}" + (f" {e(u)}" if u else ""))
+        target_text = "the target set (" + ", ".join(parts) + ")"
+    else:
+        target_text = "the target set"
+    low, high = limits.get("state_low"), limits.get("state_high")
+    if low and high and len(low) == len(names):
+        box = ", ".join(f"{e(n)} \u2208 {_interval(lo, hi)}" + (f" {e(u)}" if u else "")
+                        for n, u, lo, hi in zip(names, units, low, high))
+        mid = [(lo + hi) / 2 for lo, hi in zip(low, high)]
+        half = [(hi - lo) / 2 * scale for lo, hi in zip(low, high)]
+        outer = ", ".join(f"{e(n)} \u2208 {_interval(m - h, m + h)}" for n, m, h in zip(names, mid, half))
+        box_text, outer_text = f"the training box B ({box})", f"{scale:g} x B ({outer})"
+    else:
+        box_text, outer_text = "the training box B", f"{scale:g} x B"
+    steps = ev.get("steps")
+    return (f"<p class='criterion'><b>Success</b> (SPEC section 5): an episode"
+            + (f" of {int(steps)} steps" if isinstance(steps, int) else "")
+            + f" succeeds when its states stay finite, its final state lies in {target_text}, its state "
+            f"enters {box_text} (a start inside B is in it at step 0) and, from its first step in B on, "
+            f"never leaves {outer_text}. A success rate is the share of a region's episodes that succeed; "
+            f"the policy and the MPC start from the same initial states.</p>")
+
+
+def plant_limits(plant) -> dict:
+    """What a run's page needs of its plant, for ``metrics.json``: names, units, the box B, the
+    control bounds and the target centre (the target half-widths are ``evaluation.target_set``)."""
+    from ampc.evaluate.plots import EXIT_SCALE
+
+    centre = plant.target_centre if plant.target_centre is not None else [0.0] * plant.nx
+    return {"state_names": list(plant.state_names), "state_units": list(plant.state_units),
+            "state_low": plant.state_low.tolist(), "state_high": plant.state_high.tolist(),
+            "control_names": list(plant.control_names), "control_units": list(plant.control_units),
+            "control_low": plant.u_low.tolist(), "control_high": plant.u_high.tolist(),
+            "target_centre": [float(c) for c in centre], "exit_scale": EXIT_SCALE}
+
+
+def plotted_starts_table(metrics: dict, region: str) -> Table | None:
+    """The starts of a region's closed-loop figure (``metrics["plotted_episodes"][region]``):
+    episode, its colour in the figure, its initial state and whether the MPC and the policy succeeded."""
+    from ampc.evaluate.plots import COLOUR_NAMES
+
+    shown = _get(metrics, "plotted_episodes", region)
+    if not isinstance(shown, dict) or not shown.get("episodes"):
+        return None
+    limits = metrics.get("plant_limits") or {}
+    starts = shown.get("initial_states") or []
+    names = list(limits.get("state_names") or [f"x{j}" for j in range(len(starts[0]) if starts else 0)])
+    units = list(limits.get("state_units") or [""] * len(names))
+    mpc_ok, pol_ok = shown.get("mpc_success") or [], shown.get("policy_success") or []
+    rows = [[e, COLOUR_NAMES[k % len(COLOUR_NAMES)], *(starts[k] if k < len(starts) else [None] * len(names)),
+             mpc_ok[k] if k < len(mpc_ok) else None, pol_ok[k] if k < len(pol_ok) else None]
+            for k, e in enumerate(shown["episodes"])]
+    total = _get(metrics, "evaluation", "episodes", region)
+    of = f" of {total}" if isinstance(total, int) else ""
+    return (f"The {len(rows)}{of} {region} starts plotted",
+            ["episode", "colour", *(_with_unit(n, u) for n, u in zip(names, units)), "MPC succeeds",
+             "policy succeeds"], rows)
+
+
+def run_config_toml(config_toml_text: str) -> str:
+    """A run's TOML without the tables of learners other than its own (``config.toml`` holds
+    every learner's table; the run read only ``learner``'s, :attr:`ampc.learners.LearnerSpec.section`).
+    Text that is not TOML, or names no known learner, is returned as it is."""
+    try:
+        data = tomllib.loads(config_toml_text)
+    except tomllib.TOMLDecodeError:
+        return config_toml_text
+    from ampc.learners import registry
+
+    specs = registry()
+    if data.get("learner") not in specs:
+        return config_toml_text
+    own = specs[data["learner"]].section
+    others = {spec.section for spec in specs.values() if spec.section and spec.section != own}
+    if not others & set(data):
+        return config_toml_text
+    return tomli_w.dumps({k: v for k, v in data.items() if k not in others})
 
 
 def table_html(caption: str, header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
@@ -128,20 +328,21 @@ def table_html(caption: str, header: Sequence[str], rows: Sequence[Sequence[obje
     return f"<table><caption>{html.escape(caption)}</caption><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
-def figure_html(path: str | Path, caption: str | None = None) -> str:
-    """A figure with the image embedded as a data URI."""
+def figure_html(path: str | Path, caption: str | None = None, table: Table | None = None) -> str:
+    """A figure with the image embedded as a data URI (and ``table`` under its caption)."""
     path = Path(path)
     mime = _MIME.get(path.suffix.lower(), "application/octet-stream")
     data = base64.b64encode(path.read_bytes()).decode("ascii")
     cap = html.escape(caption if caption is not None else path.stem.replace("_", " "))
     return (f'<figure><img src="data:{mime};base64,{data}" alt="{cap}">'
-            f"<figcaption>{cap}</figcaption></figure>")
+            f"<figcaption>{cap}{table_html(*table) if table else ''}</figcaption></figure>")
 
 
 def write_report(
     run_dir: str | Path, *, title: str, config_toml_text: str,
-    metrics: Union[dict, Sequence[Table]], figures: Sequence[Union[str, Path, tuple[Union[str, Path], str]]],
-    extra_html: str = "", filename: str = "report.html",
+    metrics: Union[dict, Sequence[Table]], figures: Sequence[Union[str, Path, tuple]],
+    extra_html: str = "", filename: str = "report.html", summary: str | None = None, intro_html: str = "",
+    config_note: str | None = None,
 ) -> Path:
     """Write a self-contained HTML report into ``run_dir``.
 
@@ -150,9 +351,13 @@ def write_report(
     :param config_toml_text: the configuration as run, shown verbatim.
     :param metrics: one ``metrics.json`` dict (turned into :func:`metrics_tables`) or a list of
         ``(caption, header, rows)`` tables.
-    :param figures: image files (PNG, JPEG or SVG), or ``(path, caption)`` pairs, embedded.
+    :param figures: image files (PNG, JPEG or SVG), or ``(path, caption)`` pairs, or
+        ``(path, caption, table)`` with a table shown under the caption, embedded.
     :param extra_html: trusted HTML inserted after the tables (not escaped).
     :param filename: name of the file written.
+    :param summary: a one-line verdict shown under the heading (escaped).
+    :param intro_html: trusted HTML after the verdict, before the tables (not escaped).
+    :param config_note: a line under the configuration's heading (escaped).
     :returns: the path of the report.
     """
     tables = metrics_tables(metrics) if isinstance(metrics, dict) else list(metrics)
@@ -161,10 +366,13 @@ def write_report(
         "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>",
         f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>",
         f"<h1>{html.escape(title)}</h1>",
+        f"<p class='verdict'>{html.escape(summary)}</p>" if summary else "",
+        intro_html,
         "<h2>Metrics</h2>", *(table_html(*t) for t in tables),
         extra_html,
         "<h2>Figures</h2>" if figs else "", *figs,
-        "<h2>Configuration</h2>", f"<pre>{html.escape(config_toml_text)}</pre>",
+        "<h2>Configuration</h2>",
+        f"<p class='note'>{html.escape(config_note)}</p>" if config_note else "", f"<pre>{html.escape(config_toml_text)}</pre>",
         f"<footer>ampc {html.escape(ampc.__version__)}</footer>",
         f"<script>{_SCRIPT}</script></body></html>",
     ]
