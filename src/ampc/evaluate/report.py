@@ -257,7 +257,7 @@ def success_criterion_html(metrics: dict) -> str:
     else:
         box_text, outer_text = "the training box B", f"{scale:g} x B"
     steps = ev.get("steps")
-    return (f"<p class='criterion'><b>Success</b> (SPEC section 5): an episode"
+    return ("<p class='criterion'><b>Success</b> (SPEC section 5): an episode"
             + (f" of {int(steps)} steps" if isinstance(steps, int) else "")
             + f" succeeds when its states stay finite, its final state lies in {target_text}, its state "
             f"enters {box_text} (a start inside B is in it at step 0) and, from its first step in B on, "
@@ -372,7 +372,8 @@ def write_report(
         extra_html,
         "<h2>Figures</h2>" if figs else "", *figs,
         "<h2>Configuration</h2>",
-        f"<p class='note'>{html.escape(config_note)}</p>" if config_note else "", f"<pre>{html.escape(config_toml_text)}</pre>",
+        f"<p class='note'>{html.escape(config_note)}</p>" if config_note else "",
+        f"<pre>{html.escape(config_toml_text)}</pre>",
         f"<footer>ampc {html.escape(ampc.__version__)}</footer>",
         f"<script>{_SCRIPT}</script></body></html>",
     ]
