@@ -17,3 +17,13 @@ class DataError(AmpcError):
 
 class SolveError(AmpcError):
     """The teacher (MPC) could not produce a label where one was required."""
+
+
+def read_bytes(path, error: type[AmpcError] = AmpcError, hint: str = "check the file's permissions") -> bytes:
+    """The bytes of ``path``; a file system error is one ``error`` line with ``hint``."""
+    from pathlib import Path
+
+    try:
+        return Path(path).read_bytes()
+    except OSError as exc:
+        raise error(f"cannot read {path} ({exc.strerror or exc}); {hint}") from None

@@ -137,7 +137,7 @@ def load_run_policy(policy_path: str | Path, config: str | Path | None = None, e
     """
     from ampc.config import ExperimentConfig, load_config
     from ampc.experiment import build_teacher
-    from ampc.export import resolve_policy_dir
+    from ampc.policy.sidecar import resolve_policy_dir
     from ampc.policy import load_policy
 
     policy_path = Path(policy_path)

@@ -52,7 +52,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ampc.errors import DataError
+from ampc.errors import DataError, read_bytes
 from ampc.plants import Plant
 
 if TYPE_CHECKING:
@@ -327,10 +327,7 @@ def read_manifest(path: str | Path) -> dict[str, Any]:
         if path.exists() and not path.is_dir():
             raise DataError(f"{path} is a file, not an ampc data set folder")
         raise DataError(f"{path} is not an ampc data set (no manifest.json); run `ampc collect` first")
-    try:
-        raw = mf.read_bytes()
-    except OSError as exc:
-        raise DataError(f"cannot read {mf} ({exc.strerror or exc}); check the folder's permissions") from None
+    raw = read_bytes(mf, DataError, "check the folder's permissions")
     try:
         manifest = json.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError):

@@ -37,7 +37,7 @@ from ampc.export.templates import LINKER_SCRIPT, MAIN_C, MAKEFILE, STARTUP_C
 from ampc.plants import Plant, load_plant
 # from the modules that define them: ``ampc.policy`` re-exports them lazily, with an ``__all__`` mypy cannot read
 from ampc.policy.io import ONNX_FILE, export_onnx, load_policy
-from ampc.policy.sidecar import SIDECAR_FILE, read_sidecar, sha256_file
+from ampc.policy.sidecar import SIDECAR_FILE, read_sidecar, resolve_policy_dir, sha256_file
 
 if TYPE_CHECKING:
     from ampc.policy.mlp import Policy
@@ -52,24 +52,6 @@ C_FILES: tuple[str, ...] = ("ampc_policy.h", "ampc_policy.c", "test_vectors.h", 
                             "ampc_startup.c", "ampc_cortexm.ld", "Makefile", "manifest.json")
 #: The source policy files hashed into the manifest, where present.
 _SOURCE_FILES = ("policy.safetensors", SIDECAR_FILE, ONNX_FILE)
-
-
-def resolve_policy_dir(path: str | Path) -> Path:
-    """The policy folder of ``path``: a run directory's ``policy/``, or ``path`` itself.
-
-    The same rule as ``ampc evaluate --policy``: a folder that has ``policy/policy.json`` is a
-    run directory, anything else must be a policy folder.
-
-    :param path: a run directory or a policy folder.
-    :raises AmpcError: when neither holds a ``policy.json``.
-    """
-    path = Path(path)
-    if (path / "policy" / SIDECAR_FILE).is_file():
-        return path / "policy"
-    if (path / SIDECAR_FILE).is_file():
-        return path
-    raise AmpcError(f"no policy at {path}: pass a run directory (with policy/policy.json) or a policy folder "
-                    f"(with {SIDECAR_FILE})")
 
 
 def export_policy(policy_dir: str | Path, out_dir: str | Path, *, format: str, plant: Plant | None = None,

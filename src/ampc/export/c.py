@@ -133,16 +133,16 @@ def _helper(group: int, n_out: int) -> list[str]:
     consecutive groups (unroll-and-jam) into one it no longer vectorises, three times slower.
     """
     terms = " + ".join(f"w[{g}][i] * x[{g}]" for g in range(group))
-    return [
-        f"/* acc[i] += w[0][i] * x[0] + ... + w[{group - 1}][i] * x[{group - 1}] for i < {n_out} */",
-        f"static AMPC_NOINLINE void ampc_axpy{group}_{n_out}(float *restrict acc, "
-        f"const float *const *restrict w, const float *restrict x)",
-        "{",
-        "    int i;",
-        f"    for (i = 0; i < {n_out}; ++i)",
-        f"        acc[i] += {terms};",
-        "}",
-    ]
+    return _axpy(f"ampc_axpy{group}_{n_out}", "float", "float", "float", group, n_out, [], terms, "")
+
+
+def _axpy(name: str, t_acc: str, t_weight: str, t_x: str, group: int, n_out: int, locals_: list[str], terms: str,
+          note: str) -> list[str]:
+    """C of a helper ``acc[i] += sum_g w[g][i] * x[g]`` for ``i < n_out`` (its ``locals_`` first)."""
+    return [f"/* acc[i] += w[0][i] * x[0] + ... + w[{group - 1}][i] * x[{group - 1}] for i < {n_out}{note} */",
+            f"static AMPC_NOINLINE void {name}({t_acc} *restrict acc, const {t_weight} *const *restrict w, "
+            f"const {t_x} *restrict x)", "{", *locals_, "    int i;", f"    for (i = 0; i < {n_out}; ++i)",
+            f"        acc[i] += {terms};", "}"]
 
 
 def _dense(k: int, layer: _Layer, sparse_input: bool) -> list[str]:
@@ -346,64 +346,31 @@ _DOT_NAME = {("int8", True): "ampc_dot_s8s8", ("int8", False): "ampc_dot_s8u8",
 _DSP_NOTE = ("/* Where the core has the DSP extension, four (int8) or two (int16) products per step with",
              " * SMLAD; integer sums do not depend on their order and no partial sum can leave int32, so",
              " * the result is the same as the plain loop's. */")
+def _dot_c(name: str, w_type: str, x_type: str, loads: list[str], steps: list[str]) -> list[str]:
+    """C of one dot-product helper, ``acc + sum_j w[j] * x[j]`` in 32 bits: the DSP loop over blocks
+    of four entries (its ``loads`` and SMLAD ``steps``) where the core has it, then the plain loop."""
+    return [*_DSP_NOTE,
+            f"static int32_t {name}(const {w_type} *w, const {x_type} *x, int n, int32_t acc)",
+            "{", "    int j = 0;", "#if defined(__ARM_FEATURE_DSP)", "    const int blocks = n / 4;",
+            "    for (; j < 4 * blocks; j += 4) {", *(f"        {line}" for line in loads + steps), "    }",
+            "#endif", "    for (; j < n; ++j) acc += (int32_t)w[j] * (int32_t)x[j];", "    return acc;", "}"]
+
+
+def _dot_s8(name: str, x_type: str, extend: str) -> list[str]:
+    """An int8-weight helper: four products per block, the inputs widened by ``extend``."""
+    return _dot_c(name, "int8_t", x_type, ["uint32_t wv, xv;", "memcpy(&wv, w + j, 4);", "memcpy(&xv, x + j, 4);"],
+                  [f"acc = __smlad(__sxtb16(wv), {extend}(xv), acc);",
+                   f"acc = __smlad(__sxtb16((wv >> 8) | (wv << 24)), {extend}((xv >> 8) | (xv << 24)), acc);"])
+
+
 #: C of the dot-product helpers: acc + sum_j w[j] * x[j] in 32 bits.
 _DOT_C = {
-    "ampc_dot_s8u8": [
-        *_DSP_NOTE,
-        "static int32_t ampc_dot_s8u8(const int8_t *w, const uint8_t *x, int n, int32_t acc)",
-        "{",
-        "    int j = 0;",
-        "#if defined(__ARM_FEATURE_DSP)",
-        "    const int blocks = n / 4;",
-        "    for (; j < 4 * blocks; j += 4) {",
-        "        uint32_t wv, xv;",
-        "        memcpy(&wv, w + j, 4);",
-        "        memcpy(&xv, x + j, 4);",
-        "        acc = __smlad(__sxtb16(wv), __uxtb16(xv), acc);",
-        "        acc = __smlad(__sxtb16((wv >> 8) | (wv << 24)), __uxtb16((xv >> 8) | (xv << 24)), acc);",
-        "    }",
-        "#endif",
-        "    for (; j < n; ++j) acc += (int32_t)w[j] * (int32_t)x[j];",
-        "    return acc;",
-        "}"],
-    "ampc_dot_s8s8": [
-        *_DSP_NOTE,
-        "static int32_t ampc_dot_s8s8(const int8_t *w, const int8_t *x, int n, int32_t acc)",
-        "{",
-        "    int j = 0;",
-        "#if defined(__ARM_FEATURE_DSP)",
-        "    const int blocks = n / 4;",
-        "    for (; j < 4 * blocks; j += 4) {",
-        "        uint32_t wv, xv;",
-        "        memcpy(&wv, w + j, 4);",
-        "        memcpy(&xv, x + j, 4);",
-        "        acc = __smlad(__sxtb16(wv), __sxtb16(xv), acc);",
-        "        acc = __smlad(__sxtb16((wv >> 8) | (wv << 24)), __sxtb16((xv >> 8) | (xv << 24)), acc);",
-        "    }",
-        "#endif",
-        "    for (; j < n; ++j) acc += (int32_t)w[j] * (int32_t)x[j];",
-        "    return acc;",
-        "}"],
-    "ampc_dot_s16": [
-        *_DSP_NOTE,
-        "static int32_t ampc_dot_s16(const int16_t *w, const int16_t *x, int n, int32_t acc)",
-        "{",
-        "    int j = 0;",
-        "#if defined(__ARM_FEATURE_DSP)",
-        "    const int blocks = n / 4;",
-        "    for (; j < 4 * blocks; j += 4) {",
-        "        uint32_t w0, w1, x0, x1;",
-        "        memcpy(&w0, w + j, 4);",
-        "        memcpy(&w1, w + j + 2, 4);",
-        "        memcpy(&x0, x + j, 4);",
-        "        memcpy(&x1, x + j + 2, 4);",
-        "        acc = __smlad(w0, x0, acc);",
-        "        acc = __smlad(w1, x1, acc);",
-        "    }",
-        "#endif",
-        "    for (; j < n; ++j) acc += (int32_t)w[j] * (int32_t)x[j];",
-        "    return acc;",
-        "}"],
+    "ampc_dot_s8u8": _dot_s8("ampc_dot_s8u8", "uint8_t", "__uxtb16"),
+    "ampc_dot_s8s8": _dot_s8("ampc_dot_s8s8", "int8_t", "__sxtb16"),
+    "ampc_dot_s16": _dot_c("ampc_dot_s16", "int16_t", "int16_t",
+                           ["uint32_t w0, w1, x0, x1;", "memcpy(&w0, w + j, 4);", "memcpy(&w1, w + j + 2, 4);",
+                            "memcpy(&x0, x + j, 4);", "memcpy(&x1, x + j + 2, 4);"],
+                           ["acc = __smlad(w0, x0, acc);", "acc = __smlad(w1, x1, acc);"]),
 }
 
 
@@ -549,15 +516,7 @@ def _int_helper(group: int, n_out: int, t_weight: str) -> list[str]:
     within the layer's proven bound, whatever the order.
     """
     terms = " + ".join(f"w{g}[i] * x{g}" for g in range(group))
-    return [
-        f"/* acc[i] += w[0][i] * x[0] + ... + w[{group - 1}][i] * x[{group - 1}] for i < {n_out}, in int32 */",
-        f"static AMPC_NOINLINE void ampc_iaxpy{group}_{n_out}(int32_t *restrict acc, "
-        f"const {t_weight} *const *restrict w, const int32_t *restrict x)",
-        "{",
-        *[f"    const {t_weight} *const w{g} = w[{g}];" for g in range(group)],
-        *[f"    const int32_t x{g} = x[{g}];" for g in range(group)],
-        "    int i;",
-        f"    for (i = 0; i < {n_out}; ++i)",
-        f"        acc[i] += {terms};",
-        "}",
-    ]
+    locals_ = [*(f"    const {t_weight} *const w{g} = w[{g}];" for g in range(group)),
+               *(f"    const int32_t x{g} = x[{g}];" for g in range(group))]
+    return _axpy(f"ampc_iaxpy{group}_{n_out}", "int32_t", t_weight, "int32_t", group, n_out, locals_, terms,
+                 ", in int32")

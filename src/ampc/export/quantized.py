@@ -165,11 +165,7 @@ class QuantizedPolicy:
         :param states: ``(n, nx)``, or one state ``(nx,)`` which gives ``(nu,)``.
         :raises DataError: when the last axis is not ``nx`` long.
         """
-        states = np.asarray(states, dtype=np.float64)
-        single = states.ndim == 1
-        batch = np.atleast_2d(states)
-        if batch.ndim != 2 or batch.shape[1] != self.spec.nx:
-            raise DataError(f"policy expects states of shape (n, {self.spec.nx}), got {states.shape}")
+        batch, single = self.spec.state_batch(states)
         u = self.forward(batch).astype(np.float64)
         return np.asarray(u[0]) if single else u  # asarray: the row's static type (a view, not a copy)
 

@@ -25,8 +25,9 @@ from safetensors.torch import load_file, save_file
 import ampc
 from ampc.errors import AmpcError
 from ampc.policy.mlp import Policy
-from ampc.policy.sidecar import (FORMAT, FORMAT_VERSION, SIDECAR_FILE, PolicyError, check_file, digest_record,
-                                 load_sidecar, member_path, resolve_policy_dir, sha256_file)
+from ampc.policy.sidecar import (FORMAT, FORMAT_VERSION, SIDECAR_FILE, PolicyError, digest_record,
+                                 load_member, load_sidecar, member_path, resolve_policy_dir,
+                                 sha256_file)
 
 WEIGHTS_FILE = "policy.safetensors"
 ONNX_FILE = "policy.onnx"
@@ -122,12 +123,8 @@ def load_policy(directory: str | Path) -> Policy:
     if not (directory / SIDECAR_FILE).is_file() and (directory / "policy" / SIDECAR_FILE).is_file():
         directory = resolve_policy_dir(directory)
     sidecar, spec = load_sidecar(directory)
-    weights = member_path(directory, sidecar, "weights")
-    check_file(weights, sidecar, "weights")
-    try:
-        tensors = load_file(str(weights))
-    except (SafetensorError, OSError, ValueError) as exc:
-        raise PolicyError(f"cannot read {weights}: {exc}") from None
+    tensors = load_member(directory, sidecar, "weights", load_file, (SafetensorError, OSError, ValueError))
+    weights = member_path(directory, sidecar, "weights")  # for messages
     policy = Policy(spec)
     wanted = policy.state_dict()
     if set(tensors) != set(wanted):

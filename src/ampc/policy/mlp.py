@@ -14,7 +14,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from ampc.errors import DataError
 from ampc.plants.base import Plant
 from ampc.policy.spec import PolicySpec
 
@@ -135,11 +134,7 @@ class Policy(nn.Module):
         :param states: ``(n, nx)`` (or one state ``(nx,)``, which gives ``(nu,)``).
         :raises DataError: when the last axis is not ``nx`` long.
         """
-        states = np.asarray(states, dtype=np.float64)
-        single = states.ndim == 1
-        batch = np.atleast_2d(states)
-        if batch.ndim != 2 or batch.shape[1] != self.spec.nx:
-            raise DataError(f"policy expects states of shape (n, {self.spec.nx}), got {states.shape}")
+        batch, single = self.spec.state_batch(states)
         param = next(self.parameters())
         with torch.inference_mode():
             x = torch.as_tensor(batch, dtype=param.dtype, device=param.device)

@@ -30,7 +30,7 @@ import re
 from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Any
 
-from ampc.errors import DataError
+from ampc.errors import DataError, read_bytes
 from ampc.policy.spec import FUNCTION_FIELDS, PolicySpec
 
 SIDECAR_FILE = "policy.json"
@@ -111,10 +111,7 @@ def load_sidecar(directory: str | Path) -> tuple[dict, PolicySpec]:
     path = directory / SIDECAR_FILE
     if not path.is_file():
         raise PolicyError(f"no policy sidecar {path}: save the policy with ampc first")
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise PolicyError(f"cannot read {path}: {exc.strerror or exc}") from None
+    raw = read_bytes(path, PolicyError, "check the policy folder's permissions")
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:
@@ -179,6 +176,17 @@ def member_path(directory: str | Path, sidecar: dict, field: str) -> Path:
     if not isinstance(entry, dict):
         raise PolicyError(f"{Path(directory) / SIDECAR_FILE}: field {field} is missing: {_REDO}")
     return Path(directory) / entry["file"]
+
+
+def load_member(directory: str | Path, sidecar: dict, field: str, reader: Any, errors: tuple[type, ...]) -> Any:
+    """``reader(path)`` of the sidecar's checked ``field`` file (``weights`` or ``onnx``); a failure
+    among ``errors`` is one :class:`PolicyError` line."""
+    path = member_path(directory, sidecar, field)
+    check_file(path, sidecar, field)
+    try:
+        return reader(str(path))
+    except errors as exc:
+        raise PolicyError(f"cannot read {path}: {exc}") from None
 
 
 def check_file(path: Path, sidecar: dict, field: str) -> None:

@@ -137,6 +137,19 @@ class PolicySpec:
                 raise AmpcError(f"policy spec: {label} has {len(units)} entries, expected {n} (one per name)")
             set_(label, units)
 
+    def state_batch(self, states: Any) -> tuple[Any, bool]:
+        """``(batch (n, nx) float64, single)`` of states given as ``(n, nx)`` or one ``(nx,)``.
+
+        :raises DataError: when the last axis is not ``nx`` long.
+        """
+        import numpy as np
+
+        states = np.asarray(states, dtype=np.float64)
+        batch = np.atleast_2d(states)
+        if batch.ndim != 2 or batch.shape[1] != self.nx:
+            raise DataError(f"policy expects states of shape (n, {self.nx}), got {states.shape}")
+        return batch, states.ndim == 1
+
     @property
     def nx(self) -> int:
         """Number of inputs (states)."""

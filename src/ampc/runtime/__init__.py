@@ -17,7 +17,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ampc.policy.sidecar import PolicyError, check_file, load_sidecar, member_path, resolve_policy_dir
+from ampc.policy.sidecar import PolicyError, check_file, load_member, load_sidecar, member_path, resolve_policy_dir
 from ampc.policy.spec import PolicySpec
 
 #: The backends :func:`load` takes.
@@ -168,12 +168,7 @@ def load(directory: str | Path, backend: str = "numpy", *, threads: int = 1) -> 
         from safetensors import SafetensorError
         from safetensors.numpy import load_file
 
-        path = member_path(directory, sidecar, "weights")
-        check_file(path, sidecar, "weights")
-        try:
-            tensors = load_file(str(path))
-        except (SafetensorError, OSError, ValueError) as exc:
-            raise PolicyError(f"cannot read {path}: {exc}") from None
+        tensors = load_member(directory, sidecar, "weights", load_file, (SafetensorError, OSError, ValueError))
         return NumpyPolicy(sidecar, tensors)
     path = member_path(directory, sidecar, "onnx")
     check_file(path, sidecar, "onnx")
