@@ -199,6 +199,7 @@ def label(
 
     from ampc import jobs
     from ampc.data import Dataset
+    from ampc.errors import DataError
     from ampc.parallel import make_executor
     from ampc.statesio import check_writable, read_states, write_parquet
 
@@ -217,7 +218,13 @@ def label(
     parts = out.with_name(out.name + ".parts")
     digest = hashlib.sha256(np.ascontiguousarray(x).tobytes()).hexdigest()
     config = {"job": "label", "plant": ref, "states_sha256": digest, "teacher": t.describe()}
-    ds = Dataset.create(parts, t.plant, config=config)
+    try:
+        ds = Dataset.create(parts, t.plant, config=config)
+    except DataError as exc:
+        if not (parts / "manifest.json").is_file():
+            raise
+        raise AmpcError(f"{parts} holds the partial labels of another labelling into {out} ({exc}); delete "
+                        f"{parts} to start over, or label into another --out") from None
     executor = make_executor(workers, backend, address)
     t0 = time.perf_counter()
     try:

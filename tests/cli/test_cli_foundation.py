@@ -156,3 +156,13 @@ def test_user_plant_through_the_cli(tmp_path):
     assert rc == 0, err
     table = pq.read_table(tmp_path / "cart" / "chunks")
     assert "force" in table.column_names and table.num_rows == 40
+
+
+def test_a_stale_parts_folder_of_another_input_is_named_with_what_to_do(tmp_path, bicycle):
+    from ampc.data import Dataset
+
+    Dataset.create(tmp_path / "o.parquet.parts", bicycle, config={"job": "label", "states_sha256": "another"}).close()
+    (tmp_path / "s.csv").write_text("y,v,theta,gamma\n0.1,0.2,0.3,0.4\n")
+    rc, _, err = ampc("label", "--states", tmp_path / "s.csv", "--out", tmp_path / "o.parquet", "--quiet")
+    one_line_error(rc, err, "partial labels of another labelling")
+    assert "delete" in err and (tmp_path / "o.parquet.parts" / "manifest.json").is_file()  # nothing lost

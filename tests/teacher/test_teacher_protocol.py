@@ -86,3 +86,14 @@ def test_load_teacher_errors(tmp_path, monkeypatch):
         load_teacher("userteacher:make")
     with pytest.raises(TeacherError, match="import path"):
         load_teacher("userteacher")
+
+
+def test_no_label_can_hang_an_ipopt_solve_has_a_wall_clock_limit(double_integrator):
+    """issue 14: a label must not hang; one past the limit is a failed label, kept and marked."""
+    x = np.array([[1.0, 0.5, -1.0, 0.0]])
+    late = MPCTeacher(double_integrator, MPCConfig(solver="ipopt", fallback=None, time_limit=1e-6, jit=False))
+    labels = late.label(x)
+    assert not labels.success[0] and labels.status[0] == "ipopt:Maximum_WallTime_Exceeded"
+    assert MPCTeacher(double_integrator, MPCConfig(solver="ipopt", fallback=None, jit=False)).label(x).success[0]
+    with pytest.raises(Exception, match="time_limit must be positive"):
+        MPCConfig(time_limit=0)

@@ -226,6 +226,10 @@ class MPCConfig:
         random labels (0.15%; by 6e-4 to 8): states whose full OCP fatrop does not finish, so that
         the label is IPOPT's fallback, while the longer path does reach ``refine_tol`` -- near
         another local minimum.
+    :param time_limit: wall-clock limit in seconds of one IPOPT solve (the reference, the polish and
+        the fallback; default 60, against milliseconds for a label): no label can hang, and one past
+        it is a failed label (status ``ipopt:Maximum_WallTime_Exceeded``), kept and marked.  fatrop
+        is bounded by its iteration limit.
     """
 
     horizon: int = 20
@@ -246,6 +250,7 @@ class MPCConfig:
     refine: bool = True
     refine_tol: float = 1e-3
     refine_max_iter: int = 15
+    time_limit: float = 60.0
 
     def default_ocp(self, plant: Plant) -> OCP:
         """SPEC section 2's OCP of ``plant`` with this config's horizon, weights and slack penalty."""
@@ -284,6 +289,8 @@ class MPCConfig:
             raise AmpcError(f"unknown initial guess(es) {bad}: use some of {', '.join(GUESSES)}")
         if not (self.tol > 0 and self.fatrop_tol > 0 and self.refine_tol > 0):
             raise AmpcError("tolerances must be positive (tol, fatrop_tol, refine_tol)")
+        if not self.time_limit > 0:
+            raise AmpcError(f"time_limit must be positive (seconds of one IPOPT solve), got {self.time_limit}")
         if self.max_iter < 1 or self.fatrop_max_iter < 1 or self.refine_max_iter < 1:
             raise AmpcError("iteration limits must be at least 1")
         object.__setattr__(self, "guesses", tuple(self.guesses))
@@ -535,7 +542,8 @@ class MPCTeacher(SharedTeacher):
         cfg = self.config
         opts: dict = {"print_time": False, "expand": True}
         if solver == "ipopt":
-            opts["ipopt"] = {"print_level": 0, "sb": "yes", "tol": cfg.tol, "max_iter": cfg.max_iter}
+            opts["ipopt"] = {"print_level": 0, "sb": "yes", "tol": cfg.tol, "max_iter": cfg.max_iter,
+                             "max_wall_time": cfg.time_limit}
         elif solver == "fatrop":
             opts.update(structure_detection="auto", equality=equality)
             loose = kind == "loose"
