@@ -385,14 +385,16 @@ class OCP:
 
     @cached_property
     def fingerprint(self) -> str:
-        """SHA-256 over the description and the serialized cost and constraint functions."""
+        """SHA-256 over the description and what the cost, constraint and dynamics functions compute.
+
+        Each function is fingerprinted by its sizes and its values at 16 seeded points (rounded to
+        12 significant digits), not by its serialised text: the same problem gives the same
+        fingerprint in every process (a serialised expression graph need not be byte-identical).
+        """
         h = hashlib.sha256(repr(self.describe()).encode())
-        for key in ("stage_cost", "terminal_cost", "terminal_set"):
-            if key in self.functions:
-                h.update(self.functions[key].serialize().encode())
-        for fn in self.functions["constraints"]:
-            h.update(fn.serialize().encode())
-        h.update(self.plant.discrete.serialize().encode())
+        functions = [self.functions[k] for k in ("stage_cost", "terminal_cost", "terminal_set") if k in self.functions]
+        for fn in [*functions, *self.functions["constraints"], self.plant.discrete]:
+            h.update(function_digest(fn).encode())
         return h.hexdigest()
 
     def __getstate__(self) -> dict:
@@ -407,6 +409,22 @@ class OCP:
     def __setstate__(self, state: dict) -> None:
         for key, value in state.items():
             object.__setattr__(self, key, value)
+
+
+def function_digest(fn: ca.Function, points: int = 16) -> str:
+    """A digest of what ``fn`` computes: its input and output sizes and its outputs, rounded to 12
+    significant digits, at ``points`` seeded random inputs (standard normal, seed 0)."""
+    rng = np.random.default_rng(0)
+    h = hashlib.sha256(repr([(fn.size_in(i), fn.size_out(j)) for i in range(fn.n_in())
+                             for j in range(fn.n_out())]).encode())
+    for _ in range(points):
+        args = [rng.standard_normal(fn.size_in(i)) for i in range(fn.n_in())]
+        with np.errstate(all="ignore"):
+            outs = fn.call([ca.DM(a) for a in args])
+        for out in outs:
+            value = np.asarray(out.full(), dtype=float).ravel()
+            h.update(np.char.mod("%.12g", value).tobytes() if value.size else b"")
+    return h.hexdigest()
 
 
 class _FromFunction:
@@ -424,4 +442,4 @@ def default_ocp(plant: Plant, **overrides) -> OCP:
     return OCP(plant, **overrides)
 
 
-__all__ = ["OCP", "OCPError", "InputRate", "Parameter", "PathConstraint", "TerminalSet", "default_ocp"]
+__all__ = ["OCP", "OCPError", "InputRate", "Parameter", "PathConstraint", "TerminalSet", "default_ocp", "function_digest"]

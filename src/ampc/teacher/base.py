@@ -222,7 +222,9 @@ class CallableTeacher:
     def fingerprint(self) -> str:
         fn = self.fn
         ident = f"{getattr(fn, '__module__', '')}.{getattr(fn, '__qualname__', type(fn).__qualname__)}"
-        return hashlib.sha256(repr((self.plant.describe(), self.plant.discrete.serialize(), ident,
+        from ampc.ocp import function_digest
+
+        return hashlib.sha256(repr((self.plant.describe(), function_digest(self.plant.discrete), ident,
                                     self.version)).encode()).hexdigest()
 
     def describe(self) -> dict:

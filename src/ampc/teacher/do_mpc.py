@@ -139,7 +139,9 @@ class DoMPCProblem:
             h.update(name.encode())
             h.update(np.ascontiguousarray(getattr(self, name), dtype=float).tobytes())
         h.update(repr((self.input_rate, self.plant.describe())).encode())
-        h.update(self.plant.discrete.serialize().encode())
+        from ampc.ocp import function_digest
+
+        h.update(function_digest(self.plant.discrete).encode())  # the same in every process
         return h.hexdigest()
 
 
