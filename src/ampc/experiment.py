@@ -316,9 +316,9 @@ def run_experiment(
     last_expected = spec.rounds(config) if spec.rounds else None
 
     def shared_dataset(kind: str, data_spec: dict) -> Dataset:
+        # named by the learner's kind, the plant and a hash of the spec and the teacher (one label map)
         full = {**data_spec, "plant": config.teacher or config.plant, "teacher": teacher.fingerprint()}
-        return Dataset.create(data_root / f"{kind.split('-')[0]}-{plant.name}-{'-'.join(kind.split('-')[1:])}-"
-                              f"{_short_hash(full)}", plant, config=full)
+        return Dataset.create(data_root / f"{kind}-{plant.name}-{_short_hash(full)}", plant, config=full)
 
     def evaluate_round(i: int, policy: Policy, *, plots: bool | None = None) -> None:
         if i % every == 0 or i == last_expected:
