@@ -97,3 +97,15 @@ def test_no_label_can_hang_an_ipopt_solve_has_a_wall_clock_limit(double_integrat
     assert MPCTeacher(double_integrator, MPCConfig(solver="ipopt", fallback=None, jit=False)).label(x).success[0]
     with pytest.raises(Exception, match="time_limit must be positive"):
         MPCConfig(time_limit=0)
+
+
+def test_teachers_of_plants_that_differ_only_in_their_bounds_are_not_shared(double_integrator):
+    """The OCP's fingerprint covers the plant's boxes: a plant with other control bounds (the same
+    dynamics) must not get the cached teacher of the first (it did, in one full test run)."""
+    import dataclasses
+
+    narrow = dataclasses.replace(double_integrator, control_bounds=[[-2.0, 2.0], [-2.0, 2.0]])
+    wide_teacher = MPCTeacher.shared(double_integrator, MPCConfig(horizon=6))
+    narrow_teacher = MPCTeacher.shared(narrow, MPCConfig(horizon=6))
+    assert narrow_teacher is not wide_teacher and narrow_teacher.plant.u_high[0] == 2.0
+    assert OCP(narrow).fingerprint != OCP(double_integrator).fingerprint

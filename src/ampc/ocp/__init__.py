@@ -385,13 +385,15 @@ class OCP:
 
     @cached_property
     def fingerprint(self) -> str:
-        """SHA-256 over the description and what the cost, constraint and dynamics functions compute.
+        """SHA-256 over the description (the plant's too) and what the cost, constraint and dynamics
+        functions compute.
 
         Each function is fingerprinted by its sizes and its values at 16 seeded points (rounded to
         12 significant digits), not by its serialised text: the same problem gives the same
         fingerprint in every process (a serialised expression graph need not be byte-identical).
         """
-        h = hashlib.sha256(repr(self.describe()).encode())
+        # the plant's whole description: its boxes and control bounds are constraints of the OCP
+        h = hashlib.sha256(repr((self.describe(), self.plant.describe())).encode())
         functions = [self.functions[k] for k in ("stage_cost", "terminal_cost", "terminal_set") if k in self.functions]
         for fn in [*functions, *self.functions["constraints"], self.plant.discrete]:
             h.update(function_digest(fn).encode())
