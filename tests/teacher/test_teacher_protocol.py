@@ -8,7 +8,6 @@ import pytest
 from ampc.ocp import OCP, OCPError
 from ampc.plants import make_double_integrator
 from ampc.teacher import CallableTeacher, Labels, MPCConfig, MPCTeacher, TeacherError, cached_teacher, load_teacher
-from ampc.teacher.base import _TEACHERS
 
 
 def lqr_law(states):
@@ -42,17 +41,21 @@ def test_a_callable_teacher_of_the_wrong_shape_or_that_raises_is_one_error():
 
 
 def test_an_mpc_teacher_pickles_as_its_recipe_and_is_built_once_per_process(double_integrator):
-    teacher = MPCTeacher.shared(double_integrator, MPCConfig(horizon=6))
+    import subprocess
+    import sys
+
+    teacher = MPCTeacher.shared(double_integrator, MPCConfig(horizon=6, jit=False))
     blob = pickle.dumps(teacher)
     assert len(blob) < 200_000  # the OCP and settings, not compiled solvers
-    assert pickle.loads(blob) is teacher  # this process already has it: no second build
-    key = teacher.fingerprint()
-    del _TEACHERS[key]
-    rebuilt = pickle.loads(blob)  # a fresh process: built from the recipe, then reused
-    assert rebuilt is not teacher and rebuilt.fingerprint() == key and pickle.loads(blob) is rebuilt
-    x = np.array([[0.3, -0.2, 0.1, 0.0]])
-    np.testing.assert_array_equal(rebuilt.label(x).controls, teacher.label(x).controls)
-    assert cached_teacher(rebuilt) is rebuilt
+    assert pickle.loads(blob) is teacher and cached_teacher(teacher) is teacher  # this process has it
+    # a fresh process builds it from the recipe once, then reuses it
+    code = ("import pickle, sys, numpy as np; blob = sys.stdin.buffer.read(); a = pickle.loads(blob); "
+            "b = pickle.loads(blob); print(a is b); print(a.fingerprint()); "
+            "print(repr(a.label(np.array([[0.3, -0.2, 0.1, 0.0]])).controls.tolist()))")
+    out = subprocess.run([sys.executable, "-c", code], input=blob, capture_output=True, check=True, timeout=300)
+    same, fingerprint, controls = out.stdout.decode().strip().splitlines()[-3:]
+    assert same == "True" and fingerprint == teacher.fingerprint()
+    np.testing.assert_array_equal(eval(controls), teacher.label(np.array([[0.3, -0.2, 0.1, 0.0]])).controls)
 
 
 def test_the_fingerprint_follows_what_is_optimised(double_integrator):
