@@ -21,6 +21,7 @@ import torch
 from ampc.errors import AmpcError, DataError
 from ampc.export import C_FILES, export_policy, resolve_policy_dir
 from ampc.policy import Policy, save_policy
+from tests.export.policies import random_policy, twice_the_box
 
 GCC = shutil.which("gcc")
 MAKE = shutil.which("make")
@@ -32,18 +33,14 @@ TOL = 1e-4
 
 def _policy(plant, hidden=(32, 16), activation="relu", seed=0, gain=1.0):
     """A random-init policy; ``gain`` scales the output layer so that saturation is exercised."""
-    policy = Policy.from_plant(plant, hidden=hidden, activation=activation, seed=seed)
-    with torch.no_grad():
-        policy.net[-1].weight.mul_(gain)
-        policy.net[-1].bias.mul_(gain)
-    return policy
+    return random_policy(plant, hidden=hidden, activation=activation, seed=seed, gain=gain)
 
 
 def _states(policy, n=10_000, seed=1):
     """``n`` states uniform in twice the training box (float32), about 94% of them outside it."""
+    states = twice_the_box(policy, n, seed)
     box = np.asarray(policy.spec.state_box)
     centre, half = box.mean(axis=1), (box[:, 1] - box[:, 0]) / 2
-    states = np.random.default_rng(seed).uniform(centre - 2 * half, centre + 2 * half, size=(n, len(centre)))
     inside = np.all(np.abs(states - centre) <= half, axis=1)
     assert 0 < inside.sum() < n  # both inside and outside the box
     return states.astype(np.float32)

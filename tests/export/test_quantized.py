@@ -25,6 +25,7 @@ from ampc.export.manifest import read_manifest, read_vectors_csv
 from ampc.export.quantized import (QuantizedLayer, _bound, from_manifest, quantize, quantize_multiplier,
                                    requantize)
 from ampc.policy import Policy, save_policy, sha256_file
+from tests.export.policies import random_policy, twice_the_box
 
 CC = shutil.which("cc") or shutil.which("gcc")
 needs_cc = pytest.mark.skipif(CC is None, reason="no C compiler (cc) found: the C export tests compile the code")
@@ -33,17 +34,11 @@ STRICT = ["-O2", "-Wall", "-Wextra", "-Werror", "-std=c99", "-pedantic-errors"]
 
 def _policy(plant, hidden=(512, 512), seed=3, gain=20.0):
     """A random-init policy; ``gain`` scales the output layer so that saturation is exercised."""
-    policy = Policy.from_plant(plant, hidden=hidden, seed=seed)
-    with torch.no_grad():
-        policy.net[-1].weight.mul_(gain)
-        policy.net[-1].bias.mul_(gain)
-    return policy
+    return random_policy(plant, hidden=hidden, seed=seed, gain=gain)
 
 
 def _states(policy, n=10_000, seed=1):
-    box = np.asarray(policy.spec.state_box)
-    centre, half = box.mean(axis=1), (box[:, 1] - box[:, 0]) / 2
-    states = np.random.default_rng(seed).uniform(centre - 2 * half, centre + 2 * half, size=(n, len(centre)))
+    states = twice_the_box(policy, n, seed)
     special = np.array([[0, 0, 0, 0], [np.inf, 0, 0, 0], [-np.inf, 1, -1, 0], [0, 0, np.nan, 0]])
     return np.vstack([states, special]).astype(np.float32)
 
