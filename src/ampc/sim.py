@@ -82,7 +82,7 @@ def rollout(
         # parts[t] has one row per episode; reorder to episode-major (i * T + t).
         order = np.arange(n * steps).reshape(steps, n).T.ravel()
         labels = Labels.concatenate(parts)
-        labels = Labels(*(getattr(labels, f)[order] for f in Labels.__dataclass_fields__))
+        labels = labels.take(order)
     return Rollout(states=states, controls=controls, labels=labels)
 
 

@@ -74,6 +74,8 @@ def save_rollout(path: Path, ro: Rollout) -> None:
     if ro.labels is not None:
         for name in Labels.__dataclass_fields__:
             value = getattr(ro.labels, name)
+            if value is None:
+                continue
             arrays[f"labels_{name}"] = value.astype(str) if name in _TEXT_FIELDS else value
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp")
@@ -93,6 +95,8 @@ def load_rollout(path: Path) -> Rollout:
         if "labels_controls" in data:
             fields = {}
             for name in Labels.__dataclass_fields__:
+                if f"labels_{name}" not in data:
+                    continue
                 value = data[f"labels_{name}"]
                 fields[name] = value.astype(object) if name in _TEXT_FIELDS else value
             labels = Labels(**fields)

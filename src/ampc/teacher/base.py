@@ -44,6 +44,10 @@ class Labels:
     :ivar solve_time_s: ``(n,)`` seconds per label.
     :ivar cost: ``(n,)`` the OCP's objective at the solution (``nan``: unknown).
     :ivar solver: ``(n,)`` which solver (and, after a colon, which stage) produced the label.
+
+    Fields after these are optional per-row arrays (first axis ``n``) that a teacher may or may
+    not provide; ``None`` means "not computed".  :meth:`concatenate` keeps such a field only
+    where every part has it, :meth:`take` indexes it like the others.
     """
 
     controls: np.ndarray
@@ -58,8 +62,23 @@ class Labels:
         return len(self.controls)
 
     @staticmethod
+    def required_fields() -> tuple[str, ...]:
+        """The fields every teacher fills."""
+        return tuple(f for f, spec in Labels.__dataclass_fields__.items() if spec.default is not None)
+
+    @staticmethod
+    def optional_fields() -> tuple[str, ...]:
+        """The per-row fields a teacher may leave ``None``."""
+        return tuple(f for f, spec in Labels.__dataclass_fields__.items() if spec.default is None)
+
+    @staticmethod
     def concatenate(parts: Sequence["Labels"]) -> "Labels":
-        return Labels(*(np.concatenate([getattr(p, f) for p in parts]) for f in Labels.__dataclass_fields__))
+        fields: dict[str, Any] = {f: np.concatenate([getattr(p, f) for p in parts]) for f in Labels.required_fields()}
+        for f in Labels.optional_fields():
+            values = [getattr(p, f) for p in parts]
+            if values and all(v is not None for v in values):
+                fields[f] = np.concatenate(values)
+        return Labels(**fields)
 
     @staticmethod
     def empty(nu: int) -> "Labels":
@@ -68,7 +87,8 @@ class Labels:
 
     def take(self, index: np.ndarray) -> "Labels":
         """The rows ``index`` (an index array or a boolean mask)."""
-        return Labels(*(getattr(self, f)[index] for f in Labels.__dataclass_fields__))
+        fields = {f: getattr(self, f) for f in Labels.__dataclass_fields__}
+        return Labels(**{f: None if v is None else v[index] for f, v in fields.items()})
 
 
 @runtime_checkable
