@@ -227,11 +227,6 @@ def dagger_table(run: Path) -> list[dict]:
     return [r for r in round_table(run) if r["rmse_inside"] is not None or r["rmse_outside"] is not None]
 
 
-#: Columns of the per-round table of a counterexample-guided run (keys of :func:`falsify_table`'s rows).
-FALSIFY_COLUMNS = ("round", "counterexamples", "by_gradient", "candidates_tried", "labels_added", "labels",
-                   "rmse_inside", "rmse_outside", "success_inside", "success_outside")
-
-
 def falsify_table(run: Path) -> list[dict]:
     """One row per round of a counterexample-guided run: what the falsifier found, and the policy after.
 
@@ -239,22 +234,10 @@ def falsify_table(run: Path) -> list[dict]:
     return round_table(run, registry()["falsify"])
 
 
-def falsify_report_table(rows: list[dict], caption: str | None = None) -> tuple:
-    """The per-round rows as a report table."""
-    return (caption or "Counterexample-guided learning: counterexamples found per round and the policy trained after",
-            [c.replace("_", " ") for c in FALSIFY_COLUMNS], [[r.get(c) for c in FALSIFY_COLUMNS] for r in rows])
-
-
 def _rounds_report_table(spec: LearnerSpec, rows: list[dict]) -> tuple:
-    from ampc.evaluate import REPORT_TABLE1
-
-    if spec.name == "falsify":
-        return falsify_report_table(rows, spec.title)
-    cols = ["iteration", "labels", *spec.round_columns, "rmse_inside", "rmse_outside", "success_inside",
-            "success_outside"]
-    body = [[r.get(c) for c in cols] + ([REPORT_TABLE1.get(r["iteration"])] if spec.name == "dagger" else [])
-            for r in rows]
-    head = [c.replace("_", " ") for c in cols] + (["report (Table 1)"] if spec.name == "dagger" else [])
+    cols = spec.table_columns()
+    body = [[r.get(c) for c in cols] + ([spec.reference.get(r["iteration"])] if spec.reference else []) for r in rows]
+    head = [c.replace("_", " ") for c in cols] + ([spec.reference_name] if spec.reference else [])
     return (spec.title or f"{spec.name}: RMSE on the policy's own states per {spec.round_name}", head, body)
 
 
@@ -357,7 +340,7 @@ def run_experiment(
 def _finish_rounds(out: Path, config: ExperimentConfig, spec: LearnerSpec, result: LearnerResult,
                    teacher: Teacher, executor: Executor, seconds: float) -> dict:
     """A round learner's run: evaluate the rounds a resumed run skipped, publish the last one."""
-    from ampc.evaluate import REPORT_TABLE1, plot_rmse_by_iteration
+    from ampc.evaluate import plot_rmse_by_iteration
 
     last = result.last_round
     every = spec.evaluate_every(config) if spec.evaluate_every else 1
@@ -376,7 +359,7 @@ def _finish_rounds(out: Path, config: ExperimentConfig, spec: LearnerSpec, resul
                            {"inside": [r["rmse_inside"] for r in evaluated],
                             "outside": [r["rmse_outside"] for r in evaluated]},
                            out / "plots" / "rmse_by_iteration.png",
-                           reference=REPORT_TABLE1 if spec.name == "dagger" else None)
+                           reference=spec.reference)
     _merge_train_logs(out, last)
     write_run_report(out, config, metrics, extra_tables=[_rounds_report_table(spec, rows)])
     load_policy(out / "policy")  # the copy is intact

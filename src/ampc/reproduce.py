@@ -153,8 +153,9 @@ def reproduce(out: str | Path, *, scale: str = "small", seeds: int = 3, only: li
     falsify_runs = {name: m["falsify"] for name, m in runs.items() if "falsify" in m}
     falsify_tables = []
     if falsify_runs:
-        from ampc.experiment import FALSIFY_COLUMNS
+        from ampc.learners import registry
 
+        FALSIFY_COLUMNS = registry()["falsify"].table_columns()
         falsify_tables.append(("Counterexample-guided learning: counterexamples the falsifier found per round "
                                "(0 ends the run) and the policy trained after it",
                                ["experiment", *(c.replace("_", " ") for c in FALSIFY_COLUMNS)],

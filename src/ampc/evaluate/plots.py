@@ -16,11 +16,7 @@ import numpy as np  # noqa: E402
 from ampc.plants import Plant  # noqa: E402
 from ampc.sim import Rollout  # noqa: E402
 
-#: Table 1 of the report: ``rmse_policy_states`` per DAgger iteration.
-REPORT_TABLE1: dict[int, float] = {0: 0.3208, 2: 0.4332, 4: 0.2552, 6: 0.2539, 8: 0.2441, 10: 0.2324}
-
-#: The scale of the report's Table 1 (SPEC section 4): D0 of 50k labels, then 10 iterations of 10k.
-REPORT_TABLE1_SCALE: dict[str, int] = {"d0_labels": 50_000, "iterations": 10, "labels_per_iteration": 10_000}
+from ampc.learners.dagger import REPORT_TABLE1, REPORT_TABLE1_SCALE  # noqa: E402,F401  (re-exported)
 
 #: Episodes drawn over one another in a closed-loop figure (the first of a region).
 PLOTTED_EPISODES = 5

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 from ampc.data import Dataset
 from ampc.learn import TrainConfig, TrainResult
@@ -93,6 +93,9 @@ class LearnerSpec:
     :param title: the caption of its per-round table (CLI and report).
     :param round_columns: keys of its rounds' records (``state.json``) shown in its per-round
         table beside the evaluation's numbers.
+    :param reference: ``{round: RMSE inside}`` of a published run of the same learner, drawn and
+        tabulated beside the run's own (DAgger: the report's Table 1; ``None``: none).
+    :param reference_name: the column heading of ``reference``.
     """
 
     name: str
@@ -106,6 +109,13 @@ class LearnerSpec:
     evaluate_every: Callable[[Any], int] | None = None
     title: str = ""
     round_columns: tuple[str, ...] = ()
+    reference: Mapping[int, float] | None = None
+    reference_name: str = "reference"
+
+    def table_columns(self) -> tuple[str, ...]:
+        """The keys of its per-round table's columns (rows of :func:`ampc.experiment.round_table`)."""
+        return (self.round_name, *self.round_columns, "labels", "rmse_inside", "rmse_outside", "success_inside",
+                "success_outside")
 
 
 __all__ = ["LearnerResult", "LearnerSpec", "RunContext"]

@@ -34,6 +34,12 @@ from ampc.policy import Policy
 from ampc.sim import rollout
 from ampc.teacher import Teacher, cached_teacher
 
+#: Table 1 of the report: ``rmse_policy_states`` per DAgger iteration.
+REPORT_TABLE1: dict[int, float] = {0: 0.3208, 2: 0.4332, 4: 0.2552, 6: 0.2539, 8: 0.2441, 10: 0.2324}
+
+#: The scale of the report's Table 1 (SPEC section 4): D0 of 50k labels, then 10 iterations of 10k.
+REPORT_TABLE1_SCALE: dict[str, int] = {"d0_labels": 50_000, "iterations": 10, "labels_per_iteration": 10_000}
+
 BetaSchedule = Callable[[int], float]
 
 
@@ -196,4 +202,5 @@ LEARNER = LearnerSpec(name="dagger", command="dagger", run=_run, section="dagger
                               "retrain (settings: the TOML table dagger).",
                       title="DAgger: control RMSE on the policy's own states per iteration",
                       rounds=lambda cfg: cfg.dagger.iterations,
-                      evaluate_every=lambda cfg: cfg.dagger.evaluate_every)
+                      evaluate_every=lambda cfg: cfg.dagger.evaluate_every,
+                      reference=REPORT_TABLE1, reference_name="report (Table 1)")
