@@ -73,13 +73,14 @@ def _default_data(name: str):
     return _default(DataConfig, name)
 
 
-def _mpc_config(solver: str, horizon: int, max_iter: int, guesses: str, jit: Optional[bool], fallback: str):
+def _mpc_config(solver: str, horizon: int, max_iter: int, guesses: str, jit: Optional[bool], fallback: str,
+                sequence: bool = False):
     from ampc.teacher import MPCConfig
 
     return MPCConfig(
         solver=solver, horizon=horizon, max_iter=max_iter, jit=jit,
         guesses=tuple(g.strip() for g in guesses.split(",") if g.strip()),
-        fallback=None if fallback.lower() == "none" else fallback,
+        fallback=None if fallback.lower() == "none" else fallback, sequence=sequence,
     )
 
 
@@ -133,6 +134,7 @@ def collect(
     solver: str = SOLVER, horizon: int = HORIZON, max_iter: int = MAX_ITER, guesses: str = GUESSES,
     jit: Optional[bool] = JIT, fallback: str = FALLBACK, workers: Optional[int] = WORKERS, backend: str = BACKEND,
     address: Optional[str] = ADDRESS, allow_failures: bool = ALLOW_FAILURES, quiet: bool = QUIET,
+    sequence: bool = typer.Option(_mpc_default("sequence"), "--sequence", help="Also store the MPC's whole control sequence u_0..u_{N-1} (columns <control>_<k> for k >= 1), to train a sequence policy (ampc.safety.sequence)."),
 ) -> None:
     """Run the MPC in closed loop and write every visited state with its label to a data set."""
     from ampc import jobs
@@ -141,7 +143,9 @@ def collect(
 
     if region not in ("inside", "outside"):
         raise AmpcError(f"unknown region {region!r}: use inside or outside")
-    mpc = _mpc_config(solver, horizon, max_iter, guesses, jit, fallback)
+    if sequence and teacher:
+        raise AmpcError("--sequence needs ampc's MPC (it returns the whole control sequence): drop --teacher")
+    mpc = _mpc_config(solver, horizon, max_iter, guesses, jit, fallback, sequence=sequence)
     t, ref = _teacher(teacher, plant, mpc, quiet=quiet)
     config = {"job": "collect", "plant": ref, "episodes": episodes, "steps": steps, "region": region,
               "seed": seed, "chunk_episodes": chunk_episodes, "teacher": t.describe()}
@@ -149,7 +153,7 @@ def collect(
         config["teacher_ref"] = teacher
     else:
         config["mpc"] = _plain_mpc(mpc)
-    ds = Dataset.create(out, t.plant, config=config)
+    ds = Dataset.create(out, t.plant, config=config, sequence=mpc.horizon if sequence else 0)
     for key in getattr(ds, "dropped", None) or ():
         err_console.print(f"chunk {key} failed its check and is collected again")
     executor = make_executor(workers, backend, address)
@@ -175,7 +179,8 @@ def collect(
 def _plain_mpc(mpc) -> dict:
     import dataclasses
 
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(mpc).items()}
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(mpc).items()
+            if k != "sequence" or v}  # recorded only when set: data sets of before resume
 
 
 @app.command()

@@ -82,11 +82,48 @@ PROVENANCE_KEY = b"ampc.provenance"
 _MOD = 1 << 256
 
 
-def schema_for(plant: Plant) -> pa.Schema:
-    """The Arrow schema of a data set of ``plant``."""
+def schema_for(plant: Plant, *, sequence: int = 0) -> pa.Schema:
+    """The Arrow schema of a data set of ``plant``.
+
+    :param sequence: the horizon ``N`` of a data set that stores the MPC's whole control sequence
+        (after the provenance columns, :func:`sequence_names`); 0 (default): first controls only.
+    """
     fields = [pa.field(n, pa.float64()) for n in (*plant.state_names, *plant.control_names)]
     fields += [pa.field(n, t) for n, t in PROVENANCE.items()]
+    fields += [pa.field(n, pa.float64()) for n in sequence_names(plant.control_names, sequence)]
     return pa.schema(fields)
+
+
+def sequence_names(control_names: Sequence[str], horizon: int) -> list[str]:
+    """The columns of the controls ``u_1..u_{N-1}`` of a sequence data set, step-major
+    (``u1_1, u2_1, u1_2, ...``): control ``c`` at step ``k`` is ``f"{c}_{k}"``.  Step 0 is the
+    label column itself (``c``), so a data set of horizon ``N`` has ``(N - 1) * nu`` more columns."""
+    return [f"{c}_{k}" for k in range(1, horizon) for c in control_names]
+
+
+def sequence_horizon(column_names: Sequence[str], control_names: Sequence[str]) -> int:
+    """The horizon ``N`` of the sequence columns among ``column_names`` (1: none stored)."""
+    names, horizon = set(column_names), 1
+    while all(f"{c}_{horizon}" in names for c in control_names):
+        horizon += 1
+    return horizon
+
+
+def table_sequences(table: pa.Table, control_names: Sequence[str], *, successful_only: bool = True) -> np.ndarray:
+    """``(n, N, nu)`` the stored control sequences of a sequence data set's table (step 0 from
+    the label columns); failed solves dropped by default, as :func:`table_arrays` drops them."""
+    names = list(control_names)
+    horizon = sequence_horizon(table.column_names, names)
+    if horizon < 2:
+        raise DataError("the data set holds no control sequences: collect it with `ampc collect --sequence`")
+    if successful_only and table.num_rows:
+        ok = np.asarray(table.column("solver_status").to_numpy(zero_copy_only=False) == "ok")
+        table = table.filter(pa.array(ok))
+    cols = [*names, *sequence_names(names, horizon)]
+    if not table.num_rows:
+        return np.empty((0, horizon, len(names)))
+    flat = np.column_stack([table.column(n).to_numpy() for n in cols]).astype(float)
+    return flat.reshape(len(flat), horizon, len(names))
 
 
 def labelled_table(
@@ -115,7 +152,13 @@ def labelled_table(
         solve_time_s=np.asarray(labels.solve_time_s, dtype=float), seed=full(seed),
         solver=[str(s) for s in labels.solver], cost=np.asarray(labels.cost, dtype=float),
     )
-    return pa.table(cols, schema=schema_for(plant))
+    horizon = 0
+    if getattr(labels, "sequence", None) is not None:  # the MPC's whole sequence: u_1.. as columns
+        seq = np.asarray(labels.sequence, dtype=float).reshape(n, -1, plant.nu)
+        horizon = seq.shape[1]
+        for name, column in zip(sequence_names(plant.control_names, horizon), seq[:, 1:].reshape(n, -1).T):
+            cols[name] = column
+    return pa.table(cols, schema=schema_for(plant, sequence=horizon))
 
 
 # ---------------------------------------------------------------------- content hash
@@ -410,7 +453,8 @@ class Dataset:
 
     # ------------------------------------------------------------------ opening
     @classmethod
-    def create(cls, path: str | Path, plant: Plant, *, config: dict[str, Any] | None = None) -> "Dataset":
+    def create(cls, path: str | Path, plant: Plant, *, config: dict[str, Any] | None = None,
+               sequence: int = 0) -> "Dataset":
         """Open ``path`` for writing, creating it if needed; the object holds the folder's lock.
 
         An existing data set is reopened (to resume or append) if it is of the same plant;
@@ -419,6 +463,7 @@ class Dataset:
         Each chunk is verified in full; a missing or altered one is removed (see :attr:`dropped`)
         so that the job that resumes collects it again.  Call :meth:`close` (or use ``with``) to
         release the lock early; it is released when the object is garbage collected otherwise.
+        ``sequence``: the horizon of a data set of control sequences (:func:`schema_for`).
         """
         path = Path(path)
         if path.exists() and not path.is_dir():
@@ -438,7 +483,8 @@ class Dataset:
             else:
                 manifest: dict[str, Any] = {
                     "format": FORMAT, "plant": plant.describe(), "config": _jsonable(config or {}),
-                    "versions": versions(), "schema": [f.name for f in schema_for(plant)], "chunks": {},
+                    "versions": versions(), "schema": [f.name for f in schema_for(plant, sequence=sequence)],
+                    "chunks": {},
                 }
                 manifest["provenance"] = provenance_digest(manifest["plant"], manifest["config"])
                 ds = cls(path=path, manifest=manifest, writable=True)

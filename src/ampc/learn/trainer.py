@@ -110,7 +110,7 @@ def resolve_device(name: str) -> torch.device:
 
 
 def _check_pair(policy: Policy, states: np.ndarray, controls: np.ndarray, label: str) -> None:
-    nx, nu = policy.spec.nx, policy.spec.nu
+    nx, nu = policy.spec.nx, policy.spec.output_width  # a sequence policy's targets: N * nu wide
     if states.ndim != 2 or states.shape[1] != nx:
         raise DataError(f"{label} states must have shape (n, {nx}), got {states.shape}")
     if controls.ndim != 2 or controls.shape[1] != nu:
@@ -193,7 +193,8 @@ def train(
 
     :param policy: the policy to train; it ends in eval mode on the device it started on.
     :param states: ``(n, nx)`` states in physical units.
-    :param controls: ``(n, nu)`` MPC labels in physical units.
+    :param controls: ``(n, nu)`` MPC labels in physical units (a sequence policy's: the
+        sequences ``(n, N * nu)``, step-major, :attr:`ampc.policy.PolicySpec.output_width` wide).
     :param config: training settings.
     :param log_path: if given, a CSV with one row per epoch (:data:`LOG_COLUMNS`), written as
         training goes.

@@ -29,7 +29,7 @@ class Policy(nn.Module):
     def __init__(self, spec: PolicySpec) -> None:
         super().__init__()
         self.spec = spec
-        widths = (spec.nx, *spec.hidden, spec.nu)
+        widths = (spec.nx, *spec.hidden, spec.output_width)
         layers: list[nn.Module] = []
         for i, (n_in, n_out) in enumerate(zip(widths[:-1], widths[1:])):
             layers.append(nn.Linear(n_in, n_out))
@@ -95,8 +95,13 @@ class Policy(nn.Module):
     def normalise_controls(self, u: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
         """Controls in normalised units (the bounds map to -1 and +1); NumPy in, NumPy out.
 
-        :param u: controls ``(..., nu)``.
+        :param u: controls ``(..., nu)`` (a sequence policy: also ``(..., N * nu)``, step-major).
         """
+        if self.spec.sequence_horizon is not None and u.shape[-1] == self.spec.output_width != self.spec.nu:
+            shape = u.shape
+            z = _scaled(u.reshape(*shape[:-1], -1, self.spec.nu), self.spec.control_bounds, self.control_centre,
+                        self.control_half)
+            return z.reshape(shape)
         return _scaled(u, self.spec.control_bounds, self.control_centre, self.control_half)
 
     def denormalise_controls(self, z: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
@@ -122,7 +127,10 @@ class Policy(nn.Module):
 
         :param x: states in physical units, same dtype as the weights (float32 by default).
         """
-        u = self.denormalise_controls(self.net(self.normalise_states(x)))
+        z = self.net(self.normalise_states(x))
+        if self.spec.sequence_horizon is not None:  # a sequence policy acts with its first control
+            z = z[..., : self.spec.nu]
+        u = self.denormalise_controls(z)
         return torch.minimum(torch.maximum(u, self.control_low), self.control_high)
 
     def act(self, states: np.ndarray) -> np.ndarray:
@@ -139,6 +147,29 @@ class Policy(nn.Module):
         with torch.inference_mode():
             x = torch.as_tensor(batch, dtype=param.dtype, device=param.device)
             u = self(x).to("cpu", torch.float64).numpy()
+        bounds = self._bounds64
+        u = np.clip(u, bounds[:, 0], bounds[:, 1])
+        return u[0] if single else u
+
+    def predict_sequence(self, states: np.ndarray) -> np.ndarray:
+        """A sequence policy's whole predicted control sequence, float64, within the bounds.
+
+        :param states: ``(n, nx)`` (or one state ``(nx,)``, which gives ``(N, nu)``).
+        :returns: ``(n, N, nu)``; ``u_0`` is what :meth:`act` returns.
+        :raises DataError: when the policy is not a sequence policy, or states have the wrong shape.
+        """
+        from ampc.errors import DataError
+
+        horizon = self.spec.sequence_horizon
+        if horizon is None:
+            raise DataError("this policy predicts one control per state, not a sequence: train one on a data set "
+                            "of sequences (ampc collect --sequence; ampc.safety.sequence.train_sequence_policy)")
+        batch, single = self.spec.state_batch(states)
+        param = next(self.parameters())
+        with torch.inference_mode():
+            x = torch.as_tensor(batch, dtype=param.dtype, device=param.device)
+            z = self.net(self.normalise_states(x)).reshape(len(batch), horizon, self.spec.nu)
+            u = self.denormalise_controls(z).to("cpu", torch.float64).numpy()
         bounds = self._bounds64
         u = np.clip(u, bounds[:, 0], bounds[:, 1])
         return u[0] if single else u

@@ -88,6 +88,9 @@ class PolicySpec:
         ``None`` when not recorded (files written before it was).
     :param state_units: one unit string per state (e.g. ``"m"``), or ``None`` when not recorded.
     :param control_units: one unit string per control, or ``None`` when not recorded.
+    :param sequence_horizon: ``N`` of a *sequence policy*, whose network predicts the whole
+        control sequence ``u_0..u_{N-1}`` (``N * nu`` outputs, step-major; :mod:`ampc.safety.sequence`)
+        and acts with ``u_0``; ``None`` (default): a state -> control policy.
     """
 
     plant: str
@@ -100,6 +103,7 @@ class PolicySpec:
     plant_ref: str | None = None
     state_units: tuple[str, ...] | None = None
     control_units: tuple[str, ...] | None = None
+    sequence_horizon: int | None = None
 
     def __post_init__(self) -> None:
         set_ = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
@@ -136,6 +140,16 @@ class PolicySpec:
             if len(units) != n:
                 raise AmpcError(f"policy spec: {label} has {len(units)} entries, expected {n} (one per name)")
             set_(label, units)
+        if self.sequence_horizon is not None:
+            if isinstance(self.sequence_horizon, bool) or not isinstance(self.sequence_horizon, int) \
+                    or self.sequence_horizon < 1:
+                raise AmpcError(f"policy spec: sequence_horizon must be a positive integer (or null), "
+                                f"got {self.sequence_horizon!r}")
+
+    @property
+    def output_width(self) -> int:
+        """Network outputs: ``nu``, or ``N * nu`` for a sequence policy."""
+        return self.nu * (self.sequence_horizon or 1)
 
     def state_batch(self, states: Any) -> tuple[Any, bool]:
         """``(batch (n, nx) float64, single)`` of states given as ``(n, nx)`` or one ``(nx,)``.
@@ -170,6 +184,8 @@ class PolicySpec:
         the computed controls changes it."""
         data = self.to_dict()
         view = {name: data[name] for name in FUNCTION_FIELDS}
+        if self.sequence_horizon is not None:  # only when set: digests of other policies unchanged
+            view["sequence_horizon"] = self.sequence_horizon
         return json.dumps(view, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
 
     @classmethod

@@ -44,6 +44,9 @@ class Labels:
     :ivar solve_time_s: ``(n,)`` seconds per label.
     :ivar cost: ``(n,)`` the OCP's objective at the solution (``nan``: unknown).
     :ivar solver: ``(n,)`` which solver (and, after a colon, which stage) produced the label.
+    :ivar sequence: ``(n, N, nu)`` the MPC's whole predicted control sequence ``u_0..u_{N-1}``
+        (``sequence[:, 0]`` is ``controls``), or ``None`` where not asked for
+        (``MPCConfig(sequence=True)``).
 
     Fields after these are optional per-row arrays (first axis ``n``) that a teacher may or may
     not provide; ``None`` means "not computed".  :meth:`concatenate` keeps such a field only
@@ -57,6 +60,7 @@ class Labels:
     solve_time_s: np.ndarray
     cost: np.ndarray
     solver: np.ndarray
+    sequence: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.controls)

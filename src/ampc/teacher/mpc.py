@@ -230,6 +230,10 @@ class MPCConfig:
         the fallback; default 60, against milliseconds for a label): no label can hang, and one past
         it is a failed label (status ``ipopt:Maximum_WallTime_Exceeded``), kept and marked.  fatrop
         is bounded by its iteration limit.
+    :param sequence: also return the MPC's whole predicted control sequence ``u_0..u_{N-1}``
+        (``Labels.sequence``, ``(n, N, nu)``, each control clipped to its bounds) for sequence
+        prediction (:mod:`ampc.safety.sequence`); default False (labels as without it).  It enters
+        the fingerprint only when True, so the fingerprints of other teachers stay as they were.
     """
 
     horizon: int = 20
@@ -251,6 +255,7 @@ class MPCConfig:
     refine_tol: float = 1e-3
     refine_max_iter: int = 15
     time_limit: float = 60.0
+    sequence: bool = field(default=False, repr=False)
 
     def default_ocp(self, plant: Plant) -> OCP:
         """SPEC section 2's OCP of ``plant`` with this config's horizon, weights and slack penalty."""
@@ -386,7 +391,8 @@ class MPCTeacher(SharedTeacher):
 
         cfg = dataclasses.replace(config, jit=None, horizon=ocp.horizon, slack_quadratic=ocp.slack_quadratic,
                                   slack_linear=ocp.slack_linear, q=None, r=None)  # the OCP says these
-        return hashlib.sha256(f"{ocp.fingerprint}|{cfg!r}".encode()).hexdigest()
+        seq = "|sequence" if config.sequence else ""  # only when set: other fingerprints unchanged
+        return hashlib.sha256(f"{ocp.fingerprint}|{cfg!r}{seq}".encode()).hexdigest()
 
     def fingerprint(self) -> str:
         """Digest of the OCP and the solver settings: equal fingerprints, equal label maps."""
@@ -406,7 +412,7 @@ class MPCTeacher(SharedTeacher):
 
     def describe(self) -> dict:
         return {"kind": "mpc", "name": self.name, "ocp": self.ocp.describe(),
-                "solver": dataclasses.asdict(self.config)}
+                "solver": {k: v for k, v in dataclasses.asdict(self.config).items() if k != "sequence" or v}}
 
     def closed_loop_cost(self, states: np.ndarray, controls: np.ndarray, params: np.ndarray | None = None) -> np.ndarray:
         """Closed-loop cost per episode under the OCP's stage cost (``params``: one row per
@@ -883,7 +889,18 @@ class MPCTeacher(SharedTeacher):
             solve_time_s=np.array([s.solve_time_s for s in sols], dtype=float),
             cost=np.array([s.cost for s in sols], dtype=float),
             solver=np.array([s.solver for s in sols], dtype=object),
+            sequence=self._sequences(sols) if self.config.sequence else None,
         )
+
+    def _sequences(self, sols: list[Solution]) -> np.ndarray:
+        """``(n, N, nu)`` the solutions' predicted controls, clipped to the bounds (NaN where a
+        solve gave a non-finite point): ``Labels.sequence``, whichever path solved each."""
+        n, nu = self.config.horizon, self.plant.nu
+        out = np.full((len(sols), n, nu), np.nan)
+        for i, s in enumerate(sols):
+            u = np.asarray(s.controls, dtype=float).reshape(-1, nu)[:n]
+            out[i, : len(u)] = np.minimum(np.maximum(u, self._u_low), self._u_high)
+        return out
 
     def act(self, states: np.ndarray) -> np.ndarray:
         """The controller interface of :mod:`ampc.sim`: controls for a batch of states."""
