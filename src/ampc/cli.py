@@ -398,6 +398,77 @@ def evaluate(
     console.print(f"report: {out / 'report.html'}")
 
 
+def _seq_default(name: str):
+    from ampc.safety.sequence import SequencePolicyConfig
+
+    return _default(SequencePolicyConfig, name)
+
+
+def _eval_default(name: str):
+    from ampc.evaluate import EvaluationConfig
+
+    return _default(EvaluationConfig, name)
+
+
+@app.command(name="train-sequence")
+def train_sequence(
+    data: Path = typer.Option(..., "--data", help="A data set of control sequences (`ampc collect --sequence`)."),
+    out: Path = typer.Option(..., "--out", help="Policy folder to write (refused if it exists)."),
+    hidden: str = typer.Option(",".join(map(str, _seq_default("hidden"))), "--hidden", help="Comma-separated hidden-layer widths."),
+    epochs: int = typer.Option(_seq_default("epochs"), "--epochs", min=1, help="Training epochs."),
+    seed: int = typer.Option(_seq_default("seed"), "--seed", help="Seed of the initial weights and the shuffling."),
+    quiet: bool = QUIET,
+) -> None:
+    """Train a sequence policy (the MPC's whole control sequence, N * nu outputs) by BC, for `ampc safety`."""
+    from ampc.safety.sequence import SequencePolicyConfig, train_sequence_policy
+
+    try:
+        widths = tuple(int(h) for h in hidden.split(",") if h.strip())
+    except ValueError:
+        raise AmpcError(f"--hidden must be comma-separated integers, got {hidden!r}") from None
+    policy = train_sequence_policy(data, out, SequencePolicyConfig(hidden=widths, epochs=epochs, seed=seed),
+                                   progress=not quiet)
+    console.print(f"wrote the sequence policy {out} ({policy.spec.nx}-{'-'.join(map(str, widths))}-"
+                  f"{policy.spec.output_width}, horizon {policy.spec.sequence_horizon})")
+
+
+@app.command()
+def safety(
+    policy: Path = typer.Option(..., "--policy", help="A sequence policy folder (`ampc train-sequence`)."),
+    out: Path = typer.Option(..., "--out", help="Folder for metrics.json (refused if it holds one)."),
+    episodes_inside: int = typer.Option(_eval_default("episodes_inside"), "--episodes-inside", min=1, help="Closed-loop episodes from inside the box (the evaluator's starts)."),
+    steps: int = typer.Option(_eval_default("steps"), "--steps", min=1, help="Steps per episode."),
+    seed: int = typer.Option(_eval_default("seed"), "--seed", help="Seed of the evaluator's initial states."),
+    monitor: bool = typer.Option(False, "--monitor", help="Also run the network under the MPC-fallback monitor (MPC solves online)."),
+    workers: Optional[int] = WORKERS,
+) -> None:
+    """Closed loop of the safety-augmented sequence policy (ampc.safety.sequence) beside the network and the MPC."""
+    from ampc.evaluate import EvaluationConfig
+    from ampc.evaluate.sequence_safety import evaluate_sequence_safety
+    from ampc.plants import load_plant
+    from ampc.policy import load_policy
+    from ampc.teacher import MPCConfig, MPCTeacher
+
+    if (out / "metrics.json").exists():
+        raise AmpcError(f"{out / 'metrics.json'} exists: choose another --out")
+    pol = load_policy(policy)
+    plant = load_plant(pol.spec.plant_ref or pol.spec.plant)
+    cfg = EvaluationConfig(episodes_inside=episodes_inside, episodes_outside=0, steps=steps, seed=seed, workers=workers)
+    metrics = evaluate_sequence_safety(pol, MPCTeacher.shared(plant, MPCConfig()), cfg, monitor=monitor)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    table = Table(title=f"safety-augmented sequence policy {policy} ({steps} steps, inside starts)", title_justify="left")
+    for col in ("controller", "success", "success (holdable)", "episodes leaving 1.05 B", "accepted", "fallback"):
+        table.add_column(col, justify="right")
+    fmt = lambda v: "-" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)  # noqa: E731
+    for name, m in metrics["inside"].items():
+        if isinstance(m, dict):
+            table.add_row(name, fmt(m["success_rate"]), fmt(m["success_rate_holdable"]), fmt(m["violation_episodes"]),
+                          fmt(m.get("accepted_rate")), fmt(m.get("fallback_rate")))
+    console.print(table)
+    console.print(f"metrics: {out / 'metrics.json'}")
+
+
 @app.command()
 def validate(
     policy: str = typer.Option(..., "--policy", help="A run directory or policy folder, or `mpc` to validate the teacher itself."),

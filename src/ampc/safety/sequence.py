@@ -405,23 +405,48 @@ def safe_rollout(policy: SafeSequencePolicy, initial_states: np.ndarray, steps: 
 
 
 # ---------------------------------------------------------------------- training
+@dataclass(frozen=True, kw_only=True)
+class SequencePolicyConfig:
+    """The sequence network and its BC training (:func:`train_sequence_policy`).
+
+    :param hidden: hidden-layer widths (the output layer is ``N * nu`` wide).
+    :param activation: hidden-layer activation.
+    :param epochs: training epochs (the other settings: :class:`ampc.learn.TrainConfig`'s defaults).
+    :param validation_fraction: share of the episodes held out for validation (the last ones).
+    :param seed: seed of the initial weights and of the shuffling.
+    """
+
+    hidden: tuple[int, ...] = (128, 128)
+    activation: str = "relu"
+    epochs: int = 30
+    validation_fraction: float = 0.2
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        if not self.hidden or min(self.hidden) < 1:
+            raise AmpcError("the sequence network needs at least one hidden layer, each of width >= 1")
+        if self.epochs < 1:
+            raise AmpcError(f"epochs must be at least 1, got {self.epochs}")
+        if not 0 <= self.validation_fraction < 1:
+            raise AmpcError(f"validation_fraction must be in [0, 1), got {self.validation_fraction}")
+
+
 def train_sequence_policy(
-    dataset: str | Path, out: str | Path | None = None, *, hidden: tuple[int, ...] = (128, 128),
-    activation: str = "relu", train: object | None = None, validation_fraction: float = 0.2, seed: int = 0,
+    dataset: str | Path, out: str | Path | None = None, config: SequencePolicyConfig | None = None, *,
     plant_ref: str | None = None, progress: bool = False,
 ) -> Policy:
-    """Train a sequence policy (``N * nu`` outputs) on a data set of sequences by BC.
+    """Train a sequence policy (``N * nu`` outputs) by BC on a data set of sequences.
 
     :param dataset: a data set of ``ampc collect --sequence``.
     :param out: save the policy to this folder (refused if it exists).
-    :param hidden: hidden-layer widths.
-    :param train: an :class:`ampc.learn.TrainConfig` (default: its defaults with ``seed``).
-    :param validation_fraction: share of the episodes held out (the last ones).
-    :param plant_ref: the plant's import path, recorded in the policy's spec.
+    :param config: the network and its training.
+    :param plant_ref: the plant's import path (default: the one the data set records).
     """
     import dataclasses
 
     import pyarrow as pa
+    import torch
 
     from ampc.data import Dataset
     from ampc.data.dataset import table_sequences
@@ -430,9 +455,10 @@ def train_sequence_policy(
     from ampc.plants import load_plant
     from ampc.policy import Policy, PolicySpec, save_policy
 
-    ds = Dataset.open(dataset)
+    cfg = config or SequencePolicyConfig()
     if out is not None and Path(out).exists():
         raise AmpcError(f"{out} exists: choose another folder for the sequence policy")
+    ds = Dataset.open(dataset)
     table = ds.table()
     ok = np.asarray(table.column("solver_status").to_numpy(zero_copy_only=False) == "ok")
     table = table.filter(pa.array(ok))
@@ -442,31 +468,29 @@ def train_sequence_policy(
     x, seq = x[finite], seq[finite]
     ep = table.column("episode").to_numpy()[finite]
     episodes = np.unique(ep)
-    held = set(episodes[len(episodes) - int(round(len(episodes) * validation_fraction)):].tolist())
-    val = np.isin(ep, list(held)) if held else np.zeros(len(x), bool)
+    held = episodes[len(episodes) - int(round(len(episodes) * cfg.validation_fraction)):]
+    val = np.isin(ep, held) if len(held) else np.zeros(len(x), bool)
     ref = plant_ref or ds.manifest["config"].get("plant")
-    plant = load_plant(ref) if isinstance(ref, str) else None
-    if plant is None:
+    if not isinstance(ref, str):
         raise AmpcError(f"{dataset} does not name its plant: pass plant_ref")
-    base = Policy.from_plant(plant, hidden=hidden, activation=activation, seed=seed, plant_ref=ref)
+    plant = load_plant(ref)
+    base = Policy.from_plant(plant, hidden=cfg.hidden, activation=cfg.activation, seed=cfg.seed, plant_ref=ref)
     spec = PolicySpec(**{**{f.name: getattr(base.spec, f.name) for f in dataclasses.fields(PolicySpec)},
                          "sequence_horizon": seq.shape[1]})
-    import torch
-
     with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
+        torch.manual_seed(cfg.seed)
         policy = Policy(spec)
-    cfg = train if isinstance(train, TrainConfig) else TrainConfig(seed=seed)
-    n_seq = seq.reshape(len(seq), -1)
-    result = fit(policy, x[~val], n_seq[~val], cfg, progress=progress,
-                 validation=(x[val], n_seq[val]) if val.any() else None)
+    flat = seq.reshape(len(seq), -1)
+    result = fit(policy, x[~val], flat[~val], TrainConfig(epochs=cfg.epochs, seed=cfg.seed), progress=progress,
+                 validation=(x[val], flat[val]) if val.any() else None)
     if out is not None:
         save_policy(policy, out, extra={"training_data": {"path": str(ds.path), "content_hash": ds.content_hash},
                                         "training": {"train_loss": result.train_loss, "val_loss": result.val_loss,
-                                                     "seconds": result.seconds, "rows": int(len(x))}})
+                                                     "seconds": result.seconds, "rows": int(len(x)),
+                                                     "config": dataclasses.asdict(cfg)}})
     return policy
 
 
 __all__ = ["CHECKS", "SafeSequencePolicy", "SequenceCheck", "SequenceDecision", "SequenceRollout",
-           "SequenceSafetyConfig", "TerminalSet", "admissible_level", "check_sequences", "invariant", "predict",
+           "SequencePolicyConfig", "SequenceSafetyConfig", "TerminalSet", "admissible_level", "check_sequences", "invariant", "predict",
            "safe_rollout", "scaled_box", "shifted", "teacher_terminal_set", "terminal_set", "train_sequence_policy"]
