@@ -97,9 +97,12 @@ def main(argv: list[str] | None = None) -> int:
     p = parser(__doc__, "a few episodes and a small network (a smoke run)")
     p.add_argument("--episodes", type=int, default=60, help="MPC episodes of training data (default 60)")
     p.add_argument("--steps", type=int, default=100, help="steps per training episode (default 100)")
+    p.add_argument("--random-states", type=int, default=0,
+                   help="also label this many states drawn uniformly in the box (default 0)")
     p.add_argument("--hidden", type=int, default=128, help="width of the two hidden layers (default 128)")
     p.add_argument("--epochs", type=int, default=30, help="training epochs (default 30)")
     p.add_argument("--eval-episodes", type=int, default=100, help="inside starts of the closed loop (default 100)")
+    p.add_argument("--horizon", type=int, default=20, help="the MPC's horizon N, the network's sequence length (default 20)")
     p.add_argument("--eval-steps", type=int, default=250, help="steps per closed-loop episode (default 250)")
     args = p.parse_args(argv)
     if args.quick:
@@ -114,22 +117,28 @@ def main(argv: list[str] | None = None) -> int:
                                       train_sequence_policy)
     from ampc.teacher import MPCConfig, MPCTeacher
 
-    run = Run("safety_sequence-quick" if args.quick else "safety_sequence", args.results_dir)
+    name = "safety_sequence" + ("" if args.horizon == 20 else f"-N{args.horizon}") + (
+        f"-random{args.random_states}" if args.random_states else "")
+    run = Run(name + "-quick" if args.quick else name, args.results_dir)
     plant = load_plant("bicycle")
-    teacher = MPCTeacher.shared(plant, MPCConfig(sequence=True))
+    teacher = MPCTeacher.shared(plant, MPCConfig(sequence=True, horizon=args.horizon))
     results: dict = {"sizes": vars(args).copy()}
     results["sizes"].pop("results_dir")
     with tempfile.TemporaryDirectory(prefix="ampc-safety-seq-") as tmp:
         tmp = Path(tmp)
         t0 = time.perf_counter()
-        ds = Dataset.create(tmp / "data", plant, config={"job": "collect", "plant": "bicycle"}, sequence=20)
+        ds = Dataset.create(tmp / "data", plant, config={"job": "collect", "plant": "bicycle"},
+                            sequence=args.horizon)
         jobs.collect(teacher, ds, episodes=args.episodes, steps=args.steps, region="inside", seed=0)
+        if args.random_states:
+            x = np.random.default_rng(7).uniform(plant.state_low, plant.state_high, (args.random_states, plant.nx))
+            jobs.label_into(teacher, ds, x, source="label", seed=7, key_prefix="random")
         results["data"] = {"rows": ds.rows, "seconds": time.perf_counter() - t0}
         t0 = time.perf_counter()
         policy = train_sequence_policy(tmp / "data", tmp / "policy",
                                        SequencePolicyConfig(hidden=(args.hidden, args.hidden), epochs=args.epochs))
         results["training"] = {"seconds": time.perf_counter() - t0,
-                               "network": f"4-{args.hidden}-{args.hidden}-40", "epochs": args.epochs}
+                               "network": f"4-{args.hidden}-{args.hidden}-{2 * args.horizon}", "epochs": args.epochs}
         print(f"data {results['data']}, training {results['training']}", flush=True)
         cfg = EvaluationConfig(episodes_inside=args.eval_episodes, episodes_outside=0, steps=args.eval_steps,
                                workers=1)
@@ -208,7 +217,10 @@ def _show(results: dict) -> None:
     s = cl.get("safe", {})
     con.print(f"safe policy: first candidate accepted in {s.get('first_accepted_episodes')} episodes, "
               f"{s.get('violation_episodes_first_accepted')} of them left 1.05 B; unverified steps "
-              f"{s.get('unverified_rate')}; fallback share in first-accepted episodes {s.get('fallback_rate_first_accepted')}")
+              f"{s.get('unverified_rate')}; fallback share in first-accepted episodes {s.get('fallback_rate_first_accepted')}; "
+              f"success there {s.get('success_rate_first_accepted')} (MPC {s.get('mpc_success_rate_first_accepted')}), "
+              f"on their holdable ones {s.get('success_rate_first_accepted_holdable')} "
+              f"(MPC {s.get('mpc_success_rate_first_accepted_holdable')})")
     c = results["c"]
     if "step_us" in c:
         con.print(table(f"C per call ({c['compiler']}, {c['flags']}, {c['calls']} closed-loop states)",

@@ -54,6 +54,10 @@ def _controller(plant, teacher: Teacher, states: np.ndarray, controls: np.ndarra
     }
 
 
+def _rate(ok: np.ndarray, mask: np.ndarray) -> float | None:
+    return float(np.mean(ok[mask])) if mask.any() else None
+
+
 def evaluate_sequence_safety(
     policy: Policy, teacher: Teacher, config: EvaluationConfig | None = None, *,
     safety: SequenceSafetyConfig | None = None, regions: tuple[str, ...] = ("inside",), monitor: bool = False,
@@ -114,6 +118,12 @@ def evaluate_sequence_safety(
                 "first_accepted_episodes": int(first.sum()),
                 "violation_episodes_first_accepted": int(out[first].any(axis=1).sum()),
                 "fallback_rate_first_accepted": float(safe.fallback[first].mean()) if first.any() else None,
+                "success_rate_first_accepted": _rate(episode_success(plant, safe.states, target), first),
+                "mpc_success_rate_first_accepted": _rate(episode_success(plant, ref.states, target), first),
+                "success_rate_first_accepted_holdable": (None if holdable is None else _rate(
+                    episode_success(plant, safe.states, target), first & holdable)),
+                "mpc_success_rate_first_accepted_holdable": (None if holdable is None else _rate(
+                    episode_success(plant, ref.states, target), first & holdable)),
                 "counters": safe_policy.counters,
             })
             if holdable is not None:
