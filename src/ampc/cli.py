@@ -454,7 +454,8 @@ def safety(
     pol = load_policy(policy)
     plant = load_plant(pol.spec.plant_ref or pol.spec.plant)
     cfg = EvaluationConfig(episodes_inside=episodes_inside, episodes_outside=0, steps=steps, seed=seed, workers=workers)
-    metrics = evaluate_sequence_safety(pol, MPCTeacher.shared(plant, MPCConfig()), cfg, monitor=monitor)
+    mpc = MPCConfig(horizon=pol.spec.sequence_horizon or _mpc_default("horizon"))  # the MPC the network imitates
+    metrics = evaluate_sequence_safety(pol, MPCTeacher.shared(plant, mpc), cfg, monitor=monitor)
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     table = Table(title=f"safety-augmented sequence policy {policy} ({steps} steps, inside starts)", title_justify="left")
