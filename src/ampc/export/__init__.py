@@ -80,6 +80,9 @@ def export_policy(policy_dir: str | Path, out_dir: str | Path, *, format: str, p
         raise AmpcError(f"the ONNX export is float32 only: use --format c for precision {precision}")
     source = resolve_policy_dir(policy_dir)
     policy = load_policy(source)  # checks the weights against the sidecar
+    if getattr(policy.spec, "sequence_horizon", None) is not None:
+        raise AmpcError(f"{source} is a sequence policy (it predicts u_0..u_N-1): export it with its safety check, "
+                        "ampc.export.safety_c, not as a plain state -> control policy")
     out = Path(out_dir)
     if out.resolve() == source.resolve():
         raise AmpcError(f"--out {out} is the policy folder itself: choose another folder")
