@@ -374,6 +374,8 @@ def evaluate(
     steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Steps per evaluation episode."),
     seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the evaluation's initial states."),
     fallback: bool = typer.Option(False, "--fallback", help="Also run the policy with the MPC as fallback (ampc.safety); its numbers go under policy_with_fallback."),
+    precision: str = typer.Option("float32", "--precision", help="float32 (the network as trained), or int16 / int8: the policy quantized as `ampc export --precision` does, run through the NumPy reference of the exported C (give each precision its own --out)."),
+    calibration: Optional[Path] = typer.Option(None, "--calibration", help="With --precision int16/int8: a data set (from `ampc collect`) whose states calibrate the quantized activations, as for `ampc export` (default: the export's, 1.5x the box)."),
     force: bool = FORCE,
     workers: Optional[int] = WORKERS, backend: str = BACKEND, address: Optional[str] = ADDRESS,
 ) -> None:
@@ -385,8 +387,9 @@ def evaluate(
                                        steps=steps, seed=seed).items() if v is not None}
     metrics = evaluate_run(policy, out, config=config, evaluation=overrides, workers=workers, backend=backend,
                            address=address, safety=SafetyConfig() if fallback else None, teacher=teacher,
-                           force=force)
-    console.print(_summary_table(metrics, f"evaluation of {policy}"))
+                           force=force, precision=precision, calibration=calibration)
+    at = "" if precision == "float32" else f" at {precision} (NumPy reference of the C)"
+    console.print(_summary_table(metrics, f"evaluation of {policy}{at}"))
     for region, fb in metrics.get("policy_with_fallback", {}).items():
         console.print(f"{region}, with MPC fallback: success {fb['success_rate']:.4g}, fallback rate "
                       f"{fb['fallback_rate']:.4g} of steps, {fb['episodes_with_fallback']} of {fb['episodes']} episodes")

@@ -164,17 +164,27 @@ def load_run_policy(policy_path: str | Path, config: str | Path | None = None, e
 
 def evaluate_run(policy_path: str | Path, out: str | Path, *, config: str | Path | None = None,
                  evaluation: dict | None = None, workers: int | None = None, backend: str = "local",
-                 address: str | None = None, safety=None, teacher: str | None = None, force: bool = False) -> dict:
+                 address: str | None = None, safety=None, teacher: str | None = None, force: bool = False,
+                 precision: str = "float32", calibration: str | Path | None = None) -> dict:
     """Evaluate a saved policy (a run directory or a policy folder) into ``out``.
 
     ``safety`` (a :class:`ampc.safety.SafetyConfig`) also evaluates it with the MPC as fallback.
-    ``out`` is refused if it holds another run or evaluation (unless ``force``).
+    ``out`` is refused if it holds another run or evaluation (unless ``force``), and so is an
+    evaluation of the same policy at another ``precision``: each precision needs its own ``out``.
+
+    :param precision: ``"float32"`` (the network as trained), or ``"int16"`` / ``"int8"``: the
+        policy quantized as ``ampc export --precision`` quantizes it, evaluated through the NumPy
+        reference of the integer arithmetic (bit for bit the exported C); see
+        :func:`precision_policy`. ``metrics.json`` then records it under ``policy_precision``.
+    :param calibration: a data set folder whose states calibrate the quantization (as
+        ``ampc export --calibration``); ``None``: the export's default calibration.
     """
     from ampc.experiment import evaluate_policy, write_run_report
     from ampc.parallel import make_executor
     from ampc.policy import sha256_file
     from ampc.policy.io import WEIGHTS_FILE
 
+    _check_precision(precision, calibration)
     out = Path(out)
     prepare_run(out, "", force=force, what="evaluation", config_name="evaluation.toml", check_only=True,
                 same=lambda path: True)
@@ -183,13 +193,76 @@ def evaluate_run(policy_path: str | Path, out: str | Path, *, config: str | Path
         raise AmpcError(f"--out {out} is the policy's own folder: choose another folder for the evaluation")
     record = (cfg.to_toml() + f"\n# policy = {Path(policy_dir).resolve()} "
               f"sha256 {sha256_file(Path(policy_dir) / WEIGHTS_FILE)}\n# fallback = {safety is not None}\n")
+    controller, described = policy, None
+    if precision != "float32":  # a float32 evaluation's record stays as it was (its folder resumes)
+        controller = precision_policy(policy, precision, calibration_states_of(calibration))
+        described = _precision_record(controller, calibration)
+        # a TOML table, not a comment: a refusal of another precision's folder names it
+        record += (f"\n[evaluated_policy]\nprecision = {json.dumps(precision)}\n"
+                   f"calibration = {json.dumps(json.dumps(described['calibration'], sort_keys=True))}\n")
     prepare_run(out, record, force=force, what="evaluation", config_name="evaluation.toml")
+    title = f"{cfg.name} (evaluation{'' if described is None else ', ' + precision})"
     with make_executor(workers, backend, address) as executor:
-        metrics = evaluate_policy(policy, built, cfg, out, executor=executor, title=f"{cfg.name} (evaluation)",
-                                  safety=safety)
+        metrics = evaluate_policy(controller, built, cfg, out, executor=executor, title=title, safety=safety)
+    if described is not None:
+        metrics["policy_precision"] = described
+        atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
     atomic_write_text(out / "config.toml", cfg.to_toml())
     write_run_report(out, cfg, metrics)
     return metrics
+
+
+def _check_precision(precision: str, calibration: str | Path | None) -> None:
+    """Refuse an unknown precision, or a calibration where nothing is quantized, before any work."""
+    from ampc.export.quantized import PRECISIONS
+
+    if precision not in PRECISIONS:
+        raise AmpcError(f"unknown precision {precision!r}: use one of {', '.join(PRECISIONS)}")
+    if calibration is not None and precision == "float32":
+        raise AmpcError("--calibration calibrates a quantized policy: pass --precision int16 or int8, "
+                        "or drop --calibration")
+
+
+def calibration_states_of(calibration: str | Path | None):
+    """The states ``(n, nx)`` of the data set folder ``calibration`` (every row, failed solves
+    too: a calibration needs the states, not the labels), or ``None`` for the default calibration.
+
+    :raises DataError: when the folder is not a data set.
+    """
+    if calibration is None:
+        return None
+    from ampc.data import Dataset
+
+    states, _ = Dataset.open(calibration).arrays(successful_only=False)
+    return states
+
+
+def precision_policy(policy, precision: str, calibration=None):
+    """The controller of ``policy`` at ``precision``, as the C export computes it.
+
+    :param policy: an :class:`ampc.policy.Policy`.
+    :param precision: ``"float32"`` (``policy`` itself) or ``"int16"`` / ``"int8"``: the
+        :class:`ampc.export.quantized.QuantizedPolicy` of :func:`ampc.export.quantized.quantize`,
+        whose ``act`` is the NumPy reference of the exported C's integer arithmetic.
+    :param calibration: calibration states ``(n, nx)``, or ``None`` for the export's default.
+    :raises AmpcError: on an unknown precision, or a network the integer export refuses.
+    """
+    from ampc.export.quantized import quantize
+
+    _check_precision(precision, None)
+    if precision == "float32":
+        return policy
+    return quantize(policy, precision, calibration)
+
+
+def _precision_record(quantized, calibration: str | Path | None) -> dict:
+    """What ``metrics.json`` says of the quantized policy it evaluated."""
+    described = dict(quantized.calibration)
+    if calibration is not None:
+        described["data_set"] = str(Path(calibration).resolve())
+    return {"precision": quantized.precision, "calibration": described,
+            "activation_ranges": list(quantized.activation_ranges),
+            "controller": "ampc.export.quantized.QuantizedPolicy.act (NumPy reference, bit for bit the exported C)"}
 
 
 # ---------------------------------------------------------------------- validation of a run
@@ -271,5 +344,5 @@ def validate_run(
                             config_toml_text=cfg.to_toml(), title=f"ampc: statistical validation of {what}")
 
 
-__all__ = ["WALL_TIME", "add_wall_time", "evaluate_run", "load_run_policy", "prepare_run", "validate_run",
-           "wall_time"]
+__all__ = ["WALL_TIME", "add_wall_time", "calibration_states_of", "evaluate_run", "load_run_policy",
+           "precision_policy", "prepare_run", "validate_run", "wall_time"]
