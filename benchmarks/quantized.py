@@ -47,6 +47,7 @@ import json  # noqa: E402
 import re  # noqa: E402
 import shutil  # noqa: E402
 import tempfile  # noqa: E402
+import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -236,19 +237,24 @@ def main(argv: list[str] | None = None) -> int:
         steps = args.steps if args.steps is not None else cfg.evaluation.steps
         regions = evaluation_states(plant, cfg.with_updates(evaluation={
             "episodes_inside": starts, "episodes_outside": starts, "seed": args.seed}).evaluation)
+        seconds, t0 = {}, time.perf_counter()
         open_loop = {name: _open_loop(act, float_act, policy.spec, n_states, seed=1) for name, act in controllers.items()}
+        seconds["control_error"], t0 = time.perf_counter() - t0, time.perf_counter()
         print("control error: done", flush=True)
         paired = _paired(_closed_loops(controllers, plant, regions, steps), float_act, plant)
+        seconds["paired_closed_loops"], t0 = time.perf_counter() - t0, time.perf_counter()
         print("paired closed loops: done", flush=True)
         evaluator = _evaluator(controllers, teacher, cfg, mpc_episodes, args.workers) if mpc_episodes else None
+        seconds["evaluator"], t0 = time.perf_counter() - t0, time.perf_counter()
         counts = _qemu_counts(Path(policy_dir), calibration) if args.qemu and shutil.which("qemu-system-arm") \
             else _embedded_counts(args.embedded)
+        seconds["instructions"] = time.perf_counter() - t0
     quantized = precision_policy(policy, "int8", calibration)
     results = {
         "run": str(source), "network": "-".join(map(str, (policy.spec.nx, *policy.spec.hidden, policy.spec.nu))),
         "calibration": dict(quantized.calibration), "steps": steps, "starts_per_region": starts,
         "seed": args.seed, "open_loop": open_loop, "paired": paired, "evaluator": evaluator,
-        "instructions": counts, "clock_hz_for_bound": CLOCK_HZ,
+        "instructions": counts, "clock_hz_for_bound": CLOCK_HZ, "seconds": seconds,
         "goal": {"int8_success_within_points": 1.0, "int16_success_within_points": 0.2},
     }
     if counts is not None:
