@@ -185,6 +185,7 @@ def evaluate_run(policy_path: str | Path, out: str | Path, *, config: str | Path
     from ampc.policy.io import WEIGHTS_FILE
 
     _check_precision(precision, calibration)
+    calibration_states = calibration_states_of(calibration)  # a folder that is no data set: refused at once
     out = Path(out)
     prepare_run(out, "", force=force, what="evaluation", config_name="evaluation.toml", check_only=True,
                 same=lambda path: True)
@@ -195,7 +196,7 @@ def evaluate_run(policy_path: str | Path, out: str | Path, *, config: str | Path
               f"sha256 {sha256_file(Path(policy_dir) / WEIGHTS_FILE)}\n# fallback = {safety is not None}\n")
     controller, described = policy, None
     if precision != "float32":  # a float32 evaluation's record stays as it was (its folder resumes)
-        controller = precision_policy(policy, precision, calibration_states_of(calibration))
+        controller = precision_policy(policy, precision, calibration_states)
         described = _precision_record(controller, calibration)
         # a TOML table, not a comment: a refusal of another precision's folder names it
         record += (f"\n[evaluated_policy]\nprecision = {json.dumps(precision)}\n"
@@ -208,7 +209,11 @@ def evaluate_run(policy_path: str | Path, out: str | Path, *, config: str | Path
         metrics["policy_precision"] = described
         atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
     atomic_write_text(out / "config.toml", cfg.to_toml())
-    write_run_report(out, cfg, metrics)
+    extra = None if described is None else [(
+        "The evaluated policy: the network quantized as the C export computes it",
+        ["precision", "controller", "calibration"],
+        [[precision, described["controller"], described["calibration"].get("source", "")]])]
+    write_run_report(out, cfg, metrics, extra_tables=extra)
     return metrics
 
 

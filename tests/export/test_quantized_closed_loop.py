@@ -131,7 +131,8 @@ def test_cli_precision_writes_its_own_evaluation(tmp_path, saved, ampc_cli):
     assert "int8" in out
     m8 = json.loads((tmp_path / "ev8" / "metrics.json").read_text())
     assert m8["policy_precision"]["precision"] == "int8"
-    assert (tmp_path / "ev8" / "report.html").is_file()
+    assert "quantized as the C export computes it" in (tmp_path / "ev8" / "report.html").read_text()
+    assert "quantized as the C export" not in (tmp_path / "ev" / "report.html").read_text()
     assert (tmp_path / "ev" / "metrics.json").read_bytes() == float_metrics
     # the float evaluation back into the int8 folder: refused as well
     rc, _, err = ampc_cli("evaluate", "--policy", folder, "--out", "ev8", *SIZES)
