@@ -48,6 +48,14 @@ class Labels:
     Fields after these are optional per-row arrays (first axis ``n``) that a teacher may or may
     not provide; ``None`` means "not computed".  :meth:`concatenate` keeps such a field only
     where every part has it, :meth:`take` indexes it like the others.
+
+    :ivar jacobian_state: ``(n, nu, nx)`` the sensitivity ``du0*/dx0`` of each label at its
+        solution (:mod:`ampc.teacher.sensitivity`; ``nan`` where the solve failed or the active
+        set is degenerate).
+    :ivar jacobian_param: ``(n, nu, np)`` ``du0*/dp`` with respect to the OCP's parameters
+        (``np`` may be 0).
+    :ivar sensitivity_degenerate: ``(n,)`` whether the label's active set is degenerate (a
+        multiplier or a constraint at zero within tolerance): then it has no sensitivity.
     """
 
     controls: np.ndarray
@@ -57,6 +65,9 @@ class Labels:
     solve_time_s: np.ndarray
     cost: np.ndarray
     solver: np.ndarray
+    jacobian_state: np.ndarray | None = None
+    jacobian_param: np.ndarray | None = None
+    sensitivity_degenerate: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.controls)

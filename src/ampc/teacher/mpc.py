@@ -320,6 +320,13 @@ class Solution:
     stage: str = "full"
 
 
+def _with_sensitivities_key(key: str) -> str:
+    """The fingerprint of a teacher of fingerprint ``key`` that also labels with sensitivities."""
+    import hashlib
+
+    return hashlib.sha256(f"{key}|sensitivities".encode()).hexdigest()
+
+
 def lqr(plant: Plant, q: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Discrete LQR of the linearisation at the origin: gain K (u = -K x) and Riccati matrix P."""
     a, b = plant.linearise()
@@ -354,11 +361,17 @@ class MPCTeacher(SharedTeacher):
     :param problem: the OCP (:class:`ampc.ocp.OCP`), or a plant for SPEC section 2's OCP of it
         (built by :meth:`MPCConfig.default_ocp`).
     :param config: how it is solved; defaults per SPEC section 2.
+    :param sensitivities: also compute each label's sensitivities ``du0*/dx0`` and ``du0*/dp``
+        (:mod:`ampc.teacher.sensitivity`; the fields ``jacobian_state``, ``jacobian_param`` and
+        ``sensitivity_degenerate`` of :class:`Labels`); off by default (they cost more than most
+        labels' solves).
     """
 
-    def __init__(self, problem: OCP | Plant, config: MPCConfig | None = None) -> None:
+    def __init__(self, problem: OCP | Plant, config: MPCConfig | None = None, *, sensitivities: bool = False) -> None:
         self.config = config = config or MPCConfig()
-        self._recipe = ((problem, config), {})
+        self.sensitivities = bool(sensitivities)
+        self._recipe = ((problem, config), {"sensitivities": True} if sensitivities else {})
+        self._sensitivity = None
         if isinstance(problem, OCP):
             ocp = problem
             config.check_ocp(ocp)
@@ -390,18 +403,43 @@ class MPCTeacher(SharedTeacher):
 
     def fingerprint(self) -> str:
         """Digest of the OCP and the solver settings: equal fingerprints, equal label maps."""
-        return self._key(self.ocp, self.config)
+        key = self._key(self.ocp, self.config)
+        return _with_sensitivities_key(key) if self.sensitivities else key
+
+    def with_sensitivities(self) -> "MPCTeacher":
+        """This teacher, labelling with sensitivities (it shares this one's solvers)."""
+        if self.sensitivities:
+            return self
+        other = object.__new__(type(self))  # not copy.copy: a SharedTeacher pickles as its cached instance
+        other.__dict__.update(self.__dict__)
+        other.sensitivities = True
+        other._recipe = (self._recipe[0], {**self._recipe[1], "sensitivities": True})
+        return other
+
+    def sensitivity(self, x0: Sequence[float], solution: Solution, params: Sequence[float] | None = None):
+        """The :class:`ampc.teacher.sensitivity.Sensitivity` of ``solution`` (a solve from ``x0``)."""
+        from ampc.teacher.sensitivity import KKTSensitivity
+
+        if self._sensitivity is None:
+            prob = self.problem
+            self._sensitivity = KKTSensitivity(prob.full, prob.nx, prob.n_params, prob.u_index[0])
+        x0 = np.asarray(x0, dtype=float).reshape(self.plant.nx)
+        par = self._params(params, 1)[0]
+        return self._sensitivity(self._full_vector(solution.states, solution.controls, par), x0, par)
 
     @classmethod
-    def shared(cls, problem: OCP | Plant, config: MPCConfig | None = None) -> "MPCTeacher":
+    def shared(cls, problem: OCP | Plant, config: MPCConfig | None = None, *,
+               sensitivities: bool = False) -> "MPCTeacher":
         """This process's teacher of ``(problem, config)``: built on first use, then reused."""
         from ampc.teacher.base import _TEACHERS
 
         config = config or MPCConfig()
         ocp = problem if isinstance(problem, OCP) else config.default_ocp(problem)
         key = cls._key(ocp, config)
+        if sensitivities:
+            key = _with_sensitivities_key(key)
         if key not in _TEACHERS:
-            _TEACHERS[key] = cls(problem, config)
+            _TEACHERS[key] = cls(problem, config, sensitivities=sensitivities)
         return _TEACHERS[key]
 
     def describe(self) -> dict:
@@ -875,6 +913,7 @@ class MPCTeacher(SharedTeacher):
                                f"got {states.shape}")
         par = self._params(params, len(states))
         sols = [self.solve(x, p) for x, p in zip(states, par)]
+        extra = self._sensitivity_fields(states, par, sols) if self.sensitivities else {}
         return Labels(
             controls=np.array([s.control for s in sols]).reshape(len(sols), self.plant.nu),
             success=np.array([s.success for s in sols], dtype=bool),
@@ -883,7 +922,19 @@ class MPCTeacher(SharedTeacher):
             solve_time_s=np.array([s.solve_time_s for s in sols], dtype=float),
             cost=np.array([s.cost for s in sols], dtype=float),
             solver=np.array([s.solver for s in sols], dtype=object),
+            **extra,
         )
+
+    def _sensitivity_fields(self, states: np.ndarray, par: np.ndarray, sols: list[Solution]) -> dict:
+        """The sensitivity fields of :class:`Labels` for these solutions (``nan`` where failed)."""
+        n, nu, nx, m = len(sols), self.plant.nu, self.plant.nx, self.ocp.n_params
+        jx, jp = np.full((n, nu, nx), np.nan), np.full((n, nu, m), np.nan)
+        degenerate = np.zeros(n, dtype=bool)
+        for i, (x, p, sol) in enumerate(zip(states, par, sols)):
+            if sol.success:
+                s = self.sensitivity(x, sol, p)
+                jx[i], jp[i], degenerate[i] = s.jacobian_state, s.jacobian_param, s.degenerate
+        return {"jacobian_state": jx, "jacobian_param": jp, "sensitivity_degenerate": degenerate}
 
     def act(self, states: np.ndarray) -> np.ndarray:
         """The controller interface of :mod:`ampc.sim`: controls for a batch of states."""
