@@ -37,6 +37,7 @@ def _mpc_default(name: str):
 
 
 PLANT = typer.Option(None, "--plant", help="Built-in plant name (see `ampc plants`) or an import path module:factory (default: bicycle).")
+SENSITIVITIES = typer.Option(False, "--sensitivities", help="Also write each label's sensitivity du0*/dx0 (exact, from the KKT system at the solution) as columns d<u>_d<x>, and sensitivity_degenerate (then they are nan); ampc's MPC teacher only.")
 TEACHER = typer.Option(None, "--teacher", help="An import path module:function returning an ampc Teacher (your MPC: ampc.teacher.MPCTeacher on an OCP, from_do_mpc(...), CallableTeacher); it names its plant, so --plant and the MPC options do not apply.")
 SOLVER = typer.Option(_mpc_default("solver"), "--solver", help="NLP solver of the MPC: fatrop (fast), ipopt (reference) or sqpmethod.")
 HORIZON = typer.Option(_mpc_default("horizon"), "--horizon", min=1, help="MPC prediction horizon N (control intervals).")
@@ -133,6 +134,7 @@ def collect(
     solver: str = SOLVER, horizon: int = HORIZON, max_iter: int = MAX_ITER, guesses: str = GUESSES,
     jit: Optional[bool] = JIT, fallback: str = FALLBACK, workers: Optional[int] = WORKERS, backend: str = BACKEND,
     address: Optional[str] = ADDRESS, allow_failures: bool = ALLOW_FAILURES, quiet: bool = QUIET,
+    sensitivities: bool = SENSITIVITIES,
 ) -> None:
     """Run the MPC in closed loop and write every visited state with its label to a data set."""
     from ampc import jobs
@@ -143,13 +145,16 @@ def collect(
         raise AmpcError(f"unknown region {region!r}: use inside or outside")
     mpc = _mpc_config(solver, horizon, max_iter, guesses, jit, fallback)
     t, ref = _teacher(teacher, plant, mpc, quiet=quiet)
+    t = _with_sensitivities(t) if sensitivities else t
     config = {"job": "collect", "plant": ref, "episodes": episodes, "steps": steps, "region": region,
               "seed": seed, "chunk_episodes": chunk_episodes, "teacher": t.describe()}
     if teacher:
         config["teacher_ref"] = teacher
     else:
         config["mpc"] = _plain_mpc(mpc)
-    ds = Dataset.create(out, t.plant, config=config)
+    if sensitivities:
+        config["sensitivities"] = True
+    ds = Dataset.create(out, t.plant, config=config, sensitivities=sensitivities)
     for key in getattr(ds, "dropped", None) or ():
         err_console.print(f"chunk {key} failed its check and is collected again")
     executor = make_executor(workers, backend, address)
@@ -172,6 +177,16 @@ def collect(
         _failures_exit(counts["failed"], counts["rows"], dict(zip(vals, cnt.tolist())), allow_failures, str(out))
 
 
+def _with_sensitivities(teacher):
+    """``teacher`` labelling with sensitivities (ampc's MPC teacher only), else one line."""
+    from ampc.teacher import MPCTeacher
+
+    if not isinstance(teacher, MPCTeacher):
+        raise AmpcError("--sensitivities needs ampc's MPC teacher (the default, or --teacher returning an "
+                        f"ampc.teacher.MPCTeacher); this teacher is a {type(teacher).__name__}")
+    return teacher.with_sensitivities()
+
+
 def _plain_mpc(mpc) -> dict:
     import dataclasses
 
@@ -186,6 +201,8 @@ def label(
     solver: str = SOLVER, horizon: int = HORIZON, max_iter: int = MAX_ITER, guesses: str = GUESSES,
     jit: Optional[bool] = JIT, fallback: str = FALLBACK, workers: Optional[int] = WORKERS, backend: str = BACKEND,
     address: Optional[str] = ADDRESS, allow_failures: bool = ALLOW_FAILURES, quiet: bool = QUIET,
+    sensitivities: bool = SENSITIVITIES,
+    check_optimality: int = typer.Option(1, "--check-optimality", min=1, help="Solve each state also from K-1 more deterministic guesses (zero controls, the clipped LQR law, seeded random control sequences) and write best_cost and cost_excess = (cost - best_cost) / max(1, |best_cost|); 1: no check. ampc's MPC teacher only."),
 ) -> None:
     """Label arbitrary states with the MPC's first control.
 
@@ -214,12 +231,18 @@ def label(
         read_states(states, load_plant("bicycle"), plant_given=False)
     mpc = _mpc_config(solver, horizon, max_iter, guesses, jit, fallback)
     t, ref = _teacher(teacher, plant, mpc, quiet=quiet)
+    t = _with_sensitivities(t) if sensitivities else t
+    if check_optimality > 1 and not hasattr(t, "resolve_from"):
+        raise AmpcError("--check-optimality needs ampc's MPC teacher (it solves from more initial guesses); "
+                        f"this teacher is a {type(t).__name__}")
     x = read_states(states, t.plant)
     parts = out.with_name(out.name + ".parts")
     digest = hashlib.sha256(np.ascontiguousarray(x).tobytes()).hexdigest()
     config = {"job": "label", "plant": ref, "states_sha256": digest, "teacher": t.describe()}
+    if sensitivities:
+        config["sensitivities"] = True
     try:
-        ds = Dataset.create(parts, t.plant, config=config)
+        ds = Dataset.create(parts, t.plant, config=config, sensitivities=sensitivities)
     except DataError as exc:
         if not (parts / "manifest.json").is_file():
             raise
@@ -230,12 +253,25 @@ def label(
     try:
         jobs.label_into(t, ds, x, source="label", seed=0, key_prefix="label", executor=executor,
                         progress=not quiet)
+        table = ds.table()
+        if check_optimality > 1:
+            from ampc.teacher.optimality import OptimalityConfig, optimality_columns
+
+            optimality = optimality_columns(t, table, OptimalityConfig(guesses=check_optimality), executor,
+                                            progress=not quiet)
     finally:
         executor.close()
-    table = ds.table()
     p = t.plant
     keep = [*p.state_names, *p.control_names, "solver_status", "solver_iterations", "solve_time_s", "solver", "cost"]
-    write_parquet(table.select(keep), out)
+    if sensitivities:
+        from ampc.data.dataset import SENSITIVITY_DEGENERATE, sensitivity_columns
+
+        keep += [*sensitivity_columns(p), SENSITIVITY_DEGENERATE]
+    table = table.select(keep)
+    if check_optimality > 1:
+        for name, column in optimality.items():
+            table = table.append_column(name, column)
+    write_parquet(table, out)
     shutil.rmtree(parts, ignore_errors=True)
     status = table.column("solver_status").to_numpy(zero_copy_only=False)
     failed = int(np.sum(status != "ok"))

@@ -27,14 +27,22 @@ __all__ = ["collect", "label_into", "label_states", "progress_bar"]
 
 # ---------------------------------------------------------------------- worker task
 def _rollout_task(args: tuple) -> pa.Table:
-    teacher, x0, steps, first_episode, seed, source, iteration = args
+    teacher, x0, steps, first_episode, seed, source, iteration, *more = args
+    sensitivities = bool(more and more[0])
     plant = teacher.plant
     run = rollout(cached_teacher(teacher).label, plant, x0, steps)
     n = len(x0)
     episode = np.repeat(np.arange(first_episode, first_episode + n), steps)
     step = np.tile(np.arange(steps), n)
     return labelled_table(plant, run.visited(), run.labels, source=source, seed=seed,
-                          episode=episode, step=step, iteration=iteration)
+                          episode=episode, step=step, iteration=iteration, sensitivities=sensitivities)
+
+
+def _has_sensitivities(dataset: Dataset) -> bool:
+    """Whether ``dataset``'s schema has the sensitivity columns (``Dataset.create(sensitivities=True)``)."""
+    from ampc.data.dataset import SENSITIVITY_DEGENERATE
+
+    return SENSITIVITY_DEGENERATE in dataset.manifest["schema"]
 
 
 # ---------------------------------------------------------------------- jobs
@@ -58,7 +66,8 @@ def collect(
         stop = min(start + chunk_episodes, episodes)
         key = f"{prefix}-ep{start:07d}-{stop:07d}"
         if not dataset.has_chunk(key):
-            todo.append((key, (teacher, x0[start:stop], steps, start, seed, source, iteration)))
+            task = (teacher, x0[start:stop], steps, start, seed, source, iteration)
+            todo.append((key, task + (True,) if _has_sensitivities(dataset) else task))
     t0 = time.perf_counter()
     done_eps = episodes - sum(len(t[1][1]) for t in todo)
     with progress_bar(progress, f"collect {plant.name} ({region})", episodes) as advance:
@@ -98,7 +107,8 @@ def label_into(
         for i, labels in executor.run(label_task, tasks):
             key, a, b = todo[i]
             table = labelled_table(plant, states[a:b], labels, source=source, seed=seed,
-                                   episode=episode[a:b], step=step[a:b], iteration=iteration)
+                                   episode=episode[a:b], step=step[a:b], iteration=iteration,
+                                   sensitivities=_has_sensitivities(dataset))
             dataset.write_chunk(key, table)
             advance(b - a)
     return dataset

@@ -82,18 +82,44 @@ PROVENANCE_KEY = b"ampc.provenance"
 _MOD = 1 << 256
 
 
-def schema_for(plant: Plant) -> pa.Schema:
-    """The Arrow schema of a data set of ``plant``."""
+def schema_for(plant: Plant, *, sensitivities: bool = False) -> pa.Schema:
+    """The Arrow schema of a data set of ``plant`` (with ``sensitivities``, the columns of
+    :func:`sensitivity_columns` and ``sensitivity_degenerate`` after the others)."""
     fields = [pa.field(n, pa.float64()) for n in (*plant.state_names, *plant.control_names)]
     fields += [pa.field(n, t) for n, t in PROVENANCE.items()]
+    if sensitivities:
+        fields += [pa.field(n, pa.float64()) for n in sensitivity_columns(plant)]
+        fields.append(pa.field(SENSITIVITY_DEGENERATE, pa.bool_()))
     return pa.schema(fields)
+
+
+#: The column that says a label's active set is degenerate (then its sensitivity columns are nan).
+SENSITIVITY_DEGENERATE = "sensitivity_degenerate"
+
+
+def sensitivity_columns(plant: Plant) -> list[str]:
+    """The names of the sensitivity columns ``d<u>_d<x>`` (``du0*/dx0``), control-major."""
+    return [f"d{u}_d{x}" for u in plant.control_names for x in plant.state_names]
+
+
+def table_jacobians(table: pa.Table, plant: Plant) -> np.ndarray:
+    """The ``(n, nu, nx)`` sensitivities of a table with the columns of :func:`sensitivity_columns`."""
+    names = sensitivity_columns(plant)
+    missing = [n for n in names if n not in table.column_names]
+    if missing:
+        raise DataError(f"the data set has no sensitivity columns ({missing[0]}, ...): collect or label it "
+                        "with --sensitivities")
+    cols = np.column_stack([table.column(n).to_numpy() for n in names]) if table.num_rows else np.empty((0, len(names)))
+    return cols.astype(float).reshape(-1, plant.nu, plant.nx)
 
 
 def labelled_table(
     plant: Plant, states: np.ndarray, labels: Labels, *, source: str, seed: int,
     episode: np.ndarray | int = -1, step: np.ndarray | int = -1, iteration: np.ndarray | int = 0,
+    sensitivities: bool = False,
 ) -> pa.Table:
-    """Rows for ``states`` and their teacher ``labels`` (:class:`ampc.teacher.Labels`)."""
+    """Rows for ``states`` and their teacher ``labels`` (:class:`ampc.teacher.Labels`); with
+    ``sensitivities``, also the labels' ``jacobian_state`` as the columns ``d<u>_d<x>``."""
     if source not in SOURCES:
         raise ValueError(f"unknown source {source!r}")
     states = np.asarray(states, dtype=float).reshape(-1, plant.nx)
@@ -115,7 +141,14 @@ def labelled_table(
         solve_time_s=np.asarray(labels.solve_time_s, dtype=float), seed=full(seed),
         solver=[str(s) for s in labels.solver], cost=np.asarray(labels.cost, dtype=float),
     )
-    return pa.table(cols, schema=schema_for(plant))
+    if sensitivities:
+        if labels.jacobian_state is None or labels.sensitivity_degenerate is None:
+            raise DataError("the labels carry no sensitivities: build the teacher with sensitivities "
+                            "(MPCTeacher(..., sensitivities=True))")
+        jac = np.asarray(labels.jacobian_state, dtype=float).reshape(n, plant.nu * plant.nx)
+        cols.update(zip(sensitivity_columns(plant), jac.T))
+        cols[SENSITIVITY_DEGENERATE] = np.asarray(labels.sensitivity_degenerate, dtype=bool)
+    return pa.table(cols, schema=schema_for(plant, sensitivities=sensitivities))
 
 
 # ---------------------------------------------------------------------- content hash
@@ -410,7 +443,8 @@ class Dataset:
 
     # ------------------------------------------------------------------ opening
     @classmethod
-    def create(cls, path: str | Path, plant: Plant, *, config: dict[str, Any] | None = None) -> "Dataset":
+    def create(cls, path: str | Path, plant: Plant, *, config: dict[str, Any] | None = None,
+               sensitivities: bool = False) -> "Dataset":
         """Open ``path`` for writing, creating it if needed; the object holds the folder's lock.
 
         An existing data set is reopened (to resume or append) if it is of the same plant;
@@ -419,6 +453,7 @@ class Dataset:
         Each chunk is verified in full; a missing or altered one is removed (see :attr:`dropped`)
         so that the job that resumes collects it again.  Call :meth:`close` (or use ``with``) to
         release the lock early; it is released when the object is garbage collected otherwise.
+        With ``sensitivities`` a new data set has the sensitivity columns (:func:`schema_for`).
         """
         path = Path(path)
         if path.exists() and not path.is_dir():
@@ -438,7 +473,8 @@ class Dataset:
             else:
                 manifest: dict[str, Any] = {
                     "format": FORMAT, "plant": plant.describe(), "config": _jsonable(config or {}),
-                    "versions": versions(), "schema": [f.name for f in schema_for(plant)], "chunks": {},
+                    "versions": versions(),
+                    "schema": [f.name for f in schema_for(plant, sensitivities=sensitivities)], "chunks": {},
                 }
                 manifest["provenance"] = provenance_digest(manifest["plant"], manifest["config"])
                 ds = cls(path=path, manifest=manifest, writable=True)
