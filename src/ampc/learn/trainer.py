@@ -43,6 +43,17 @@ class TrainConfig:
         when an explicit validation set is given); 0 disables validation.
     :param seed: seeds the split, the shuffling and torch's global generator.
     :param device: ``"cpu"`` or ``"cuda"`` (``"cuda:N"``); an unavailable device is an error.
+    :param sobolev_weight: ``lambda`` of the Jacobian term ``lambda * mean (J_n - d pi_n/d x_n)^2``
+        of Sobolev training, in the policy's normalised coordinates (:mod:`ampc.learn.sobolev`);
+        needs the labels' sensitivities (``train(..., jacobians=...)``); 0 (default): plain MSE.
+    :param augment_points: first-order augmented samples ``(x + d, clip(u + J d))`` per labelled
+        state with a sensitivity (:func:`ampc.learn.sobolev.augment`); 0 (default): none.
+    :param augment_radius: radius of the ball of ``d`` in normalised state units (fractions of the
+        box's half-widths).
+    :param augment_check: how many augmented samples are solved exactly when ``train`` is given the
+        teacher (:attr:`TrainResult.augmentation`); 0: none.
+    :param augment_tolerance: the largest ``|u_predicted - u_exact|`` (physical control units)
+        that :attr:`TrainResult.augmentation` counts as within tolerance.
     """
 
     epochs: int = 5
@@ -53,6 +64,11 @@ class TrainConfig:
     validation_fraction: float = 0.2
     seed: int = 0
     device: str = "cpu"
+    sobolev_weight: float = 0.0
+    augment_points: int = 0
+    augment_radius: float = 0.05
+    augment_check: int = 0
+    augment_tolerance: float = 0.05
 
     def __post_init__(self) -> None:
         problems = []
@@ -68,6 +84,12 @@ class TrainConfig:
             problems.append("weight_decay must be non-negative")
         if not 0 <= self.validation_fraction < 1:
             problems.append("validation_fraction must be in [0, 1)")
+        if not self.sobolev_weight >= 0:
+            problems.append("sobolev_weight must be non-negative")
+        if self.augment_points < 0 or self.augment_check < 0:
+            problems.append("augment_points and augment_check must be non-negative")
+        if not (self.augment_radius > 0 and self.augment_tolerance > 0):
+            problems.append("augment_radius and augment_tolerance must be positive")
         if problems:
             raise AmpcError("training config: " + "; ".join(problems))
 
@@ -80,12 +102,17 @@ class TrainResult:
     :param train_loss: mean training MSE (normalised units) over the last epoch's batches.
     :param val_loss: validation MSE after the last epoch, or ``None`` without validation.
     :param seconds: wall time of the whole run.
+    :param augmentation: the exact solves of a sample of the augmented samples
+        (:class:`ampc.learn.sobolev.AugmentationCheck`), or ``None`` without them.
+    :param augmented: how many augmented samples were trained on.
     """
 
     history: list[dict] = field(default_factory=list)
     train_loss: float = math.nan
     val_loss: float | None = None
     seconds: float = 0.0
+    augmentation: object | None = None
+    augmented: int = 0
 
 
 def resolve_device(name: str) -> torch.device:
@@ -185,6 +212,8 @@ def train(
     log_path: Path | None = None,
     progress: bool = True,
     validation: tuple[np.ndarray, np.ndarray] | None = None,
+    jacobians: np.ndarray | None = None,
+    teacher: object | None = None,
 ) -> TrainResult:
     """Fit ``policy`` (fresh or already trained: it is fine-tuned in place) to labelled states.
 
@@ -200,12 +229,24 @@ def train(
     :param progress: show a Rich progress bar over the batches of all epochs.
     :param validation: an explicit ``(states, controls)`` validation set; then all of ``states``
         is used for training and ``config.validation_fraction`` is ignored.
+    :param jacobians: ``(n, nu, nx)`` the labels' sensitivities ``du0*/dx0`` (``nan`` rows: none),
+        for ``config.sobolev_weight`` and ``config.augment_points``.
+    :param teacher: solves ``config.augment_check`` of the augmented samples exactly.
     :raises DataError: on malformed data.  :raises AmpcError: on an unavailable device.
     """
     started = time.perf_counter()
     states = np.asarray(states, dtype=np.float64)
     controls = np.asarray(controls, dtype=np.float64)
     _check_pair(policy, states, controls, "training")
+    sobolev = config.sobolev_weight > 0 or config.augment_points > 0
+    if sobolev:
+        if jacobians is None:
+            raise DataError("sobolev_weight and augment_points need the labels' sensitivities: label with "
+                            "sensitivities (MPCTeacher(..., sensitivities=True), ampc collect --sensitivities)")
+        jacobians = np.asarray(jacobians, dtype=np.float64)
+        nu, nx = policy.spec.nu, policy.spec.nx
+        if jacobians.shape != (len(states), nu, nx):
+            raise DataError(f"jacobians must have shape ({len(states)}, {nu}, {nx}), got {jacobians.shape}")
     device = resolve_device(config.device)
     home = next(policy.parameters()).device
     dtype = next(policy.parameters()).dtype
@@ -217,10 +258,12 @@ def train(
         zn = torch.as_tensor(policy.normalise_controls(u), dtype=dtype).to(device)
         return xn, zn
 
+    j_train: np.ndarray | None = None
     if validation is not None:
         vx, vu = (np.asarray(a, dtype=np.float64) for a in validation)
         _check_pair(policy, vx, vu, "validation")
         (x_train, z_train), (x_val, z_val) = tensors(states, controls), tensors(vx, vu)
+        train_part = (states, controls, jacobians)
     else:
         n_val = int(round(len(states) * config.validation_fraction))
         if config.validation_fraction > 0 and len(states) > 1:
@@ -229,6 +272,26 @@ def train(
         x_all, z_all = tensors(states[order], controls[order])
         x_train, z_train = x_all[n_val:], z_all[n_val:]
         x_val, z_val = x_all[:n_val], z_all[:n_val]
+        train_part = (states[order][n_val:], controls[order][n_val:],
+                      None if jacobians is None else jacobians[order][n_val:])
+    augmentation, augmented = None, 0
+    if sobolev:
+        from ampc.learn import sobolev as _sobolev
+
+        sx, su, j_train = train_part
+        if config.augment_points > 0:
+            rng = np.random.default_rng([config.seed, 17])
+            ax, au, aj = _sobolev.augment(policy, sx, su, j_train, points=config.augment_points,
+                                          radius=config.augment_radius, rng=rng)
+            if teacher is not None and config.augment_check > 0:
+                augmentation = _sobolev.check_augmentation(teacher, ax, au, samples=config.augment_check,
+                                                           tolerance=config.augment_tolerance, rng=rng)
+            xa, za = tensors(ax, au)
+            x_train, z_train = torch.cat([x_train, xa]), torch.cat([z_train, za])
+            j_train, augmented = np.concatenate([j_train, aj]), len(ax)
+        jn = _sobolev.normalised_jacobians(policy, j_train)
+        j_mask = torch.as_tensor(np.all(np.isfinite(jn.reshape(len(jn), -1)), axis=1), dtype=dtype).to(device)
+        j_target = torch.as_tensor(np.nan_to_num(jn), dtype=dtype).to(device)
     n = len(x_train)
     if n == 0:
         raise DataError("no training samples: the data set is empty")
@@ -258,6 +321,10 @@ def train(
             for i in range(0, n, config.batch_size):
                 idx = perm[i:i + config.batch_size]
                 loss = torch.nn.functional.mse_loss(policy.forward_normalised(x_train[idx]), z_train[idx])
+                if sobolev and config.sobolev_weight > 0:
+                    diff = (_sobolev.network_jacobian(policy, x_train[idx]) - j_target[idx]).pow(2)
+                    per_row = diff.flatten(1).mean(dim=1) * j_mask[idx]
+                    loss = loss + config.sobolev_weight * per_row.sum() / len(idx)
                 optimiser.zero_grad(set_to_none=True)
                 loss.backward()
                 lr = optimiser.param_groups[0]["lr"]
@@ -278,4 +345,5 @@ def train(
                                          f"train {row['train_loss']:.3g} val {val_text}")
     policy.to(home).eval()
     return TrainResult(history=history, train_loss=history[-1]["train_loss"],
-                       val_loss=history[-1]["val_loss"], seconds=time.perf_counter() - started)
+                       val_loss=history[-1]["val_loss"], seconds=time.perf_counter() - started,
+                       augmentation=augmentation, augmented=augmented)
