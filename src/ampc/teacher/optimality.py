@@ -120,7 +120,6 @@ def check_optimality(teacher, states: np.ndarray, labels: Labels, config: Optima
         raise TeacherError("--check-optimality needs ampc's MPC teacher (it solves from more initial guesses); "
                            f"this teacher is a {type(teacher).__name__}")
     states = np.atleast_2d(np.asarray(states, dtype=float))
-    n = len(states)
     names = extra_guess_names(teacher, config.guesses)
     cost = np.where(labels.success, labels.cost, np.inf)
     best, best_u = cost.copy(), np.array(labels.controls, dtype=float)

@@ -28,7 +28,6 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 import scipy.sparse as sparse
-import scipy.sparse.linalg
 
 from ampc.teacher.problem import NLP
 
