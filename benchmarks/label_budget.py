@@ -90,6 +90,8 @@ def _d0(teacher, plant, n, steps, seed):
 
 
 def main() -> None:
+    from ampc.learn.trainer import TrainConfig
+
     p = parser(__doc__, "budgets 1000,2000, one seed, 20 + 20 evaluation episodes of 60 steps")
     p.add_argument("--budgets", default="2000,5000,10000", help="MPC solves per run, comma-separated")
     p.add_argument("--seeds", default="0", help="seeds, comma-separated")
@@ -103,7 +105,7 @@ def main() -> None:
     p.add_argument("--activation", default="tanh", help="smooth activations give the Jacobian term a gradient")
     p.add_argument("--sobolev-weight", type=float, default=0.1)
     p.add_argument("--augment-points", type=int, default=0)
-    p.add_argument("--augment-radius", type=float, default=0.05)
+    p.add_argument("--augment-radius", type=float, default=TrainConfig().augment_radius)
     p.add_argument("--max-box-scale", type=float, default=2.0)
     p.add_argument("--eval-inside", type=int, default=50)
     p.add_argument("--eval-outside", type=int, default=50)

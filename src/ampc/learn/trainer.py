@@ -66,7 +66,7 @@ class TrainConfig:
     device: str = "cpu"
     sobolev_weight: float = 0.0
     augment_points: int = 0
-    augment_radius: float = 0.05
+    augment_radius: float = 0.01
     augment_check: int = 0
     augment_tolerance: float = 0.05
 
