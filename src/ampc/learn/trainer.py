@@ -241,8 +241,9 @@ def train(
     sobolev = config.sobolev_weight > 0 or config.augment_points > 0
     if sobolev:
         if jacobians is None:
-            raise DataError("sobolev_weight and augment_points need the labels' sensitivities: label with "
-                            "sensitivities (MPCTeacher(..., sensitivities=True), ampc collect --sensitivities)")
+            raise DataError("sobolev_weight and augment_points need the labels' sensitivities (train(..., "
+                            "jacobians=...) from MPCTeacher(..., sensitivities=True)); the built-in learners do not "
+                            "collect them yet: set both to 0 in [train]")
         jacobians = np.asarray(jacobians, dtype=np.float64)
         nu, nx = policy.spec.nu, policy.spec.nx
         if jacobians.shape != (len(states), nu, nx):
