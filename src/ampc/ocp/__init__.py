@@ -4,7 +4,7 @@ An :class:`OCP` is built from a :class:`~ampc.plants.Plant` (its model and boxes
 
     minimise   sum_{k=0}^{N-1} l(x_k, u_k, p) + V(x_N, p)
                + soft-constraint penalties + input-rate penalty
-    subject to x_0 = the measured state,  x_{k+1} = F(x_k, u_k)      (the plant's discrete map)
+    subject to x_0 = the measured state,  x_{k+1} = F(x_k, u_k, p)   (the plant's discrete map)
                u_low <= u_k <= u_high                                  (hard)
                the state box at k = 1..N                               (soft, hard or none)
                h_i(x_k, u_k, p) <= 0 at k = 0..N-1, and on x_N         (each hard or soft; rows on
@@ -25,6 +25,14 @@ An input-rate term makes the previous control ``u_{-1}`` an input of the label: 
 :attr:`OCP.label_plant` is the plant augmented with ``<control>_prev`` states
 (:meth:`ampc.plants.Plant.with_previous_control`), whose discrete map carries ``u`` forward.
 Data sets, policies and the evaluator see that plant, so ``u_prev`` is one more input column.
+
+Parameters (:class:`Parameter`, issue 11) are inputs of the label beside the state.  A parameter
+named like one of the plant's ``params`` (the bicycle's ``v_r``) replaces that value in the
+prediction model: ``F(x, u, p)`` is the plant's map with the CasADi symbol in its place
+(:meth:`ampc.plants.Plant.discrete_expression`), so the MPC predicts with each episode's value.
+A setpoint enters through ``target(p)``, the centre of the target set (SPEC section 7): the
+default costs are then quadratic around it.  Every parameter must do one or the other (or enter
+a user cost or constraint); one that does nothing is an error.
 """
 
 from __future__ import annotations
@@ -53,6 +61,8 @@ StageCost = Callable[[ca.SX, ca.SX, ca.SX], object]
 TerminalCost = Callable[[ca.SX, ca.SX], object]
 #: ``h(x, u, p)``: a CasADi column; each entry must stay ``<= 0``.
 ConstraintFunction = Callable[[ca.SX, ca.SX, ca.SX], object]
+#: ``r(p)``: a CasADi column of the plant's ``nx`` states, the target centre for parameters ``p``.
+TargetFunction = Callable[[ca.SX], object]
 
 
 @dataclass(frozen=True)
@@ -194,7 +204,12 @@ class OCP:
     :param constraints: extra path constraints, each hard or soft.
     :param terminal_set: a constraint on ``x_N`` (hard).
     :param input_rate: a penalty or bound on ``u_k - u_{k-1}`` (makes ``u_{-1}`` an input).
-    :param parameters: declared parameters ``p``, inputs of the costs and constraints.
+    :param parameters: declared parameters ``p``, inputs of the costs and constraints; one
+        named like a key of the plant's ``params`` is that plant parameter in the prediction model.
+    :param target: ``r(p)``, the centre of the target set for parameters ``p`` (a setpoint; a
+        CasADi column of the plant's states).  With it the default costs are
+        ``(x - r)'Q(x - r) + u'Ru`` and ``(x - r)'P(x - r)``.  ``None`` (default): the plant's
+        ``target_centre`` (else the origin), the costs around the origin as before.
     """
 
     plant: Plant
@@ -211,6 +226,7 @@ class OCP:
     terminal_set: TerminalSet | None = None
     input_rate: InputRate | None = None
     parameters: tuple[Parameter, ...] = ()
+    target: TargetFunction | None = None
     #: CasADi Functions compiled from the callables (built in ``__post_init__``; picklable).
     functions: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
@@ -230,6 +246,15 @@ class OCP:
         names = [p.name for p in self.parameters]
         if len(set(names)) != len(names):
             raise OCPError(f"parameter names repeat: {names}")
+        for p in self.parameters:
+            if not isinstance(p, Parameter):
+                raise OCPError(f"parameters must be ampc.ocp.Parameter objects, got a {type(p).__name__}")
+        clash = sorted(set(names) & set((*self.label_plant.state_names, *plant.control_names)))
+        if clash:
+            raise OCPError(f"parameter(s) {clash} are named like states or controls of plant {plant.name!r}; "
+                           "rename them (they become columns beside the states)")
+        if self.target is not None and not callable(self.target):
+            raise OCPError(f"target must be a callable r(p) of the parameters, got a {type(self.target).__name__}")
         q = self.Q if self.Q is not None else (plant.cost_q or (1.0,) * nx)
         r = self.R if self.R is not None else (plant.cost_r or (1.0,) * nu)
         object.__setattr__(self, "Q", _matrix(q, nx, "Q"))
@@ -260,6 +285,34 @@ class OCP:
     @property
     def parameter_names(self) -> tuple[str, ...]:
         return tuple(p.name for p in self.parameters)
+
+    @property
+    def plant_parameter_names(self) -> tuple[str, ...]:
+        """The declared parameters that are plant parameters (keys of the plant's ``params``)."""
+        return tuple(n for n in self.parameter_names if n in self.plant.params)
+
+    def target_centre(self, params: np.ndarray | None = None) -> np.ndarray:
+        """The target centre (the plant's ``nx`` states) per row of ``params`` ``(n, np)``
+        (``None``: one row, the nominal values): ``target(p)``, else the plant's ``target_centre``
+        (else the origin) for every row."""
+        p = np.atleast_2d(self.nominal_parameters if params is None else np.asarray(params, dtype=float))
+        p = p.reshape(-1, self.n_params)
+        if "target" not in self.functions:
+            centre = np.zeros(self.nx) if self.plant.target_centre is None else np.asarray(self.plant.target_centre)
+            return np.tile(np.asarray(centre, dtype=float), (len(p), 1))
+        return np.asarray(self.functions["target"](p.T), dtype=float).T.reshape(len(p), self.nx)
+
+    def step(self, states: np.ndarray, controls: np.ndarray, params: np.ndarray | None = None,
+             *, simulator: Plant | None = None) -> np.ndarray:
+        """One step of the label plant (or ``simulator``, a plant with the same states) per row,
+        with the plant parameters among ``params`` ``(n, np)`` (the OCP's parameters per row)."""
+        sim = simulator or self.label_plant
+        names = [n for n in self.parameter_names if n in sim.params]
+        if params is None or not names:
+            return sim.step(states, controls)
+        idx = [self.parameter_names.index(n) for n in names]
+        p = np.asarray(params, dtype=float).reshape(-1, self.n_params)[:, idx]
+        return sim.parametric_step(states, controls, p, names)
 
     @property
     def nominal_parameters(self) -> np.ndarray:
@@ -301,12 +354,17 @@ class OCP:
         nx, nu, npar = self.nx, self.nu, self.n_params
         x, u, p = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("p", npar)
         f = self.functions
+        e = x  # the state's deviation from the target centre in the default costs
+        if self.target is not None:
+            r = _symbolic(self.target, [p], nx, "target(p)")
+            f["target"] = ca.Function("r", [p], [r], ["p"], ["r"])
+            e = x - r
         if self.stage_cost is None:
-            stage = ca.bilin(ca.DM(self.Q), x) + ca.bilin(ca.DM(self.R), u)
+            stage = ca.bilin(ca.DM(self.Q), e) + ca.bilin(ca.DM(self.R), u)
         else:
             stage = _symbolic(self.stage_cost, [x, u, p], 1, "stage_cost(x, u, p)")
         if self.terminal_cost is None:
-            terminal = ca.bilin(ca.DM(self.P), x)
+            terminal = ca.bilin(ca.DM(self.P), e)
         else:
             terminal = _symbolic(self.terminal_cost, [x, p], 1, "terminal_cost(x, p)")
         f["stage_cost"] = ca.Function("l", [x, u, p], [stage], ["x", "u", "p"], ["l"])
@@ -316,6 +374,20 @@ class OCP:
             h = _symbolic(c.h, [x, u, p], None, f"constraint {c.name!r} h(x, u, p)")
             cons.append(ca.Function(f"h{i}", [x, u, p], [h], ["x", "u", "p"], ["h"]))
         f["constraints"] = tuple(cons)
+        in_model = self.plant_parameter_names
+        if in_model:  # F(x, u, p): the label plant's map with the plant parameters from p
+            lp = self.label_plant
+            xl, ul = ca.SX.sym("x", lp.nx), ca.SX.sym("u", nu)
+            values = {n: p[self.parameter_names.index(n)] for n in in_model}
+            f["dynamics"] = ca.Function("F", [xl, ul, p], [lp.discrete_expression(xl, ul, values)],
+                                        ["x", "u", "p"], ["x_next"])
+        used = ca.vertcat(stage, terminal, *[c(x, u, p) for c in cons], *([f["target"](p)] if "target" in f else []))
+        idle = [q.name for i, q in enumerate(self.parameters)
+                if q.name not in in_model and not ca.depends_on(used, p[i])]
+        if idle:
+            raise OCPError(f"parameter(s) {idle} are neither parameters of plant {self.plant.name!r} (known: "
+                           f"{', '.join(sorted(self.plant.params)) or 'none'}) nor used by a cost, constraint or "
+                           "the target; rename or remove them")
         if self.input_rate is not None:
             rate = self.input_rate
             w = None if rate.weight is None else _matrix(rate.weight, nu, "input_rate.weight")
@@ -381,6 +453,7 @@ class OCP:
                 "weight": None if self.functions["rate_weight"] is None else self.functions["rate_weight"].tolist(),
                 "bound": None if self.functions["rate_bound"] is None else self.functions["rate_bound"].tolist()},
             "parameters": [dataclasses.asdict(p) for p in self.parameters],
+            **({"target": "custom"} if self.target is not None else {}),
         }
 
     @cached_property
@@ -394,7 +467,8 @@ class OCP:
         """
         # the plant's whole description: its boxes and control bounds are constraints of the OCP
         h = hashlib.sha256(repr((self.describe(), self.plant.describe())).encode())
-        functions = [self.functions[k] for k in ("stage_cost", "terminal_cost", "terminal_set") if k in self.functions]
+        functions = [self.functions[k] for k in ("stage_cost", "terminal_cost", "terminal_set", "target", "dynamics")
+                     if k in self.functions]
         for fn in [*functions, *self.functions["constraints"], self.plant.discrete]:
             h.update(function_digest(fn).encode())
         return h.hexdigest()
@@ -406,6 +480,7 @@ class OCP:
         state["terminal_cost"] = None if self.terminal_cost is None else _FromFunction(self.functions["terminal_cost"])
         state["constraints"] = tuple(dataclasses.replace(c, h=_FromFunction(fn))
                                      for c, fn in zip(self.constraints, self.functions["constraints"]))
+        state["target"] = None if self.target is None else _FromFunction(self.functions["target"])
         return state
 
     def __setstate__(self, state: dict) -> None:

@@ -8,6 +8,8 @@ else is derived from that one function:
   with ``substeps`` steps per control interval (SPEC section 1);
 * :meth:`Plant.step` -- a vectorised NumPy step for a batch of states (the same CasADi map,
   evaluated column-wise in C);
+* :meth:`Plant.parametric_step` -- the same with some plant parameters given per row
+  (:meth:`Plant.parametric_discrete`: ``F(x, u, p)``, the MPC's model when an OCP declares them);
 * :meth:`Plant.linearise` -- the Jacobians ``A = dF/dx`` and ``B = dF/du`` at a point.
 
 A model mismatch between simulator and teacher is a second plant made by
@@ -157,6 +159,47 @@ class Plant:
             xn = rk4(self.xdot, x, u, self.dt, self.substeps)
         return ca.Function("F", [x, u], [xn], ["x", "u"], ["x_next"])
 
+    def discrete_expression(self, x: object, u: object, params: Mapping[str, object] | None = None) -> object:
+        """``F(x, u)`` as a CasADi expression with ``params`` replacing some of :attr:`params`
+        (values may be CasADi symbols: a parametric prediction model, :meth:`parametric_discrete`)."""
+        values = {**self.params, **(params or {})}
+        if self.discrete_dynamics is not None:
+            return ca.vertcat(*ca.vertsplit(ca.vertcat(self.discrete_dynamics(x, u, values))))
+
+        def xdot(x_: object, u_: object) -> object:
+            return ca.vertcat(*ca.vertsplit(ca.vertcat(self.dynamics(x_, u_, values))))
+
+        return rk4(xdot, x, u, self.dt, self.substeps)
+
+    def parametric_discrete(self, names: Sequence[str]) -> ca.Function:
+        """``F(x, u, p) -> x_next``: the discrete map with the plant parameters ``names`` (keys of
+        :attr:`params`, in order) as the entries of ``p`` instead of their values."""
+        names = tuple(names)
+        cache = self.__dict__.setdefault("_parametric_cache", {})
+        if names not in cache:
+            unknown = [n for n in names if n not in self.params]
+            if unknown:
+                from ampc.errors import PlantError
+
+                raise PlantError(f"plant {self.name!r} has no parameter(s) {unknown}; known: {sorted(self.params)}")
+            x, u, p = ca.SX.sym("x", self.nx), ca.SX.sym("u", self.nu), ca.SX.sym("p", len(names))
+            xn = self.discrete_expression(x, u, {n: p[i] for i, n in enumerate(names)})
+            cache[names] = ca.Function("F_p", [x, u, p], [xn], ["x", "u", "p"], ["x_next"])
+        return cache[names]
+
+    def parametric_step(self, states: np.ndarray, controls: np.ndarray, params: np.ndarray,
+                        names: Sequence[str]) -> np.ndarray:
+        """:meth:`step` with per-row plant parameters: row ``i`` advances with ``params[i]``
+        (``(n, len(names))``, the values of the plant parameters ``names``); the others keep their values."""
+        states = np.atleast_2d(np.asarray(states, dtype=float))
+        controls = np.atleast_2d(np.asarray(controls, dtype=float))
+        names = tuple(names)
+        if not names:
+            return self.step(states, controls)
+        params = np.asarray(params, dtype=float).reshape(len(states), len(names))
+        out = self.parametric_discrete(names)(states.T, controls.T, params.T)
+        return np.asarray(out).T.reshape(states.shape)
+
     @cached_property
     def _jacobians(self) -> ca.Function:
         x = ca.SX.sym("x", self.nx)
@@ -271,4 +314,6 @@ class PreviousControl:
         nx = self.plant.nx
         if self.continuous:
             return ca.vertcat(self.plant.xdot(x[:nx], u), ca.DM.zeros(self.plant.nu))
+        if any(isinstance(v, (ca.SX, ca.MX)) for v in params.values()):  # a parametric prediction model
+            return ca.vertcat(self.plant.discrete_expression(x[:nx], u, params), u)
         return ca.vertcat(self.plant.discrete(x[:nx], u), u)

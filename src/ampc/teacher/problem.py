@@ -133,6 +133,14 @@ class TeacherProblem:
         """The plant's states of a label-plant state (all of them without an input-rate term)."""
         return x if self.nxb == self.nx else x[: self.nxb]
 
+    def _model(self, par: ca.SX):
+        """The prediction model ``(x, u) -> x_next``: the label plant's map, with the OCP's plant
+        parameters taken from ``par`` where it declares some (:attr:`ampc.ocp.OCP.plant_parameter_names`)."""
+        dynamics = self.ocp.functions.get("dynamics")
+        if dynamics is None:
+            return self.model.discrete
+        return lambda x, u: dynamics(x, u, par)
+
     def _box_slack(self, x_next: ca.SX) -> ca.SX:
         lo, hi = ca.DM(self.low), ca.DM(self.high)
         xb = self._base(x_next)
@@ -182,12 +190,12 @@ class TeacherProblem:
     # ------------------------------------------------------------------ the full NLP
     def _build_full(self) -> None:
         ocp, nx, nu, nxb, n = self.ocp, self.nx, self.nu, self.nxb, self.n
-        f = self.model.discrete
         lo, hi = self.low, self.high
         inf = np.full(nx, np.inf)
         fns = ocp.functions
         x0 = ca.SX.sym("x0", nx)
         par = ca.SX.sym("p", self.n_params)
+        f = self._model(par)
         sigma = ca.SX.sym("sigma")  # objective scaling (1 for IPOPT and sqpmethod)
         xs = [ca.SX.sym(f"x{k}", nx) for k in range(n + 1)]
         us = [ca.SX.sym(f"u{k}", nu) for k in range(n)]
@@ -353,9 +361,10 @@ class TeacherProblem:
         itself and 1 otherwise -- and the fallback's start ``w0`` (the guess itself) and
         ``(x0, p, 1)``.
         """
-        model, n = self.model, self.n
+        n = self.n
         x0 = ca.SX.sym("x0", self.nx)
         par = ca.SX.sym("p", self.n_params)
+        step = self._model(par)
         lo, hi = ca.DM(self.low), ca.DM(self.high)
         ulo, uhi = ca.DM(self.u_low), ca.DM(self.u_high)
         xs, us, slacks, margins, x = [x0], [], [], [], x0
@@ -364,7 +373,7 @@ class TeacherProblem:
                 u = ca.fmin(ca.fmax(-ca.DM(self.gain) @ self._base(x), ulo), uhi)
             else:
                 u = ca.DM.zeros(self.nu)
-            x = model.discrete(x, u)
+            x = step(x, u)
             xs.append(x)
             us.append(u)
             if self.standard:
