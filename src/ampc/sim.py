@@ -4,12 +4,17 @@ A controller is any callable ``controller(states) -> controls`` taking a batch `
 returning ``(n, nu)``.  A network steps the whole batch at once; the MPC teacher
 (any :class:`ampc.teacher.Teacher`'s ``label``) returns :class:`~ampc.teacher.Labels`, whose solver
 records are kept step by step.
+
+With parameters (issue 11) each episode has its own row ``p`` of the OCP's parameters, constant
+in the episode: the controller is called ``controller(states, params)`` (a teacher's ``label``,
+a policy's ``act``), and the plant parameters among them (keys of the simulator's ``params``)
+are the simulated plant's (:meth:`ampc.plants.Plant.parametric_step`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Union
+from typing import Callable, Sequence, Union
 
 import numpy as np
 
@@ -48,7 +53,7 @@ class Rollout:
 
 def rollout(
     controller: Controller, plant: Plant, initial_states: np.ndarray, steps: int,
-    *, simulator: Plant | None = None,
+    *, simulator: Plant | None = None, params: np.ndarray | None = None, parameter_names: Sequence[str] = (),
 ) -> Rollout:
     """Run ``controller`` in closed loop from each initial state for ``steps`` steps.
 
@@ -57,16 +62,33 @@ def rollout(
     :param initial_states: ``(n, nx)`` initial states.
     :param steps: number of control steps T.
     :param simulator: the plant that is simulated, if not ``plant`` (a model mismatch).
+    :param params: ``(n, np)`` the parameters of each episode (``None``: a controller of the
+        states alone); the controller is then called ``controller(states, params)``.
+    :param parameter_names: the names of ``params``' columns; those that are parameters of the
+        simulator are simulated with each episode's value.
     """
     sim = simulator or plant
     x = np.atleast_2d(np.asarray(initial_states, dtype=float))
     n = x.shape[0]
+    step = sim.step
+    if params is not None:
+        params = np.asarray(params, dtype=float).reshape(n, -1)
+        names = tuple(parameter_names)
+        if len(names) != params.shape[1]:
+            raise ValueError(f"params has {params.shape[1]} columns but {len(names)} parameter names were given")
+        sub = [i for i, name in enumerate(names) if name in sim.params]
+        if sub:
+            values = params[:, sub]
+            in_sim = [names[i] for i in sub]
+
+            def step(states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+                return sim.parametric_step(states, controls, values, in_sim)
     states = np.empty((n, steps + 1, plant.nx))
     controls = np.empty((n, steps, plant.nu))
     parts: list[Labels] = []
     states[:, 0] = x
     for t in range(steps):
-        out = controller(x)
+        out = controller(x) if params is None else controller(x, params)  # type: ignore[call-arg]
         if isinstance(out, Labels):
             parts.append(out)
             u = out.controls
@@ -75,7 +97,7 @@ def rollout(
         # A controller's output is applied as the plant sees it: saturated at the hard bounds.
         u = np.clip(u, plant.u_low, plant.u_high)
         controls[:, t] = u
-        x = sim.step(x, np.nan_to_num(u))
+        x = step(x, np.nan_to_num(u))
         states[:, t + 1] = x
     labels = None
     if parts:
@@ -88,18 +110,33 @@ def rollout(
 
 def _teacher_rollout_task(task: tuple) -> Rollout:
     """Worker: the teacher in closed loop from a chunk of initial states."""
-    teacher, x0, steps, simulator = task
-    return rollout(cached_teacher(teacher).label, teacher.plant, x0, steps, simulator=simulator)
+    teacher, x0, steps, simulator, *rest = task
+    params = rest[0] if rest else None
+    return rollout(cached_teacher(teacher).label, teacher.plant, x0, steps, simulator=simulator, params=params,
+                   parameter_names=teacher_parameter_names(teacher) if params is not None else ())
+
+
+def teacher_parameters(teacher: Teacher) -> tuple:
+    """The parameters (:class:`ampc.ocp.Parameter`) a teacher's labels take: its OCP's (none
+    for a teacher without an OCP)."""
+    return tuple(getattr(getattr(teacher, "ocp", None), "parameters", ()))
+
+
+def teacher_parameter_names(teacher: Teacher) -> tuple[str, ...]:
+    """The names of :func:`teacher_parameters`."""
+    return tuple(p.name for p in teacher_parameters(teacher))
 
 
 def teacher_rollout(
     teacher: Teacher, initial_states: np.ndarray, steps: int, *, executor: Executor | None = None,
-    simulator: Plant | None = None, chunk_episodes: int | None = None,
+    simulator: Plant | None = None, chunk_episodes: int | None = None, params: np.ndarray | None = None,
 ) -> Rollout:
     """The teacher in closed loop from each initial state, chunks of episodes on ``executor``.
 
     :param chunk_episodes: episodes per task (default: enough tasks to keep every worker busy
         four times over, at least one episode each).
+    :param params: ``(n, np)`` the parameters of each episode (the teacher's OCP's, constant in
+        the episode), or ``None`` (the teacher's nominal values, as before parameters existed).
     :returns: the rollouts in the order of ``initial_states``, with the solver record of every step.
     """
     executor = executor or SerialExecutor()
@@ -107,9 +144,14 @@ def teacher_rollout(
     n = len(x0)
     size = chunk_episodes or max(1, -(-n // (4 * max(1, getattr(executor, "workers", 1)))))
     parts = [slice(i, min(i + size, n)) for i in range(0, n, size)]
+    names = teacher_parameter_names(teacher)
+    if params is not None:
+        params = np.asarray(params, dtype=float).reshape(n, len(names))
     if not parts:
-        return rollout(teacher.label, teacher.plant, x0, steps, simulator=simulator)
-    done = dict(executor.run(_teacher_rollout_task, [(teacher, x0[s], steps, simulator) for s in parts]))
+        return rollout(teacher.label, teacher.plant, x0, steps, simulator=simulator, params=params,
+                       parameter_names=names if params is not None else ())
+    tasks = [(teacher, x0[s], steps, simulator) + (() if params is None else (params[s],)) for s in parts]
+    done = dict(executor.run(_teacher_rollout_task, tasks))
     pieces = [done[i] for i in range(len(parts))]
     # Each piece's labels are episode-major, so concatenating pieces keeps row i * T + t.
     return Rollout(states=np.concatenate([p.states for p in pieces]),

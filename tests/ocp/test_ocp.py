@@ -64,7 +64,7 @@ def test_the_default_ocp_is_spec_section_2(bicycle):
     np.testing.assert_allclose(ocp.R, np.diag([0.01, 0.01]))
     assert OCP(bicycle, stage_cost=lambda x, u, p: ca.sumsqr(x) + ca.sumsqr(u)).is_standard
     assert not OCP(bicycle, state_bounds="hard").is_standard
-    assert not OCP(bicycle, parameters=(Parameter("a", 0, 1),)).is_standard
+    assert not OCP(bicycle, parameters=(Parameter("v_r", 0.5, 1.5),)).is_standard
 
 
 def test_input_rate_augments_the_label_plant(bicycle):

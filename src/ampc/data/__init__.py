@@ -1,7 +1,9 @@
 """Data sets (Parquet chunks + manifest), states files, and sampling of initial states."""
 
-from ampc.data.dataset import Dataset, labelled_table, read_manifest, schema_for, table_arrays, table_hash
-from ampc.data.sampling import REGIONS, sample_initial_states
+from ampc.data.dataset import (Dataset, check_parameters, labelled_table, read_manifest, schema_for, table_arrays,
+                               table_hash, table_parameter_arrays)
+from ampc.data.sampling import REGIONS, parameter_rng, sample_initial_states, sample_parameters
 
-__all__ = ["REGIONS", "Dataset", "labelled_table", "read_manifest", "sample_initial_states", "schema_for", "table_arrays",
-           "table_hash"]
+__all__ = ["REGIONS", "Dataset", "check_parameters", "labelled_table", "parameter_rng", "read_manifest",
+           "sample_initial_states", "sample_parameters", "schema_for", "table_arrays", "table_hash",
+           "table_parameter_arrays"]

@@ -6,7 +6,8 @@ A data set is a directory::
     DIR/chunks/<key>.parquet     one chunk per unit of work (e.g. 50 episodes), written atomically
     DIR/.lock                    the advisory lock a writer holds (``fcntl.flock``)
 
-Each row is one labelled state: the state columns, the control columns, and provenance
+Each row is one labelled state: the state columns, the parameter columns of a parametric OCP
+(issue 11: their names, units and ranges in the manifest's ``parameters``), the control columns, and provenance
 (``episode``, ``step``, ``source``, ``iteration``, ``solver_status``, ``solver_iterations``,
 ``solve_time_s``, ``seed``, plus ``solver`` and ``cost``).  A chunk is written to a temporary file
 and renamed into place, then the manifest is rewritten the same way, so a killed job leaves only
@@ -82,9 +83,9 @@ PROVENANCE_KEY = b"ampc.provenance"
 _MOD = 1 << 256
 
 
-def schema_for(plant: Plant) -> pa.Schema:
-    """The Arrow schema of a data set of ``plant``."""
-    fields = [pa.field(n, pa.float64()) for n in (*plant.state_names, *plant.control_names)]
+def schema_for(plant: Plant, parameter_names: Sequence[str] = ()) -> pa.Schema:
+    """The Arrow schema of a data set of ``plant`` (with the columns of ``parameter_names`` after the states)."""
+    fields = [pa.field(n, pa.float64()) for n in (*plant.state_names, *parameter_names, *plant.control_names)]
     fields += [pa.field(n, t) for n, t in PROVENANCE.items()]
     return pa.schema(fields)
 
@@ -92,8 +93,10 @@ def schema_for(plant: Plant) -> pa.Schema:
 def labelled_table(
     plant: Plant, states: np.ndarray, labels: Labels, *, source: str, seed: int,
     episode: np.ndarray | int = -1, step: np.ndarray | int = -1, iteration: np.ndarray | int = 0,
+    params: np.ndarray | None = None, parameter_names: Sequence[str] = (),
 ) -> pa.Table:
-    """Rows for ``states`` and their teacher ``labels`` (:class:`ampc.teacher.Labels`)."""
+    """Rows for ``states`` and their teacher ``labels`` (:class:`ampc.teacher.Labels`), with
+    ``params`` ``(n, np)`` the parameters each state was labelled with (columns ``parameter_names``)."""
     if source not in SOURCES:
         raise ValueError(f"unknown source {source!r}")
     states = np.asarray(states, dtype=float).reshape(-1, plant.nx)
@@ -101,6 +104,13 @@ def labelled_table(
     cols: dict[str, object] = {}
     for j, name in enumerate(plant.state_names):
         cols[name] = states[:, j]
+    names = tuple(parameter_names)
+    if names:
+        if params is None:
+            raise DataError(f"rows of parameters {', '.join(names)} need params (one row per state)")
+        values = np.asarray(params, dtype=float).reshape(n, len(names))
+        for j, name in enumerate(names):
+            cols[name] = values[:, j]
     controls = np.asarray(labels.controls, dtype=float).reshape(n, plant.nu)
     for j, name in enumerate(plant.control_names):
         cols[name] = controls[:, j]
@@ -115,7 +125,7 @@ def labelled_table(
         solve_time_s=np.asarray(labels.solve_time_s, dtype=float), seed=full(seed),
         solver=[str(s) for s in labels.solver], cost=np.asarray(labels.cost, dtype=float),
     )
-    return pa.table(cols, schema=schema_for(plant))
+    return pa.table(cols, schema=schema_for(plant, names))
 
 
 # ---------------------------------------------------------------------- content hash
@@ -355,6 +365,12 @@ def read_manifest(path: str | Path) -> dict[str, Any]:
             raise _damaged(mf, f"'plant' has no list of {part}")
     if not all(isinstance(n, str) for n in manifest["schema"]):
         raise _damaged(mf, "'schema' is not a list of column names")
+    params = manifest.get("parameters", [])
+    if not isinstance(params, list) or not all(
+            isinstance(q, dict) and isinstance(q.get("name"), str) and q["name"] in manifest["schema"]
+            and all(isinstance(q.get(k), (int, float)) and not isinstance(q.get(k), bool) for k in ("low", "high"))
+            for q in params):
+        raise _damaged(mf, "'parameters' is not a list of {name, low, high} records of its columns")
     for name, entry in manifest["chunks"].items():
         if not isinstance(entry, dict) or any(not isinstance(entry.get(f), t) or isinstance(entry.get(f), bool)
                                               for f, t in _CHUNK_FIELDS.items()):
@@ -410,7 +426,8 @@ class Dataset:
 
     # ------------------------------------------------------------------ opening
     @classmethod
-    def create(cls, path: str | Path, plant: Plant, *, config: dict[str, Any] | None = None) -> "Dataset":
+    def create(cls, path: str | Path, plant: Plant, *, config: dict[str, Any] | None = None,
+               parameters: Sequence[Any] = ()) -> "Dataset":
         """Open ``path`` for writing, creating it if needed; the object holds the folder's lock.
 
         An existing data set is reopened (to resume or append) if it is of the same plant;
@@ -419,6 +436,8 @@ class Dataset:
         Each chunk is verified in full; a missing or altered one is removed (see :attr:`dropped`)
         so that the job that resumes collects it again.  Call :meth:`close` (or use ``with``) to
         release the lock early; it is released when the object is garbage collected otherwise.
+        ``parameters`` (:class:`ampc.ocp.Parameter` objects) are columns after the states, their
+        names, units and ranges recorded in the manifest; reopening with others is refused.
         """
         path = Path(path)
         if path.exists() and not path.is_dir():
@@ -434,12 +453,16 @@ class Dataset:
             if (path / "manifest.json").exists():
                 ds = cls(path=path, manifest=read_manifest(path), writable=True)
                 ds._check_same(plant, config)
+                check_parameters(ds, parameters)
                 ds._repair()
             else:
                 manifest: dict[str, Any] = {
                     "format": FORMAT, "plant": plant.describe(), "config": _jsonable(config or {}),
-                    "versions": versions(), "schema": [f.name for f in schema_for(plant)], "chunks": {},
+                    "versions": versions(), "chunks": {},
+                    "schema": [f.name for f in schema_for(plant, [p.name for p in parameters])],
                 }
+                if parameters:  # absent without parameters: such a manifest is as before they existed
+                    manifest["parameters"] = parameter_records(parameters)
                 manifest["provenance"] = provenance_digest(manifest["plant"], manifest["config"])
                 ds = cls(path=path, manifest=manifest, writable=True)
                 ds._write_manifest()
@@ -683,6 +706,23 @@ class Dataset:
         table = self.table(keys=keys)
         return table_arrays(table, self.state_names, self.control_names, successful_only=successful_only)
 
+    def parameter_arrays(self, *, successful_only: bool = True,
+                         keys: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(states, params, controls)`` as float64 arrays (``params`` ``(n, np)``, its columns
+        :attr:`parameter_names`; ``(n, 0)`` without parameters); failed solves dropped by default."""
+        table = self.table(keys=keys)
+        return table_parameter_arrays(table, self.state_names, self.parameter_names, self.control_names,
+                                      successful_only=successful_only)
+
+    @property
+    def parameters(self) -> list[dict[str, Any]]:
+        """The manifest's parameters: ``name``, ``unit``, ``low``, ``high``, ``nominal`` each (none: ``[]``)."""
+        return list(self.manifest.get("parameters", []))
+
+    @property
+    def parameter_names(self) -> list[str]:
+        return [p["name"] for p in self.parameters]
+
     @property
     def state_names(self) -> list[str]:
         return [s["name"] for s in self.manifest["plant"]["states"]]
@@ -725,6 +765,46 @@ def table_arrays(
     states = np.column_stack([table.column(n).to_numpy() for n in state_names]) if table.num_rows else np.empty((0, len(list(state_names))))
     controls = np.column_stack([table.column(n).to_numpy() for n in control_names]) if table.num_rows else np.empty((0, len(list(control_names))))
     return states.astype(float), controls.astype(float)
+
+
+def table_parameter_arrays(
+    table: pa.Table, state_names: Sequence[str], parameter_names: Sequence[str], control_names: Sequence[str],
+    *, successful_only: bool = True,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Split a data set table into ``(states, params, controls)`` arrays."""
+    if successful_only and table.num_rows:
+        ok = np.asarray(table.column("solver_status").to_numpy(zero_copy_only=False) == "ok")
+        table = table.filter(pa.array(ok))
+    states, controls = table_arrays(table, state_names, control_names, successful_only=False)
+    missing = [n for n in parameter_names if n not in table.column_names]
+    if missing:
+        raise DataError(f"the data set has no column(s) {missing} for its parameters")
+    params = (np.column_stack([table.column(n).to_numpy() for n in parameter_names]) if table.num_rows and
+              parameter_names else np.empty((table.num_rows, len(parameter_names))))
+    return states, params.astype(float), controls
+
+
+def parameter_records(parameters: Sequence[Any]) -> list[dict[str, Any]]:
+    """The manifest's record of declared parameters (:class:`ampc.ocp.Parameter`)."""
+    return [{"name": str(p.name), "unit": str(p.unit), "low": float(p.low), "high": float(p.high),
+             "nominal": float(p.nominal)} for p in parameters]
+
+
+def check_parameters(dataset: "Dataset", parameters: Sequence[Any]) -> None:
+    """Refuse (one line) a data set whose parameter columns or ranges are not ``parameters``'
+    (:class:`ampc.ocp.Parameter` objects, e.g. the config's ``[parameters]``)."""
+    recorded = {p["name"]: p for p in dataset.parameters}
+    wanted = {p["name"]: p for p in parameter_records(parameters)}
+    if list(recorded) != list(wanted):
+        have = ", ".join(recorded) or "none"
+        raise DataError(f"{dataset.path} holds a data set with parameters {have}, but the config declares "
+                        f"{', '.join(wanted) or 'none'}; use a data set made with these parameters, or choose another --out")
+    for name, want in wanted.items():
+        got = recorded[name]
+        if (got["low"], got["high"]) != (want["low"], want["high"]):
+            raise DataError(f"{dataset.path}: parameter {name!r} has the range [{got['low']}, {got['high']}] in the "
+                            f"data set but [{want['low']}, {want['high']}] in the config; use a data set made with "
+                            "this range, or choose another --out")
 
 
 def _jsonable(obj: object) -> object:

@@ -1,13 +1,16 @@
-"""Initial states inside and outside the training box (SPEC section 3)."""
+"""Initial states inside and outside the training box (SPEC section 3), and parameters in their ranges."""
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import TYPE_CHECKING, Literal, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
 from ampc.plants import Plant
+
+if TYPE_CHECKING:
+    from ampc.ocp import Parameter
 
 Region = Literal["inside", "outside"]
 REGIONS: tuple[str, ...] = ("inside", "outside")
@@ -44,3 +47,32 @@ def sample_initial_states(
         draw = draw[~plant.in_box(draw)]
         out = np.concatenate([out, draw])
     return out[:n]
+
+
+def sample_parameters(parameters: Sequence[Parameter], n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` rows of the declared ``parameters`` (``(n, np)``), each uniform in its range
+    ``[low, high]`` (SPEC section 7), drawn from ``rng`` (the caller owns the seed).
+
+    With no parameters the result is ``(n, 0)`` and ``rng`` is left untouched, so that a run
+    without parameters draws exactly what it drew before they existed.
+    """
+    from ampc.errors import AmpcError
+
+    if n < 0:
+        raise AmpcError(f"number of parameter rows must be non-negative, got {n}")
+    if not parameters:
+        return np.empty((n, 0))
+    low = np.array([p.low for p in parameters], dtype=float)
+    high = np.array([p.high for p in parameters], dtype=float)
+    return low + rng.uniform(0.0, 1.0, size=(n, len(parameters))) * (high - low)
+
+
+def parameter_rng(seed: int) -> np.random.Generator:
+    """The generator of a collection's per-episode parameters: a stream of its own beside the
+    initial states' (``default_rng(seed)``), so that episode ``i``'s state and parameters do
+    not depend on how many episodes are drawn."""
+    return np.random.default_rng([int(seed), PARAMETER_STREAM])
+
+
+#: The second word of :func:`parameter_rng`'s seed (the parameters' stream).
+PARAMETER_STREAM = 11

@@ -110,9 +110,10 @@ def resolve_device(name: str) -> torch.device:
 
 
 def _check_pair(policy: Policy, states: np.ndarray, controls: np.ndarray, label: str) -> None:
-    nx, nu = policy.spec.nx, policy.spec.nu
+    nx, nu = getattr(policy.spec, "n_inputs", policy.spec.nx), policy.spec.nu  # [x, p] with parameters
     if states.ndim != 2 or states.shape[1] != nx:
-        raise DataError(f"{label} states must have shape (n, {nx}), got {states.shape}")
+        what = "states" if nx == policy.spec.nx else "inputs [states, params]"
+        raise DataError(f"{label} {what} must have shape (n, {nx}), got {states.shape}")
     if controls.ndim != 2 or controls.shape[1] != nu:
         raise DataError(f"{label} controls must have shape (n, {nu}), got {controls.shape}")
     if len(states) != len(controls):
@@ -192,7 +193,8 @@ def train(
     normalised control units (the bounds map to +-1), averaged over controls.
 
     :param policy: the policy to train; it ends in eval mode on the device it started on.
-    :param states: ``(n, nx)`` states in physical units.
+    :param states: ``(n, nx)`` states in physical units; for a policy with parameters the
+        inputs ``[x, p]`` ``(n, nx + np)``.
     :param controls: ``(n, nu)`` MPC labels in physical units.
     :param config: training settings.
     :param log_path: if given, a CSV with one row per epoch (:data:`LOG_COLUMNS`), written as
@@ -213,7 +215,7 @@ def train(
     generator = torch.Generator().manual_seed(config.seed)
 
     def tensors(x: np.ndarray, u: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        xn = torch.as_tensor(policy.normalise_states(x), dtype=dtype).to(device)
+        xn = torch.as_tensor(getattr(policy, "normalise_inputs", policy.normalise_states)(x), dtype=dtype).to(device)
         zn = torch.as_tensor(policy.normalise_controls(u), dtype=dtype).to(device)
         return xn, zn
 

@@ -5,6 +5,9 @@ The report's recipe, top to bottom:
 1. roll out the MPC in closed loop from ``episodes`` initial states inside the training box;
 2. every visited state, labelled with the MPC's control, is a training sample;
 3. train the network on them (5 epochs), holding out the last episodes for validation.
+
+With parameters (a teacher whose OCP declares them) each episode draws its own, and the network
+learns from ``(x, p)``.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from ampc.learners.base import LearnerResult, LearnerSpec, RunContext
 from ampc.learners.common import episodes_up_to, fit, split_by_episode
 from ampc.parallel import Executor
 from ampc.policy import Policy
+from ampc.sim import teacher_parameter_names
 from ampc.teacher import Teacher
 
 
@@ -50,7 +54,8 @@ def behaviour_cloning(
                  executor=executor, chunk_episodes=chunk_episodes, progress=progress)
     # 2. the visited states and their labels
     table = dataset.table(keys=episodes_up_to(dataset, episodes))
-    split = split_by_episode(table, plant.state_names, plant.control_names, validation_fraction)
+    split = split_by_episode(table, plant.state_names, plant.control_names, validation_fraction,
+                             teacher_parameter_names(teacher))
     # 3. supervised learning
     return fit(policy, split, train_config, log_path=log_path, progress=progress)
 

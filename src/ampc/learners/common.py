@@ -9,7 +9,7 @@ from typing import Literal, Sequence
 import numpy as np
 import pyarrow as pa
 
-from ampc.data import Dataset, table_arrays
+from ampc.data import Dataset, table_arrays, table_parameter_arrays
 from ampc.errors import AmpcError
 from ampc.learn import TrainConfig, TrainResult, train
 from ampc.policy import Policy, save_policy
@@ -62,12 +62,28 @@ class PolicyConfig:
 
 @dataclass(frozen=True)
 class Split:
-    """Training and validation arrays (states, controls) of one data set."""
+    """Training and validation arrays (states, controls) of one data set.
+
+    :param train_states: ``(n, nx)`` training states.
+    :param train_controls: ``(n, nu)`` their labels.
+    :param val_states: validation states.
+    :param val_controls: their labels.
+    :param train_params: ``(n, np)`` the parameters the training states were labelled with
+        (``None``: an OCP without parameters).
+    :param val_params: the validation states' parameters.
+    """
 
     train_states: np.ndarray
     train_controls: np.ndarray
     val_states: np.ndarray
     val_controls: np.ndarray
+    train_params: np.ndarray | None = None
+    val_params: np.ndarray | None = None
+
+    def inputs(self, part: str) -> np.ndarray:
+        """The network's inputs of ``part`` (``train`` or ``val``): the states, or ``[x, p]``."""
+        states, params = getattr(self, f"{part}_states"), getattr(self, f"{part}_params")
+        return states if params is None else np.hstack([states, params])
 
     @property
     def sizes(self) -> dict[str, int]:
@@ -75,12 +91,12 @@ class Split:
 
 
 def split_by_episode(table: pa.Table, state_names: Sequence[str], control_names: Sequence[str],
-                     validation_fraction: float) -> Split:
+                     validation_fraction: float, parameter_names: Sequence[str] = ()) -> Split:
     """Hold out the last ``validation_fraction`` of each (source, iteration) group's episodes.
 
     Splitting by episode keeps whole trajectories out of training (the report's 40k + 10k of D0
     and 8k + 2k per DAgger iteration); rows without an episode (-1) are split by row order.
-    Failed solves are dropped.
+    Failed solves are dropped.  With ``parameter_names`` the split carries those columns too.
     """
     groups = {}
     src = table.column("source").to_numpy(zero_copy_only=False)
@@ -101,6 +117,12 @@ def split_by_episode(table: pa.Table, state_names: Sequence[str], control_names:
             if n_val:
                 val[idx[len(idx) - n_val:]] = True
         groups[key] = int(mask.sum())
+    if parameter_names:
+        tr_s, tr_p, tr_u = table_parameter_arrays(table.filter(pa.array(~val)), state_names, parameter_names,
+                                                  control_names)
+        va_s, va_p, va_u = table_parameter_arrays(table.filter(pa.array(val)), state_names, parameter_names,
+                                                  control_names)
+        return Split(tr_s, tr_u, va_s, va_u, train_params=tr_p, val_params=va_p)
     tr_s, tr_u = table_arrays(table.filter(pa.array(~val)), state_names, control_names)
     va_s, va_u = table_arrays(table.filter(pa.array(val)), state_names, control_names)
     return Split(tr_s, tr_u, va_s, va_u)
@@ -121,9 +143,10 @@ def episodes_up_to(dataset: Dataset, episodes: int, prefix: str = "mpc_rollout")
 
 
 def fit(policy: Policy, split: Split, config: TrainConfig, *, log_path: Path | None, progress: bool) -> TrainResult:
-    """Train ``policy`` on a split with the one trainer (validation on the held-out episodes)."""
-    validation = (split.val_states, split.val_controls) if len(split.val_states) else None
-    return train(policy, split.train_states, split.train_controls, config, log_path=log_path,
+    """Train ``policy`` on a split with the one trainer (validation on the held-out episodes);
+    with parameters the network's inputs are ``[x, p]``."""
+    validation = (split.inputs("val"), split.val_controls) if len(split.val_states) else None
+    return train(policy, split.inputs("train"), split.train_controls, config, log_path=log_path,
                  progress=progress, validation=validation)
 
 

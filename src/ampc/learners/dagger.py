@@ -24,14 +24,14 @@ from typing import Callable, Literal
 
 import numpy as np
 
-from ampc.data import Dataset, sample_initial_states
+from ampc.data import Dataset, sample_initial_states, sample_parameters
 from ampc.learn import TrainConfig
 from ampc.learners.base import LearnerResult, LearnerSpec, RunContext
 from ampc.learners.rounds import RoundStates, learn_in_rounds, loop_arguments
 from ampc.parallel import Executor
 from ampc.plants import Plant
 from ampc.policy import Policy
-from ampc.sim import rollout
+from ampc.sim import rollout, teacher_parameters
 from ampc.teacher import Teacher, cached_teacher
 
 BetaSchedule = Callable[[int], float]
@@ -54,16 +54,17 @@ def beta_schedule(spec: str) -> BetaSchedule:
 
 
 def mixture(policy: Policy, teacher: Teacher, beta: float, rng: np.random.Generator):
-    """Per step and episode, the teacher's control with probability ``beta``, else the policy's."""
+    """Per step and episode, the teacher's control with probability ``beta``, else the policy's
+    (called ``act(states)``, or ``act(states, params)`` with the episodes' parameters)."""
     if beta <= 0:
         return policy.act
     expert = cached_teacher(teacher)
 
-    def act(states: np.ndarray) -> np.ndarray:
-        u = policy.act(states)
+    def act(states: np.ndarray, params: np.ndarray | None = None) -> np.ndarray:
+        u = policy.act(states) if params is None else policy.act(states, params)
         use_mpc = rng.random(len(states)) < beta
         if use_mpc.any():
-            u[use_mpc] = expert.label(states[use_mpc]).controls
+            u[use_mpc] = expert.label(states[use_mpc], None if params is None else params[use_mpc]).controls
         return u
 
     return act
@@ -162,14 +163,19 @@ def dagger(
     :param progress: show progress bars.
     """
     plant = teacher.plant
+    declared = teacher_parameters(teacher)
+    names = tuple(p.name for p in declared)
 
     def propose(i: int, policy: Policy, rng: np.random.Generator) -> RoundStates:
-        # 2. roll out the beta-mixture of the MPC and the current policy
+        # 2. roll out the beta-mixture of the MPC and the current policy (with parameters: each
+        #    episode's drawn after the initial states, constant in the episode)
         x0 = rollout_starts(plant, episodes_per_iteration, rollout_region, rng)
-        run = rollout(mixture(policy, teacher, beta(i), rng), plant, x0, steps)
+        p0 = sample_parameters(declared, episodes_per_iteration, rng) if declared else None
+        run = rollout(mixture(policy, teacher, beta(i), rng), plant, x0, steps, params=p0, parameter_names=names)
         # 3. every visited state is labelled by the loop
         return RoundStates(run.visited(), np.repeat(np.arange(episodes_per_iteration), steps),
-                           np.tile(np.arange(steps), episodes_per_iteration), {"beta": beta(i)})
+                           np.tile(np.arange(steps), episodes_per_iteration), {"beta": beta(i)},
+                           params=None if p0 is None else np.repeat(p0, steps, axis=0))
 
     # 1., 4., 5.: D0, aggregate, retrain -- the round loop shared with the falsifier
     return learn_in_rounds(propose=propose, rounds=iterations, source="dagger", d0_steps=steps,

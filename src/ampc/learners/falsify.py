@@ -39,7 +39,7 @@ from typing import Callable, Iterator, Literal, Sequence
 import numpy as np
 import torch
 
-from ampc.data import Dataset, sample_initial_states
+from ampc.data import Dataset, sample_initial_states, sample_parameters
 from ampc.data.sampling import REGIONS
 from ampc.errors import AmpcError
 from ampc.learn import TrainConfig
@@ -49,7 +49,8 @@ from ampc.parallel import Executor
 from ampc.plants import Plant
 from ampc.plants.differentiable import TorchPlantStep
 from ampc.policy import Policy
-from ampc.sim import Controller, rollout
+from ampc.ocp import Parameter
+from ampc.sim import Controller, rollout, teacher_parameters
 from ampc.success import episode_success, target_half_widths
 from ampc.teacher import Teacher
 
@@ -202,6 +203,8 @@ class Falsification:
     :ivar gradient_steps: gradient steps taken (0 for a controller without gradients).
     :ivar region: ``inside`` or ``outside``.
     :ivar steps: episode length.
+    :ivar params: ``(m, np)`` each counterexample's parameters (constant in its episode), or
+        ``None`` without parameters.
     """
 
     counterexamples: np.ndarray
@@ -214,6 +217,7 @@ class Falsification:
     gradient_steps: int
     region: str
     steps: int
+    params: np.ndarray | None = None
 
     @property
     def found(self) -> int:
@@ -229,11 +233,14 @@ class Falsification:
 
 
 def _judge(act: Controller, plant: Plant, x0: np.ndarray, steps: int, target: np.ndarray,
-           batch: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Exact closed loop of ``x0``: trajectories, success (SPEC 5) and hard failure measure."""
+           batch: int, params: np.ndarray | None = None,
+           names: Sequence[str] = ()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact closed loop of ``x0`` (with each episode's ``params``): trajectories, success (SPEC 5)
+    and hard failure measure."""
     trajs, ok = [], []
     for a in range(0, len(x0), batch):
-        run = rollout(act, plant, x0[a : a + batch], steps)
+        run = rollout(act, plant, x0[a : a + batch], steps, params=None if params is None else params[a : a + batch],
+                      parameter_names=names)
         trajs.append(run.states)
         ok.append(episode_success(plant, run.states, target))
     states = np.concatenate(trajs) if trajs else np.empty((0, steps + 1, plant.nx))
@@ -259,6 +266,7 @@ def falsify(
     steps: int = 250, rng: np.random.Generator, sample_fraction: float = 0.5, top_k: int = 32,
     step_size: float = 0.05, temperature: float = 0.01, margin: float = 0.05,
     target_set: Sequence[float] | None = None, outer_scale: float = 1.5, batch: int = 4096,
+    parameters: Sequence[Parameter] = (),
 ) -> Falsification:
     """Search initial states of ``region`` from which ``policy`` fails in closed loop.
 
@@ -295,6 +303,10 @@ def falsify(
     :param target_set: target half-widths (default: the plant's).
     :param outer_scale: size of the outer box of ``outside``, relative to B.
     :param batch: states simulated exactly at once.
+    :param parameters: the OCP's parameters: each candidate draws its own (uniform in the ranges,
+        from ``rng`` after its initial state), constant in its episode, and the policy is called
+        ``act(states, params)``.  The search is then by sampling only (the PyTorch rollout has no
+        parameters yet): all of the budget is random samples.
     :raises AmpcError: on an unknown region or a budget below 1.
     """
     if region not in REGIONS:
@@ -307,17 +319,19 @@ def falsify(
         return _falsify(policy, plant, region=region, budget=budget, steps=steps, rng=rng,
                         sample_fraction=sample_fraction, top_k=top_k, step_size=step_size, temperature=temperature,
                         margin=margin, target=target_half_widths(plant, target_set), outer_scale=outer_scale,
-                        batch=batch)
+                        batch=batch, parameters=tuple(parameters))
 
 
 def _falsify(policy, plant, *, region, budget, steps, rng, sample_fraction, top_k, step_size, temperature, margin,
-             target, outer_scale, batch) -> Falsification:
+             target, outer_scale, batch, parameters=()) -> Falsification:
     act = _exact_act(policy)
-    differentiable = isinstance(policy, torch.nn.Module)
+    names = tuple(p.name for p in parameters)
+    differentiable = isinstance(policy, torch.nn.Module) and not parameters
     # 1. random samples, simulated exactly
     n_samples = max(1, int(round(sample_fraction * budget))) if differentiable else budget
     x_s = sample_initial_states(plant, n_samples, region, rng, outer_scale=outer_scale)
-    traj_s, ok_s, m_s = _judge(act, plant, x_s, steps, target, batch)
+    p_s = sample_parameters(parameters, n_samples, rng) if parameters else None
+    traj_s, ok_s, m_s = _judge(act, plant, x_s, steps, target, batch, p_s, names)
     used = n_samples
     found = [(x_s[~ok_s], traj_s[~ok_s], m_s[~ok_s], "sampling")]
     tried = n_samples
@@ -344,9 +358,10 @@ def _falsify(policy, plant, *, region, budget, steps, rng, sample_fraction, top_
     meas = np.concatenate([f[2] for f in found])
     by = np.concatenate([np.full(len(f[0]), f[3]) for f in found]).astype(str)
     order = np.argsort(-meas, kind="stable")
+    params = None if p_s is None else p_s[~ok_s][order]  # sampling only: found[0] is all there is
     return Falsification(counterexamples=x[order], trajectories=traj[order], measures=meas[order],
                          found_by=by[order], candidates_tried=tried, budget=budget, budget_used=used,
-                         gradient_steps=n_steps, region=region, steps=steps)
+                         gradient_steps=n_steps, region=region, steps=steps, params=params)
 
 
 def _ascend(policy: torch.nn.Module, plant: Plant, start: np.ndarray, region: str, steps: int, target: np.ndarray,
@@ -406,11 +421,12 @@ class FalsifierSettings:
     temperature: float = 0.01
     margin: float = 0.05
 
-    def run(self, policy: torch.nn.Module | Controller, plant: Plant, rng: np.random.Generator) -> Falsification:
+    def run(self, policy: torch.nn.Module | Controller, plant: Plant, rng: np.random.Generator,
+            parameters: Sequence[Parameter] = ()) -> Falsification:
         """:func:`falsify` with these settings."""
         return falsify(policy, plant, region=self.region, budget=self.budget, steps=self.steps, rng=rng,
                        sample_fraction=self.sample_fraction, top_k=self.top_k, step_size=self.step_size,
-                       temperature=self.temperature, margin=self.margin)
+                       temperature=self.temperature, margin=self.margin, parameters=parameters)
 
 
 @dataclass(frozen=True)
@@ -492,11 +508,12 @@ def counterexample_guided(
     :param progress: show progress bars.
     """
     plant = teacher.plant
+    declared = teacher_parameters(teacher)
 
     def propose(i: int, policy: Policy, rng: np.random.Generator) -> RoundStates:
-        # 2. falsify the current policy
+        # 2. falsify the current policy (with parameters: each candidate's own, per episode)
         t0 = time.perf_counter()
-        result = falsifier.run(policy, plant, rng)
+        result = falsifier.run(policy, plant, rng, declared)
         info = {"counterexamples": 0, **result.summary(), "falsify_seconds": round(time.perf_counter() - t0, 2)}
         if result.found == 0:
             return RoundStates.nothing(info)  # nothing found within the budget: the last policy stands
@@ -506,8 +523,9 @@ def counterexample_guided(
         # 3. the states along the counterexample trajectories (labelled by the loop)
         trajs = result.trajectories[pick, :-1]
         info["labelled_counterexamples"] = int(len(pick))
+        params = None if result.params is None else np.repeat(result.params[pick], trajs.shape[1], axis=0)
         return RoundStates(trajs.reshape(-1, plant.nx), np.repeat(np.arange(len(pick)), trajs.shape[1]),
-                           np.tile(np.arange(trajs.shape[1]), len(pick)), info)
+                           np.tile(np.arange(trajs.shape[1]), len(pick)), info, params=params)
 
     # 1., 4., 5.: D0, aggregate, retrain -- the round loop shared with DAgger
     return learn_in_rounds(propose=propose, rounds=rounds, source="falsifier", d0_steps=d0_steps,

@@ -18,13 +18,14 @@ import numpy as np
 import pyarrow as pa
 
 from ampc import jobs
-from ampc.data import Dataset, table_arrays
+from ampc.data import Dataset, table_parameter_arrays
 from ampc.learn import TrainConfig, TrainResult
 from ampc.learners.base import LearnerResult, LearnerSpec, RunContext
 from ampc.learners.common import Split, episodes_up_to, fit, split_by_episode
 from ampc.parallel import Executor
 from ampc.plants import Plant
 from ampc.policy import Policy
+from ampc.sim import teacher_parameter_names
 from ampc.teacher import Teacher
 
 
@@ -72,24 +73,26 @@ def perturbed_behaviour_cloning(
     Other parameters as in :func:`ampc.learners.bc.behaviour_cloning`.
     """
     plant = teacher.plant
+    names = teacher_parameter_names(teacher)
     # 1. the BC data set's states
     jobs.collect(teacher, bc_dataset, episodes=episodes, steps=steps, region=region, seed=seed,
                  executor=executor, chunk_episodes=chunk_episodes, progress=progress)
     # 2. perturb the visited states (rows are in episode order)
     clean = bc_dataset.table(keys=episodes_up_to(bc_dataset, episodes))
-    states, _ = table_arrays(clean, plant.state_names, plant.control_names, successful_only=False)
+    states, params, _ = table_parameter_arrays(clean, plant.state_names, names, plant.control_names,
+                                               successful_only=False)
     episode, step = clean.column("episode").to_numpy(), clean.column("step").to_numpy()
-    noisy = perturb_states(plant, states, episode, sigma=sigma, seed=seed)
+    noisy = perturb_states(plant, states, episode, sigma=sigma, seed=seed)  # the parameters stay as they were
     # 3. relabel with the MPC, in chunks keyed by row offset: a prefix of a larger run is reused
     jobs.label_into(teacher, perturbed_dataset, noisy, source="perturbed", seed=seed,
                     key_prefix="perturbed", executor=executor, chunk_size=1000,
-                    episode=episode, step=step, progress=progress)
+                    episode=episode, step=step, progress=progress, params=params if names else None)
     # 4. train
     table = perturbed_dataset.table()
     table = table.filter(pa.array(table.column("episode").to_numpy() < episodes))
     if include_clean:
         table = pa.concat_tables([table, clean])
-    split: Split = split_by_episode(table, plant.state_names, plant.control_names, validation_fraction)
+    split: Split = split_by_episode(table, plant.state_names, plant.control_names, validation_fraction, names)
     return fit(policy, split, train_config, log_path=log_path, progress=progress)
 
 

@@ -35,6 +35,7 @@ from ampc.learn import TrainConfig
 from ampc.learners.common import fit, save, split_by_episode
 from ampc.parallel import Executor
 from ampc.policy import Policy, load_policy
+from ampc.sim import teacher_parameter_names
 from ampc.teacher import Teacher
 
 RETRAIN = ("finetune", "scratch")
@@ -50,6 +51,8 @@ class RoundStates:
     :param info: what the round did (written to ``state.json`` and the round's sidecar).
     :param stop: the learner found nothing to add (a falsifier without a counterexample): the
         loop records ``info`` and stops; the last policy stands.
+    :param params: ``(n, np)`` the parameters of each state's episode, labelled with it (a
+        teacher whose OCP declares parameters); ``None`` without.
     """
 
     states: np.ndarray
@@ -57,6 +60,7 @@ class RoundStates:
     step: np.ndarray
     info: dict = field(default_factory=dict)
     stop: bool = False
+    params: np.ndarray | None = None
 
     @staticmethod
     def nothing(info: dict) -> "RoundStates":
@@ -126,6 +130,7 @@ def learn_in_rounds(
     if retrain not in RETRAIN:
         raise AmpcError(f"unknown retrain mode {retrain!r}: use finetune or scratch")
     plant = teacher.plant
+    names = teacher_parameter_names(teacher)
     run_dir = Path(run_dir)
     state = read_state(run_dir)
     it_dir = lambda i: run_dir / "iterations" / f"it{i:02d}"  # noqa: E731
@@ -162,17 +167,23 @@ def learn_in_rounds(
             if max_box_scale is not None:
                 keep &= plant.in_box(visited, scale=max_box_scale)
             info.update(labels_added=int(keep.sum()), states_not_labelled=int((~keep).sum()))
+            params = None
+            if names:
+                if proposal.params is None:
+                    raise AmpcError(f"round {i}: the teacher's OCP declares parameters {', '.join(names)}, but the "
+                                    "learner proposed states without them")
+                params = np.asarray(proposal.params, dtype=float).reshape(len(visited), len(names))[keep]
             # 4. aggregate into the one data set
             jobs.label_into(teacher, dataset, visited[keep], source=source, seed=seed, iteration=i,
                             key_prefix=f"{source}-it{i:03d}", executor=executor,
                             episode=np.asarray(proposal.episode)[keep], step=np.asarray(proposal.step)[keep],
-                            progress=progress)
+                            progress=progress, params=params)
             if retrain == "scratch":
                 policy = new_policy()
         # 5. retrain on the aggregate
         table = dataset.table()
         table = table.filter(pa.array(table.column("iteration").to_numpy() <= i))
-        split = split_by_episode(table, plant.state_names, plant.control_names, validation_fraction)
+        split = split_by_episode(table, plant.state_names, plant.control_names, validation_fraction, names)
         fitted = fit(policy, split, train_config, log_path=it_dir(i) / "train_log.csv", progress=progress)
         info.update(train_size=split.sizes["train"], validation_size=split.sizes["validation"],
                     train_loss=fitted.train_loss, val_loss=fitted.val_loss, seconds=fitted.seconds)
