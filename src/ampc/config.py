@@ -15,6 +15,9 @@ configures, and its keys are that dataclass's fields::
     [train]      ampc.learn.TrainConfig          (seed and validation_fraction come from above)
     [evaluation] ampc.evaluate.EvaluationConfig  (workers comes from the command line)
     [<learner>]  the learner's own settings: [perturb], [dagger], [falsify] (ampc.learners)
+    [parameters] the OCP's parameters, ampc.ocp.Parameter each: ``v_r = [0.5, 1.5]`` (a range)
+                 or ``v_r = {low = 0.5, high = 1.5, unit = "m/s"}`` (its fields); a plant
+                 parameter named here is an input of the MPC's model and of the policy
 
 Unknown keys are errors (a typo must not silently fall back to a default), and so are values of
 the wrong type; each error is one line naming the file and the key.  ``ampc config show`` prints
@@ -37,6 +40,7 @@ from ampc.errors import AmpcError
 from ampc.evaluate.config import EvaluationConfig
 from ampc.learn import TrainConfig
 from ampc.learners.common import DataConfig, PolicyConfig
+from ampc.ocp import Parameter
 from ampc.teacher import MPCConfig
 
 #: The tables every experiment has, with their dataclass and the fields that are not TOML keys.
@@ -48,6 +52,8 @@ CORE_SECTIONS: dict[str, tuple[type, tuple[str, ...]]] = {
     "evaluation": (EvaluationConfig, ("workers",)),
 }
 TOP_LEVEL = ("name", "learner", "plant", "teacher", "seed")
+#: The table of the OCP's parameters (:func:`parse_parameters`): keys are parameter names.
+PARAMETERS = "parameters"
 
 
 def learner_sections() -> dict[str, type]:
@@ -78,6 +84,9 @@ class ExperimentConfig:
     :param evaluation: the one evaluator.
     :param sections: the learners' own settings by table name (``perturb``, ``dagger``,
         ``falsify``, ...), each its learner's dataclass; read them as attributes (``cfg.dagger``).
+    :param parameters: the OCP's parameters (the ``[parameters]`` table): each drawn per
+        episode in its range and an input of the labels and the policy; a plant parameter
+        (a key of the plant's ``params``) is also an input of the MPC's prediction model.
     """
 
     name: str = "experiment"
@@ -91,9 +100,18 @@ class ExperimentConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
     sections: Mapping[str, Any] = field(default_factory=dict)
+    parameters: tuple[Parameter, ...] = ()
 
     def __post_init__(self) -> None:
         from ampc.learners import registry
+
+        object.__setattr__(self, "parameters", tuple(self.parameters))
+        for p in self.parameters:
+            if not isinstance(p, Parameter):
+                raise AmpcError(f"parameters must be ampc.ocp.Parameter objects, got a {type(p).__name__}")
+        if self.parameters and self.teacher:
+            raise AmpcError("[parameters] are for ampc's MPC of a plant; a teacher given as module:function "
+                            "declares its own in its OCP (ampc.ocp.OCP(parameters=...)): remove [parameters]")
 
         learners = registry()
         if self.learner not in learners:
@@ -133,6 +151,8 @@ class ExperimentConfig:
         out: dict[str, Any] = {k: getattr(self, k) for k in TOP_LEVEL if getattr(self, k) is not None}
         for name, (_, exclude) in _sections().items():
             out[name] = _plain(getattr(self, name), exclude)
+        if self.parameters:  # absent without parameters: such a config reads as before they existed
+            out[PARAMETERS] = parameters_table(self.parameters)
         return out
 
     def to_toml(self) -> str:
@@ -183,15 +203,55 @@ def _section(cls: type, raw: Any, where: str, exclude: tuple[str, ...]) -> Any:
         raise AmpcError(f"[{where}] {exc}") from None
 
 
+def parameters_table(parameters: tuple[Parameter, ...]) -> dict:
+    """The ``[parameters]`` table of ``parameters``: ``name = [low, high]``, or the inline table
+    of the :class:`~ampc.ocp.Parameter` fields where a unit or nominal value is set."""
+    out: dict[str, Any] = {}
+    default = {f.name: f.default for f in fields(Parameter) if f.name not in ("name", "low", "high")}
+    for p in parameters:
+        extra = {k: getattr(p, k) for k in default if getattr(p, k) != default[k]}
+        if "nominal" in extra and extra["nominal"] == (p.low + p.high) / 2:
+            del extra["nominal"]
+        out[p.name] = {"low": p.low, "high": p.high, **extra} if extra else [p.low, p.high]
+    return out
+
+
+def parse_parameters(raw: Any, where: str = PARAMETERS) -> tuple[Parameter, ...]:
+    """The ``[parameters]`` table as :class:`~ampc.ocp.Parameter` objects (one-line errors)."""
+    if not isinstance(raw, Mapping):
+        raise AmpcError(f"{where} must be a table of name = [low, high], got {type(raw).__name__}")
+    out = []
+    for name, value in raw.items():
+        if isinstance(value, (list, tuple)):
+            if len(value) != 2:
+                raise AmpcError(f"{where}.{name}: a range is [low, high], got {value!r}")
+            value = {"low": value[0], "high": value[1]}
+        elif not isinstance(value, Mapping):
+            raise AmpcError(f"{where}.{name}: give [low, high] or {{low = ..., high = ...}}, got {value!r}")
+        if "name" in value:
+            raise AmpcError(f"{where}.{name}: the key is the name; remove name = ...")
+        p = _section(Parameter, {**value, "name": name}, f"{where}.{name}", ())
+        if not p.low < p.high:
+            raise AmpcError(f"{where}.{name}: range [{p.low}, {p.high}] is empty or inverted; give low < high")
+        out.append(p)
+    return tuple(out)
+
+
 def parse_config(raw: Mapping, *, source: str = "config") -> ExperimentConfig:
     """An :class:`ExperimentConfig` from parsed TOML; errors name ``source`` and the key."""
     if not isinstance(raw, Mapping):
         raise AmpcError(f"{source}: a config is a table of keys, got {type(raw).__name__}")
     sections = _sections()
     top, tables, own = {}, {}, {}
+    parameters: tuple[Parameter, ...] = ()
     for key, value in raw.items():
         if key in TOP_LEVEL:
             top[key] = value
+        elif key == PARAMETERS:
+            try:
+                parameters = parse_parameters(value)
+            except AmpcError as exc:
+                raise AmpcError(f"{source}: {exc}") from None
         elif key in sections:
             cls, exclude = sections[key]
             target = tables if key in CORE_SECTIONS else own
@@ -200,14 +260,14 @@ def parse_config(raw: Mapping, *, source: str = "config") -> ExperimentConfig:
             except AmpcError as exc:
                 raise AmpcError(f"{source}: {exc}") from None
         else:
-            raise AmpcError(f"{source}: {key}: unknown key; known: {', '.join((*TOP_LEVEL, *sections))}")
+            raise AmpcError(f"{source}: {key}: unknown key; known: {', '.join((*TOP_LEVEL, *sections, PARAMETERS))}")
     for key in ("name", "learner", "plant", "teacher"):
         if key in top and not isinstance(top[key], str):
             raise AmpcError(f"{source}: {key} must be a string, got {top[key]!r}")
     if "seed" in top and (not isinstance(top["seed"], int) or isinstance(top["seed"], bool)):
         raise AmpcError(f"{source}: seed must be an integer, got {top['seed']!r}")
     try:
-        return ExperimentConfig(**top, **tables, sections=own)
+        return ExperimentConfig(**top, **tables, sections=own, parameters=parameters)
     except AmpcError as exc:
         raise AmpcError(f"{source}: {exc}") from None
 
@@ -260,8 +320,9 @@ def default_toml(learner: str | None = None) -> str:
 
         own = registry()[learner].section
         data = {k: v for k, v in data.items() if k in TOP_LEVEL or k in CORE_SECTIONS or k == own}
+    data.setdefault(PARAMETERS, {})  # none by default; e.g. v_r = [0.5, 1.5] (see parse_parameters)
     return tomli_w.dumps(data)
 
 
-__all__ = ["CORE_SECTIONS", "ExperimentConfig", "apply_overrides", "default_toml", "learner_sections",
-           "load_config", "parse_config"]
+__all__ = ["CORE_SECTIONS", "PARAMETERS", "ExperimentConfig", "apply_overrides", "default_toml", "learner_sections",
+           "load_config", "parameters_table", "parse_config", "parse_parameters"]

@@ -28,14 +28,17 @@ import shutil
 import time
 from pathlib import Path
 
+import numpy as np
+
 from ampc.config import ExperimentConfig
-from ampc.data import Dataset
+from ampc.data import Dataset, check_parameters
 from ampc.data.dataset import atomic_write_text
 from ampc.errors import AmpcError
 from ampc.learners import LearnerResult, LearnerSpec, RunContext, registry
 from ampc.learners.rounds import read_state
 from ampc.parallel import Executor, make_executor
 from ampc.policy import Policy, load_policy, numpy_runtime
+from ampc.sim import teacher_parameters
 from ampc.runs import WALL_TIME, add_wall_time, prepare_run, wall_time  # noqa: F401  (re-exported)
 from ampc.teacher import MPCTeacher, Teacher
 
@@ -55,7 +58,13 @@ def build_teacher(config: ExperimentConfig, *, progress: bool = False) -> Teache
     def build() -> Teacher:
         if config.teacher:
             return load_teacher(config.teacher)
-        return MPCTeacher(load_plant(config.plant), config.mpc)
+        plant = load_plant(config.plant)
+        if config.parameters:  # [parameters]: the OCP declares them (a plant parameter enters its model)
+            import dataclasses
+
+            ocp = dataclasses.replace(config.mpc.default_ocp(plant), parameters=config.parameters)
+            return MPCTeacher(ocp, config.mpc)
+        return MPCTeacher(plant, config.mpc)
 
     if not progress:
         return build()
@@ -66,13 +75,15 @@ def build_teacher(config: ExperimentConfig, *, progress: bool = False) -> Teache
         return build()
 
 
-def new_policy_factory(plant, config: ExperimentConfig):
+def new_policy_factory(plant, config: ExperimentConfig, parameters: tuple = ()):
+    """Fresh policies of ``plant``; with ``parameters`` (the teacher's OCP's) their inputs are ``[x, p]``."""
     def make() -> Policy:
         import torch
 
         torch.manual_seed(config.seed)
+        extra = {"parameters": parameters} if parameters else {}
         return Policy.from_plant(plant, hidden=tuple(config.policy.hidden), activation=config.policy.activation,
-                                 plant_ref=None if config.teacher else config.plant)
+                                 plant_ref=None if config.teacher else config.plant, **extra)
 
     return make
 
@@ -95,7 +106,11 @@ def evaluate_policy(policy, teacher: Teacher, config: ExperimentConfig, out: Pat
 
     out.mkdir(parents=True, exist_ok=True)
     policy_act, timing_act = policy, None
-    if isinstance(policy, Policy):
+    if isinstance(policy, Policy) and getattr(policy.spec, "parameter_names", ()):
+        # Until the evaluator draws each episode's parameters (issue 11, item 3), a parametric
+        # policy is evaluated at the OCP's nominal parameters, as the MPC's default labels are.
+        policy_act = timing_act = _at_nominal(policy, teacher)
+    elif isinstance(policy, Policy):
         policy_act, timing_act = policy.act, numpy_runtime(policy).act
     ev = evaluate(policy_act, teacher, config.evaluation_config(executor.workers), executor=executor,
                   safety=safety, timing_act=timing_act)
@@ -119,6 +134,22 @@ def evaluate_policy(policy, teacher: Teacher, config: ExperimentConfig, out: Pat
         metrics["plotted_episodes"] = shown
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
     return metrics
+
+
+def _at_nominal(policy: Policy, teacher: Teacher):
+    """``policy.act`` with the teacher's OCP's nominal parameters on every row."""
+
+    declared = {p.name: p.nominal for p in teacher_parameters(teacher)}
+    missing = [n for n in policy.spec.parameter_names if n not in declared]
+    if missing:
+        raise AmpcError(f"the policy takes parameters {missing} that the teacher's OCP does not declare")
+    nominal = np.array([declared[n] for n in policy.spec.parameter_names], dtype=float)
+
+    def act(states: np.ndarray) -> np.ndarray:
+        states = np.atleast_2d(states)
+        return policy.act(states, np.tile(nominal, (len(states), 1)))
+
+    return act
 
 
 def _figures(run: Path, metrics: dict | None = None, scale: str | None = None) -> list[tuple]:
@@ -308,6 +339,7 @@ def run_experiment(
     teacher = teacher or build_teacher(config, progress=progress)
     new_run = prepare_run(out, config.to_toml(), same=same, force=force)
     plant = teacher.plant
+    declared = teacher_parameters(teacher)
     data_root = Path(data_root) if data_root is not None else out / "data"
     own_executor = executor is None
     executor = executor or make_executor(workers, backend, address)
@@ -318,7 +350,8 @@ def run_experiment(
     def shared_dataset(kind: str, data_spec: dict) -> Dataset:
         # named by the learner's kind, the plant and a hash of the spec and the teacher (one label map)
         full = {**data_spec, "plant": config.teacher or config.plant, "teacher": teacher.fingerprint()}
-        return Dataset.create(data_root / f"{kind}-{plant.name}-{_short_hash(full)}", plant, config=full)
+        return Dataset.create(data_root / f"{kind}-{plant.name}-{_short_hash(full)}", plant, config=full,
+                              parameters=declared)
 
     def evaluate_round(i: int, policy: Policy, *, plots: bool | None = None) -> None:
         if i % every == 0 or i == last_expected:
@@ -328,9 +361,9 @@ def run_experiment(
                             plots=plots if plots is not None else i in (0, last // 2, last))
 
     ctx = RunContext(config=config, teacher=teacher, train_config=config.train_config(), executor=executor,
-                     run_dir=out, new_policy=new_policy_factory(plant, config), shared_dataset=shared_dataset,
+                     run_dir=out, new_policy=new_policy_factory(plant, config, declared), shared_dataset=shared_dataset,
                      run_dataset=lambda: Dataset.create(out / "data", plant, config=_run_data_config(
-                         out / "data", spec.name, config)),
+                         out / "data", spec.name, config), parameters=declared),
                      evaluate_round=evaluate_round, progress=progress)
     try:
         result: LearnerResult = spec.run(ctx)
@@ -416,15 +449,17 @@ def train_on_dataset(config: ExperimentConfig, data: str | Path, out: str | Path
     if dataset.manifest["plant"] != plant.describe():
         raise AmpcError(f"{data} holds data of plant {dataset.manifest['plant']['name']!r}, not "
                         f"{config.teacher or config.plant!r}; pass --config with the right plant")
+    declared = teacher_parameters(teacher)
+    check_parameters(dataset, declared)  # the data set's parameter columns and ranges are the config's
     verify = getattr(dataset, "verify", None)
     if callable(verify):
         verify()
     new_run = prepare_run(out, spec_text)
     started = time.perf_counter()
     try:
-        policy = new_policy_factory(plant, config)()
+        policy = new_policy_factory(plant, config, declared)()
         split = split_by_episode(dataset.table(), plant.state_names, plant.control_names,
-                                 config.data.validation_fraction)
+                                 config.data.validation_fraction, [p.name for p in declared])
         result = fit(policy, split, config.train_config(), log_path=out / "train_log.csv", progress=progress)
         save(policy, out / "policy", dataset=dataset, result=result)
         with make_executor(workers, backend, address) as executor:

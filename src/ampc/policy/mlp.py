@@ -29,7 +29,7 @@ class Policy(nn.Module):
     def __init__(self, spec: PolicySpec) -> None:
         super().__init__()
         self.spec = spec
-        widths = (spec.n_inputs, *spec.hidden, spec.nu)
+        widths = (spec.nx, *spec.hidden, spec.nu)
         layers: list[nn.Module] = []
         for i, (n_in, n_out) in enumerate(zip(widths[:-1], widths[1:])):
             layers.append(nn.Linear(n_in, n_out))
@@ -44,10 +44,6 @@ class Policy(nn.Module):
         self.register_buffer("control_half", (ubox[:, 1] - ubox[:, 0]) / 2)
         self.register_buffer("control_low", ubox[:, 0].clone())
         self.register_buffer("control_high", ubox[:, 1].clone())
-        if spec.np:  # the parameters' normalisation (a state-only policy's buffers are as before)
-            pbox = torch.tensor(spec.parameter_ranges, dtype=torch.float32)
-            self.register_buffer("param_centre", pbox.mean(dim=1))
-            self.register_buffer("param_half", (pbox[:, 1] - pbox[:, 0]) / 2)
 
     @classmethod
     def from_plant(
@@ -58,7 +54,6 @@ class Policy(nn.Module):
         *,
         seed: int | None = 0,
         plant_ref: str | None = None,
-        parameters: Sequence = (),
     ) -> "Policy":
         """A freshly initialised policy for ``plant``.
 
@@ -70,7 +65,6 @@ class Policy(nn.Module):
             the same seed gives the same weights; ``None`` draws from torch's global generator.
         :param plant_ref: the plant's import path as ``ampc`` takes it (``"bicycle"``,
             ``"examples.pendulum_cart:make_plant"``), recorded in the spec; ``None``: not recorded.
-        :param parameters: the OCP's parameters (:class:`ampc.ocp.Parameter`): inputs after the states.
         """
         spec = PolicySpec(
             plant=plant.name,
@@ -83,9 +77,6 @@ class Policy(nn.Module):
             plant_ref=plant_ref,
             state_units=tuple(plant.state_units),
             control_units=tuple(plant.control_units),
-            parameter_names=tuple(p.name for p in parameters),
-            parameter_units=tuple(p.unit for p in parameters) if parameters else (),
-            parameter_ranges=tuple((p.low, p.high) for p in parameters),
         )
         if seed is None:
             return cls(spec)
@@ -100,17 +91,6 @@ class Policy(nn.Module):
         :param x: states ``(..., nx)``.
         """
         return _scaled(x, self.spec.state_box, self.state_centre, self.state_half)
-
-    def normalise_inputs(self, x: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
-        """The raw input ``[x, p]`` ``(..., nx + np)`` normalised with the state box and the
-        parameter ranges (the states alone for a state-only policy)."""
-        if not self.spec.np:
-            return self.normalise_states(x)
-        if isinstance(x, np.ndarray):
-            return _scaled(x, self.spec.input_box, self.state_centre, self.state_half)
-        centre = torch.cat([self.state_centre, self.param_centre])
-        half = torch.cat([self.state_half, self.param_half])
-        return (x - centre) / half
 
     def normalise_controls(self, u: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
         """Controls in normalised units (the bounds map to -1 and +1); NumPy in, NumPy out.
@@ -142,10 +122,10 @@ class Policy(nn.Module):
 
         :param x: states in physical units, same dtype as the weights (float32 by default).
         """
-        u = self.denormalise_controls(self.net(self.normalise_inputs(x)))
+        u = self.denormalise_controls(self.net(self.normalise_states(x)))
         return torch.minimum(torch.maximum(u, self.control_low), self.control_high)
 
-    def act(self, states: np.ndarray, params: np.ndarray | None = None) -> np.ndarray:
+    def act(self, states: np.ndarray) -> np.ndarray:
         """Controls for a batch of states, float64 in and out, within the control bounds.
 
         The network has no mode-dependent layers, so this neither switches to eval mode nor
@@ -155,18 +135,6 @@ class Policy(nn.Module):
         :raises DataError: when the last axis is not ``nx`` long.
         """
         batch, single = self.spec.state_batch(states)
-        if self.spec.np or params is not None:
-            from ampc.errors import DataError
-
-            if not self.spec.np:
-                raise DataError("this policy takes no parameters; call act(states)")
-            if params is None:
-                raise DataError(f"this policy takes parameters {', '.join(self.spec.parameter_names)}: "
-                                "call act(states, params)")
-            p = np.atleast_2d(np.asarray(params, dtype=np.float64))
-            if p.shape != (len(batch), self.spec.np):
-                raise DataError(f"params must have shape ({len(batch)}, {self.spec.np}), got {np.shape(params)}")
-            batch = np.hstack([batch, p])
         param = next(self.parameters())
         with torch.inference_mode():
             x = torch.as_tensor(batch, dtype=param.dtype, device=param.device)

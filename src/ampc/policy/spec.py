@@ -88,11 +88,6 @@ class PolicySpec:
         ``None`` when not recorded (files written before it was).
     :param state_units: one unit string per state (e.g. ``"m"``), or ``None`` when not recorded.
     :param control_units: one unit string per control, or ``None`` when not recorded.
-    :param parameter_names: the parameters ``p`` the network takes after the states (its raw
-        input is ``[x, p]``); empty (default): a state-only policy.  (Minimal version of
-        params-core; the params-policy branch owns this.)
-    :param parameter_units: one unit string per parameter (or empty).
-    :param parameter_ranges: ``np`` pairs ``(low, high)``: ``p`` is normalised with them.
     """
 
     plant: str
@@ -105,9 +100,6 @@ class PolicySpec:
     plant_ref: str | None = None
     state_units: tuple[str, ...] | None = None
     control_units: tuple[str, ...] | None = None
-    parameter_names: tuple[str, ...] = ()
-    parameter_units: tuple[str, ...] = ()
-    parameter_ranges: tuple[tuple[float, float], ...] = ()
 
     def __post_init__(self) -> None:
         set_ = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
@@ -144,26 +136,6 @@ class PolicySpec:
             if len(units) != n:
                 raise AmpcError(f"policy spec: {label} has {len(units)} entries, expected {n} (one per name)")
             set_(label, units)
-        set_("parameter_names", _names(self.parameter_names, "parameter_names"))
-        set_("parameter_units", _names(self.parameter_units, "parameter_units"))
-        set_("parameter_ranges", _pairs(self.parameter_ranges, self.np, "parameter_ranges") if self.np else ())
-        if self.parameter_units and len(self.parameter_units) != self.np:
-            raise AmpcError(f"policy spec: parameter_units has {len(self.parameter_units)} entries, expected {self.np}")
-
-    @property
-    def np(self) -> int:
-        """Number of parameters (inputs after the states)."""
-        return len(self.parameter_names)
-
-    @property
-    def n_inputs(self) -> int:
-        """Width of the raw input ``[x, p]``."""
-        return self.nx + self.np
-
-    @property
-    def input_box(self) -> tuple[tuple[float, float], ...]:
-        """The normalisation box of ``[x, p]``: the state box, then the parameter ranges."""
-        return (*self.state_box, *self.parameter_ranges)
 
     def state_batch(self, states: Any) -> tuple[Any, bool]:
         """``(batch (n, nx) float64, single)`` of states given as ``(n, nx)`` or one ``(nx,)``.
@@ -189,12 +161,8 @@ class PolicySpec:
         return len(self.control_names)
 
     def to_dict(self) -> dict:
-        """A JSON-ready dictionary (tuples become lists; the parameter fields only when set)."""
-        data = json.loads(json.dumps(asdict(self)))
-        if not self.parameter_names:
-            for name in ("parameter_names", "parameter_units", "parameter_ranges"):
-                del data[name]
-        return data
+        """A JSON-ready dictionary (tuples become lists)."""
+        return json.loads(json.dumps(asdict(self)))
 
     def function_json(self) -> str:
         """Canonical JSON (sorted keys, no spaces) of the :data:`FUNCTION_FIELDS`: what the
@@ -202,8 +170,6 @@ class PolicySpec:
         the computed controls changes it."""
         data = self.to_dict()
         view = {name: data[name] for name in FUNCTION_FIELDS}
-        if self.parameter_names:
-            view.update(parameter_names=data["parameter_names"], parameter_ranges=data["parameter_ranges"])
         return json.dumps(view, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
 
     @classmethod
