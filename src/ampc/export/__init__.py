@@ -7,8 +7,9 @@
   [batch, nu] float32, normalisation and saturation inside) and its ``policy.json`` sidecar; the
   folder loads with ``ampc.runtime.load(out_dir, "onnx")``;
 * ``c`` -- ``ampc_policy.h`` / ``ampc_policy.c`` (one entry point
-  ``void ampc_policy(const float state[AMPC_NX], float control[AMPC_NU])``, see
-  :mod:`ampc.export.c`) at ``precision`` ``float32`` (as trained), ``int16`` or ``int8``
+  ``void ampc_policy(const float state[AMPC_NX], float control[AMPC_NU])``, or for a parametric
+  policy ``void ampc_policy(const float state[AMPC_NX], const float param[AMPC_NP], float
+  control[AMPC_NU])``, see :mod:`ampc.export.c`) at ``precision`` ``float32`` (as trained), ``int16`` or ``int8``
   (post-training quantized, integer-only inner loops: see :mod:`ampc.export.quantized`, whose
   NumPy reference the C equals bit for bit); ``test_vectors.h`` / ``test_vectors.csv`` (states
   and the controls of that precision) and ``manifest.json`` (see :mod:`ampc.export.manifest`);
@@ -33,7 +34,7 @@ from ampc.errors import AmpcError, DataError
 from ampc.export import manifest as _manifest
 from ampc.export.c import CExport, c_export, c_export_quantized
 from ampc.export.quantized import PRECISIONS, QuantizedPolicy, quantize
-from ampc.export.templates import LINKER_SCRIPT, MAIN_C, MAKEFILE, STARTUP_C
+from ampc.export.templates import LINKER_SCRIPT, MAKEFILE, STARTUP_C, main_c
 from ampc.plants import Plant, load_plant
 # from the modules that define them: ``ampc.policy`` re-exports them lazily, with an ``__all__`` mypy cannot read
 from ampc.policy.io import ONNX_FILE, export_onnx, load_policy
@@ -80,6 +81,9 @@ def export_policy(policy_dir: str | Path, out_dir: str | Path, *, format: str, p
         raise AmpcError(f"the ONNX export is float32 only: use --format c for precision {precision}")
     source = resolve_policy_dir(policy_dir)
     policy = load_policy(source)  # checks the weights against the sidecar
+    if policy.spec.np and precision != "float32":
+        raise AmpcError(f"the {precision} C export does not take a policy with parameters "
+                        f"({', '.join(policy.spec.parameter_names)}) yet: export it at --precision float32")
     out = Path(out_dir)
     if out.resolve() == source.resolve():
         raise AmpcError(f"--out {out} is the policy folder itself: choose another folder")
@@ -96,13 +100,16 @@ def export_policy(policy_dir: str | Path, out_dir: str | Path, *, format: str, p
     units = _units(policy.spec, plant)
     weights = sidecar["weights"]["sha256"]
     states = _manifest.vector_states(policy.spec)
+    params = _manifest.vector_params(policy.spec)
     if precision == "float32":
         quantized = None
         files = c_export(policy, units=units, weights_sha256=weights, training_data=training)
         import torch
 
         with torch.no_grad():
-            controls = policy.to("cpu", torch.float32)(torch.from_numpy(states)).numpy()
+            inputs = (torch.from_numpy(states),) if params is None else (torch.from_numpy(states),
+                                                                          torch.from_numpy(params))
+            controls = policy.to("cpu", torch.float32)(*inputs).numpy()
     else:
         quantized = quantize(policy, precision, calibration)
         files = c_export_quantized(quantized, units=units, weights_sha256=weights, training_data=training)
@@ -110,13 +117,13 @@ def export_policy(policy_dir: str | Path, out_dir: str | Path, *, format: str, p
     sources = {name: sha256_file(source / name) for name in _SOURCE_FILES if (source / name).is_file()}
     return write_c(files, out, precision=precision, spec=policy.spec, states=states, controls=controls,
                    quantized=quantized, normalisation=_normalisation(policy), source_files=sources, units=units,
-                   extra={"training_data": training} if training else None)
+                   extra={"training_data": training} if training else None, params=params)
 
 
 def write_c(files: CExport, out_dir: str | Path, *, precision: str, spec: PolicySpec, states: np.ndarray,
             controls: np.ndarray, quantized: QuantizedPolicy | None, normalisation: Mapping[str, Sequence[float]],
             source_files: Mapping[str, str], units: tuple[Sequence[str], Sequence[str]] | None,
-            extra: Mapping[str, Any] | None = None) -> list[Path]:
+            extra: Mapping[str, Any] | None = None, params: np.ndarray | None = None) -> list[Path]:
     """Write a generated C policy with its test vectors, example program, build files and manifest.
 
     :param files: the output of :func:`ampc.export.c.c_export` or :func:`~ampc.export.c.c_export_quantized`.
@@ -130,15 +137,17 @@ def write_c(files: CExport, out_dir: str | Path, *, precision: str, spec: Policy
     :param source_files: sha256 of the source policy files, by name.
     :param units: the state and control units, or ``None``.
     :param extra: further manifest entries.
+    :param params: a parametric policy's test-vector parameters (float32 ``(n, np)``, with
+        ``states``); ``None`` for a state-only policy.
     :returns: the paths of :data:`C_FILES`, in order.
     """
     out = Path(out_dir)
     texts = {
         "ampc_policy.h": files.header,
         "ampc_policy.c": files.source,
-        "test_vectors.h": _manifest.vectors_header(spec, precision, states, controls),
-        "test_vectors.csv": _manifest.vectors_csv(spec, states, controls),
-        "main.c": MAIN_C,
+        "test_vectors.h": _manifest.vectors_header(spec, precision, states, controls, params),
+        "test_vectors.csv": _manifest.vectors_csv(spec, states, controls, params),
+        "main.c": main_c(spec.np),
         "ampc_startup.c": STARTUP_C,
         "ampc_cortexm.ld": LINKER_SCRIPT,
         "Makefile": MAKEFILE.format(ldlibs="-lm" if files.needs_libm else ""),
@@ -187,7 +196,7 @@ def _write_onnx(policy: Policy, source: Path, out: Path) -> list[Path]:
         if os.path.exists(tmp):
             os.unlink(tmp)
     sidecar["onnx"] = {**(sidecar.get("onnx") or {}), "file": ONNX_FILE, "sha256": sha256_file(target),
-                       "input": "state", "output": "control"}
+                       "input": "state", "output": "control", **({"param_input": "param"} if policy.spec.np else {})}
     atomic_write_text(out / SIDECAR_FILE, json.dumps(sidecar, indent=2) + "\n")
     return _public([target, out / SIDECAR_FILE])
 

@@ -23,6 +23,11 @@ Design choices, for a controller that runs in a loop on a small computer:
   (unroll-and-jam) into one it no longer vectorises;
 * ``<math.h>`` is included only for ``tanh`` (``tanhf``) and ``elu`` (``expm1f``).
 
+A parametric policy (issue 11: the spec's ``parameter_names``) gets the entry point
+``void ampc_policy(const float state[AMPC_NX], const float param[AMPC_NP], float control[AMPC_NU])``,
+the parameters normalised with their ranges (``p_n = (p - param_centre) / param_half``) and read
+by the first layer after the states; a state-only policy's files are as they were before.
+
 Float32 sums are formed in another order than PyTorch's, so outputs differ from the PyTorch
 policy by float32 rounding only (about ``1e-6`` of the control range).
 
@@ -192,6 +197,17 @@ def _header(spec: PolicySpec, units: tuple[Sequence[str], Sequence[str]] | None,
         return out
 
     arch = "-".join(str(w) for w in widths)
+    if spec.np:  # the first layer reads the states and the parameters
+        arch = f"{spec.nx}+{spec.np}-" + arch.partition("-")[2]
+    param_rows: list[str] = []
+    if spec.np:
+        punits = spec.parameter_units or ("?",) * spec.np
+        param_rows = [" * Input param[AMPC_NP], physical units, after the state (the network reads [state, param]);",
+                      " * parameters outside their training range are not clipped:",
+                      *rows(spec.parameter_names, punits, spec.parameter_ranges, "training range"),
+                      " * The C entry cannot check its inputs: pass AMPC_NX states and AMPC_NP parameters, in the",
+                      " * order above (ampc's Python and ONNX runtimes refuse a wrong count; main.c checks its input).",
+                      ]
     comment = [
         f"/* ampc_policy.h: a neural-network policy exported by ampc {ampc.__version__} "
         f"(`ampc export --format c --precision {precision}`).",
@@ -204,6 +220,7 @@ def _header(spec: PolicySpec, units: tuple[Sequence[str], Sequence[str]] | None,
         " *",
         " * Input state[AMPC_NX], physical units; states outside the training box are not clipped:",
         *rows(spec.state_names, sunits, spec.state_box, "training box"),
+        *param_rows,
         " * Output control[AMPC_NU], saturated to the bounds:",
         *rows(spec.control_names, cunits, spec.control_bounds, "bounds"),
         " *",
@@ -222,6 +239,7 @@ def _header(spec: PolicySpec, units: tuple[Sequence[str], Sequence[str]] | None,
         "#endif",
         "",
         f"#define AMPC_NX {spec.nx}  /* states (network inputs) */",
+        *([f"#define AMPC_NP {spec.np}  /* parameters (network inputs after the states) */"] if spec.np else []),
         f"#define AMPC_NU {spec.nu}  /* controls (network outputs) */",
         f'#define AMPC_PRECISION "{precision}"',
         f'#define AMPC_WEIGHTS_SHA256 "{weights_sha256}"',
@@ -233,10 +251,9 @@ def _header(spec: PolicySpec, units: tuple[Sequence[str], Sequence[str]] | None,
         "/* The training box (low, high) per state and the control bounds (low, high) per control. */",
         "extern const float ampc_state_box[AMPC_NX][2];",
         "extern const float ampc_control_bounds[AMPC_NU][2];",
+        *_param_declarations(spec),
         "",
-        "/* The control for one state: control = policy(state), within the control bounds.",
-        " * A NaN in state gives NaN controls. */",
-        "void ampc_policy(const float state[AMPC_NX], float control[AMPC_NU]);",
+        *_entry_declaration(spec),
         "",
         "#ifdef __cplusplus",
         "}",
@@ -247,6 +264,40 @@ def _header(spec: PolicySpec, units: tuple[Sequence[str], Sequence[str]] | None,
     ])
 
 
+def _signature(spec: PolicySpec) -> str:
+    """The C signature of the entry point: with ``param[AMPC_NP]`` for a parametric policy."""
+    if spec.np:
+        return "void ampc_policy(const float state[AMPC_NX], const float param[AMPC_NP], float control[AMPC_NU])"
+    return "void ampc_policy(const float state[AMPC_NX], float control[AMPC_NU])"
+
+
+def _entry_declaration(spec: PolicySpec) -> list[str]:
+    """The header's comment and prototype of the entry point."""
+    if spec.np:
+        return ["/* The control for one state and parameter vector: control = policy(state, param), within",
+                " * the control bounds. A NaN in state or param gives NaN controls. */", _signature(spec) + ";"]
+    return ["/* The control for one state: control = policy(state), within the control bounds.",
+            " * A NaN in state gives NaN controls. */", _signature(spec) + ";"]
+
+
+def _param_declarations(spec: PolicySpec) -> list[str]:
+    """The header's declarations of the parameter tables (none for a state-only policy)."""
+    if not spec.np:
+        return []
+    return ["/* The parameters' names, in input order, and their training ranges (low, high). */",
+            "extern const char *const ampc_param_names[AMPC_NP];",
+            "extern const float ampc_param_ranges[AMPC_NP][2];"]
+
+
+def _param_tables(spec: PolicySpec) -> list[str]:
+    """C definitions of the parameter names and ranges (none for a state-only policy)."""
+    if not spec.np:
+        return []
+    return ["const char *const ampc_param_names[AMPC_NP] = {" + ", ".join(map(_c_string, spec.parameter_names)) + "};",
+            "const float ampc_param_ranges[AMPC_NP][2] = {\n    "
+            + _floats(np.asarray(spec.parameter_ranges), per_line=2) + "};"]
+
+
 def _interface_tables(spec: PolicySpec) -> list[str]:
     """C definitions of the names, the training box and the control bounds."""
     return [
@@ -255,6 +306,7 @@ def _interface_tables(spec: PolicySpec) -> list[str]:
         "const float ampc_state_box[AMPC_NX][2] = {\n    " + _floats(np.asarray(spec.state_box), per_line=2) + "};",
         "const float ampc_control_bounds[AMPC_NU][2] = {\n    "
         + _floats(np.asarray(spec.control_bounds), per_line=2) + "};",
+        *_param_tables(spec),
     ]
 
 
@@ -284,7 +336,7 @@ def c_export(policy: Policy, *, units: tuple[Sequence[str], Sequence[str]] | Non
     state = {k: v.detach().to("cpu").float().numpy() for k, v in policy.state_dict().items()}
     layers = _layers(state, len(spec.hidden) + 1)
     act_stmt, needs_libm = _ACTIVATION_C[spec.activation]
-    widths = (spec.nx, *spec.hidden, spec.nu)
+    widths = (spec.n_inputs, *spec.hidden, spec.nu)
     n_hidden = len(spec.hidden)
     group = max(_group(n_in) for n_in in widths[:-1])
     sparse = spec.activation == "relu" and n_hidden > 0
@@ -293,7 +345,10 @@ def c_export(policy: Policy, *, units: tuple[Sequence[str], Sequence[str]] | Non
     header = _header(spec, units, weights_sha256, training_data, precision="float32",
                      network=f"{spec.activation} hidden layers, float32 ({policy.parameter_count():,} weights)",
                      formula=[" * u = min(max(c_u + h_u * mlp((x - c_x) / h_x), u_low), u_high), with c and h the centres",
-                              " * and half-widths of the training box and of the control bounds."],
+                              " * and half-widths of the training box and of the control bounds."] if not spec.np else
+                     [" * u = min(max(c_u + h_u * mlp([(x - c_x) / h_x, (p - c_p) / h_p]), u_low), u_high), with c and h",
+                      " * the centres and half-widths of the training box, of the parameter ranges and of the control",
+                      " * bounds."],
                      stack_bytes=stack_bytes,
                      link='-lm (tanhf / expm1f from <math.h>)' if needs_libm else 'nothing: the code needs no library')
 
@@ -307,6 +362,8 @@ def c_export(policy: Policy, *, units: tuple[Sequence[str], Sequence[str]] | Non
         src.append(f"static const float ampc_{name}[{spec.nx}] = {{{_floats(state[name], per_line=8)}}};")
     for name in ("control_centre", "control_half", "control_low", "control_high"):
         src.append(f"static const float ampc_{name}[{spec.nu}] = {{{_floats(state[name], per_line=8)}}};")
+    for name in ("param_centre", "param_half") if spec.np else ():
+        src.append(f"static const float ampc_{name}[{spec.np}] = {{{_floats(state[name], per_line=8)}}};")
     src += ["", "#if defined(__GNUC__)", "#define AMPC_NOINLINE __attribute__((noinline))", "#else",
             "#define AMPC_NOINLINE", "#endif"]
     for key in dict.fromkeys((_group(l.weight.shape[0]), l.weight.shape[1]) for l in layers):
@@ -317,12 +374,16 @@ def c_export(policy: Policy, *, units: tuple[Sequence[str], Sequence[str]] | Non
                 f"static const float ampc_w{k}[{n_in}][{n_out}] = {{\n    {_floats(layer.weight)}}};",
                 f"static const float ampc_b{k}[{n_out}] = {{\n    {_floats(layer.bias)}}};"]
 
-    body = [f"    float h0[{spec.nx}];"]
+    body = [f"    float h0[{spec.n_inputs}];"]
     body += [f"    float h{k + 1}[{w}];" for k, w in enumerate((*spec.hidden, spec.nu))]
     if sparse:
         body.append(f"    int nz[{max(spec.hidden)}], n;")
     body += [f"    const float *w[{group}];", f"    float x[{group}];", "    int i, j, g;", "", "    /* normalise with the training box */",
              f"    for (i = 0; i < {spec.nx}; ++i) h0[i] = (state[i] - ampc_state_centre[i]) / ampc_state_half[i];"]
+    if spec.np:
+        body += ["    /* the parameters after the states, normalised with their training ranges */",
+                 f"    for (i = 0; i < {spec.np}; ++i) h0[{spec.nx} + i] = (param[i] - ampc_param_centre[i]) / "
+                 "ampc_param_half[i];"]
     for k, layer in enumerate(layers):
         body += _dense(k, layer, sparse_input=sparse and k > 0)
         if k < n_hidden:
@@ -334,7 +395,7 @@ def c_export(policy: Policy, *, units: tuple[Sequence[str], Sequence[str]] | Non
              "        u = u < ampc_control_low[i] ? ampc_control_low[i] : u;",
              "        control[i] = u > ampc_control_high[i] ? ampc_control_high[i] : u;",
              "    }"]
-    src += ["", "void ampc_policy(const float state[AMPC_NX], float control[AMPC_NU])", "{", *body, "}", ""]
+    src += ["", _signature(spec), "{", *body, "}", ""]
     return CExport(header=header, source="\n".join(src), needs_libm=needs_libm, stack_bytes=stack_bytes)
 
 

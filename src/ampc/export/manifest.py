@@ -10,6 +10,9 @@
   precisions: those outputs are exact; 1e-4 of the control range for float32, whose sums are
   formed in another order than PyTorch's); ``main.c`` checks them at start and refuses to run on
   a mismatch.
+
+A parametric policy's (issue 11) vectors carry parameters too (:func:`vector_params`): the CSV's
+columns are the states, the parameters, then the controls; the header adds ``ampc_test_params``.
 """
 
 from __future__ import annotations
@@ -59,6 +62,30 @@ def vector_states(spec: PolicySpec, count: int = TEST_VECTORS, seed: int = TEST_
     return states.astype(np.float32)
 
 
+#: Seed of a parametric policy's test-vector parameters (drawn as the states are, over their ranges).
+TEST_PARAM_SEED = 8
+
+
+def vector_params(spec: PolicySpec, count: int = TEST_VECTORS, seed: int = TEST_PARAM_SEED) -> np.ndarray | None:
+    """``count`` float32 parameter vectors drawn as :func:`vector_states` draws the states (the
+    range centre, then within 1.5x and 2.5x the ranges); ``None`` for a state-only policy.
+
+    :param spec: the policy's spec (its parameter ranges).
+    :param count: how many vectors.
+    :param seed: the generator's seed.
+    """
+    if not spec.np:
+        return None
+    box = np.asarray(spec.parameter_ranges, dtype=np.float64)
+    centre, half = box.mean(axis=1), (box[:, 1] - box[:, 0]) / 2
+    rng = np.random.default_rng(seed)
+    inner = (count - 1) // 2
+    params = np.vstack([centre[None, :],
+                        rng.uniform(centre - 1.5 * half, centre + 1.5 * half, size=(inner, spec.np)),
+                        rng.uniform(centre - 2.5 * half, centre + 2.5 * half, size=(count - 1 - inner, spec.np))])
+    return params.astype(np.float32)
+
+
 def tolerance(spec: PolicySpec, precision: str) -> np.ndarray:
     """The per-control tolerance of the test vectors at ``precision`` (float32 array)."""
     if precision != "float32":
@@ -72,12 +99,13 @@ def _g(value: float) -> str:
     return f"{float(np.float32(value)):.9g}"
 
 
-def vectors_csv(spec: PolicySpec, states: np.ndarray, controls: np.ndarray) -> str:
-    """The text of ``test_vectors.csv``."""
+def vectors_csv(spec: PolicySpec, states: np.ndarray, controls: np.ndarray, params: np.ndarray | None = None) -> str:
+    """The text of ``test_vectors.csv`` (the parameters' columns after the states' for a parametric policy)."""
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\n")
-    writer.writerow([*spec.state_names, *spec.control_names])
-    for x, u in zip(states, controls):
+    writer.writerow([*spec.state_names, *spec.parameter_names, *spec.control_names])
+    inputs = states if params is None else np.hstack([states, params])
+    for x, u in zip(inputs, controls):
         writer.writerow([_g(v) for v in (*x, *u)])
     return out.getvalue()
 
@@ -97,8 +125,9 @@ def read_vectors_csv(path: str | Path, nx: int) -> tuple[np.ndarray, np.ndarray]
     return values[:, :nx], values[:, nx:]
 
 
-def vectors_header(spec: PolicySpec, precision: str, states: np.ndarray, controls: np.ndarray) -> str:
-    """The text of ``test_vectors.h``."""
+def vectors_header(spec: PolicySpec, precision: str, states: np.ndarray, controls: np.ndarray,
+                   params: np.ndarray | None = None) -> str:
+    """The text of ``test_vectors.h`` (with ``ampc_test_params`` for a parametric policy)."""
     def rows(array: np.ndarray) -> str:
         return ",\n    ".join("{" + ", ".join(_c_float(v) for v in row) + "}" for row in array)
 
@@ -116,6 +145,8 @@ def vectors_header(spec: PolicySpec, precision: str, states: np.ndarray, control
         f'#define AMPC_TEST_PRECISION "{precision}"',
         "",
         f"static const float ampc_test_states[AMPC_TEST_VECTORS][AMPC_NX] = {{\n    {rows(states)}}};",
+        *([f"static const float ampc_test_params[AMPC_TEST_VECTORS][AMPC_NP] = {{\n    {rows(params)}}};"]
+          if params is not None else []),
         f"static const float ampc_test_controls[AMPC_TEST_VECTORS][AMPC_NU] = {{\n    {rows(controls)}}};",
         "static const float ampc_test_tolerance[AMPC_NU] = {" + ", ".join(_c_float(v) for v in tol) + "};",
         "",
@@ -153,10 +184,13 @@ def manifest(*, spec: PolicySpec, precision: str, source_files: Mapping[str, str
         "ampc_version": ampc.__version__,
         "precision": precision,
         "plant": spec.plant,
-        "architecture": {"widths": [spec.nx, *spec.hidden, spec.nu], "activation": spec.activation,
+        "architecture": {"widths": [spec.n_inputs, *spec.hidden, spec.nu], "activation": spec.activation,
                          "state_names": list(spec.state_names), "control_names": list(spec.control_names),
                          "state_units": list(units[0]) if units else None,
-                         "control_units": list(units[1]) if units else None},
+                         "control_units": list(units[1]) if units else None,
+                         **({"parameter_names": list(spec.parameter_names),
+                             "parameter_units": list(spec.parameter_units),
+                             "parameter_ranges": [list(r) for r in spec.parameter_ranges]} if spec.np else {})},
         "normalisation": {k: [float(v) for v in values] for k, values in normalisation.items()},
         "quantization": dict(quantization) if quantization is not None else None,
         "source": {"files_sha256": dict(source_files)},
@@ -187,4 +221,5 @@ def read_manifest(path: str | Path) -> dict[str, Any]:
 
 
 __all__ = ["FLOAT32_TOLERANCE", "MANIFEST_FILE", "TEST_VECTORS", "VECTORS_CSV", "VECTORS_HEADER", "manifest",
-           "read_manifest", "read_vectors_csv", "tolerance", "vector_states", "vectors_csv", "vectors_header"]
+           "read_manifest", "read_vectors_csv", "tolerance", "vector_params", "vector_states", "vectors_csv",
+           "vectors_header"]

@@ -343,6 +343,9 @@ def quantize(policy: Policy, precision: str, calibration: np.ndarray | None = No
     if precision not in INTEGER_PRECISIONS:
         raise AmpcError(f"unknown integer precision {precision!r}: use one of {', '.join(INTEGER_PRECISIONS)}")
     spec = policy.spec
+    if getattr(spec, "np", 0):  # issue 11: the integer input stage quantizes the states only
+        raise AmpcError(f"the {precision} export does not take a policy with parameters "
+                        f"({', '.join(spec.parameter_names)}) yet: export it at float32")
     if spec.activation != "relu" and spec.hidden:
         raise AmpcError(f"the {precision} export needs ReLU hidden layers, this policy uses {spec.activation}: "
                         "export it at float32")

@@ -431,3 +431,65 @@ clean:
 
 .PHONY: all bench shared m4 m0plus qemu qemu-m0plus clean
 """
+
+
+#: The edits that turn :data:`MAIN_C` into the example program of a parametric policy (issue 11):
+#: ``(text, replacement, occurrences)``; each text must occur exactly that often.
+_PARAMETRIC_MAIN_EDITS: tuple[tuple[str, str, int], ...] = (
+    (" *   ./ampc_policy_example < states.txt   one state per line: AMPC_NX whitespace-separated numbers\n",
+     " *   ./ampc_policy_example < inputs.txt   one input per line: AMPC_NX state values, then AMPC_NP\n"
+     " *                                        parameters, whitespace-separated (a line of another count\n"
+     " *                                        is refused: ampc_policy itself cannot check its inputs)\n", 1),
+    (" *                                        training box; prints the mean nanoseconds per call, and\n",
+     " *                                        training box and parameters uniformly in their ranges;\n"
+     " *                                        prints the mean nanoseconds per call, and\n", 1),
+    ("        ampc_policy(ampc_test_states[k], control);\n",
+     "        ampc_policy(ampc_test_states[k], ampc_test_params[k], control);\n", 1),
+    ("        const float *state = ampc_test_states[k % AMPC_TEST_VECTORS];\n",
+     "        const float *state = ampc_test_states[k % AMPC_TEST_VECTORS];\n"
+     "        const float *param = ampc_test_params[k % AMPC_TEST_VECTORS];\n", 1),
+    ("        ampc_policy(state, control);\n        total +=", "        ampc_policy(state, param, control);\n        total +=", 1),
+    ('    fprintf(stderr, "usage: %s < states.txt   (one state of %d numbers per line)\\n"\n'
+     '                    "       %s --bench N      (time N calls)\\n", prog, AMPC_NX, prog);',
+     '    fprintf(stderr, "usage: %s < inputs.txt   (per line: %d state values, then %d parameters)\\n"\n'
+     '                    "       %s --bench N      (time N calls)\\n", prog, AMPC_NX, AMPC_NP, prog);', 1),
+    ("    static float states[BENCH_STATES][AMPC_NX];\n",
+     "    static float states[BENCH_STATES][AMPC_NX];\n    static float params[BENCH_STATES][AMPC_NP];\n", 1),
+    ("                           + (ampc_state_box[i][1] - ampc_state_box[i][0]) * uniform01(&seed);\n",
+     "                           + (ampc_state_box[i][1] - ampc_state_box[i][0]) * uniform01(&seed);\n"
+     "    for (k = 0; k < BENCH_STATES; ++k)\n"
+     "        for (i = 0; i < AMPC_NP; ++i)\n"
+     "            params[k][i] = ampc_param_ranges[i][0]\n"
+     "                           + (ampc_param_ranges[i][1] - ampc_param_ranges[i][0]) * uniform01(&seed);\n", 1),
+    ("        ampc_policy(states[k], control);\n", "        ampc_policy(states[k], params[k], control);\n", 1),
+    ("        ampc_policy(states[k % BENCH_STATES], control);\n",
+     "        ampc_policy(states[k % BENCH_STATES], params[k % BENCH_STATES], control);\n", 2),
+    ("    float state[AMPC_NX], control[AMPC_NU];\n    long lineno",
+     "    float state[AMPC_NX], param[AMPC_NP], control[AMPC_NU];\n    long lineno", 1),
+    ("            if (count < AMPC_NX)\n                state[count] = (float)v;\n",
+     "            if (count < AMPC_NX)\n                state[count] = (float)v;\n"
+     "            else if (count < AMPC_NX + AMPC_NP)\n                param[count - AMPC_NX] = (float)v;\n", 1),
+    ('        if (count != AMPC_NX) {\n'
+     '            fprintf(stderr, "line %ld: expected %d numbers (one state), got %d\\n", lineno, AMPC_NX, count);\n',
+     '        if (count != AMPC_NX + AMPC_NP) {\n'
+     '            fprintf(stderr, "line %ld: expected %d numbers (%d state values, then %d parameter values), got %d\\n",\n'
+     '                    lineno, AMPC_NX + AMPC_NP, AMPC_NX, AMPC_NP, count);\n', 1),
+    ("        ampc_policy(state, control);\n        for", "        ampc_policy(state, param, control);\n        for", 1),
+)
+
+
+def main_c(n_params: int) -> str:
+    """The example program of a policy with ``n_params`` parameters: :data:`MAIN_C` itself for a
+    state-only policy (``0``); for a parametric one, each input line holds the state then the
+    parameters, their count checked, and the test vectors and ``--bench`` pass parameters too.
+
+    :param n_params: the policy's number of parameters (``AMPC_NP``).
+    """
+    if n_params == 0:
+        return MAIN_C
+    text = MAIN_C
+    for old, new, count in _PARAMETRIC_MAIN_EDITS:
+        if text.count(old) != count:  # the template changed under the edits: a bug, not a user error
+            raise AssertionError(f"main.c template: {old[:60]!r} occurs {text.count(old)} times, expected {count}")
+        text = text.replace(old, new)
+    return text

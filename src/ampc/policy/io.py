@@ -7,7 +7,8 @@
   sha256, see :mod:`ampc.policy.sidecar`), the parameter count, versions, the ONNX file's hash,
   and caller extras (e.g. the training data hash).
 * ``policy.onnx`` -- input ``state`` [batch, nx] float32, output ``control`` [batch, nu] float32,
-  normalisation and saturation included.
+  normalisation and saturation included; a parametric policy's (issue 11) has a second input
+  ``param`` [batch, np] float32.
 """
 
 from __future__ import annotations
@@ -36,8 +37,14 @@ _RESERVED = {"format", "format_version", "spec", "weights", "onnx", "digest", "p
              "ampc_version", "torch_version"}
 
 
+def onnx_inputs(policy: Policy) -> list[str]:
+    """The ONNX graph's input names: ``["state"]``, and ``"param"`` after it for a parametric policy."""
+    return ["state", "param"] if policy.spec.np else ["state"]
+
+
 def export_onnx(policy: Policy, path: Path) -> None:
-    """Write ``policy`` as ONNX (``state`` -> ``control``, dynamic batch, float32).
+    """Write ``policy`` as ONNX (``state`` -> ``control``, dynamic batch, float32; a parametric
+    policy's inputs are ``state`` [batch, nx] and ``param`` [batch, np]).
 
     Uses the TorchScript ("legacy") exporter, which needs no extra packages; falls back to the
     torch.export-based one (needs ``onnxscript``) if the legacy exporter is unavailable.
@@ -47,18 +54,23 @@ def export_onnx(policy: Policy, path: Path) -> None:
     """
     model = copy.deepcopy(policy).to("cpu", torch.float32).eval()
     dummy = torch.zeros(2, policy.spec.nx, dtype=torch.float32)
-    names = {"input_names": ["state"], "output_names": ["control"], "opset_version": ONNX_OPSET}
+    inputs = onnx_inputs(policy)
+    args: tuple[torch.Tensor, ...] = (dummy,)
+    if policy.spec.np:
+        args = (dummy, torch.zeros(2, policy.spec.np, dtype=torch.float32))
+    names = {"input_names": inputs, "output_names": ["control"], "opset_version": ONNX_OPSET}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
-            torch.onnx.export(model, (dummy,), str(path), dynamo=False,
-                              dynamic_axes={"state": {0: "batch"}, "control": {0: "batch"}}, **names)
+            torch.onnx.export(model, args, str(path), dynamo=False,
+                              dynamic_axes={**{name: {0: "batch"} for name in inputs}, "control": {0: "batch"}},
+                              **names)
             return
         except Exception as legacy_error:  # legacy exporter removed or failing: try dynamo
             try:
                 batch = torch.export.Dim("batch")
-                torch.onnx.export(model, (dummy,), str(path), dynamo=True, external_data=False,
-                                  dynamic_shapes=({0: batch},), **names)
+                torch.onnx.export(model, args, str(path), dynamo=True, external_data=False,
+                                  dynamic_shapes=tuple({0: batch} for _ in inputs), **names)
             except Exception as exc:
                 raise AmpcError(
                     f"ONNX export failed (legacy exporter: {legacy_error}; dynamo exporter: {exc}); "
@@ -97,7 +109,7 @@ def save_policy(policy: Policy, directory: str | Path, *, extra: dict | None = N
         },
         "digest": digest_record(policy.spec, weights_sha256),
         "onnx": {"file": ONNX_FILE, "sha256": sha256_file(directory / ONNX_FILE), "opset": ONNX_OPSET,
-                 "input": "state", "output": "control"},
+                 "input": "state", "output": "control", **_param_input(policy)},
         "parameter_count": policy.parameter_count(),
         "ampc_version": ampc.__version__,
         "torch_version": torch.__version__,
@@ -134,11 +146,17 @@ def load_policy(directory: str | Path) -> Policy:
         if tuple(tensors[name].shape) != tuple(ref.shape):
             raise PolicyError(f"{weights}: tensor {name} has shape {tuple(tensors[name].shape)}, the "
                               f"spec in {SIDECAR_FILE} needs {tuple(ref.shape)}")
-        if name.startswith(("state_", "control_")) and not torch.equal(tensors[name].to(ref.dtype), ref):
+        if name.startswith(("state_", "control_", "param_")) and not torch.equal(tensors[name].to(ref.dtype), ref):
             raise PolicyError(f"{weights}: normalisation tensor {name} disagrees with the boxes in "
                               f"{SIDECAR_FILE}")
     policy.load_state_dict({k: v.to(wanted[k].dtype) for k, v in tensors.items()})
     return policy.eval()
+
+
+def _param_input(policy: Policy) -> dict[str, str]:
+    """The sidecar's ``onnx`` entry for the second input: ``{"param_input": "param"}`` for a
+    parametric policy, nothing for a state-only one (its sidecar is as before)."""
+    return {"param_input": "param"} if policy.spec.np else {}
 
 
 def numpy_runtime(policy: Policy):

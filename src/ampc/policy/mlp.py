@@ -4,6 +4,10 @@
 bounds: ``x_n = (x - centre) / half_width`` with the state box, ``z = mlp(x_n)`` in normalised
 control units, ``u = clip(u_centre + u_half * z, u_low, u_high)``.  Training fits ``z`` to the
 normalised labels (see :meth:`Policy.forward_normalised`), so saturation never blocks gradients.
+
+A parametric policy (``spec.parameter_names`` not empty, issue 11) takes the parameters ``p``
+``(batch, np)`` as a second input: ``forward(x, p)`` normalises them with their ranges
+(``p_n = (p - centre) / half_width``) and the MLP reads ``[x_n, p_n]`` (``nx + np`` columns).
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ampc.errors import DataError
 from ampc.plants.base import Plant
 from ampc.policy.spec import PolicySpec
 
@@ -29,7 +34,7 @@ class Policy(nn.Module):
     def __init__(self, spec: PolicySpec) -> None:
         super().__init__()
         self.spec = spec
-        widths = (spec.nx, *spec.hidden, spec.nu)
+        widths = (spec.n_inputs, *spec.hidden, spec.nu)
         layers: list[nn.Module] = []
         for i, (n_in, n_out) in enumerate(zip(widths[:-1], widths[1:])):
             layers.append(nn.Linear(n_in, n_out))
@@ -44,6 +49,10 @@ class Policy(nn.Module):
         self.register_buffer("control_half", (ubox[:, 1] - ubox[:, 0]) / 2)
         self.register_buffer("control_low", ubox[:, 0].clone())
         self.register_buffer("control_high", ubox[:, 1].clone())
+        if spec.np:  # only then: a state-only policy keeps the state dict it always had
+            pbox = torch.tensor(spec.parameter_ranges, dtype=torch.float32)
+            self.register_buffer("param_centre", pbox.mean(dim=1))
+            self.register_buffer("param_half", (pbox[:, 1] - pbox[:, 0]) / 2)
 
     @classmethod
     def from_plant(
@@ -54,6 +63,9 @@ class Policy(nn.Module):
         *,
         seed: int | None = 0,
         plant_ref: str | None = None,
+        parameter_names: Sequence[str] = (),
+        parameter_ranges: Sequence[Sequence[float]] = (),
+        parameter_units: Sequence[str] = (),
     ) -> "Policy":
         """A freshly initialised policy for ``plant``.
 
@@ -65,6 +77,10 @@ class Policy(nn.Module):
             the same seed gives the same weights; ``None`` draws from torch's global generator.
         :param plant_ref: the plant's import path as ``ampc`` takes it (``"bicycle"``,
             ``"examples.pendulum_cart:make_plant"``), recorded in the spec; ``None``: not recorded.
+        :param parameter_names: the parameters the network takes after the states (see
+            :class:`PolicySpec`); empty: a state-only policy.
+        :param parameter_ranges: one ``(low, high)`` training range per parameter.
+        :param parameter_units: one unit per parameter, or empty when not known.
         """
         spec = PolicySpec(
             plant=plant.name,
@@ -77,6 +93,9 @@ class Policy(nn.Module):
             plant_ref=plant_ref,
             state_units=tuple(plant.state_units),
             control_units=tuple(plant.control_units),
+            parameter_names=tuple(parameter_names),
+            parameter_units=tuple(parameter_units),
+            parameter_ranges=tuple(tuple(r) for r in parameter_ranges),
         )
         if seed is None:
             return cls(spec)
@@ -91,6 +110,35 @@ class Policy(nn.Module):
         :param x: states ``(..., nx)``.
         """
         return _scaled(x, self.spec.state_box, self.state_centre, self.state_half)
+
+    def normalise_params(self, p: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
+        """``(p - centre) / half_width`` with the parameter ranges; NumPy in gives float64 NumPy out.
+
+        :param p: parameters ``(..., np)`` of a parametric policy.
+        """
+        if not self.spec.np:
+            raise DataError("this policy takes no parameters: it has nothing to normalise them with")
+        return _scaled(p, self.spec.parameter_ranges, self.param_centre, self.param_half)
+
+    def normalise_inputs(self, x: torch.Tensor | np.ndarray,
+                         p: torch.Tensor | np.ndarray | None = None) -> torch.Tensor | np.ndarray:
+        """The MLP's normalised input ``[x_n, p_n]`` (``nx + np`` columns; ``x_n`` alone for a
+        state-only policy): what :meth:`forward_normalised` takes.
+
+        :param x: states ``(batch, nx)``.
+        :param p: parameters ``(batch, np)`` of a parametric policy; ``None`` for a state-only one.
+        :raises DataError: when a parametric policy gets no parameters, or a state-only one gets some.
+        """
+        xn = self.normalise_states(x)
+        if not self.spec.np and p is None:
+            return xn
+        if p is None or not self.spec.np:
+            self.spec.param_batch(p, int(x.shape[0]))  # raises the one-line error
+        assert p is not None
+        pn = self.normalise_params(p)
+        if isinstance(xn, np.ndarray):
+            return np.concatenate([xn, np.asarray(pn)], axis=-1)
+        return torch.cat([xn, torch.as_tensor(pn)], dim=-1)
 
     def normalise_controls(self, u: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
         """Controls in normalised units (the bounds map to -1 and +1); NumPy in, NumPy out.
@@ -113,32 +161,46 @@ class Policy(nn.Module):
     def forward_normalised(self, x_normalised: torch.Tensor) -> torch.Tensor:
         """The bare MLP: normalised states in, unsaturated normalised controls out (for training).
 
-        :param x_normalised: normalised states ``(batch, nx)``.
+        :param x_normalised: normalised states ``(batch, nx)``, or for a parametric policy the
+            normalised ``[x, p]`` ``(batch, nx + np)`` of :meth:`normalise_inputs`.
         """
         return self.net(x_normalised)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Raw states ``(batch, nx)`` to controls ``(batch, nu)`` saturated to the bounds.
+    def forward(self, x: torch.Tensor, p: torch.Tensor | None = None) -> torch.Tensor:
+        """Raw states ``(batch, nx)`` (and parameters ``(batch, np)``) to controls ``(batch, nu)``
+        saturated to the bounds.
 
         :param x: states in physical units, same dtype as the weights (float32 by default).
+        :param p: the parameters of a parametric policy, physical units, same dtype; ``None``
+            for a state-only policy.
+        :raises DataError: when a parametric policy gets no parameters, or a state-only one gets some.
         """
-        u = self.denormalise_controls(self.net(self.normalise_states(x)))
+        xn = self.normalise_states(x) if p is None and not self.spec.np else self.normalise_inputs(x, p)
+        u = self.denormalise_controls(self.net(xn))
         return torch.minimum(torch.maximum(u, self.control_low), self.control_high)
 
-    def act(self, states: np.ndarray) -> np.ndarray:
+    def act(self, states: np.ndarray, params: np.ndarray | None = None) -> np.ndarray:
         """Controls for a batch of states, float64 in and out, within the control bounds.
 
         The network has no mode-dependent layers, so this neither switches to eval mode nor
         records gradients (inference mode): batch-1 calls cost little more than the arithmetic.
 
         :param states: ``(n, nx)`` (or one state ``(nx,)``, which gives ``(nu,)``).
-        :raises DataError: when the last axis is not ``nx`` long.
+        :param params: the parameters of a parametric policy: ``(n, np)``, or one ``(np,)`` for
+            every state; ``None`` for a state-only policy.
+        :raises DataError: when the last axis is not ``nx`` long, or the parameters are missing,
+            unexpected or of the wrong count.
         """
         batch, single = self.spec.state_batch(states)
+        pbatch = self.spec.param_batch(params, len(batch))
         param = next(self.parameters())
         with torch.inference_mode():
             x = torch.as_tensor(batch, dtype=param.dtype, device=param.device)
-            u = self(x).to("cpu", torch.float64).numpy()
+            if pbatch is None:
+                u = self(x).to("cpu", torch.float64).numpy()
+            else:
+                p = torch.as_tensor(np.ascontiguousarray(pbatch), dtype=param.dtype, device=param.device)
+                u = self(x, p).to("cpu", torch.float64).numpy()
         bounds = self._bounds64
         u = np.clip(u, bounds[:, 0], bounds[:, 1])
         return u[0] if single else u

@@ -12,7 +12,8 @@ which refuses, with one line naming the field and what to do:
 
 The digest (format version 2 on) is one sha256 over the canonical JSON of the spec's fields that
 define the computed function (:data:`~ampc.policy.spec.FUNCTION_FIELDS`: names, boxes,
-architecture, activation) and the weights file's sha256 (:func:`policy_digest`).  Because it
+architecture, activation; and, for a parametric policy, the parameters' names and ranges) and the
+weights file's sha256 (:func:`policy_digest`).  Because it
 covers the weights through their recorded hash, a folder without the weights file (an ONNX
 export) still checks its spec; the loaders check the files' bytes against the recorded hashes.
 
@@ -31,7 +32,7 @@ from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Any
 
 from ampc.errors import DataError, read_bytes
-from ampc.policy.spec import FUNCTION_FIELDS, PolicySpec
+from ampc.policy.spec import FUNCTION_FIELDS, PARAMETER_FIELDS, PolicySpec
 
 SIDECAR_FILE = "policy.json"
 FORMAT = "ampc-policy"
@@ -42,6 +43,9 @@ FORMAT_VERSION = 2
 DIGEST_SINCE = 2
 #: What the digest covers, as written into the sidecar for a reader.
 DIGEST_COVERS: tuple[str, ...] = tuple(f"spec.{name}" for name in FUNCTION_FIELDS) + ("weights.sha256",)
+#: What the digest of a parametric policy covers besides :data:`DIGEST_COVERS`: the parameters'
+#: names and ranges (the second input's order and normalisation).
+PARAMETER_DIGEST_COVERS: tuple[str, ...] = tuple(f"spec.{name}" for name in PARAMETER_FIELDS[:2])
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 _REDO = "restore the policy folder as ampc wrote it, or save the policy again"
 
@@ -98,7 +102,9 @@ def digest_record(spec: PolicySpec, weights_sha256: str) -> dict:
     :param spec: the policy's spec.
     :param weights_sha256: hex sha256 of the weights file.
     """
-    return {"sha256": policy_digest(spec, weights_sha256), "covers": list(DIGEST_COVERS)}
+    covers = DIGEST_COVERS if not spec.parameter_names else (*DIGEST_COVERS[:-1], *PARAMETER_DIGEST_COVERS,
+                                                              DIGEST_COVERS[-1])
+    return {"sha256": policy_digest(spec, weights_sha256), "covers": list(covers)}
 
 
 def load_sidecar(directory: str | Path) -> tuple[dict, PolicySpec]:

@@ -30,9 +30,13 @@ ACTIVATIONS: tuple[str, ...] = ("relu", "tanh", "elu")
 #: when it is set (not at its default).
 FUNCTION_FIELDS: tuple[str, ...] = ("state_names", "control_names", "state_box", "control_bounds", "hidden",
                                     "activation")
+#: The fields of a parametric policy's second input ``p`` (issue 11): written into the spec's
+#: dictionary, and the first two into :meth:`PolicySpec.function_json`, only when the policy has
+#: parameters, so that a policy without them gives the same files and digest as before they existed.
+PARAMETER_FIELDS: tuple[str, ...] = ("parameter_names", "parameter_ranges", "parameter_units")
 
 
-def _pairs(value: Any, n: int, label: str) -> tuple[tuple[float, float], ...]:
+def _pairs(value: Any, n: int, label: str, names: tuple[str, ...] = ()) -> tuple[tuple[float, float], ...]:
     try:
         if isinstance(value, (str, bytes)):
             raise TypeError
@@ -48,6 +52,10 @@ def _pairs(value: Any, n: int, label: str) -> tuple[tuple[float, float], ...]:
         raise AmpcError(f"policy spec: {label} has {len(pairs)} rows, expected {n} (one per name)")
     if not all(math.isfinite(lo) and math.isfinite(hi) for lo, hi in pairs):
         raise AmpcError(f"policy spec: every {label} row must be finite")
+    for name, (lo, hi) in zip(names, pairs):  # named rows: say which one
+        if not lo < hi:
+            what = "empty" if lo == hi else "inverted"
+            raise AmpcError(f"policy spec: {label} of {name!r} is [{lo:g}, {hi:g}], {what}: give low < high")
     if not all(lo < hi for lo, hi in pairs):
         raise AmpcError(f"policy spec: every {label} row must have low < high")
     return tuple(pairs)
@@ -88,6 +96,12 @@ class PolicySpec:
         ``None`` when not recorded (files written before it was).
     :param state_units: one unit string per state (e.g. ``"m"``), or ``None`` when not recorded.
     :param control_units: one unit string per control, or ``None`` when not recorded.
+    :param parameter_names: one name per parameter ``p`` (setpoints, references, plant
+        parameters) the network takes after the states, in order; empty (the default): a
+        state-only policy, ``u = pi(x)``.
+    :param parameter_units: one unit string per parameter, or empty when not recorded.
+    :param parameter_ranges: ``np`` pairs ``(low, high)``: the parameters' training ranges;
+        parameters are normalised with them as the states are with the box (not clipped).
     """
 
     plant: str
@@ -100,6 +114,9 @@ class PolicySpec:
     plant_ref: str | None = None
     state_units: tuple[str, ...] | None = None
     control_units: tuple[str, ...] | None = None
+    parameter_names: tuple[str, ...] = ()
+    parameter_units: tuple[str, ...] = ()
+    parameter_ranges: tuple[tuple[float, float], ...] = ()
 
     def __post_init__(self) -> None:
         set_ = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
@@ -136,6 +153,57 @@ class PolicySpec:
             if len(units) != n:
                 raise AmpcError(f"policy spec: {label} has {len(units)} entries, expected {n} (one per name)")
             set_(label, units)
+        self._check_parameters()
+
+    def _check_parameters(self) -> None:
+        """Validate and normalise the parameter fields (names, units, ranges)."""
+        set_ = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
+        set_("parameter_names", _names(self.parameter_names, "parameter_names"))
+        names = self.parameter_names
+        if len(set(names)) != len(names):
+            raise AmpcError(f"policy spec: parameter_names has repeated names {list(names)}")
+        clash = sorted(set(names) & set(self.state_names))
+        if clash:
+            raise AmpcError(f"policy spec: parameters {clash} are also state names: a parameter must be a separate "
+                            "input (rename it)")
+        if not names and _items(self.parameter_ranges) == ():
+            set_("parameter_ranges", ())
+        else:
+            set_("parameter_ranges", _pairs(self.parameter_ranges, len(names), "parameter_ranges", names))
+        units = _names(self.parameter_units, "parameter_units")
+        if units and len(units) != len(names):
+            raise AmpcError(f"policy spec: parameter_units has {len(units)} entries, expected {len(names)} "
+                            "(one per parameter name, or none)")
+        set_("parameter_units", units)
+
+    def param_batch(self, params: Any, n: int) -> Any:
+        """The parameters as a ``(n, np)`` float64 batch for ``n`` states, or ``None`` for a
+        policy without parameters.
+
+        One parameter vector ``(np,)`` is repeated for every state.
+
+        :param params: ``(n, np)``, ``(np,)``, or ``None``.
+        :param n: the number of states in the batch.
+        :raises DataError: when a parametric policy gets no parameters or the wrong count, or a
+            state-only policy gets some.
+        """
+        import numpy as np
+
+        if not self.parameter_names:
+            if params is not None and np.size(params) != 0:
+                raise DataError(f"this policy takes no parameters (states {', '.join(self.state_names)} only), "
+                                f"got params of shape {np.shape(params)}: drop the params argument")
+            return None
+        listed = f"{self.np} parameter{'s' if self.np > 1 else ''} ({', '.join(self.parameter_names)})"
+        if params is None:
+            raise DataError(f"this policy takes {listed} after the states, got none: pass params of shape "
+                            f"(n, {self.np}) or ({self.np},)")
+        p = np.asarray(params, dtype=np.float64)
+        batch = np.broadcast_to(p, (n, self.np)) if p.ndim == 1 and p.shape == (self.np,) else p
+        if batch.shape != (n, self.np):
+            raise DataError(f"this policy takes {listed}: params must have shape ({n}, {self.np}) or "
+                            f"({self.np},) for {n} states, got {p.shape}")
+        return batch
 
     def state_batch(self, states: Any) -> tuple[Any, bool]:
         """``(batch (n, nx) float64, single)`` of states given as ``(n, nx)`` or one ``(nx,)``.
@@ -160,16 +228,36 @@ class PolicySpec:
         """Number of outputs (controls)."""
         return len(self.control_names)
 
+    @property
+    def np(self) -> int:
+        """Number of parameters (the network's inputs after the states; 0 for a state-only policy)."""
+        return len(self.parameter_names)
+
+    @property
+    def n_inputs(self) -> int:
+        """Width of the network's raw input ``[x, p]``: ``nx + np``."""
+        return self.nx + self.np
+
+    @property
+    def input_box(self) -> tuple[tuple[float, float], ...]:
+        """The normalisation box of the raw input ``[x, p]``: the state box, then the parameter ranges."""
+        return (*self.state_box, *self.parameter_ranges)
+
     def to_dict(self) -> dict:
-        """A JSON-ready dictionary (tuples become lists)."""
-        return json.loads(json.dumps(asdict(self)))
+        """A JSON-ready dictionary (tuples become lists); the parameter fields only when the
+        policy has parameters (a state-only spec is written as before they existed)."""
+        data = json.loads(json.dumps(asdict(self)))
+        if not self.parameter_names:
+            for name in PARAMETER_FIELDS:
+                data.pop(name)
+        return data
 
     def function_json(self) -> str:
         """Canonical JSON (sorted keys, no spaces) of the :data:`FUNCTION_FIELDS`: what the
         sidecar's digest covers.  Equal specs give equal text; a change of any field that alters
         the computed controls changes it."""
         data = self.to_dict()
-        view = {name: data[name] for name in FUNCTION_FIELDS}
+        view = {name: data[name] for name in (*FUNCTION_FIELDS, *PARAMETER_FIELDS[:2]) if name in data}
         return json.dumps(view, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
 
     @classmethod
@@ -177,7 +265,8 @@ class PolicySpec:
         """Rebuild a spec from :meth:`to_dict` output.
 
         Keys added after the first file format (``plant_ref``, ``state_units``,
-        ``control_units``) may be missing (they become ``None``); the others are required.
+        ``control_units``; the parameter fields) may be missing (they become ``None``, or empty
+        for the parameter fields); the others are required.
 
         :param data: the dictionary; unknown keys are refused.
         :raises DataError: when keys are missing or unknown, or values are malformed.

@@ -8,6 +8,11 @@ PyTorch policy.  The sidecar is checked as :func:`ampc.policy.load_policy` check
 file names inside the folder, the digest over spec and weights, the file's sha256; see
 :mod:`ampc.policy.sidecar`); any problem is one :class:`PolicyError` line.  This module imports
 neither torch nor CasADi, so it is what a deployment needs.
+
+A parametric policy (issue 11: the spec's ``parameter_names``) takes ``act(states, params)``,
+``params`` ``(n, np)`` or one ``(np,)`` for every state; without them, or with the wrong count,
+``act`` raises one :class:`PolicyError` line naming the parameters.  Its ONNX graph has the
+inputs ``state`` and ``param``.
 """
 
 from __future__ import annotations
@@ -34,6 +39,11 @@ class _Base:
         self.control_units = spec.control_units
         self.plant_ref = spec.plant_ref
         self.nx, self.nu = spec.nx, spec.nu
+        self.parameter_names, self.parameter_units = spec.parameter_names, spec.parameter_units
+        self.np = spec.np
+        self._spec = spec
+        pbox = np.asarray(spec.parameter_ranges, dtype=np.float64).reshape(spec.np, 2)
+        self._pc, self._ph = pbox.mean(axis=1), (pbox[:, 1] - pbox[:, 0]) / 2
         xbox = np.asarray(spec.state_box, dtype=np.float64)
         ubox = np.asarray(spec.control_bounds, dtype=np.float64)
         self.u_low, self.u_high = ubox[:, 0], ubox[:, 1]
@@ -49,12 +59,22 @@ class _Base:
                               f"({', '.join(self.state_names)}), got {x.shape}")
         return batch, single
 
-    def act(self, states: np.ndarray) -> np.ndarray:
-        """Controls for states ``(n, nx)`` (or one state ``(nx,)``); each backend defines it."""
+    def _params(self, params: np.ndarray | None, n: int) -> np.ndarray | None:
+        """The ``(n, np)`` float64 parameters, ``None`` for a state-only policy; one line otherwise."""
+        from ampc.errors import DataError
+
+        try:
+            return self._spec.param_batch(params, n)
+        except DataError as exc:
+            raise PolicyError(str(exc)) from None
+
+    def act(self, states: np.ndarray, params: np.ndarray | None = None) -> np.ndarray:
+        """Controls for states ``(n, nx)`` (or one state ``(nx,)``), and the parameters of a
+        parametric policy; each backend defines it."""
         raise NotImplementedError
 
-    def __call__(self, states: np.ndarray) -> np.ndarray:
-        return self.act(states)
+    def __call__(self, states: np.ndarray, params: np.ndarray | None = None) -> np.ndarray:
+        return self.act(states, params)
 
 
 class NumpyPolicy(_Base):
@@ -71,7 +91,7 @@ class NumpyPolicy(_Base):
         spec = self.spec
         idx = sorted({int(k.split(".")[1]) for k in tensors
                       if k.startswith("net.") and k.endswith(".weight") and k.split(".")[1].isdigit()})
-        widths = (self.nx, *spec["hidden"], self.nu)
+        widths = (self.nx + self.np, *spec["hidden"], self.nu)
         try:
             self.layers = [(np.ascontiguousarray(tensors[f"net.{i}.weight"].T), tensors[f"net.{i}.bias"]) for i in idx]
         except KeyError as exc:
@@ -87,6 +107,9 @@ class NumpyPolicy(_Base):
         expected = {"state_centre": (self._xc, xscale), "state_half": (self._xh, xscale),
                     "control_centre": (self._uc, uscale), "control_half": (self._uh, uscale),
                     "control_low": (self.u_low, uscale), "control_high": (self.u_high, uscale)}
+        if self.np:
+            pscale = np.max(np.abs(np.asarray(spec["parameter_ranges"], dtype=np.float64)), axis=1)
+            expected |= {"param_centre": (self._pc, pscale), "param_half": (self._ph, pscale)}
         for name, (ref, scale) in expected.items():
             if name not in tensors:
                 continue
@@ -99,10 +122,18 @@ class NumpyPolicy(_Base):
             "elu": lambda z: np.where(z > 0, z, np.expm1(np.minimum(z, 0)))}
         self._act = activations[act]
 
-    def act(self, states: np.ndarray) -> np.ndarray:
-        """Controls for states ``(n, nx)`` (or one state ``(nx,)``), float64, within the bounds."""
+    def act(self, states: np.ndarray, params: np.ndarray | None = None) -> np.ndarray:
+        """Controls for states ``(n, nx)`` (or one state ``(nx,)``), float64, within the bounds.
+
+        :param params: a parametric policy's parameters ``(n, np)`` or ``(np,)``; ``None`` for a
+            state-only policy.
+        :raises PolicyError: on a wrong state shape, or missing, unexpected or miscounted parameters.
+        """
         batch, single = self._batch(states)
+        p = self._params(params, len(batch))
         z = ((batch - self._xc) / self._xh).astype(np.float32)
+        if p is not None:
+            z = np.concatenate([z, ((p - self._pc) / self._ph).astype(np.float32)], axis=1)
         for i, (w, b) in enumerate(self.layers):
             z = z @ w + b
             if i < len(self.layers) - 1:
@@ -138,14 +169,24 @@ class OnnxPolicy(_Base):
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
         shapes = ([i.name for i in inputs], [o.name for o in outputs],
                   [i.shape[-1] for i in inputs], [o.shape[-1] for o in outputs])
-        if shapes != (["state"], ["control"], [self.nx], [self.nu]):
+        names, widths = (["state", "param"], [self.nx, self.np]) if self.np else (["state"], [self.nx])
+        if shapes != (names, ["control"], widths, [self.nu]):
             raise PolicyError(f"{path} maps {shapes[0]} {shapes[2]} to {shapes[1]} {shapes[3]}, the spec needs "
-                              f"['state'] [{self.nx}] to ['control'] [{self.nu}]: the ONNX file does not fit its spec")
+                              f"{names} {widths} to ['control'] [{self.nu}]: the ONNX file does not fit its spec")
 
-    def act(self, states: np.ndarray) -> np.ndarray:
-        """Controls for states ``(n, nx)`` (or one state ``(nx,)``), float64, within the bounds."""
+    def act(self, states: np.ndarray, params: np.ndarray | None = None) -> np.ndarray:
+        """Controls for states ``(n, nx)`` (or one state ``(nx,)``), float64, within the bounds.
+
+        :param params: a parametric policy's parameters ``(n, np)`` or ``(np,)``; ``None`` for a
+            state-only policy.
+        :raises PolicyError: on a wrong state shape, or missing, unexpected or miscounted parameters.
+        """
         batch, single = self._batch(states)
-        out: np.ndarray = self.session.run(["control"], {"state": batch.astype(np.float32)})[0]
+        p = self._params(params, len(batch))
+        feed = {"state": batch.astype(np.float32)}
+        if p is not None:
+            feed["param"] = p.astype(np.float32)
+        out: np.ndarray = self.session.run(["control"], feed)[0]
         u = np.clip(out.astype(np.float64), self.u_low, self.u_high)
         return np.asarray(u[0]) if single else u  # asarray: the row's static type (a view, not a copy)
 
