@@ -81,7 +81,8 @@ def new_policy_factory(plant, config: ExperimentConfig, parameters: tuple = ()):
         import torch
 
         torch.manual_seed(config.seed)
-        extra = {"parameters": parameters} if parameters else {}
+        extra = {"parameter_names": [p.name for p in parameters], "parameter_units": [p.unit for p in parameters],
+                 "parameter_ranges": [(p.low, p.high) for p in parameters]} if parameters else {}
         return Policy.from_plant(plant, hidden=tuple(config.policy.hidden), activation=config.policy.activation,
                                  plant_ref=None if config.teacher else config.plant, **extra)
 
@@ -106,7 +107,7 @@ def evaluate_policy(policy, teacher: Teacher, config: ExperimentConfig, out: Pat
 
     out.mkdir(parents=True, exist_ok=True)
     policy_act, timing_act = policy, None
-    if isinstance(policy, Policy) and getattr(policy.spec, "parameter_names", ()):
+    if isinstance(policy, Policy) and policy.spec.np:
         # Until the evaluator draws each episode's parameters (issue 11, item 3), a parametric
         # policy is evaluated at the OCP's nominal parameters, as the MPC's default labels are.
         policy_act = timing_act = _at_nominal(policy, teacher)

@@ -110,7 +110,7 @@ def resolve_device(name: str) -> torch.device:
 
 
 def _check_pair(policy: Policy, states: np.ndarray, controls: np.ndarray, label: str) -> None:
-    nx, nu = getattr(policy.spec, "n_inputs", policy.spec.nx), policy.spec.nu  # [x, p] with parameters
+    nx, nu = policy.spec.n_inputs, policy.spec.nu  # [x, p] with parameters
     if states.ndim != 2 or states.shape[1] != nx:
         what = "states" if nx == policy.spec.nx else "inputs [states, params]"
         raise DataError(f"{label} {what} must have shape (n, {nx}), got {states.shape}")
@@ -215,7 +215,9 @@ def train(
     generator = torch.Generator().manual_seed(config.seed)
 
     def tensors(x: np.ndarray, u: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        xn = torch.as_tensor(getattr(policy, "normalise_inputs", policy.normalise_states)(x), dtype=dtype).to(device)
+        nx = policy.spec.nx
+        normalised = policy.normalise_inputs(x[:, :nx], x[:, nx:]) if policy.spec.np else policy.normalise_states(x)
+        xn = torch.as_tensor(normalised, dtype=dtype).to(device)
         zn = torch.as_tensor(policy.normalise_controls(u), dtype=dtype).to(device)
         return xn, zn
 
