@@ -296,7 +296,7 @@ class OCP:
         (``None``: one row, the nominal values): ``target(p)``, else the plant's ``target_centre``
         (else the origin) for every row."""
         p = np.atleast_2d(self.nominal_parameters if params is None else np.asarray(params, dtype=float))
-        p = p.reshape(-1, self.n_params)
+        p = p.reshape(len(p), self.n_params)
         if "target" not in self.functions:
             centre = np.zeros(self.nx) if self.plant.target_centre is None else np.asarray(self.plant.target_centre)
             return np.tile(np.asarray(centre, dtype=float), (len(p), 1))
