@@ -62,9 +62,10 @@ def sample_parameters(parameters: Sequence[Parameter], n: int, rng: np.random.Ge
         raise AmpcError(f"number of parameter rows must be non-negative, got {n}")
     if not parameters:
         return np.empty((n, 0))
-    low = np.array([p.low for p in parameters], dtype=float)
-    high = np.array([p.high for p in parameters], dtype=float)
-    return low + rng.uniform(0.0, 1.0, size=(n, len(parameters))) * (high - low)
+    low: NDArray[np.float64] = np.array([p.low for p in parameters], dtype=float)
+    high: NDArray[np.float64] = np.array([p.high for p in parameters], dtype=float)
+    draw: NDArray[np.float64] = rng.uniform(0.0, 1.0, size=(n, len(parameters)))
+    return low + draw * (high - low)
 
 
 def parameter_rng(seed: int) -> np.random.Generator:
