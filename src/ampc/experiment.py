@@ -106,15 +106,15 @@ def evaluate_policy(policy, teacher: Teacher, config: ExperimentConfig, out: Pat
     from ampc.success import episode_success
 
     out.mkdir(parents=True, exist_ok=True)
-    policy_act, timing_act = policy, None
+    policy_act, timing_act, takes = policy, None, False
     if isinstance(policy, Policy) and policy.spec.np:
-        # Until the evaluator draws each episode's parameters (issue 11, item 3), a parametric
-        # policy is evaluated at the OCP's nominal parameters, as the MPC's default labels are.
-        policy_act = timing_act = _at_nominal(policy, teacher)
+        # each episode's p (ampc.evaluate.parameters), in the OCP's order, fed in the policy's order
+        policy_act, timing_act, takes = (_in_policy_order(policy.act, policy, teacher),
+                                         _in_policy_order(numpy_runtime(policy).act, policy, teacher), True)
     elif isinstance(policy, Policy):
         policy_act, timing_act = policy.act, numpy_runtime(policy).act
     ev = evaluate(policy_act, teacher, config.evaluation_config(executor.workers), executor=executor,
-                  safety=safety, timing_act=timing_act)
+                  safety=safety, timing_act=timing_act, policy_parameters=takes)
     metrics = json_ready(dict(ev))
     plant = teacher.plant
     metrics["plant_limits"] = plant_limits(plant)
@@ -128,29 +128,52 @@ def evaluate_policy(policy, teacher: Teacher, config: ExperimentConfig, out: Pat
                 continue
             plot_closed_loop(plant, runs["mpc"], runs["policy"], out / "plots" / f"states_{region}.png",
                              title=f"{title}: MPC vs network from {region} initial states", episodes=episodes)
+            centre = None
+            if ev.params is not None:  # the target set moves with the episode's final p
+                from ampc.evaluate.parameters import final_parameters
+
+                centre = teacher.ocp.target_centre(final_parameters(ev.params[region]))[episodes]
             shown[region] = {
                 "episodes": episodes, "initial_states": runs["mpc"].states[episodes, 0].tolist(),
-                "mpc_success": episode_success(plant, runs["mpc"].states[episodes], target).tolist(),
-                "policy_success": episode_success(plant, runs["policy"].states[episodes], target).tolist()}
+                "mpc_success": episode_success(plant, runs["mpc"].states[episodes], target, centre=centre).tolist(),
+                "policy_success": episode_success(plant, runs["policy"].states[episodes], target,
+                                                  centre=centre).tolist()}
         metrics["plotted_episodes"] = shown
+        if ev.params is not None:
+            _parameter_plots(ev, teacher, metrics, out / "plots", title)
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
     return metrics
 
 
-def _at_nominal(policy: Policy, teacher: Teacher):
-    """``policy.act`` with the teacher's OCP's nominal parameters on every row."""
+def _parameter_plots(ev, teacher: Teacher, metrics: dict, plots: Path, title: str) -> None:
+    """With parameters: results per parameter bin, and (where a parameter sets the target) the
+    first inside episode tracking its setpoints beside the MPC."""
+    from ampc.evaluate.parameters import step_centres, target_parameters
+    from ampc.evaluate.plots import plot_by_parameter, plot_setpoint_tracking
 
-    declared = {p.name: p.nominal for p in teacher_parameters(teacher)}
+    plot_by_parameter(metrics, plots / "by_parameter.png", title=f"{title}: results per parameter bin")
+    region = "inside" if "inside" in ev.rollouts else next(iter(ev.rollouts))
+    runs = ev.rollouts[region]
+    if target_parameters(teacher.ocp) and runs["mpc"].episodes:
+        centres = step_centres(teacher.ocp, ev.params[region][:1], runs["mpc"].steps)[0]
+        plot_setpoint_tracking(teacher.plant, runs["mpc"], runs["policy"], centres, plots / "setpoint_tracking.png",
+                               title=f"{title}: setpoint tracking, {region} episode 0")
+
+
+def _in_policy_order(act, policy: Policy, teacher: Teacher):
+    """``act(states, params)`` taking the teacher's OCP's parameter columns, fed to the policy's
+    ``act`` in the order of its ``spec.parameter_names``."""
+    declared = [p.name for p in teacher_parameters(teacher)]
     missing = [n for n in policy.spec.parameter_names if n not in declared]
     if missing:
-        raise AmpcError(f"the policy takes parameters {missing} that the teacher's OCP does not declare")
-    nominal = np.array([declared[n] for n in policy.spec.parameter_names], dtype=float)
+        raise AmpcError(f"the policy takes parameters {missing} that the teacher's OCP does not declare "
+                        f"({', '.join(declared) or 'none'}): evaluate it with the teacher it was trained on")
+    order = [declared.index(n) for n in policy.spec.parameter_names]
 
-    def act(states: np.ndarray) -> np.ndarray:
-        states = np.atleast_2d(states)
-        return policy.act(states, np.tile(nominal, (len(states), 1)))
+    def wrapped(states: np.ndarray, params: np.ndarray) -> np.ndarray:
+        return act(states, np.asarray(params, dtype=float)[..., order])
 
-    return act
+    return wrapped
 
 
 def _figures(run: Path, metrics: dict | None = None, scale: str | None = None) -> list[tuple]:
@@ -169,6 +192,13 @@ def _figures(run: Path, metrics: dict | None = None, scale: str | None = None) -
                        f"episode: the states with the box B (dashed) and 1.05 x B (dotted), the controls with "
                        f"their bounds (solid black)" + ("; the starts below" if table else ""))
             figures.append((p, caption, table) if table else (p, caption))
+        elif p.stem == "by_parameter":
+            figures.append((p, "Success rate (policy solid, MPC dotted) and control RMSE on the policy's states per "
+                            "bin of each parameter's range (episodes by their final value; bins below or above "
+                            "the range hold outside-range parameters)"))
+        elif p.stem == "setpoint_tracking":
+            figures.append((p, "One episode's setpoint schedule (black steps) tracked by the MPC (solid) and the "
+                            "network (dashed)"))
         elif p.stem == "rmse_by_iteration":
             figures.append((p, "Control RMSE on the policy's own states per round"
                             + (f" ({scale})" if scale else "")))

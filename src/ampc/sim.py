@@ -63,32 +63,34 @@ def rollout(
     :param steps: number of control steps T.
     :param simulator: the plant that is simulated, if not ``plant`` (a model mismatch).
     :param params: ``(n, np)`` the parameters of each episode (``None``: a controller of the
-        states alone); the controller is then called ``controller(states, params)``.
+        states alone); the controller is then called ``controller(states, params)``.  ``(n, T, np)``:
+        the parameters of every step (a setpoint schedule), ``params[:, t]`` at step ``t``.
     :param parameter_names: the names of ``params``' columns; those that are parameters of the
         simulator are simulated with each episode's value.
     """
     sim = simulator or plant
     x = np.atleast_2d(np.asarray(initial_states, dtype=float))
     n = x.shape[0]
-    step = sim.step
+    per_step = params is not None and np.ndim(params) == 3
+    in_sim: list[str] = []
+    values = None
     if params is not None:
-        params = np.asarray(params, dtype=float).reshape(n, -1)
+        params = np.asarray(params, dtype=float)
+        params = params.reshape(n, steps, -1) if per_step else params.reshape(n, -1)
         names = tuple(parameter_names)
-        if len(names) != params.shape[1]:
-            raise ValueError(f"params has {params.shape[1]} columns but {len(names)} parameter names were given")
+        if len(names) != params.shape[-1]:
+            raise ValueError(f"params has {params.shape[-1]} columns but {len(names)} parameter names were given")
         sub = [i for i, name in enumerate(names) if name in sim.params]
         if sub:
-            values = params[:, sub]
+            values = params[..., sub]
             in_sim = [names[i] for i in sub]
-
-            def step(states: np.ndarray, controls: np.ndarray) -> np.ndarray:
-                return sim.parametric_step(states, controls, values, in_sim)
     states = np.empty((n, steps + 1, plant.nx))
     controls = np.empty((n, steps, plant.nu))
     parts: list[Labels] = []
     states[:, 0] = x
     for t in range(steps):
-        out = controller(x) if params is None else controller(x, params)  # type: ignore[call-arg]
+        p_t = None if params is None else (params[:, t] if per_step else params)
+        out = controller(x) if p_t is None else controller(x, p_t)  # type: ignore[call-arg]
         if isinstance(out, Labels):
             parts.append(out)
             u = out.controls
@@ -97,7 +99,10 @@ def rollout(
         # A controller's output is applied as the plant sees it: saturated at the hard bounds.
         u = np.clip(u, plant.u_low, plant.u_high)
         controls[:, t] = u
-        x = step(x, np.nan_to_num(u))
+        if values is None:
+            x = sim.step(x, np.nan_to_num(u))
+        else:
+            x = sim.parametric_step(x, np.nan_to_num(u), values[:, t] if per_step else values, in_sim)
         states[:, t + 1] = x
     labels = None
     if parts:
@@ -136,7 +141,7 @@ def teacher_rollout(
     :param chunk_episodes: episodes per task (default: enough tasks to keep every worker busy
         four times over, at least one episode each).
     :param params: ``(n, np)`` the parameters of each episode (the teacher's OCP's, constant in
-        the episode), or ``None`` (the teacher's nominal values, as before parameters existed).
+        the episode; ``(n, T, np)``: per step), or ``None`` (the teacher's nominal values, as before parameters existed).
     :returns: the rollouts in the order of ``initial_states``, with the solver record of every step.
     """
     executor = executor or SerialExecutor()
@@ -146,7 +151,8 @@ def teacher_rollout(
     parts = [slice(i, min(i + size, n)) for i in range(0, n, size)]
     names = teacher_parameter_names(teacher)
     if params is not None:
-        params = np.asarray(params, dtype=float).reshape(n, len(names))
+        params = np.asarray(params, dtype=float)  # (n, np), or (n, T, np) per step
+        params = params.reshape(n, steps, len(names)) if params.ndim == 3 else params.reshape(n, len(names))
     if not parts:
         return rollout(teacher.label, teacher.plant, x0, steps, simulator=simulator, params=params,
                        parameter_names=names if params is not None else ())

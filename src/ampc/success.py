@@ -32,7 +32,8 @@ def target_half_widths(plant: Plant, target_set: Sequence[float] | None = None) 
 
 
 def episode_success(
-    plant: Plant, states: np.ndarray, target_set: Sequence[float] | None = None, *, exit_scale: float = 1.05
+    plant: Plant, states: np.ndarray, target_set: Sequence[float] | None = None, *, exit_scale: float = 1.05,
+    centre: np.ndarray | None = None,
 ) -> np.ndarray:
     """Which episodes succeed (SPEC section 5).
 
@@ -44,12 +45,16 @@ def episode_success(
     :param states: ``(n, T + 1, nx)`` trajectories.
     :param target_set: target half-widths (see :func:`target_half_widths`).
     :param exit_scale: the box, relative to B, that an episode must stay in once in B.
+    :param centre: the target set's centre, ``(nx,)`` or one row per episode ``(n, nx)`` (a
+        setpoint: :meth:`ampc.ocp.OCP.target_centre` at the episode's final parameters); default
+        the plant's ``target_centre``, else the origin.
     :returns: ``(n,)`` booleans.
     """
     x = np.asarray(states, dtype=float)
     finite = np.all(np.isfinite(x), axis=(1, 2))
     with np.errstate(invalid="ignore"):
-        centre = np.zeros(plant.nx) if plant.target_centre is None else np.asarray(plant.target_centre, dtype=float)
+        if centre is None:
+            centre = np.zeros(plant.nx) if plant.target_centre is None else np.asarray(plant.target_centre, dtype=float)
         final_ok = np.all(np.abs(x[:, -1] - centre) <= target_half_widths(plant, target_set), axis=-1)
         inside = plant.in_box(x)
         within = plant.in_box(x, exit_scale)

@@ -30,6 +30,14 @@ class EvaluationConfig:
         by any controller (:mod:`ampc.evaluate.holdable`); 0 skips the check.
     :param holdable_random_guesses: random control sequences that start that problem besides
         the MPC's and the LQR law's trajectories.
+    :param episodes_outside_parameters: with an OCP that declares parameters: episodes started
+        in B with parameters beyond their ranges (region ``outside_parameters``,
+        :mod:`ampc.evaluate.parameters`); unused without parameters.
+    :param parameter_margin: how far beyond each end of a parameter's range those are drawn, as
+        a fraction of the range.
+    :param setpoint_every: K > 0: the parameters that set the target (``OCP.target``) change to a
+        new value drawn from their range every K steps of an episode; 0 keeps them constant.
+    :param parameter_bins: bins of each parameter's range in ``by_parameter`` (3: thirds).
     """
 
     episodes_inside: int = 200
@@ -43,6 +51,10 @@ class EvaluationConfig:
     outer_scale: float = 1.5
     holdable_horizon: int = DEFAULT_HORIZON
     holdable_random_guesses: int = DEFAULT_RANDOM_GUESSES
+    episodes_outside_parameters: int = 200
+    parameter_margin: float = 0.1
+    setpoint_every: int = 0
+    parameter_bins: int = 3
 
     def __post_init__(self) -> None:
         from ampc.errors import AmpcError
@@ -57,6 +69,10 @@ class EvaluationConfig:
             raise AmpcError("timing_samples must be >= 0 and label_chunk >= 1")
         if self.holdable_horizon < 0 or self.holdable_random_guesses < 0:
             raise AmpcError("holdable_horizon and holdable_random_guesses must be >= 0 (0 skips)")
+        if self.episodes_outside_parameters < 0 or self.setpoint_every < 0:
+            raise AmpcError("episodes_outside_parameters and setpoint_every must be >= 0 (0: none, constant)")
+        if not self.parameter_margin > 0 or self.parameter_bins < 1:
+            raise AmpcError("parameter_margin must be > 0 (0.1: 10% of the range) and parameter_bins >= 1")
 
     def episodes(self, region: str) -> int:
         """Number of episodes of ``region`` (``inside`` or ``outside``)."""

@@ -12,9 +12,10 @@ from ampc.evaluate.config import EvaluationConfig, evaluation_states
 from ampc.evaluate.metrics import control_rmse, diverged, episode_success, json_ready, summary, target_half_widths
 from ampc.evaluate.holdable import DEFAULT_HORIZON, check_starts
 from ampc.evaluate.reference import mpc_reference, reference_key
+from ampc.evaluate import parameters as par
 from ampc.parallel import Executor, make_executor
 from ampc.plants import Plant
-from ampc.sim import Rollout, rollout
+from ampc.sim import Rollout, rollout, teacher_parameters
 from ampc.safety import SafetyConfig, SafetyMonitor, monitored_rollout
 from ampc.teacher import Labels, Teacher, cached_teacher, lqr_gain, stage_cost
 from ampc.teacher.batch import label_states
@@ -31,12 +32,16 @@ class Evaluation(dict):
         :class:`~ampc.sim.Rollout` of every episode of that region (the policy's is the MPC's own
         when the MPC is evaluated; ``policy_with_fallback`` only with a safety monitor).
     :ivar states: the initial states by region.
+    :ivar params: the parameters by region (``(n, np)``, or ``(n, T, np)`` with a setpoint
+        schedule), or ``None`` without parameters.
     """
 
-    def __init__(self, metrics: dict, rollouts: dict[str, dict[str, Rollout]], states: dict[str, np.ndarray]):
+    def __init__(self, metrics: dict, rollouts: dict[str, dict[str, Rollout]], states: dict[str, np.ndarray],
+                 params: dict[str, np.ndarray] | None = None):
         super().__init__(metrics)
         self.rollouts = rollouts
         self.states = states
+        self.params = params
 
     @property
     def metrics(self) -> dict:
@@ -58,17 +63,34 @@ def clipped_lqr_act(teacher: Teacher) -> Callable[[np.ndarray], np.ndarray]:
     return act
 
 
-def _policy_on(policy_act: Callable, plant: Plant, states: np.ndarray, batch: int = 10_000) -> np.ndarray:
-    parts = [np.asarray(policy_act(states[i : i + batch]), dtype=float).reshape(-1, plant.nu)
+def _policy_on(policy_act: Callable, plant: Plant, states: np.ndarray, batch: int = 10_000,
+               params: np.ndarray | None = None) -> np.ndarray:
+    """The policy's controls at ``states`` (with ``params``, one row per state: ``policy_act(x, p)``)."""
+    parts = [np.asarray(policy_act(states[i : i + batch]) if params is None
+                        else policy_act(states[i : i + batch], params[i : i + batch]), dtype=float).reshape(-1, plant.nu)
              for i in range(0, len(states), batch)]
     u = np.concatenate(parts) if parts else np.empty((0, plant.nu))
     return np.clip(u, plant.u_low, plant.u_high)
 
 
-def _mpc_region(plant: Plant, ref: Rollout, target: np.ndarray, teacher: Teacher, scale: float) -> dict:
-    cost = stage_cost(teacher, ref.states, ref.controls)
+def _cost(teacher: Teacher, states: np.ndarray, controls: np.ndarray, params: np.ndarray | None) -> np.ndarray:
+    """:func:`ampc.teacher.stage_cost`, with the OCP's ``l(x, u, p)`` at each step's parameters."""
+    ocp = getattr(teacher, "ocp", None)
+    if params is None or ocp is None:
+        return stage_cost(teacher, states, controls)
+    n, t = controls.shape[:2]
+    x = np.asarray(states, dtype=float)[:, :t, : ocp.nx].reshape(-1, ocp.nx)
+    p = par.per_step(params, t)
+    with np.errstate(all="ignore"):
+        values = np.asarray(ocp.functions["stage_cost"](x.T, controls.reshape(-1, ocp.nu).T, p.T)).reshape(-1)
+    return values.reshape(n, t).sum(axis=1)
+
+
+def _mpc_region(plant: Plant, ref: Rollout, target: np.ndarray, teacher: Teacher, scale: float,
+                params: np.ndarray | None = None, centre: np.ndarray | None = None) -> dict:
+    cost = _cost(teacher, ref.states, ref.controls, params)
     return {
-        "success_rate": float(np.mean(episode_success(plant, ref.states, target))),
+        "success_rate": float(np.mean(episode_success(plant, ref.states, target, centre=centre))),
         "episodes": ref.episodes,
         "cost": {**summary(cost), "mean": float(np.mean(cost))},
         "label_failures": float(np.mean(~ref.labels.success)),
@@ -78,18 +100,19 @@ def _mpc_region(plant: Plant, ref: Rollout, target: np.ndarray, teacher: Teacher
 
 
 def _closed_loop(plant: Plant, ref: Rollout, pol: Rollout, target: np.ndarray, teacher: Teacher,
-                 scale: float) -> dict:
-    """Closed-loop metrics of a controller's rollout ``pol`` beside the MPC's ``ref``."""
+                 scale: float, params: np.ndarray | None = None, centre: np.ndarray | None = None) -> dict:
+    """Closed-loop metrics of a controller's rollout ``pol`` beside the MPC's ``ref`` (with the
+    episodes' ``params``, success around each episode's ``centre``)."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        cost_ratio = (stage_cost(teacher, pol.states, pol.controls)
-                      / stage_cost(teacher, ref.states, ref.controls))
+        cost_ratio = (_cost(teacher, pol.states, pol.controls, params)
+                      / _cost(teacher, ref.states, ref.controls, params))
     both = np.all(np.isfinite(pol.states), axis=(1, 2)) & np.all(np.isfinite(ref.states), axis=(1, 2))
     with np.errstate(over="ignore", invalid="ignore"):
         sq = (pol.states[both] - ref.states[both]) ** 2
         srmse = np.sqrt(sq.mean(axis=(0, 1))) if both.any() else np.full(plant.nx, np.nan)
     return {
-        "success_rate": float(np.mean(episode_success(plant, pol.states, target))),
-        "mpc_success_rate": float(np.mean(episode_success(plant, ref.states, target))),
+        "success_rate": float(np.mean(episode_success(plant, pol.states, target, centre=centre))),
+        "mpc_success_rate": float(np.mean(episode_success(plant, ref.states, target, centre=centre))),
         "state_rmse": dict(zip(plant.state_names, map(float, srmse))),
         "cost_ratio": {**summary(cost_ratio), "non_finite": int(np.sum(~np.isfinite(cost_ratio)))},
         "episodes": pol.episodes,
@@ -100,8 +123,10 @@ def _closed_loop(plant: Plant, ref: Rollout, pol: Rollout, target: np.ndarray, t
 def _policy_region(
     plant: Plant, ref: Rollout, pol: Rollout, policy_act: PolicyAct,
     executor: Executor, config: EvaluationConfig, target: np.ndarray, teacher: Teacher,
+    params: np.ndarray | None = None, centre: np.ndarray | None = None, policy_parameters: bool = False,
 ) -> dict:
     is_mpc = isinstance(policy_act, str)
+    p_visited = None if params is None else par.per_step(params, pol.steps)
     nu = plant.nu
     # rmse_policy_states: MPC labels at every state the policy visits (diverged ones excluded).
     visited, u_pol = pol.visited(), pol.controls.reshape(-1, nu)
@@ -111,7 +136,8 @@ def _policy_region(
     if is_mpc:  # the reference already holds the MPC's label of every state it visits
         lab_u, lab_ok = ref.labels.controls[use], ref.labels.success[use]
     else:
-        lab = label_states(teacher, visited[use], executor=executor, chunk_size=config.label_chunk)
+        lab = label_states(teacher, visited[use], None if p_visited is None else p_visited[use],
+                           executor=executor, chunk_size=config.label_chunk)
         lab_u, lab_ok = lab.controls, lab.success
     lab_ok = lab_ok & np.all(np.isfinite(lab_u), axis=1)
     u_mpc, u_nn = lab_u[lab_ok], u_pol[use][lab_ok]
@@ -119,12 +145,13 @@ def _policy_region(
     keep = err <= np.quantile(err, 0.99) if len(err) else err.astype(bool)
     # rmse_expert_states: the policy's output at the states the MPC visits.
     ref_states, u_ref = ref.visited(), ref.controls.reshape(-1, nu)
-    u_at_ref = u_ref if is_mpc else _policy_on(policy_act, plant, ref_states)
+    u_at_ref = u_ref if is_mpc else _policy_on(
+        policy_act, plant, ref_states, params=p_visited if policy_parameters else None)
     ok_ref = ref.labels.success & np.all(np.isfinite(u_at_ref), axis=1)
-    return {
+    out = {
         "rmse_policy_states": control_rmse(u_mpc, u_nn),
         "rmse_expert_states": control_rmse(u_ref[ok_ref], u_at_ref[ok_ref]),
-        **_closed_loop(plant, ref, pol, target, teacher, config.diverged_scale),
+        **_closed_loop(plant, ref, pol, target, teacher, config.diverged_scale, params, centre),
         "states_visited": int(len(visited)),
         "states_excluded_diverged": int(far.sum()),
         "states_non_finite_control": int(bad_u.sum()),
@@ -132,6 +159,14 @@ def _policy_region(
         "rmse_policy_states_without_worst_1pct": control_rmse(u_mpc[keep], u_nn[keep]),
         "control_error": summary(err, (("median", 50), ("p99", 99))),
     }
+    if params is not None:  # results per bin of each parameter (ampc.evaluate.parameters.by_parameter)
+        final = par.final_parameters(params)
+        out["by_parameter"] = par.by_parameter(
+            teacher_parameters(teacher), config.parameter_bins, final,
+            episode_success(plant, pol.states, target, centre=centre),
+            episode_success(plant, ref.states, target, centre=centre),
+            p_visited[use][lab_ok], u_mpc, u_nn)
+    return out
 
 
 #: Results of :func:`_reference_holdable` in this process, by reference and check settings: the
@@ -141,32 +176,44 @@ _HOLDABLE: dict[tuple, tuple[dict, np.ndarray]] = {}
 
 
 def _reference_holdable(teacher: Teacher, x0: np.ndarray, ref: Rollout, target: np.ndarray,
-                        config: EvaluationConfig, simulator: Plant | None) -> tuple[dict, np.ndarray]:
+                        config: EvaluationConfig, simulator: Plant | None, params: np.ndarray | None = None,
+                        centre: np.ndarray | None = None) -> tuple[dict, np.ndarray]:
     """:func:`ampc.evaluate.holdable.check_starts` on the MPC reference ``ref`` from ``x0``: the
-    check's dict (without its mask) and the ``(n,)`` holdable mask."""
+    check's dict (without its mask) and the ``(n,)`` holdable mask (with ``params``: each failing
+    start checked with its own plant parameters, success around its ``centre``)."""
     plant = teacher.plant
-    key = (reference_key(teacher, x0, config.steps, simulator), target.tobytes(),
+    key = (reference_key(teacher, x0, config.steps, simulator, params), target.tobytes(),
            config.holdable_horizon or DEFAULT_HORIZON, config.holdable_random_guesses, config.seed)
     if key not in _HOLDABLE:
         sim = simulator or plant
-        ok = episode_success(sim, ref.states, target)
-        check = check_starts(sim, ref.states, ref.controls, ok, gain=lqr_gain(teacher),
-                             horizon=key[2], random_guesses=config.holdable_random_guesses, seed=config.seed)
+        ok = episode_success(sim, ref.states, target, centre=centre)
+        settings = dict(gain=lqr_gain(teacher), horizon=key[2], random_guesses=config.holdable_random_guesses,
+                        seed=config.seed)
+        if params is None:
+            check = check_starts(sim, ref.states, ref.controls, ok, **settings)
+        else:
+            names = [p.name for p in teacher_parameters(teacher)]
+            in_sim = [i for i, n in enumerate(names) if n in sim.params]
+            first = np.asarray(params, dtype=float)
+            first = first[:, 0] if first.ndim == 3 else first
+            check = par.check_starts_per_parameters(sim, ref.states, ref.controls, ok, first[:, in_sim],
+                                                    [names[i] for i in in_sim], **settings)
         _HOLDABLE[key] = (check, np.array(check.pop("holdable"), dtype=bool))
     check, holdable = _HOLDABLE[key]
     return dict(check), holdable.copy()
 
 
 def _holdable(teacher: Teacher, x0: np.ndarray, runs: dict[str, Rollout], target: np.ndarray,
-              config: EvaluationConfig, simulator: Plant | None, mpc_m: dict, pol_m: dict, fb_m: dict | None) -> None:
+              config: EvaluationConfig, simulator: Plant | None, mpc_m: dict, pol_m: dict, fb_m: dict | None,
+              params: np.ndarray | None = None, centre: np.ndarray | None = None) -> None:
     """Which starts any controller could hold (:mod:`ampc.evaluate.holdable`), and each
     controller's success rate on those: the MPC's failures are told apart as the plant's or its own."""
-    check, holdable = _reference_holdable(teacher, x0, runs["mpc"], target, config, simulator)
+    check, holdable = _reference_holdable(teacher, x0, runs["mpc"], target, config, simulator, params, centre)
     mpc_m["holdable"] = check
     sim = simulator or teacher.plant
 
     def record(m: dict, ro: Rollout) -> None:
-        ok = episode_success(sim, ro.states, target)
+        ok = episode_success(sim, ro.states, target, centre=centre)
         m["success_rate_holdable"] = float(np.mean(ok[holdable])) if holdable.any() else None
         # the controller's own failures: starts some control sequence holds (indices into the region)
         m["failed_holdable_episodes"] = [int(i) for i in np.flatnonzero(holdable & ~ok)]
@@ -229,7 +276,10 @@ def _latency(fn: Callable[[np.ndarray], object], states: np.ndarray, warmup: int
 
 
 def _timing(policy_act: PolicyAct, teacher: Teacher, refs: Sequence[Rollout], config: EvaluationConfig,
-            safety: SafetyConfig | None = None, timing_act: PolicyAct | None = None) -> dict:
+            safety: SafetyConfig | None = None, timing_act: PolicyAct | None = None,
+            params: Sequence[np.ndarray] | None = None, policy_parameters: bool = False) -> dict:
+    if params is not None:  # time at (x, p): each visited state with its step's parameters
+        return _timing_with_parameters(policy_act, teacher, refs, config, timing_act, params, policy_parameters)
     pool = np.concatenate([r.visited() for r in refs])
     pool = pool[np.all(np.isfinite(pool), axis=1)]
     n = min(config.timing_samples, len(pool))
@@ -249,6 +299,31 @@ def _timing(policy_act: PolicyAct, teacher: Teacher, refs: Sequence[Rollout], co
     return out
 
 
+def _timing_with_parameters(policy_act: PolicyAct, teacher: Teacher, refs: Sequence[Rollout],
+                            config: EvaluationConfig, timing_act: PolicyAct | None, params: Sequence[np.ndarray],
+                            policy_parameters: bool) -> dict:
+    nx = teacher.plant.nx
+    pool = np.concatenate([np.hstack([r.visited(), par.per_step(p, r.steps)]) for r, p in zip(refs, params)])
+    pool = pool[np.all(np.isfinite(pool), axis=1)]
+    n = min(config.timing_samples, len(pool))
+    if n == 0:
+        nan = {"median": float("nan"), "p95": float("nan")}
+        return {"mpc": nan, "policy": nan, "speedup_median": float("nan"), "samples": 0}
+    rows = pool[np.random.default_rng([config.seed, 2]).choice(len(pool), size=n, replace=False)]
+    solve = getattr(teacher, "solve", None)
+    mpc_t = _latency((lambda r: solve(r[:nx], r[nx:])) if solve is not None
+                     else (lambda r: teacher.label(r[None, :nx], r[None, nx:])), rows)
+    timed = timing_act if timing_act is not None else policy_act
+    if isinstance(policy_act, str):
+        pol_t = mpc_t
+    elif policy_parameters:
+        pol_t = _latency(lambda r: timed(r[None, :nx], r[None, nx:]), rows)
+    else:
+        pol_t = _latency(lambda r: timed(r[None, :nx]), rows)
+    mpc_s, pol_s = summary(mpc_t), summary(pol_t)
+    return {"mpc": mpc_s, "policy": pol_s, "speedup_median": mpc_s["median"] / pol_s["median"], "samples": n}
+
+
 def evaluate(
     policy_act: PolicyAct,
     teacher: Teacher,
@@ -262,6 +337,8 @@ def evaluate(
     states: dict[str, np.ndarray] | None = None,
     safety: SafetyConfig | None = None,
     timing_act: PolicyAct | None = None,
+    policy_parameters: bool = False,
+    params: dict[str, np.ndarray] | None = None,
 ) -> Evaluation:
     """Evaluate a policy against the MPC from the same initial states.
 
@@ -289,6 +366,16 @@ def evaluate(
         (default ``policy_act``): pass the deployment runtime of the same weights (e.g.
         :func:`ampc.policy.numpy_runtime`) so that the speed-up is the one a user gets, not the
         PyTorch call overhead.
+    :param policy_parameters: the policy takes the teacher's OCP's parameters:
+        ``policy_act(states, params)`` with ``params`` ``(n, np)`` in the OCP's order (a parametric
+        policy); else it is called with the states alone, also when the OCP declares parameters
+        (a state-only policy evaluated across them).
+    :param params: each region's parameters (``(n, np)`` or ``(n, T, np)``), instead of
+        :func:`ampc.evaluate.parameters.evaluation_parameters`.  Where the teacher's OCP declares
+        parameters, every episode has its own (:mod:`ampc.evaluate.parameters`: the region
+        ``outside_parameters``, setpoint schedules, success around the moved target,
+        ``by_parameter`` in each region's policy metrics and ``evaluation.parameters``); without
+        any the evaluation is as before parameters existed.
     :returns: an :class:`Evaluation`: the ``metrics.json`` dict with ``.rollouts``.
     """
     from ampc.errors import AmpcError
@@ -300,7 +387,24 @@ def evaluate(
     config = config or EvaluationConfig()
     teacher = cached_teacher(teacher)
     plant = teacher.plant
+    declared = teacher_parameters(teacher)
+    own_states = states is None
     states = states if states is not None else evaluation_states(plant, config)
+    if declared and safety is not None:
+        raise AmpcError("the safety monitor does not take the OCP's parameters yet: evaluate without a fallback")
+    if policy_parameters and not declared:
+        raise AmpcError("the policy takes parameters but the teacher's OCP declares none: give the OCP's parameters")
+    if declared:
+        if own_states and config.episodes_outside_parameters:
+            states = {**states, par.OUTSIDE_PARAMETERS: par.outside_parameter_states(plant, config)}
+        if params is None:
+            params = par.evaluation_parameters(declared, {r: len(x) for r, x in states.items()}, config,
+                                               par.target_parameters(teacher.ocp))
+        missing = sorted(set(states) - set(params))
+        if missing:
+            raise AmpcError(f"no parameters for region(s) {missing}: give params for every region of states")
+    else:
+        params = None
     target = target_half_widths(plant, target_set)
     own = executor is None
     executor = executor or make_executor(config.workers)
@@ -311,13 +415,22 @@ def evaluate(
                                 label=fallback_labeller(teacher, executor))
     try:
         for region, x0 in states.items():
+            p = None if params is None else np.asarray(params[region], dtype=float)
+            centre = None if p is None else teacher.ocp.target_centre(par.final_parameters(p))
             ref = mpc_reference(teacher, x0, config.steps, executor, cache=reference_cache,
-                                cache_dir=cache_dir, simulator=simulator)
-            pol = ref if isinstance(policy_act, str) else rollout(
-                policy_act, plant, x0, config.steps, simulator=simulator)
+                                cache_dir=cache_dir, simulator=simulator, params=p)
+            if isinstance(policy_act, str):
+                pol = ref
+            elif p is None:
+                pol = rollout(policy_act, plant, x0, config.steps, simulator=simulator)
+            else:  # the simulated plant takes each episode's p; the policy too where it is parametric
+                act = policy_act if policy_parameters else (lambda x, _p, f=policy_act: f(x))
+                pol = rollout(act, plant, x0, config.steps, simulator=simulator, params=p,
+                              parameter_names=[q.name for q in declared])
             rollouts[region] = {"mpc": ref, "policy": pol}
-            mpc_m[region] = _mpc_region(plant, ref, target, teacher, config.diverged_scale)
-            pol_m[region] = _policy_region(plant, ref, pol, policy_act, executor, config, target, teacher)
+            mpc_m[region] = _mpc_region(plant, ref, target, teacher, config.diverged_scale, p, centre)
+            pol_m[region] = _policy_region(plant, ref, pol, policy_act, executor, config, target, teacher,
+                                           p, centre, policy_parameters)
             if monitor is not None:
                 run = monitored_rollout(monitor, x0, config.steps, simulator=simulator)
                 rollouts[region]["policy_with_fallback"] = run.rollout
@@ -325,11 +438,12 @@ def evaluate(
                                 **run.summary()}
             if config.holdable_horizon > 0 and len(x0) and np.all(plant.in_box(x0)):
                 _holdable(teacher, x0, rollouts[region], target, config, simulator,
-                          mpc_m[region], pol_m[region], fb_m.get(region))
+                          mpc_m[region], pol_m[region], fb_m.get(region), p, centre)
     finally:
         if own:
             executor.close()
-    timing = _timing(policy_act, teacher, [r["mpc"] for r in rollouts.values()], config, safety, timing_act)
+    timing = _timing(policy_act, teacher, [r["mpc"] for r in rollouts.values()], config, safety, timing_act,
+                     None if params is None else [params[r] for r in rollouts], policy_parameters)
     metrics = {
         "plant": plant.name,
         "evaluation": {
@@ -337,6 +451,13 @@ def evaluate(
             "steps": config.steps, "seed": config.seed, "timing_samples": timing.pop("samples"),
             "target_set": target.tolist(), "diverged_scale": config.diverged_scale,
             "simulator": None if simulator is None else simulator.describe(),
+            **({} if params is None else {"parameters": {
+                "names": [q.name for q in declared], "units": [q.unit for q in declared],
+                "ranges": [[q.low, q.high] for q in declared], "margin": config.parameter_margin,
+                "bins": config.parameter_bins, "setpoint_every": config.setpoint_every,
+                "setpoints": [declared[i].name for i in par.target_parameters(teacher.ocp)],
+                "policy_takes_parameters": bool(policy_parameters) or isinstance(policy_act, str),
+                "outside_parameters_episodes": int(len(states.get(par.OUTSIDE_PARAMETERS, ())))}}),
         },
         "mpc": mpc_m,
         "policy": pol_m,
@@ -346,4 +467,4 @@ def evaluate(
     if monitor is not None:
         metrics["policy_with_fallback"] = fb_m
         metrics["safety"] = safety.to_dict()
-    return Evaluation(json_ready(metrics), rollouts, states)
+    return Evaluation(json_ready(metrics), rollouts, states, params)

@@ -253,3 +253,89 @@ def plot_rmse_by_iteration(
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _bin_x(row: dict, edges: Sequence[float]) -> float:
+    """Where a ``by_parameter`` bin is drawn: its middle; ``below`` / ``above`` half a bin beyond the range."""
+    width = (edges[-1] - edges[0]) / max(1, len(edges) - 1)
+    if row["bin"] == "below":
+        return float(edges[0] - width / 2)
+    if row["bin"] == "above":
+        return float(edges[-1] + width / 2)
+    return float((row["low"] + row["high"]) / 2)
+
+
+def plot_by_parameter(metrics: Mapping, path: str | Path, title: str = "") -> Path | None:
+    """Success (policy solid, MPC dotted) and ``rmse_policy_states`` per bin of each parameter,
+    one line per region (``metrics["policy"][region]["by_parameter"]``); ``None`` without any."""
+    regions = [r for r, m in (metrics.get("policy") or {}).items() if isinstance(m, Mapping) and m.get("by_parameter")]
+    if not regions:
+        return None
+    names = list(metrics["policy"][regions[0]]["by_parameter"])
+    fig, axes = plt.subplots(2, len(names), figsize=(5.4 * len(names), 5.6), squeeze=False)
+    for j, name in enumerate(names):
+        for k, region in enumerate(regions):
+            entry = metrics["policy"][region]["by_parameter"][name]
+            rows = [b for b in entry["bins"] if b["episodes"] or b["labelled_states"]]
+            xs = [_bin_x(b, entry["edges"]) for b in rows]
+            colour = f"C{k % 10}"
+            axes[0, j].plot(xs, [b["success_rate"] if b["success_rate"] is not None else np.nan for b in rows],
+                            "o-", color=colour, label=f"policy, {region}")
+            axes[0, j].plot(xs, [b["mpc_success_rate"] if b["mpc_success_rate"] is not None else np.nan
+                                 for b in rows], "s:", color=colour, label=f"MPC, {region}")
+            axes[1, j].plot(xs, [b["rmse_policy_states"] if b["rmse_policy_states"] is not None else np.nan
+                                 for b in rows], "o-", color=colour, label=region)
+        edges = metrics["policy"][regions[0]]["by_parameter"][name]["edges"]
+        unit = metrics["policy"][regions[0]]["by_parameter"][name].get("unit") or ""
+        for ax in axes[:, j]:
+            for e in edges:
+                ax.axvline(e, color="0.6", lw=0.6, ls="--")
+            ax.set_xlabel(f"{name}" + (f" [{unit}]" if unit else "") + " (episode's final value)")
+            ax.grid(alpha=0.3)
+        axes[0, j].set_ylabel("success rate")
+        axes[0, j].set_ylim(-0.05, 1.05)
+        axes[1, j].set_ylabel("RMSE on the policy's states")
+        axes[0, j].legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_setpoint_tracking(plant: Plant, mpc: Rollout, policy: Rollout, centres: np.ndarray, path: str | Path,
+                           *, episode: int = 0, title: str = "", policy_label: str = "network") -> Path:
+    """One episode of the MPC (solid) and the policy (dashed) beside the setpoint (black steps):
+    the states whose target centre moves (all states when none does), and the controls.
+
+    :param centres: ``(T + 1, nx)`` the target centre at each step of ``episode``
+        (:meth:`ampc.ocp.OCP.target_centre` of that step's parameters).
+    """
+    centres = np.asarray(centres, dtype=float)
+    moving = [j for j in range(plant.nx) if np.ptp(centres[:, j]) > 0] or list(range(plant.nx))
+    panels = [("state", j) for j in moving] + [("control", j) for j in range(plant.nu)]
+    fig, axes = plt.subplots(len(panels), 1, figsize=(7.0, 2.2 * len(panels) + 0.6), sharex=True, squeeze=False)
+    t = np.arange(mpc.states.shape[1]) * plant.dt
+    for ax, (kind, j) in zip(axes[:, 0], panels):
+        if kind == "state":
+            ax.step(t, centres[:, j], where="post", color="k", lw=1.0, label="setpoint")
+            ax.plot(t, mpc.states[episode, :, j], color="C0", lw=1.5, label="MPC")
+            ax.plot(t, policy.states[episode, :, j], color="C1", lw=1.2, ls="--", label=policy_label)
+            ax.set_ylabel(f"{plant.state_names[j]} [{plant.state_units[j]}]")
+        else:
+            for run, colour, ls, label in ((mpc, "C0", "-", "MPC"), (policy, "C1", "--", policy_label)):
+                u = run.controls[episode, :, j]
+                ax.step(t, np.append(u, u[-1:]), where="post", color=colour, ls=ls, label=label)
+            ax.set_ylabel(f"{plant.control_names[j]} [{plant.control_units[j]}]")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    axes[-1, 0].set_xlabel("time [s]")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

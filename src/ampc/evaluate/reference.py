@@ -4,7 +4,8 @@ The MPC closed loop from a set of initial states is the most expensive part of a
 and the same for every learner, so :func:`mpc_reference` stores it in a cache directory keyed by
 a SHA-256 content hash of everything it depends on: the plant's description and dynamics
 function, the teacher's fingerprint, the initial states' bytes, the number of steps, the
-simulator (if it differs from the plant) and the ampc and CasADi versions.  Files are ``.npz``
+simulator (if it differs from the plant), the parameters of each episode (or step) when the
+teacher's OCP declares any, and the ampc and CasADi versions.  Files are ``.npz``
 written without pickle (``np.savez``; read back with ``allow_pickle=False``) to a temporary
 file that is then renamed into place, so a killed run never leaves a half-written entry.
 
@@ -44,13 +45,16 @@ def _plant_identity(plant: Plant) -> dict:
             "dynamics": f"{getattr(dyn, '__module__', '')}.{getattr(dyn, '__qualname__', repr(dyn))}"}
 
 
-def reference_key(teacher: Teacher, states: np.ndarray, steps: int, simulator: Plant | None = None) -> str:
+def reference_key(teacher: Teacher, states: np.ndarray, steps: int, simulator: Plant | None = None,
+                  params: np.ndarray | None = None) -> str:
     """The SHA-256 hex digest that names a reference rollout in the cache.
 
     :param teacher: the teacher (hashed by its fingerprint: its OCP or function and settings).
     :param states: ``(n, nx)`` initial states (hashed by their float64 bytes and shape).
     :param steps: control steps per episode.
     :param simulator: the simulated plant when it differs from the teacher's.
+    :param params: ``(n, np)`` or ``(n, T, np)`` parameters (hashed by their float64 bytes and
+        shape); ``None`` gives the key of a reference without parameters, as before they existed.
     """
     x = np.ascontiguousarray(states, dtype=np.float64)
     head = {
@@ -62,8 +66,13 @@ def reference_key(teacher: Teacher, states: np.ndarray, steps: int, simulator: P
         "ampc": ampc.__version__,
         "casadi": casadi.__version__,
     }
+    p = None if params is None else np.ascontiguousarray(params, dtype=np.float64)
+    if p is not None:
+        head["params_shape"] = list(p.shape)
     h = hashlib.sha256(json.dumps(head, sort_keys=True, default=repr).encode())
     h.update(x.tobytes())
+    if p is not None:
+        h.update(p.tobytes())
     return h.hexdigest()
 
 
@@ -112,6 +121,7 @@ def mpc_reference(
     cache: bool = True,
     cache_dir: str | Path | None = None,
     simulator: Plant | None = None,
+    params: np.ndarray | None = None,
 ) -> Rollout:
     """The teacher in closed loop from each initial state, episodes solved in parallel.
 
@@ -122,6 +132,8 @@ def mpc_reference(
     :param cache: read and write the on-disk cache (see the module docstring).
     :param cache_dir: cache directory (default :func:`default_cache_dir`).
     :param simulator: the simulated plant, for a model mismatch.
+    :param params: the OCP's parameters of each episode ``(n, np)`` or step ``(n, T, np)``
+        (:func:`ampc.sim.teacher_rollout`); part of the cache key.
     :returns: a :class:`~ampc.sim.Rollout` with the solver record of every step.
     """
     plant = teacher.plant
@@ -130,7 +142,7 @@ def mpc_reference(
         simulator = None
     path = None
     if cache:
-        key = reference_key(teacher, states, steps, simulator)
+        key = reference_key(teacher, states, steps, simulator, params)
         path = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         path = path / f"{plant.name}-{key[:40]}.npz"
         if path.exists():
@@ -140,7 +152,7 @@ def mpc_reference(
                     return ro
             except Exception:  # a damaged entry is recomputed and overwritten
                 pass
-    ro = teacher_rollout(teacher, states, steps, executor=executor, simulator=simulator)
+    ro = teacher_rollout(teacher, states, steps, executor=executor, simulator=simulator, params=params)
     if path is not None:
         save_rollout(path, ro)
     return ro

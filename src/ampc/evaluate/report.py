@@ -101,7 +101,8 @@ def metrics_tables(metrics: dict) -> list[Table]:
 
     Headers are words with units (``[control units]``: the RMSE of the control vector mixes the
     controls' units; state units from ``metrics["plant_limits"]`` where recorded)."""
-    regions = [r for r in ("inside", "outside") if r in metrics.get("policy", {})]
+    # outside_parameters: starts in B with parameters beyond their ranges (ampc.evaluate.parameters)
+    regions = [r for r in ("inside", "outside", "outside_parameters") if r in metrics.get("policy", {})]
     pol = lambda r, *k: _get(metrics, "policy", r, *k)  # noqa: E731
     names = list(_get(metrics, "policy", regions[0], "state_rmse") or {}) if regions else []
     units = _state_units(metrics)
@@ -141,6 +142,9 @@ def metrics_tables(metrics: dict) -> list[Table]:
               fb(r, "success_rate"), fb(r, "fallback_rate"), fb(r, "episodes_with_fallback"),
               fb(r, "cost_ratio", "median")] + [fb(r, "fallback_reasons", n) for n in reasons]
              for r in fb_regions]))
+    by_bin = parameter_bin_table(metrics)
+    if by_bin is not None:
+        tables.append(by_bin)
     t = metrics.get("time_per_step_s", {})
     ms = lambda *k: _ms(_get(t, *k))  # noqa: E731
     tables.append(("Time per control step, batch 1", ["controller", "time per step, median [ms]",
@@ -151,6 +155,34 @@ def metrics_tables(metrics: dict) -> list[Table]:
                         ms("policy_with_fallback", "p95")]] if "policy_with_fallback" in t else [])
                    + [["speedup, MPC / policy (median) [x]", t.get("speedup_median"), None]]))
     return tables
+
+
+def _bin_label(row: dict, unit: str) -> str:
+    if row["bin"] == "below":
+        return f"below {fmt(row['high'])}"
+    if row["bin"] == "above":
+        return f"above {fmt(row['low'])}"
+    return f"[{fmt(row['low'])}, {fmt(row['high'])}]" + (f" {unit}" if unit else "")
+
+
+def parameter_bin_table(metrics: dict) -> Table | None:
+    """Success and RMSE per bin of each parameter's range (``metrics["policy"][region]["by_parameter"]``),
+    or ``None`` without parameters."""
+    rows = []
+    for region, m in (metrics.get("policy") or {}).items():
+        for name, entry in ((m or {}).get("by_parameter") or {}).items():
+            for b in entry["bins"]:
+                if not (b["episodes"] or b["labelled_states"]):
+                    continue
+                rows.append([region, name, _bin_label(b, entry.get("unit") or ""), b["episodes"],
+                             b["mpc_success_rate"], b["success_rate"], b["labelled_states"], b["rmse_policy_states"]])
+    if not rows:
+        return None
+    return ("Results per parameter bin (episodes by their final parameters; RMSE over the labelled states "
+            "the policy visited with parameters in the bin; outside_parameters: starts in B with parameters "
+            "beyond their ranges)",
+            ["region", "parameter", "bin", "episodes", "MPC success", "policy success", "labelled states",
+             "RMSE (policy states) [control units]"], rows)
 
 
 #: Readable headers of the per-round tables (keys of their rows, with ``_`` as a space).
