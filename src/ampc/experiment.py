@@ -28,7 +28,6 @@ import shutil
 import time
 from pathlib import Path
 
-import numpy as np
 
 from ampc.config import ExperimentConfig
 from ampc.data import Dataset, check_parameters
@@ -109,8 +108,10 @@ def evaluate_policy(policy, teacher: Teacher, config: ExperimentConfig, out: Pat
     policy_act, timing_act, takes = policy, None, False
     if isinstance(policy, Policy) and policy.spec.np:
         # each episode's p (ampc.evaluate.parameters), in the OCP's order, fed in the policy's order
-        policy_act, timing_act, takes = (_in_policy_order(policy.act, policy, teacher),
-                                         _in_policy_order(numpy_runtime(policy).act, policy, teacher), True)
+        from ampc.evaluate.parameters import in_policy_order
+
+        policy_act, timing_act, takes = (in_policy_order(policy.act, policy, teacher),
+                                         in_policy_order(numpy_runtime(policy).act, policy, teacher), True)
     elif isinstance(policy, Policy):
         policy_act, timing_act = policy.act, numpy_runtime(policy).act
     ev = evaluate(policy_act, teacher, config.evaluation_config(executor.workers), executor=executor,
@@ -158,22 +159,6 @@ def _parameter_plots(ev, teacher: Teacher, metrics: dict, plots: Path, title: st
         centres = step_centres(teacher.ocp, ev.params[region][:1], runs["mpc"].steps)[0]
         plot_setpoint_tracking(teacher.plant, runs["mpc"], runs["policy"], centres, plots / "setpoint_tracking.png",
                                title=f"{title}: setpoint tracking, {region} episode 0")
-
-
-def _in_policy_order(act, policy: Policy, teacher: Teacher):
-    """``act(states, params)`` taking the teacher's OCP's parameter columns, fed to the policy's
-    ``act`` in the order of its ``spec.parameter_names``."""
-    declared = [p.name for p in teacher_parameters(teacher)]
-    missing = [n for n in policy.spec.parameter_names if n not in declared]
-    if missing:
-        raise AmpcError(f"the policy takes parameters {missing} that the teacher's OCP does not declare "
-                        f"({', '.join(declared) or 'none'}): evaluate it with the teacher it was trained on")
-    order = [declared.index(n) for n in policy.spec.parameter_names]
-
-    def wrapped(states: np.ndarray, params: np.ndarray) -> np.ndarray:
-        return act(states, np.asarray(params, dtype=float)[..., order])
-
-    return wrapped
 
 
 def _figures(run: Path, metrics: dict | None = None, scale: str | None = None) -> list[tuple]:

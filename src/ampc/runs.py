@@ -255,6 +255,10 @@ def validate_run(
     else:
         net, policy_dir, cfg, built = load_run_policy(policy, config, teacher=teacher)
         controller = net.act
+        if net.spec.np:  # a parametric policy: each episode's p, in the OCP's order (ampc.evaluate.parameters)
+            from ampc.evaluate.parameters import in_policy_order
+
+            controller = in_policy_order(net.act, net, built)
         policy_info = {"path": str(Path(policy_dir).resolve()), "sha256": sha256_file(Path(policy_dir) / WEIGHTS_FILE),
                        "sha256_of": WEIGHTS_FILE}
     with make_executor(workers, backend, address) as executor:
@@ -263,7 +267,9 @@ def validate_run(
                           safety=SafetyConfig() if fallback else None, executor=executor, progress=progress,
                           holdable_horizon=(cfg.evaluation.holdable_horizon if holdable_horizon is None
                                             else holdable_horizon),
-                          holdable_random_guesses=cfg.evaluation.holdable_random_guesses)
+                          holdable_random_guesses=cfg.evaluation.holdable_random_guesses,
+                          controller_parameters=str(policy) != MPC and bool(net.spec.np),
+                          parameter_bins=cfg.evaluation.parameter_bins)
     provenance = {"policy": policy_info, "teacher": built.describe(), "ampc": ampc.__version__,
                   "experiment": cfg.name}
     what = "the MPC" if str(policy) == MPC else f"{cfg.name}{' with MPC fallback' if fallback else ''}"

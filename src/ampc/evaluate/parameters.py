@@ -240,3 +240,23 @@ def step_centres(ocp, params: np.ndarray, steps: int) -> np.ndarray:
     p = np.concatenate([p, p[:, -1:]], axis=1)
     n = len(p)
     return ocp.target_centre(p.reshape(-1, p.shape[-1])).reshape(n, steps + 1, -1)
+
+
+def in_policy_order(act, policy, teacher):
+    """``act(states, params)`` taking the teacher's OCP's parameter columns (the evaluator's
+    order), fed to ``act`` (a parametric policy's, or its runtime's) in the order of the policy's
+    ``spec.parameter_names``."""
+    from ampc.errors import AmpcError
+    from ampc.sim import teacher_parameter_names
+
+    declared = list(teacher_parameter_names(teacher))
+    missing = [n for n in policy.spec.parameter_names if n not in declared]
+    if missing:
+        raise AmpcError(f"the policy takes parameters {missing} that the teacher's OCP does not declare "
+                        f"({', '.join(declared) or 'none'}): evaluate it with the teacher it was trained on")
+    order = [declared.index(n) for n in policy.spec.parameter_names]
+
+    def wrapped(states: np.ndarray, params: np.ndarray) -> np.ndarray:
+        return act(states, np.asarray(params, dtype=float)[..., order])
+
+    return wrapped

@@ -43,7 +43,7 @@ from ampc.parallel import Executor, make_executor
 from ampc.plants import Plant
 from ampc.progress import progress_bar
 from ampc.safety import SafetyConfig, SafetyMonitor, monitored_rollout
-from ampc.sim import Rollout, _teacher_rollout_task, rollout
+from ampc.sim import Rollout, _teacher_rollout_task, rollout, teacher_parameters
 from ampc.teacher import Teacher, cached_teacher, lqr_gain
 
 #: Second entry of the seed sequence ``[seed, VALIDATION_STREAM + region index]`` of the initial
@@ -130,7 +130,18 @@ def validation_states(plant: Plant, samples: int, region: str, seed: int, *, out
     return sample_initial_states(plant, samples, region, rng, outer_scale=outer_scale)
 
 
-def failure_reasons(plant: Plant, states: np.ndarray, target_set: Sequence[float] | None = None) -> np.ndarray:
+def validation_parameters(parameters: Sequence, samples: int, region: str, seed: int) -> np.ndarray:
+    """``(samples, np)`` parameters of the validation's episodes, uniform in their ranges, from
+    ``np.random.default_rng([seed, VALIDATION_STREAM + region index, PARAMETER_STREAM])`` (a stream
+    beside the initial states', so the states are those of a validation without parameters)."""
+    from ampc.evaluate.parameters import PARAMETER_STREAM, draw_parameters
+
+    rng = np.random.default_rng([int(seed), VALIDATION_STREAM + REGIONS.index(region), PARAMETER_STREAM])
+    return draw_parameters(parameters, samples, rng)
+
+
+def failure_reasons(plant: Plant, states: np.ndarray, target_set: Sequence[float] | None = None,
+                    centre: np.ndarray | None = None) -> np.ndarray:
     """Why each episode fails SPEC section 5's criterion (``""`` where it succeeds).
 
     Found with the evaluator's :func:`~ampc.evaluate.metrics.episode_success`, relaxing one
@@ -141,12 +152,13 @@ def failure_reasons(plant: Plant, states: np.ndarray, target_set: Sequence[float
     :param plant: the plant.
     :param states: ``(n, T + 1, nx)`` trajectories.
     :param target_set: target half-widths (default the plant's).
+    :param centre: the target centre per episode (see :func:`~ampc.success.episode_success`).
     :returns: ``(n,)`` strings.
     """
     x = np.asarray(states, dtype=float)
     target = target_half_widths(plant, target_set)
     anywhere = np.full(plant.nx, np.inf)
-    ok = episode_success(plant, x, target)
+    ok = episode_success(plant, x, target, centre=centre)
     finite = np.all(np.isfinite(x), axis=(1, 2))
     entered = episode_success(plant, x, anywhere, exit_scale=np.inf)
     stays = episode_success(plant, x, anywhere)
@@ -182,6 +194,9 @@ class Validation:
         the episode succeeded; :mod:`ampc.evaluate.holdable` for the failing ones), or ``None``
         where not checked (outside starts, or ``holdable_horizon=0``).
     :ivar excursion: ``(N,)`` the excursion found from each failing start (NaN elsewhere), or ``None``.
+    :ivar params: ``(N, np)`` each episode's parameters (an OCP that declares some), or ``None``.
+    :ivar parameters: the declared :class:`ampc.ocp.Parameter` objects (names and ranges of ``params``).
+    :ivar parameter_bins: bins of each range in ``by_parameter`` (3: thirds).
     """
 
     plant: str
@@ -200,6 +215,9 @@ class Validation:
     seconds: float
     holdable: np.ndarray | None = None
     excursion: np.ndarray | None = None
+    params: np.ndarray | None = None
+    parameters: tuple = ()
+    parameter_bins: int = 3
 
     @property
     def samples(self) -> int:
@@ -242,7 +260,37 @@ class Validation:
             "failures": self.failures_by_reason(), "fallback": self.fallback,
             "mpc_label_failures": self.mpc_label_failures, "seconds": round(self.seconds, 2),
             **self._holdable_dict(),
+            **({} if self.params is None else {"parameters": {
+                "names": [p.name for p in self.parameters], "units": [p.unit for p in self.parameters],
+                "ranges": [[p.low, p.high] for p in self.parameters]}, "by_parameter": self.by_parameter()}),
         })
+
+    def by_parameter(self) -> dict:
+        """Per parameter, per bin of its range (thirds by default): ``samples``, ``successes``,
+        ``success_rate`` and, where checked, ``holdable`` and ``success_rate_holdable`` -- so that
+        the policy's rates can be set against the MPC's validation on the same seed bin by bin."""
+        from ampc.evaluate.parameters import bin_edges, bin_index
+
+        out: dict = {}
+        if self.params is None:
+            return out
+        ok = np.asarray(self.success, dtype=bool)
+        held = None if self.holdable is None else np.asarray(self.holdable, dtype=bool)
+        for j, par in enumerate(self.parameters):
+            edges = bin_edges(par, self.parameter_bins)
+            idx = bin_index(self.params[:, j], edges)
+            rows = []
+            for b in range(self.parameter_bins):
+                m = idx == b
+                row = {"bin": b, "low": float(edges[b]), "high": float(edges[b + 1]), "samples": int(m.sum()),
+                       "successes": int(ok[m].sum()), "success_rate": float(np.mean(ok[m])) if m.any() else None}
+                if held is not None:
+                    h = m & held
+                    row["holdable"] = int(h.sum())
+                    row["success_rate_holdable"] = float(np.mean(ok[h])) if h.any() else None
+                rows.append(row)
+            out[par.name] = {"edges": edges.tolist(), "unit": par.unit, "bins": rows}
+        return out
 
     def _holdable_dict(self) -> dict:
         if self.holdable is None:
@@ -290,6 +338,8 @@ def validate(
     progress: bool = False,
     holdable_horizon: int = DEFAULT_HORIZON,
     holdable_random_guesses: int = DEFAULT_RANDOM_GUESSES,
+    controller_parameters: bool = False,
+    parameter_bins: int = 3,
 ) -> Validation:
     """Simulate ``samples`` closed-loop episodes from independent initial states and count successes.
 
@@ -315,6 +365,11 @@ def validate(
         control sequence holds it in 1.05 x B over this many steps (:mod:`ampc.evaluate.holdable`):
         the starts that none holds bound the success rate of every controller; 0 skips the check.
     :param holdable_random_guesses: random control sequences that start that check.
+    :param controller_parameters: the controller takes the OCP's parameters,
+        ``controller(states, params)`` (a parametric policy).  Where the teacher's OCP declares
+        parameters each episode draws its own (:func:`validation_parameters`), simulated with them
+        and judged around ``OCP.target_centre(p)``; ``by_parameter`` splits the results.
+    :param parameter_bins: bins of each parameter's range in ``by_parameter``.
     """
     is_mpc = isinstance(controller, str)
     if is_mpc and controller != MPC:
@@ -330,6 +385,14 @@ def validate(
     teacher = cached_teacher(teacher)
     plant = teacher.plant
     x0 = validation_states(plant, samples, region, seed, outer_scale=outer_scale)
+    declared = teacher_parameters(teacher)
+    if declared and safety is not None:
+        raise AmpcError("the safety monitor does not take the OCP's parameters yet: validate without --fallback")
+    if controller_parameters and not declared:
+        raise AmpcError("the controller takes parameters but the teacher's OCP declares none")
+    names = [p.name for p in declared]
+    params = validation_parameters(declared, samples, region, seed) if declared else None
+    centre_all = None if params is None else teacher.ocp.target_centre(params)
     target = target_half_widths(plant, target_set)
     own = executor is None
     executor = executor or make_executor()
@@ -348,12 +411,21 @@ def validate(
     sim = simulator or plant
 
     def record(s: slice, ro: Rollout) -> None:
-        success[s] = episode_success(plant, ro.states, target)
-        reasons[s] = failure_reasons(plant, ro.states, target)
+        centre = None if centre_all is None else centre_all[s]
+        success[s] = episode_success(plant, ro.states, target, centre=centre)
+        reasons[s] = failure_reasons(plant, ro.states, target, centre=centre)
         final[s] = ro.states[:, -1]
         if check:
-            found = check_starts(sim, ro.states, ro.controls, success[s], gain=lqr_gain(teacher),
-                                 horizon=holdable_horizon, random_guesses=holdable_random_guesses, seed=seed)
+            settings = dict(gain=lqr_gain(teacher), horizon=holdable_horizon, random_guesses=holdable_random_guesses,
+                            seed=seed)
+            if params is None:
+                found = check_starts(sim, ro.states, ro.controls, success[s], **settings)
+            else:  # each failing start with its own plant parameters
+                from ampc.evaluate.parameters import check_starts_per_parameters
+
+                in_sim = [i for i, n in enumerate(names) if n in sim.params]
+                found = check_starts_per_parameters(sim, ro.states, ro.controls, success[s], params[s][:, in_sim],
+                                                    [names[i] for i in in_sim], **settings)
             holdable[s] = found["holdable"]
             idx = np.arange(s.start, s.stop)[found["checked"]]
             excursion[idx] = found["excursion"]
@@ -362,14 +434,18 @@ def validate(
     try:
         with progress_bar(progress, f"validate {'mpc' if is_mpc else 'policy'} ({region})", samples) as advance:
             if is_mpc:
-                tasks = [(teacher, x0[s], steps, simulator) for s in parts]
+                tasks = [(teacher, x0[s], steps, simulator) + (() if params is None else (params[s],)) for s in parts]
                 for i, ro in executor.run(_teacher_rollout_task, tasks):
                     record(parts[i], ro)
                     label_failures += int(np.sum(~ro.labels.success))
                     advance(parts[i].stop - parts[i].start)
             else:
                 for s in parts:
-                    if monitor is None:
+                    if monitor is None and params is not None:
+                        act = controller if controller_parameters else (lambda x, _p, f=controller: f(x))
+                        ro = rollout(act, plant, x0[s], steps, simulator=simulator, params=params[s],
+                                     parameter_names=names)
+                    elif monitor is None:
                         ro = rollout(controller, plant, x0[s], steps, simulator=simulator)
                     else:
                         run = monitored_rollout(monitor, x0[s], steps, simulator=simulator)
@@ -395,7 +471,8 @@ def validate(
                       confidence=float(confidence), margin=float(margin), initial_states=x0, success=success,
                       reasons=reasons, final_states=final, fallback_steps=fb_steps, fallback=fallback,
                       mpc_label_failures=label_failures if is_mpc or monitor is not None else None, seconds=seconds,
-                      holdable=holdable, excursion=excursion)
+                      holdable=holdable, excursion=excursion, params=params, parameters=declared,
+                      parameter_bins=parameter_bins)
 
 
 # ---------------------------------------------------------------------- files
@@ -417,6 +494,13 @@ def validation_tables(result: dict, failing: list[list[object]], state_names: Se
                           "failing start): every controller's success rate is at most the upper bound",
                           ["unholdable starts", "success upper bound", "success rate on holdable starts"],
                           [[result["unholdable"], result["success_upper_bound"], result["success_rate_holdable"]]]))
+    for name, entry in (result.get("by_parameter") or {}).items():
+        tables.insert(1, (f"Success per bin of the range of {name} (set against the MPC's validation on the same "
+                          "seed: the same starts and parameters)",
+                          ["bin", "samples", "successes", "success rate", "holdable starts",
+                           "success rate on holdable starts"],
+                          [[f"[{b['low']:.4g}, {b['high']:.4g}]", b["samples"], b["successes"], b["success_rate"],
+                            b.get("holdable"), b.get("success_rate_holdable")] for b in entry["bins"]]))
     fb = result.get("fallback")
     if fb:
         tables.append(("Policy with the MPC as fallback (safety monitor)",
