@@ -428,6 +428,12 @@ def validate(
     if r.get("fallback"):
         rows += [("MPC fallback rate (steps)", f"{r['fallback']['fallback_rate']:.4g}"),
                  ("episodes with fallback", r["fallback"]["episodes_with_fallback"])]
+    for name, entry in (r.get("by_parameter") or {}).items():  # per bin of each parameter's range
+        for b in entry["bins"]:
+            held = b.get("success_rate_holdable")
+            rows.append((f"{name} in [{b['low']:.4g}, {b['high']:.4g}]: success"
+                         + (" (on holdable starts)" if "holdable" in b else ""),
+                         f"{b['successes']}/{b['samples']}" + (f" ({held:.4g})" if held is not None else "")))
     for name, value in rows:
         table.add_row(name, str(value))
     console.print(table)

@@ -1,0 +1,50 @@
+"""Issue 11's setpoint example at a tiny size: the cart-pole moving its cart to pos_ref, DAgger
+from the example's config, evaluated on setpoint schedules (examples/cartpole_setpoint.py)."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ampc.config import load_config
+from ampc.evaluate.parameters import target_parameters
+from ampc.experiment import build_teacher, run_experiment
+from ampc.sim import rollout, teacher_parameter_names
+from examples.cartpole_setpoint import make_teacher
+
+CONFIG = Path(__file__).resolve().parents[2] / "configs" / "examples" / "cartpole-setpoint.toml"
+pytestmark = pytest.mark.xdist_group("cartpole-setpoint")
+
+
+def test_the_mpc_moves_the_cart_to_the_commanded_position():
+    teacher = make_teacher()
+    assert teacher_parameter_names(teacher) == ("pos_ref",)
+    assert target_parameters(teacher.ocp) == (0,)
+    p = np.array([[0.4], [-0.3]])
+    run = rollout(teacher.label, teacher.plant, np.zeros((2, 4)), 80, params=p, parameter_names=["pos_ref"])
+    np.testing.assert_allclose(run.states[:, -1, 0], p[:, 0], atol=0.05)
+    assert np.all(np.abs(run.states[:, -1, 2]) < 0.015)  # upright
+
+
+def test_dagger_on_setpoint_schedules_from_the_example_config(tmp_path):
+    cfg = load_config(CONFIG)
+    assert cfg.evaluation.setpoint_every > 0
+    assert teacher_parameter_names(build_teacher(cfg)) == ("pos_ref",)
+    small = cfg.with_updates(
+        dagger={"d0_episodes": 4, "iterations": 1, "episodes_per_iteration": 2, "steps": 20, "evaluate_every": 1},
+        policy={"hidden": [16, 16]}, train={"epochs": 2, "batch_size": 32},
+        evaluation={"episodes_inside": 2, "steps": 40, "setpoint_every": 20, "timing_samples": 3,
+                    "holdable_horizon": 0})
+    metrics = run_experiment(small, tmp_path / "run", workers=1, progress=False)
+    saved = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert saved["evaluation"]["parameters"]["setpoints"] == ["pos_ref"]
+    assert saved["evaluation"]["parameters"]["setpoint_every"] == 20
+    assert saved["evaluation"]["parameters"]["policy_takes_parameters"] is True
+    bins = saved["policy"]["inside"]["by_parameter"]["pos_ref"]["bins"]
+    assert sum(b["episodes"] for b in bins) == 2
+    assert metrics["policy"]["inside"]["episodes"] == 2
+    plots = tmp_path / "run" / "plots"
+    assert (plots / "by_parameter.png").is_file() and (plots / "setpoint_tracking.png").is_file()
+    report = (tmp_path / "run" / "report.html").read_text()
+    assert "Results per parameter bin" in report and "setpoint schedule" in report
