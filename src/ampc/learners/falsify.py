@@ -513,7 +513,7 @@ def counterexample_guided(
     def propose(i: int, policy: Policy, rng: np.random.Generator) -> RoundStates:
         # 2. falsify the current policy (with parameters: each candidate's own, per episode)
         t0 = time.perf_counter()
-        result = falsifier.run(policy, plant, rng, declared)
+        result = falsifier.run(policy, plant, rng, declared) if declared else falsifier.run(policy, plant, rng)
         info = {"counterexamples": 0, **result.summary(), "falsify_seconds": round(time.perf_counter() - t0, 2)}
         if result.found == 0:
             return RoundStates.nothing(info)  # nothing found within the budget: the last policy stands
