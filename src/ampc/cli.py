@@ -149,7 +149,10 @@ def collect(
         config["teacher_ref"] = teacher
     else:
         config["mpc"] = _plain_mpc(mpc)
-    ds = Dataset.create(out, t.plant, config=config)
+    from ampc.sim import teacher_parameters
+
+    # a teacher whose OCP declares parameters: each episode draws its own, stored beside the states
+    ds = Dataset.create(out, t.plant, config=config, parameters=teacher_parameters(t))
     for key in getattr(ds, "dropped", None) or ():
         err_console.print(f"chunk {key} failed its check and is collected again")
     executor = make_executor(workers, backend, address)
