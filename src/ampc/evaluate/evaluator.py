@@ -242,16 +242,21 @@ def success_upper_bound(
     config = config or EvaluationConfig()
     plant = teacher.plant
     x0 = evaluation_states(plant, config)[region]
+    declared = teacher_parameters(teacher)
+    p = centre = None
+    if declared:  # the evaluation's own p of these starts (ampc.evaluate.parameters)
+        p = par.evaluation_parameters(declared, {region: len(x0)}, config, par.target_parameters(teacher.ocp))[region]
+        centre = teacher.ocp.target_centre(par.final_parameters(p))
     own = executor is None
     executor = executor or make_executor(config.workers)
     try:
-        ref = mpc_reference(teacher, x0, config.steps, executor, cache_dir=cache_dir, simulator=simulator)
+        ref = mpc_reference(teacher, x0, config.steps, executor, cache_dir=cache_dir, simulator=simulator, params=p)
     finally:
         if own:
             executor.close()
     target = target_half_widths(plant, target_set)
-    check, _ = _reference_holdable(teacher, x0, ref, target, config, simulator)
-    ok = episode_success(simulator or plant, ref.states, target)
+    check, _ = _reference_holdable(teacher, x0, ref, target, config, simulator, p, centre)
+    ok = episode_success(simulator or plant, ref.states, target, centre=centre)
     return {**check, "mpc_success_rate": float(np.mean(ok)), "episodes": int(len(ok))}
 
 
