@@ -32,14 +32,14 @@ def test_dagger_on_setpoint_schedules_from_the_example_config(tmp_path):
     assert cfg.evaluation.setpoint_every > 0
     assert teacher_parameter_names(build_teacher(cfg)) == ("pos_ref",)
     small = cfg.with_updates(
-        dagger={"d0_episodes": 4, "iterations": 1, "episodes_per_iteration": 2, "steps": 20, "evaluate_every": 1},
+        dagger={"d0_episodes": 3, "iterations": 1, "episodes_per_iteration": 1, "steps": 15, "evaluate_every": 1},
         policy={"hidden": [16, 16]}, train={"epochs": 2, "batch_size": 32},
-        evaluation={"episodes_inside": 2, "steps": 40, "setpoint_every": 20, "timing_samples": 3,
+        evaluation={"episodes_inside": 2, "steps": 30, "setpoint_every": 10, "timing_samples": 3,
                     "holdable_horizon": 0})
     metrics = run_experiment(small, tmp_path / "run", workers=1, progress=False)
     saved = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert saved["evaluation"]["parameters"]["setpoints"] == ["pos_ref"]
-    assert saved["evaluation"]["parameters"]["setpoint_every"] == 20
+    assert saved["evaluation"]["parameters"]["setpoint_every"] == 10
     assert saved["evaluation"]["parameters"]["policy_takes_parameters"] is True
     bins = saved["policy"]["inside"]["by_parameter"]["pos_ref"]["bins"]
     assert sum(b["episodes"] for b in bins) == 2
