@@ -287,14 +287,14 @@ def plot_by_parameter(metrics: Mapping, path: str | Path, title: str = "") -> Pa
                                  for b in rows], "o-", color=colour, label=region)
         edges = metrics["policy"][regions[0]]["by_parameter"][name]["edges"]
         unit = metrics["policy"][regions[0]]["by_parameter"][name].get("unit") or ""
-        for ax in axes[:, j]:
+        for ax, which in zip(axes[:, j], ("episode's final value", "each labelled state's value")):
             for e in edges:
                 ax.axvline(e, color="0.6", lw=0.6, ls="--")
-            ax.set_xlabel(f"{name}" + (f" [{unit}]" if unit else "") + " (episode's final value)")
+            ax.set_xlabel(f"{name}" + (f" [{unit}]" if unit else "") + f" ({which})")
             ax.grid(alpha=0.3)
         axes[0, j].set_ylabel("success rate")
         axes[0, j].set_ylim(-0.05, 1.05)
-        axes[1, j].set_ylabel("RMSE on the policy's states")
+        axes[1, j].set_ylabel("RMSE on the policy's states [control units]")
         axes[0, j].legend(fontsize=7)
     if title:
         fig.suptitle(title)
