@@ -52,6 +52,11 @@ def test_parametric_step_advances_each_row_with_its_own_value(bicycle):
     for i in range(6):
         np.testing.assert_allclose(got[i], make_bicycle(v_r=v[i]).step(x[i:i + 1], u[i:i + 1])[0], rtol=0, atol=1e-12)
     np.testing.assert_array_equal(bicycle.parametric_step(x, u, np.empty((6, 0)), []), bicycle.step(x, u))
+    # the OCP's step takes its parameters in its order (and leaves what is not a plant parameter)
+    ocp = OCP(bicycle, parameters=(Parameter("y_ref", -1, 1),) + V_R, target=lambda p: ca.vertcat(p[0], 0, 0, 0))
+    p = np.column_stack([np.zeros(6), v])
+    np.testing.assert_array_equal(ocp.step(x, u, p), got)
+    np.testing.assert_array_equal(ocp.step(x, u), bicycle.step(x, u))
 
 
 def test_the_closed_loop_simulates_each_episode_with_its_parameters(teacher, bicycle):
