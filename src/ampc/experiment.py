@@ -28,14 +28,16 @@ import shutil
 import time
 from pathlib import Path
 
+
 from ampc.config import ExperimentConfig
-from ampc.data import Dataset
+from ampc.data import Dataset, check_parameters
 from ampc.data.dataset import atomic_write_text
 from ampc.errors import AmpcError
 from ampc.learners import LearnerResult, LearnerSpec, RunContext, registry
 from ampc.learners.rounds import read_state
 from ampc.parallel import Executor, make_executor
 from ampc.policy import Policy, load_policy, numpy_runtime
+from ampc.sim import teacher_parameters
 from ampc.runs import WALL_TIME, add_wall_time, prepare_run, wall_time  # noqa: F401  (re-exported)
 from ampc.teacher import MPCTeacher, Teacher
 
@@ -55,7 +57,13 @@ def build_teacher(config: ExperimentConfig, *, progress: bool = False) -> Teache
     def build() -> Teacher:
         if config.teacher:
             return load_teacher(config.teacher)
-        return MPCTeacher(load_plant(config.plant), config.mpc)
+        plant = load_plant(config.plant)
+        if config.parameters:  # [parameters]: the OCP declares them (a plant parameter enters its model)
+            import dataclasses
+
+            ocp = dataclasses.replace(config.mpc.default_ocp(plant), parameters=config.parameters)
+            return MPCTeacher(ocp, config.mpc)
+        return MPCTeacher(plant, config.mpc)
 
     if not progress:
         return build()
@@ -66,13 +74,16 @@ def build_teacher(config: ExperimentConfig, *, progress: bool = False) -> Teache
         return build()
 
 
-def new_policy_factory(plant, config: ExperimentConfig):
+def new_policy_factory(plant, config: ExperimentConfig, parameters: tuple = ()):
+    """Fresh policies of ``plant``; with ``parameters`` (the teacher's OCP's) their inputs are ``[x, p]``."""
     def make() -> Policy:
         import torch
 
         torch.manual_seed(config.seed)
+        extra = {"parameter_names": [p.name for p in parameters], "parameter_units": [p.unit for p in parameters],
+                 "parameter_ranges": [(p.low, p.high) for p in parameters]} if parameters else {}
         return Policy.from_plant(plant, hidden=tuple(config.policy.hidden), activation=config.policy.activation,
-                                 plant_ref=None if config.teacher else config.plant)
+                                 plant_ref=None if config.teacher else config.plant, **extra)
 
     return make
 
@@ -94,11 +105,17 @@ def evaluate_policy(policy, teacher: Teacher, config: ExperimentConfig, out: Pat
     from ampc.success import episode_success
 
     out.mkdir(parents=True, exist_ok=True)
-    policy_act, timing_act = policy, None
-    if isinstance(policy, Policy):
+    policy_act, timing_act, takes = policy, None, False
+    if isinstance(policy, Policy) and policy.spec.np:
+        # each episode's p (ampc.evaluate.parameters), in the OCP's order, fed in the policy's order
+        from ampc.evaluate.parameters import in_policy_order
+
+        policy_act, timing_act, takes = (in_policy_order(policy.act, policy, teacher),
+                                         in_policy_order(numpy_runtime(policy).act, policy, teacher), True)
+    elif isinstance(policy, Policy):
         policy_act, timing_act = policy.act, numpy_runtime(policy).act
     ev = evaluate(policy_act, teacher, config.evaluation_config(executor.workers), executor=executor,
-                  safety=safety, timing_act=timing_act)
+                  safety=safety, timing_act=timing_act, policy_parameters=takes)
     metrics = json_ready(dict(ev))
     plant = teacher.plant
     metrics["plant_limits"] = plant_limits(plant)
@@ -112,13 +129,36 @@ def evaluate_policy(policy, teacher: Teacher, config: ExperimentConfig, out: Pat
                 continue
             plot_closed_loop(plant, runs["mpc"], runs["policy"], out / "plots" / f"states_{region}.png",
                              title=f"{title}: MPC vs network from {region} initial states", episodes=episodes)
+            centre = None
+            if ev.params is not None:  # the target set moves with the episode's final p
+                from ampc.evaluate.parameters import final_parameters
+
+                centre = teacher.ocp.target_centre(final_parameters(ev.params[region]))[episodes]
             shown[region] = {
                 "episodes": episodes, "initial_states": runs["mpc"].states[episodes, 0].tolist(),
-                "mpc_success": episode_success(plant, runs["mpc"].states[episodes], target).tolist(),
-                "policy_success": episode_success(plant, runs["policy"].states[episodes], target).tolist()}
+                "mpc_success": episode_success(plant, runs["mpc"].states[episodes], target, centre=centre).tolist(),
+                "policy_success": episode_success(plant, runs["policy"].states[episodes], target,
+                                                  centre=centre).tolist()}
         metrics["plotted_episodes"] = shown
+        if ev.params is not None:
+            _parameter_plots(ev, teacher, metrics, out / "plots", title)
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
     return metrics
+
+
+def _parameter_plots(ev, teacher: Teacher, metrics: dict, plots: Path, title: str) -> None:
+    """With parameters: results per parameter bin, and (where a parameter sets the target) the
+    first inside episode tracking its setpoints beside the MPC."""
+    from ampc.evaluate.parameters import step_centres, target_parameters
+    from ampc.evaluate.plots import plot_by_parameter, plot_setpoint_tracking
+
+    plot_by_parameter(metrics, plots / "by_parameter.png", title=f"{title}: results per parameter bin")
+    region = "inside" if "inside" in ev.rollouts else next(iter(ev.rollouts))
+    runs = ev.rollouts[region]
+    if target_parameters(teacher.ocp) and runs["mpc"].episodes:
+        centres = step_centres(teacher.ocp, ev.params[region][:1], runs["mpc"].steps)[0]
+        plot_setpoint_tracking(teacher.plant, runs["mpc"], runs["policy"], centres, plots / "setpoint_tracking.png",
+                               title=f"{title}: setpoint tracking, {region} episode 0")
 
 
 def _figures(run: Path, metrics: dict | None = None, scale: str | None = None) -> list[tuple]:
@@ -137,6 +177,13 @@ def _figures(run: Path, metrics: dict | None = None, scale: str | None = None) -
                        f"episode: the states with the box B (dashed) and 1.05 x B (dotted), the controls with "
                        f"their bounds (solid black)" + ("; the starts below" if table else ""))
             figures.append((p, caption, table) if table else (p, caption))
+        elif p.stem == "by_parameter":
+            figures.append((p, "Success rate (policy solid, MPC dotted) and control RMSE on the policy's states per "
+                            "bin of each parameter's range (episodes by their final value; bins below or above "
+                            "the range hold outside-range parameters)"))
+        elif p.stem == "setpoint_tracking":
+            figures.append((p, "One episode's setpoint schedule (black steps) tracked by the MPC (solid) and the "
+                            "network (dashed)"))
         elif p.stem == "rmse_by_iteration":
             figures.append((p, "Control RMSE on the policy's own states per round"
                             + (f" ({scale})" if scale else "")))
@@ -291,6 +338,7 @@ def run_experiment(
     teacher = teacher or build_teacher(config, progress=progress)
     new_run = prepare_run(out, config.to_toml(), same=same, force=force)
     plant = teacher.plant
+    declared = teacher_parameters(teacher)
     data_root = Path(data_root) if data_root is not None else out / "data"
     own_executor = executor is None
     executor = executor or make_executor(workers, backend, address)
@@ -301,7 +349,8 @@ def run_experiment(
     def shared_dataset(kind: str, data_spec: dict) -> Dataset:
         # named by the learner's kind, the plant and a hash of the spec and the teacher (one label map)
         full = {**data_spec, "plant": config.teacher or config.plant, "teacher": teacher.fingerprint()}
-        return Dataset.create(data_root / f"{kind}-{plant.name}-{_short_hash(full)}", plant, config=full)
+        return Dataset.create(data_root / f"{kind}-{plant.name}-{_short_hash(full)}", plant, config=full,
+                              parameters=declared)
 
     def evaluate_round(i: int, policy: Policy, *, plots: bool | None = None) -> None:
         if i % every == 0 or i == last_expected:
@@ -311,9 +360,9 @@ def run_experiment(
                             plots=plots if plots is not None else i in (0, last // 2, last))
 
     ctx = RunContext(config=config, teacher=teacher, train_config=config.train_config(), executor=executor,
-                     run_dir=out, new_policy=new_policy_factory(plant, config), shared_dataset=shared_dataset,
+                     run_dir=out, new_policy=new_policy_factory(plant, config, declared), shared_dataset=shared_dataset,
                      run_dataset=lambda: Dataset.create(out / "data", plant, config=_run_data_config(
-                         out / "data", spec.name, config)),
+                         out / "data", spec.name, config), parameters=declared),
                      evaluate_round=evaluate_round, progress=progress)
     try:
         result: LearnerResult = spec.run(ctx)
@@ -399,15 +448,17 @@ def train_on_dataset(config: ExperimentConfig, data: str | Path, out: str | Path
     if dataset.manifest["plant"] != plant.describe():
         raise AmpcError(f"{data} holds data of plant {dataset.manifest['plant']['name']!r}, not "
                         f"{config.teacher or config.plant!r}; pass --config with the right plant")
+    declared = teacher_parameters(teacher)
+    check_parameters(dataset, declared)  # the data set's parameter columns and ranges are the config's
     verify = getattr(dataset, "verify", None)
     if callable(verify):
         verify()
     new_run = prepare_run(out, spec_text)
     started = time.perf_counter()
     try:
-        policy = new_policy_factory(plant, config)()
+        policy = new_policy_factory(plant, config, declared)()
         split = split_by_episode(dataset.table(), plant.state_names, plant.control_names,
-                                 config.data.validation_fraction)
+                                 config.data.validation_fraction, [p.name for p in declared])
         result = fit(policy, split, config.train_config(), log_path=out / "train_log.csv", progress=progress)
         save(policy, out / "policy", dataset=dataset, result=result)
         with make_executor(workers, backend, address) as executor:

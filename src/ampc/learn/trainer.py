@@ -137,9 +137,10 @@ def resolve_device(name: str) -> torch.device:
 
 
 def _check_pair(policy: Policy, states: np.ndarray, controls: np.ndarray, label: str) -> None:
-    nx, nu = policy.spec.nx, policy.spec.output_width  # a sequence policy's targets: N * nu wide
+    nx, nu = policy.spec.n_inputs, policy.spec.output_width  # [x, p] with parameters; a sequence policy's targets: N * nu
     if states.ndim != 2 or states.shape[1] != nx:
-        raise DataError(f"{label} states must have shape (n, {nx}), got {states.shape}")
+        what = "states" if nx == policy.spec.nx else "inputs [states, params]"
+        raise DataError(f"{label} {what} must have shape (n, {nx}), got {states.shape}")
     if controls.ndim != 2 or controls.shape[1] != nu:
         raise DataError(f"{label} controls must have shape (n, {nu}), got {controls.shape}")
     if len(states) != len(controls):
@@ -221,7 +222,8 @@ def train(
     normalised control units (the bounds map to +-1), averaged over controls.
 
     :param policy: the policy to train; it ends in eval mode on the device it started on.
-    :param states: ``(n, nx)`` states in physical units.
+    :param states: ``(n, nx)`` states in physical units; for a policy with parameters the
+        inputs ``[x, p]`` ``(n, nx + np)``.
     :param controls: ``(n, nu)`` MPC labels in physical units (a sequence policy's: the
         sequences ``(n, N * nu)``, step-major, :attr:`ampc.policy.PolicySpec.output_width` wide).
     :param config: training settings.
@@ -256,7 +258,9 @@ def train(
     generator = torch.Generator().manual_seed(config.seed)
 
     def tensors(x: np.ndarray, u: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        xn = torch.as_tensor(policy.normalise_states(x), dtype=dtype).to(device)
+        nx = policy.spec.nx
+        normalised = policy.normalise_inputs(x[:, :nx], x[:, nx:]) if policy.spec.np else policy.normalise_states(x)
+        xn = torch.as_tensor(normalised, dtype=dtype).to(device)
         zn = torch.as_tensor(policy.normalise_controls(u), dtype=dtype).to(device)
         return xn, zn
 
