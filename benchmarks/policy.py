@@ -21,6 +21,15 @@ Measured in one process so that ratios are meaningful on a shared machine:
    machine's measured float32 matrix-product rate (a 2048^3 ``numpy`` sgemm on the same cores)
    a batch cannot run faster than ``rate / (2 * 265216)`` states per second.
 
+3. **Parametric against state-only** (``--parametric NP``, issue 11): the same network with ``NP``
+   parameter inputs after the states (``4+NP-512-512-2``, the bicycle's ``v_r`` in [0.5, 1.5]
+   for ``NP = 1``) beside the state-only ``4-512-512-2`` of the same seed, per call at batch 1:
+   the C example program's ``--bench`` loop (mean ns per call, both builds of :data:`C_BUILDS`),
+   ONNX Runtime's ``session.run`` and ``ampc.runtime``'s ``act`` on the ONNX backend.  The two
+   are measured in ``--rounds`` alternating rounds (so that a change of the machine's load hits
+   both alike); the ratio parametric / state-only is of the medians over rounds.
+   ``--parametric-only`` runs this part alone (seconds).
+
 Weights are random (a trained policy costs the same).  Output: a Rich table and
 ``benchmarks/results/policy.json``.
 """
@@ -42,6 +51,7 @@ import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -121,6 +131,110 @@ def _c_policy(policy_folder: Path, samples: int, states: np.ndarray,
     return loops, c_policy, None
 
 
+def _c_bench(folder: Path, flags: str, calls: int) -> float:
+    """Build the example program of the C export in ``folder`` with ``flags``; its ``--bench``
+    mean nanoseconds per call over ``calls`` calls (it checks its test vectors first)."""
+    subprocess.run(["make", "-s", "-C", str(folder), "clean", "ampc_policy_example", "CC=gcc",
+                    f"CFLAGS={flags} -Wall -Wextra -Werror"], check=True, capture_output=True, timeout=600)
+    return _bench_mean(folder, calls)
+
+
+def _bench_mean(folder: Path, calls: int) -> float:
+    out = subprocess.run([str(folder / "ampc_policy_example"), "--bench", str(calls)], check=True,
+                         capture_output=True, text=True, timeout=600).stdout
+    found = re.search(r"([0-9.]+) ns per call", out)
+    if found is None:
+        raise RuntimeError(f"unexpected --bench output: {out!r}")
+    return float(found.group(1))
+
+
+def _parametric(plant, n_params: int, samples: int, rounds: int, root: Path) -> dict:
+    """The per-call cost of a policy with ``n_params`` parameter inputs beside the state-only one
+    (same seed, same hidden layers), in C and ONNX, measured in alternating rounds.
+
+    :returns: per variant and runtime the median over rounds (``us``), each round's value, and
+        the ratios parametric / state-only.
+    """
+    import onnxruntime as ort
+
+    from ampc import runtime
+    from ampc.data import sample_initial_states
+    from ampc.export import export_policy
+    from ampc.policy import Policy, save_policy
+
+    if n_params == 1 and plant.name == "bicycle":
+        names, ranges, units = ("v_r",), ((0.5, 1.5),), ("m/s",)
+    else:
+        names, ranges, units = tuple(f"p{i}" for i in range(n_params)), ((0.0, 1.0),) * n_params, ("1",) * n_params
+    policies = {"state-only": Policy.from_plant(plant, seed=0),
+                "parametric": Policy.from_plant(plant, seed=0, parameter_names=names, parameter_ranges=ranges,
+                                                parameter_units=units)}
+    rng = np.random.default_rng(5)
+    states = sample_initial_states(plant, samples, "inside", rng).astype(np.float32)
+    box = np.asarray(ranges)
+    params = rng.uniform(box[:, 0], box[:, 1], size=(samples, n_params)).astype(np.float32)
+    have_c = shutil.which("make") is not None and shutil.which("gcc") is not None
+    timers: dict[str, dict[str, Any]] = {}
+    for variant, policy in policies.items():
+        folder = root / f"policy-bench-{variant}"
+        save_policy(policy, folder)
+        options = ort.SessionOptions()
+        options.intra_op_num_threads, options.inter_op_num_threads = 1, 1
+        session = ort.InferenceSession(str(folder / "policy.onnx"), options, providers=["CPUExecutionProvider"])
+        act = runtime.load(folder, "onnx").act
+        feeds = [{"state": states[i:i + 1], **({"param": params[i:i + 1]} if variant == "parametric" else {})}
+                 for i in range(samples)]
+        fns: dict[str, Any] = {
+            "ONNX Runtime session.run": lambda i, s=session, f=feeds: s.run(["control"], f[i]),
+            "ampc.runtime onnx act": (lambda i, a=act: a(states[i], params[i])) if variant == "parametric"
+            else (lambda i, a=act: a(states[i]))}
+        timers[variant] = {"fns": fns}
+        if have_c:
+            cfolder = root / f"policy-bench-{variant}-c"
+            export_policy(folder, cfolder, format="c")
+            builds = {}
+            for label, flags in C_BUILDS.items():
+                build = root / f"policy-bench-{variant}-c-{label.replace(' ', '-')}"
+                shutil.rmtree(build, ignore_errors=True)
+                shutil.copytree(cfolder, build)
+                _c_bench(build, flags, 1000)  # build, and a first check of the test vectors
+                builds[f"C loop ({label})"] = build
+            timers[variant]["c"] = builds
+    values: dict[str, dict[str, list[float]]] = {v: {} for v in policies}
+    for _ in range(rounds):
+        for variant, timer in timers.items():
+            for name, fn in timer["fns"].items():
+                per_call = _latency(lambda i: fn(int(i)), np.arange(samples))
+                values[variant].setdefault(name, []).append(float(np.median(per_call) * 1e6))
+            for name, build in timer.get("c", {}).items():
+                values[variant].setdefault(name, []).append(_bench_mean(build, 20 * samples) / 1e3)
+    medians = {v: {name: float(np.median(vals)) for name, vals in rows.items()} for v, rows in values.items()}
+    return {"parameters": list(names), "widths": {v: [p.spec.n_inputs, *p.spec.hidden, p.spec.nu]
+                                                  for v, p in policies.items()},
+            "rounds": rounds, "calls_per_round": samples, "c_loop_calls_per_round": 20 * samples,
+            "median_us": medians, "per_round_us": values,
+            "ratio_parametric_over_state_only": {name: medians["parametric"][name] / medians["state-only"][name]
+                                                 for name in medians["state-only"]},
+            "c_note": None if have_c else "gcc or make not found: the C policies are not timed"}
+
+
+def _print_parametric(console, result: dict) -> None:
+    from rich.table import Table
+
+    widths = result["widths"]
+    table = Table(title=f"Parametric ({'-'.join(map(str, widths['parametric']))}, parameters "
+                        f"{', '.join(result['parameters'])}) vs state-only ({'-'.join(map(str, widths['state-only']))}): "
+                        f"per call at batch 1, median of {result['rounds']} alternating rounds", title_justify="left")
+    for c in ("runtime", "state-only us", "parametric us", "parametric / state-only"):
+        table.add_column(c, justify="right")
+    for name, ratio in result["ratio_parametric_over_state_only"].items():
+        table.add_row(name, f"{result['median_us']['state-only'][name]:.2f}",
+                      f"{result['median_us']['parametric'][name]:.2f}", f"{ratio:.3f}")
+    console.print(table)
+    if result["c_note"]:
+        console.print(result["c_note"])
+
+
 def _sgemm_rate(n: int = 2048, repeats: int = 5) -> float:
     a = np.random.default_rng(0).standard_normal((n, n)).astype(np.float32)
     b = a.copy()
@@ -138,10 +252,16 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--batch", type=int, default=4096)
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--quick", action="store_true", help="small sample counts (a smoke run)")
+    p.add_argument("--parametric", type=int, default=0, metavar="NP",
+                   help="also time the network with NP parameter inputs beside the state-only one (default 0: not)")
+    p.add_argument("--parametric-only", action="store_true", help="only the parametric comparison (needs --parametric)")
+    p.add_argument("--rounds", type=int, default=5, help="alternating rounds of the parametric comparison (default 5)")
     p.add_argument("--output", type=Path, default=Path("benchmarks/results/policy.json"))
     args = p.parse_args(argv)
     if args.quick:
         args.samples, args.mpc_samples, args.repeats = 200, 40, 3
+    if args.parametric < 0 or (args.parametric_only and not args.parametric):
+        p.error("--parametric takes a positive number of parameters (and --parametric-only needs it)")
 
     import torch
     from rich.console import Console
@@ -155,6 +275,18 @@ def main(argv: list[str] | None = None) -> dict:
 
     torch.set_num_threads(1)
     plant = load_plant("bicycle")
+    if args.parametric_only:
+        parametric = _parametric(plant, args.parametric, args.samples, args.rounds, Path("benchmarks/results"))
+        result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
+                              "python": platform.python_version(), "torch": torch.__version__,
+                              "load_average": os.getloadavg()},
+                  "command": " ".join([sys.executable, "-m", "benchmarks.policy", *(argv or sys.argv[1:])]),
+                  "parametric": parametric}
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        args.output.write_text(json.dumps(result, indent=2))
+        _print_parametric(Console(), parametric)
+        Console().print(f"JSON: {args.output}")
+        return result
     rng = np.random.default_rng(0)
     states = sample_initial_states(plant, args.samples, "inside", rng)
     policy = Policy.from_plant(plant, seed=0)
@@ -190,6 +322,8 @@ def main(argv: list[str] | None = None) -> dict:
         "throughput_states_per_s": thr, "sgemm_flops": rate, "arithmetic_floor_states_per_s": floor,
         "batch": args.batch,
     }
+    if args.parametric:
+        result["parametric"] = _parametric(plant, args.parametric, args.samples, args.rounds, folder.parent)
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(json.dumps(result, indent=2))
 
@@ -214,6 +348,8 @@ def main(argv: list[str] | None = None) -> dict:
     for name, v in thr.items():
         t2.add_row(name, f"{v:,.0f}", f"{v / floor:.0%}")
     console.print(t2)
+    if args.parametric:
+        _print_parametric(console, result["parametric"])
     console.print(f"JSON: {args.output}")
     return result
 

@@ -199,7 +199,7 @@ class Policy(nn.Module):
             if pbatch is None:
                 u = self(x).to("cpu", torch.float64).numpy()
             else:
-                p = torch.as_tensor(np.ascontiguousarray(pbatch), dtype=param.dtype, device=param.device)
+                p = torch.as_tensor(np.array(pbatch), dtype=param.dtype, device=param.device)  # a copy: writable
                 u = self(x, p).to("cpu", torch.float64).numpy()
         bounds = self._bounds64
         u = np.clip(u, bounds[:, 0], bounds[:, 1])

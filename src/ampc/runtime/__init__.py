@@ -64,9 +64,10 @@ class _Base:
         from ampc.errors import DataError
 
         try:
-            return self._spec.param_batch(params, n)
+            batch: np.ndarray | None = self._spec.param_batch(params, n)
         except DataError as exc:
             raise PolicyError(str(exc)) from None
+        return batch
 
     def act(self, states: np.ndarray, params: np.ndarray | None = None) -> np.ndarray:
         """Controls for states ``(n, nx)`` (or one state ``(nx,)``), and the parameters of a
