@@ -53,6 +53,10 @@ class Policy(nn.Module):
             pbox = torch.tensor(spec.parameter_ranges, dtype=torch.float32)
             self.register_buffer("param_centre", pbox.mean(dim=1))
             self.register_buffer("param_half", (pbox[:, 1] - pbox[:, 0]) / 2)
+            # [x, p] is normalised in one step (one subtraction and division in the ONNX graph);
+            # derived from the boxes, so not saved (non-persistent)
+            self.register_buffer("input_centre", torch.cat([self.state_centre, self.param_centre]), persistent=False)
+            self.register_buffer("input_half", torch.cat([self.state_half, self.param_half]), persistent=False)
 
     @classmethod
     def from_plant(
@@ -175,7 +179,10 @@ class Policy(nn.Module):
             for a state-only policy.
         :raises DataError: when a parametric policy gets no parameters, or a state-only one gets some.
         """
-        xn = self.normalise_states(x) if p is None and not self.spec.np else self.normalise_inputs(x, p)
+        if p is None or not self.spec.np:  # a state-only policy, or a missing / unexpected p (refused)
+            xn = self.normalise_states(x) if p is None and not self.spec.np else self.normalise_inputs(x, p)
+        else:  # the same values as normalise_inputs, element by element
+            xn = (torch.cat([x, p], dim=-1) - self.input_centre) / self.input_half
         u = self.denormalise_controls(self.net(xn))
         return torch.minimum(torch.maximum(u, self.control_low), self.control_high)
 

@@ -189,21 +189,27 @@ class PolicySpec:
         """
         import numpy as np
 
-        if not self.parameter_names:
+        count = len(self.parameter_names)
+        if not count:
             if params is not None and np.size(params) != 0:
                 raise DataError(f"this policy takes no parameters (states {', '.join(self.state_names)} only), "
                                 f"got params of shape {np.shape(params)}: drop the params argument")
             return None
-        listed = f"{self.np} parameter{'s' if self.np > 1 else ''} ({', '.join(self.parameter_names)})"
         if params is None:
-            raise DataError(f"this policy takes {listed} after the states, got none: pass params of shape "
-                            f"(n, {self.np}) or ({self.np},)")
+            raise DataError(f"this policy takes {self._listed()} after the states, got none: pass params of shape "
+                            f"(n, {count}) or ({count},)")
         p = np.asarray(params, dtype=np.float64)
-        batch = np.broadcast_to(p, (n, self.np)) if p.ndim == 1 and p.shape == (self.np,) else p
-        if batch.shape != (n, self.np):
-            raise DataError(f"this policy takes {listed}: params must have shape ({n}, {self.np}) or "
-                            f"({self.np},) for {n} states, got {p.shape}")
-        return batch
+        shape = p.shape
+        if shape == (n, count):
+            return p
+        if shape == (count,):  # one vector for every state (np.broadcast_to costs more than a copy)
+            return p[None, :] if n == 1 else np.repeat(p[None, :], n, axis=0)
+        raise DataError(f"this policy takes {self._listed()}: params must have shape ({n}, {count}) or ({count},) "
+                        f"for {n} states, got {shape}")
+
+    def _listed(self) -> str:
+        """``"2 parameters (v_r, L)"``, for messages."""
+        return f"{self.np} parameter{'s' if self.np > 1 else ''} ({', '.join(self.parameter_names)})"
 
     def state_batch(self, states: Any) -> tuple[Any, bool]:
         """``(batch (n, nx) float64, single)`` of states given as ``(n, nx)`` or one ``(nx,)``.

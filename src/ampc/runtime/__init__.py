@@ -22,6 +22,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ampc.errors import DataError
 from ampc.policy.sidecar import PolicyError, check_file, load_member, load_sidecar, member_path, resolve_policy_dir
 from ampc.policy.spec import PolicySpec
 
@@ -49,6 +50,7 @@ class _Base:
         self.u_low, self.u_high = ubox[:, 0], ubox[:, 1]
         self._xc, self._xh = xbox.mean(axis=1), (xbox[:, 1] - xbox[:, 0]) / 2
         self._uc, self._uh = ubox.mean(axis=1), (ubox[:, 1] - ubox[:, 0]) / 2
+        self._ic, self._ih = np.concatenate([self._xc, self._pc]), np.concatenate([self._xh, self._ph])
 
     def _batch(self, states: np.ndarray) -> tuple[np.ndarray, bool]:
         x = np.asarray(states, dtype=np.float64)
@@ -61,8 +63,6 @@ class _Base:
 
     def _params(self, params: np.ndarray | None, n: int) -> np.ndarray | None:
         """The ``(n, np)`` float64 parameters, ``None`` for a state-only policy; one line otherwise."""
-        from ampc.errors import DataError
-
         try:
             batch: np.ndarray | None = self._spec.param_batch(params, n)
         except DataError as exc:
@@ -132,9 +132,10 @@ class NumpyPolicy(_Base):
         """
         batch, single = self._batch(states)
         p = self._params(params, len(batch))
-        z = ((batch - self._xc) / self._xh).astype(np.float32)
-        if p is not None:
-            z = np.concatenate([z, ((p - self._pc) / self._ph).astype(np.float32)], axis=1)
+        if p is None:
+            z = ((batch - self._xc) / self._xh).astype(np.float32)
+        else:  # [x, p], normalised with the box and the parameter ranges
+            z = ((np.concatenate([batch, p], axis=1) - self._ic) / self._ih).astype(np.float32)
         for i, (w, b) in enumerate(self.layers):
             z = z @ w + b
             if i < len(self.layers) - 1:
