@@ -204,3 +204,17 @@ def test_a_state_only_policy_exports_what_the_state_only_code_writes(tmp_path, b
     session = ort.InferenceSession(str(tmp_path / "policy" / "policy.onnx"), providers=["CPUExecutionProvider"])
     assert [i.name for i in session.get_inputs()] == ["state"]
     assert set(policy.state_dict()) == set(Policy.from_plant(bicycle, hidden=(16, 8)).state_dict())
+
+
+ARM = {name: shutil.which(name) for name in ("make", "arm-none-eabi-gcc", "arm-none-eabi-size", "qemu-system-arm")}
+
+
+@pytest.mark.skipif(None in ARM.values(), reason="the Arm toolchain or qemu-system-arm not found (scripts/setup.sh)")
+def test_bare_metal_build_passes_its_parametric_test_vectors_on_qemu(tmp_path, bicycle):
+    folder = _export(random_parametric_policy(bicycle, hidden=(32, 32)), tmp_path)
+    env = {k: v for k, v in os.environ.items() if k not in ("CC", "CFLAGS", "MAKEFLAGS", "ARM_CFLAGS")}
+    run = subprocess.run([ARM["make"], "-C", str(folder), "qemu", "QEMU_CALLS=3"], capture_output=True, text=True,
+                         env=env, timeout=600)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert "ampc test vectors: 32 of 32 pass (float32)" in run.stdout
+    assert re.search(r"ampc_policy: \d+ instructions per call", run.stdout), run.stdout

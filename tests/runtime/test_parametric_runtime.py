@@ -60,6 +60,14 @@ def test_state_only_runtime_refuses_params(tmp_path, bicycle, backend):
         rt.act(x, np.ones((3, 1)))
 
 
+def test_numpy_runtime_of_a_policy_in_memory(saved):
+    from ampc.policy import numpy_runtime
+
+    policy, _ = saved
+    x, p = twice_the_box(policy, 500), params_twice_the_ranges(policy, 500)
+    np.testing.assert_allclose(numpy_runtime(policy).act(x, p), policy.act(x, p), atol=1e-4, rtol=0)
+
+
 def test_onnx_graph_has_state_and_param_inputs(saved):
     import onnxruntime as ort
 
