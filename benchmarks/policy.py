@@ -23,11 +23,17 @@ Measured in one process so that ratios are meaningful on a shared machine:
 
 3. **Parametric against state-only** (``--parametric NP``, issue 11): the same network with ``NP``
    parameter inputs after the states (``4+NP-512-512-2``, the bicycle's ``v_r`` in [0.5, 1.5]
-   for ``NP = 1``) beside the state-only ``4-512-512-2`` of the same seed, per call at batch 1:
-   the C example program's ``--bench`` loop (mean ns per call, both builds of :data:`C_BUILDS`),
+   for ``NP = 1``) beside the state-only ``4-512-512-2`` of the same seed, with the state-only
+   network's weights (the parameters' first-layer column from its own initialisation, so that
+   the two differ by the parameter input, not by how many ReLUs a random draw leaves active), per
+   call at batch 1: the C example program's ``--bench`` (the median of its calls timed one by
+   one, robust to the calls another process interrupts; both builds of :data:`C_BUILDS`),
    ONNX Runtime's ``session.run`` and ``ampc.runtime``'s ``act`` on the ONNX backend.  The two
    are measured in ``--rounds`` alternating rounds (so that a change of the machine's load hits
-   both alike); the ratio parametric / state-only is of the medians over rounds.
+   both alike); the ratios parametric / state-only are of the medians over rounds and of the
+   minima over rounds (the rounds least disturbed by other processes).  Where the Arm
+   toolchain and QEMU are installed, also the instructions per call of the Cortex-M4 build
+   (``make qemu``: an instruction count under ``-icount``, not cycles, but free of the host's load).
    ``--parametric-only`` runs this part alone (seconds).
 
 Weights are random (a trained policy costs the same).  Output: a Rich table and
@@ -139,12 +145,26 @@ def _c_bench(folder: Path, flags: str, calls: int) -> float:
     return _bench_mean(folder, calls)
 
 
-def _bench_mean(folder: Path, calls: int) -> float:
+def _bench_mean(folder: Path, calls: int, which: str = "mean") -> float:
+    """The ``--bench`` loop's ``mean`` ns per call, or the ``median`` of its calls timed one by one."""
     out = subprocess.run([str(folder / "ampc_policy_example"), "--bench", str(calls)], check=True,
                          capture_output=True, text=True, timeout=600).stdout
-    found = re.search(r"([0-9.]+) ns per call", out)
+    found = re.search(r"([0-9.]+) ns per call; one by one: median ([0-9.]+) ns", out)
     if found is None:
         raise RuntimeError(f"unexpected --bench output: {out!r}")
+    return float(found.group(1 if which == "mean" else 2))
+
+
+def _m4_instructions(folder: Path) -> float | None:
+    """Instructions per call of the export in ``folder`` built for the Cortex-M4 and run on QEMU's
+    mps2-an386 (``make qemu``), or ``None`` where the Arm toolchain or QEMU is missing."""
+    if any(shutil.which(tool) is None for tool in ("arm-none-eabi-gcc", "qemu-system-arm")):
+        return None
+    run = subprocess.run(["make", "-s", "-C", str(folder), "qemu", "QEMU_CALLS=20"], capture_output=True, text=True,
+                         timeout=600)
+    found = re.search(r"ampc_policy: ([0-9]+) instructions per call", run.stdout)
+    if run.returncode != 0 or found is None:
+        raise RuntimeError(f"make qemu failed: {run.stdout[-500:]} {run.stderr[-500:]}")
     return float(found.group(1))
 
 
@@ -169,6 +189,15 @@ def _parametric(plant, n_params: int, samples: int, rounds: int, root: Path) -> 
     policies = {"state-only": Policy.from_plant(plant, seed=0),
                 "parametric": Policy.from_plant(plant, seed=0, parameter_names=names, parameter_ranges=ranges,
                                                 parameter_units=units)}
+    import torch
+
+    with torch.no_grad():  # the state-only network's weights; the parameter column keeps its init
+        state_only, parametric = policies["state-only"].net, policies["parametric"].net
+        for k, layer in enumerate(state_only):
+            if isinstance(layer, torch.nn.Linear):
+                target = parametric[k].weight[:, :plant.nx] if k == 0 else parametric[k].weight
+                target.copy_(layer.weight)
+                parametric[k].bias.copy_(layer.bias)
     rng = np.random.default_rng(5)
     states = sample_initial_states(plant, samples, "inside", rng).astype(np.float32)
     box = np.asarray(ranges)
@@ -200,6 +229,7 @@ def _parametric(plant, n_params: int, samples: int, rounds: int, root: Path) -> 
                 _c_bench(build, flags, 1000)  # build, and a first check of the test vectors
                 builds[f"C loop ({label})"] = build
             timers[variant]["c"] = builds
+            timers[variant]["m4"] = _m4_instructions(cfolder)
     values: dict[str, dict[str, list[float]]] = {v: {} for v in policies}
     for _ in range(rounds):
         for variant, timer in timers.items():
@@ -207,15 +237,21 @@ def _parametric(plant, n_params: int, samples: int, rounds: int, root: Path) -> 
                 per_call = _latency(lambda i: fn(int(i)), np.arange(samples))
                 values[variant].setdefault(name, []).append(float(np.median(per_call) * 1e6))
             for name, build in timer.get("c", {}).items():
-                values[variant].setdefault(name, []).append(_bench_mean(build, 20 * samples) / 1e3)
+                values[variant].setdefault(name, []).append(_bench_mean(build, 20 * samples, "median") / 1e3)
     medians = {v: {name: float(np.median(vals)) for name, vals in rows.items()} for v, rows in values.items()}
+    minima = {v: {name: float(np.min(vals)) for name, vals in rows.items()} for v, rows in values.items()}
+    m4 = {v: timer.get("m4") for v, timer in timers.items()}
     return {"parameters": list(names), "widths": {v: [p.spec.n_inputs, *p.spec.hidden, p.spec.nu]
                                                   for v, p in policies.items()},
             "rounds": rounds, "calls_per_round": samples, "c_loop_calls_per_round": 20 * samples,
-            "median_us": medians, "per_round_us": values,
+            "median_us": medians, "min_us": minima, "per_round_us": values,
             "ratio_parametric_over_state_only": {name: medians["parametric"][name] / medians["state-only"][name]
                                                  for name in medians["state-only"]},
-            "c_note": None if have_c else "gcc or make not found: the C policies are not timed"}
+            "ratio_of_minima": {name: minima["parametric"][name] / minima["state-only"][name]
+                                for name in minima["state-only"]},
+            "c_note": None if have_c else "gcc or make not found: the C policies are not timed",
+            "m4_instructions_per_call": m4,
+            "m4_ratio": m4["parametric"] / m4["state-only"] if None not in m4.values() else None}
 
 
 def _print_parametric(console, result: dict) -> None:
@@ -225,12 +261,17 @@ def _print_parametric(console, result: dict) -> None:
     table = Table(title=f"Parametric ({'-'.join(map(str, widths['parametric']))}, parameters "
                         f"{', '.join(result['parameters'])}) vs state-only ({'-'.join(map(str, widths['state-only']))}): "
                         f"per call at batch 1, median of {result['rounds']} alternating rounds", title_justify="left")
-    for c in ("runtime", "state-only us", "parametric us", "parametric / state-only"):
+    for c in ("runtime", "state-only us", "parametric us", "ratio of medians", "ratio of minima"):
         table.add_column(c, justify="right")
     for name, ratio in result["ratio_parametric_over_state_only"].items():
         table.add_row(name, f"{result['median_us']['state-only'][name]:.2f}",
-                      f"{result['median_us']['parametric'][name]:.2f}", f"{ratio:.3f}")
+                      f"{result['median_us']['parametric'][name]:.2f}", f"{ratio:.3f}",
+                      f"{result['ratio_of_minima'][name]:.3f}")
     console.print(table)
+    m4 = result["m4_instructions_per_call"]
+    if result["m4_ratio"] is not None:
+        console.print(f"Cortex-M4 build on QEMU: {m4['state-only']:,.0f} instructions per call state-only, "
+                      f"{m4['parametric']:,.0f} parametric, ratio {result['m4_ratio']:.4f}")
     if result["c_note"]:
         console.print(result["c_note"])
 
