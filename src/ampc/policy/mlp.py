@@ -53,6 +53,10 @@ class Policy(nn.Module):
             pbox = torch.tensor(spec.parameter_ranges, dtype=torch.float32)
             self.register_buffer("param_centre", pbox.mean(dim=1))
             self.register_buffer("param_half", (pbox[:, 1] - pbox[:, 0]) / 2)
+            # [x, p] is normalised in one step (one subtraction and division in the ONNX graph);
+            # derived from the boxes, so not saved (non-persistent)
+            self.register_buffer("input_centre", torch.cat([self.state_centre, self.param_centre]), persistent=False)
+            self.register_buffer("input_half", torch.cat([self.state_half, self.param_half]), persistent=False)
 
     @classmethod
     def from_plant(
@@ -180,7 +184,10 @@ class Policy(nn.Module):
             for a state-only policy.
         :raises DataError: when a parametric policy gets no parameters, or a state-only one gets some.
         """
-        xn = self.normalise_states(x) if p is None and not self.spec.np else self.normalise_inputs(x, p)
+        if p is None or not self.spec.np:  # a state-only policy, or a missing / unexpected p (refused)
+            xn = self.normalise_states(x) if p is None and not self.spec.np else self.normalise_inputs(x, p)
+        else:  # the same values as normalise_inputs, element by element
+            xn = (torch.cat([x, p], dim=-1) - self.input_centre) / self.input_half
         z = self.net(xn)
         if self.spec.sequence_horizon is not None:  # a sequence policy acts with its first control
             z = z[..., : self.spec.nu]
@@ -207,7 +214,7 @@ class Policy(nn.Module):
             if pbatch is None:
                 u = self(x).to("cpu", torch.float64).numpy()
             else:
-                p = torch.as_tensor(np.ascontiguousarray(pbatch), dtype=param.dtype, device=param.device)
+                p = torch.as_tensor(np.array(pbatch), dtype=param.dtype, device=param.device)  # a copy: writable
                 u = self(x, p).to("cpu", torch.float64).numpy()
         bounds = self._bounds64
         u = np.clip(u, bounds[:, 0], bounds[:, 1])
