@@ -1,20 +1,17 @@
 """Run folders are never overwritten silently (issue 14): refused, resumed, or replaced with --force;
 and a plant that cannot be used is one line with nothing written."""
 
-import subprocess
-import sys
 import textwrap
 
 import pytest
 
 from ampc.errors import AmpcError
 from ampc.runs import prepare_run
+from tests.inprocess import run_ampc
 
 
 def ampc(*args, cwd):
-    proc = subprocess.run([sys.executable, "-m", "ampc", *map(str, args)], capture_output=True, text=True,
-                          timeout=300, cwd=cwd)
-    return proc.returncode, proc.stdout, proc.stderr
+    return run_ampc(*args, cwd=cwd)  # the command line in this process: no 4 s interpreter start per call
 
 
 def one_line(rc, err, pattern):

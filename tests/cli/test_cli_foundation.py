@@ -8,8 +8,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from tests.inprocess import run_ampc as ampc  # the command line in this process: no 4 s interpreter start per call
 
-def ampc(*args, cwd=None):
+
+def ampc_subprocess(*args, cwd=None):
     proc = subprocess.run([sys.executable, "-m", "ampc.cli", *map(str, args)], capture_output=True, text=True,
                           timeout=300, cwd=cwd)
     return proc.returncode, proc.stdout, proc.stderr
@@ -151,8 +153,10 @@ def test_resume_with_other_options_is_refused(tmp_path):
 
 def test_user_plant_through_the_cli(tmp_path):
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    rc, out, err = ampc("collect", "--plant", "examples.pendulum_cart:make_plant", "--out", tmp_path / "cart",
-                        "--episodes", "2", "--steps", "20", "--workers", "1", "--quiet", cwd=root)
+    # a new interpreter in the repository root (the module resolves from the current directory); --no-jit: the
+    # 40 labels take less than compiling a new plant's MPC (~90 s, cold in CI), which other tests cover
+    rc, out, err = ampc_subprocess("collect", "--plant", "examples.pendulum_cart:make_plant", "--out", tmp_path / "cart",
+                                   "--episodes", "2", "--steps", "20", "--workers", "1", "--no-jit", "--quiet", cwd=root)
     assert rc == 0, err
     table = pq.read_table(tmp_path / "cart" / "chunks")
     assert "force" in table.column_names and table.num_rows == 40

@@ -9,6 +9,7 @@ import textwrap
 import pytest
 
 from ampc.learners import registry
+from tests.inprocess import run_ampc
 
 TEACHER_MODULE = textwrap.dedent('''
     """A teacher of one's own: the clipped LQR law of the double integrator, as a plain function."""
@@ -105,9 +106,7 @@ CONFIG = textwrap.dedent('''
 
 
 def ampc(*args, cwd):
-    proc = subprocess.run([sys.executable, "-m", "ampc", *map(str, args)], capture_output=True, text=True,
-                          timeout=600, cwd=cwd)
-    return proc.returncode, proc.stdout, proc.stderr
+    return run_ampc(*args, cwd=cwd)  # the command line in this process: no 4 s interpreter start per call
 
 
 @pytest.fixture

@@ -3,9 +3,6 @@ against the evaluator's success criterion, and `ampc validate` end to end."""
 
 import json
 import math
-import subprocess
-import sys
-
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
@@ -20,6 +17,7 @@ from ampc.evaluate.validation import (
 from ampc.parallel import SerialExecutor
 from ampc.safety import SafetyConfig
 from ampc.teacher import MPCConfig, MPCTeacher
+from tests.inprocess import run_ampc
 
 STEPS = 100  # enough for the MPC to reach the target set from inside
 
@@ -167,9 +165,7 @@ def test_validate_refuses(bicycle):
 
 # ---------------------------------------------------------------------- the CLI
 def ampc(*args):
-    proc = subprocess.run([sys.executable, "-m", "ampc.cli", *map(str, args)], capture_output=True, text=True,
-                          timeout=300)
-    return proc.returncode, proc.stdout, proc.stderr
+    return run_ampc(*args)  # the command line in this process: no 4 s interpreter start per call
 
 
 @pytest.mark.parametrize("args, message", [

@@ -42,14 +42,24 @@ timing_samples = 10
 """
 
 
-@pytest.fixture
-def tiny_config(tmp_path):
+def _config_maker(folder: Path):
     def make(learner: str, *, iterations: int = 2, name: str | None = None) -> Path:
-        path = tmp_path / f"{name or learner}.toml"
+        path = folder / f"{name or learner}.toml"
         path.write_text(TINY.format(name=name or f"tiny-{learner}", learner=learner, iterations=iterations))
         return path
 
     return make
+
+
+@pytest.fixture
+def tiny_config(tmp_path):
+    return _config_maker(tmp_path)
+
+
+@pytest.fixture(scope="module")
+def module_tiny_config(tmp_path_factory):
+    """``tiny_config`` for a module fixture (a run that several tests of one module read)."""
+    return _config_maker(tmp_path_factory.mktemp("configs"))
 
 
 def run_cli(*args, timeout=600):
@@ -59,6 +69,6 @@ def run_cli(*args, timeout=600):
     return proc.stdout
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def cli():
     return run_cli

@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pyarrow as pa
+import pytest
 
 from ampc.data import Dataset, table_arrays
 from ampc.policy import load_policy
@@ -35,9 +36,34 @@ def check_run(run, *, epochs):
     return m, rows
 
 
-def test_bc_end_to_end(tmp_path, tiny_config, cli, bicycle):
-    run = tmp_path / "bc"
-    out = cli("train", "--config", tiny_config("bc"), "--out", run, "--workers", "2", "--quiet")
+# Runs that several tests read are built once (module fixtures); their tests share an xdist group
+# so that one worker builds each.
+BC_RUN = pytest.mark.xdist_group("learners-cli-bc-run")
+DAGGER_RUN = pytest.mark.xdist_group("learners-cli-dagger-run")
+DAGGER_ITERATIONS = 3
+
+
+@pytest.fixture(scope="module")
+def bc_run(tmp_path_factory, module_tiny_config, cli):
+    """The tiny BC run, trained once: (its folder, its config, train's stdout)."""
+    run = tmp_path_factory.mktemp("bc") / "bc"
+    config = module_tiny_config("bc")
+    out = cli("train", "--config", config, "--out", run, "--workers", "2", "--quiet")
+    return run, config, out
+
+
+@pytest.fixture(scope="module")
+def dagger_whole(tmp_path_factory, module_tiny_config, cli):
+    """The tiny DAgger run of DAGGER_ITERATIONS iterations, uninterrupted: (its folder, its config, stdout)."""
+    run = tmp_path_factory.mktemp("dagger") / "whole"
+    config = module_tiny_config("dagger", iterations=DAGGER_ITERATIONS)
+    out = cli("dagger", "--config", config, "--out", run, "--workers", "2", "--quiet")
+    return run, config, out
+
+
+@BC_RUN
+def test_bc_end_to_end(bc_run, cli, bicycle):
+    run, config, out = bc_run
     assert "report:" in out
     m, log = check_run(run, epochs=30)
     assert float(log[-1]["train_loss"]) < 0.2 * float(log[0]["train_loss"])  # it learned
@@ -54,7 +80,7 @@ def test_bc_end_to_end(tmp_path, tiny_config, cli, bicycle):
     assert np.all(np.abs(policy.act(states * 100)) <= 10.0 + 1e-6)
     # rerunning a finished run with the same config redoes nothing (reproduce resumes this way)
     stamp = (run / "train_log.csv").stat().st_mtime_ns
-    cli("train", "--config", tiny_config("bc"), "--out", run, "--quiet")
+    cli("train", "--config", config, "--out", run, "--quiet")
     assert (run / "train_log.csv").stat().st_mtime_ns == stamp
     assert json.loads((run / "metrics.json").read_text()) == m
     timing = json.loads((run / "wall_time.json").read_text())
@@ -79,19 +105,20 @@ def test_perturbed_end_to_end(tmp_path, tiny_config, cli, bicycle):
     np.testing.assert_array_equal(MPCTeacher(bicycle).label(xn[pick]).controls, un[pick])
 
 
-def test_dagger_end_to_end(tmp_path, tiny_config, cli, bicycle):
-    run = tmp_path / "dagger"
-    out = cli("dagger", "--config", tiny_config("dagger", iterations=2), "--out", run, "--workers", "2", "--quiet")
+@DAGGER_RUN
+def test_dagger_end_to_end(dagger_whole, bicycle):
+    run, _, out = dagger_whole
     assert "RMSE" in out
     m = json.loads((run / "metrics.json").read_text())
-    assert [r["iteration"] for r in m["dagger"]] == [0, 1, 2]
-    for i in range(3):
+    iterations = list(range(DAGGER_ITERATIONS + 1))
+    assert [r["iteration"] for r in m["dagger"]] == iterations
+    for i in iterations:
         assert (run / "iterations" / f"it{i:02d}" / "policy" / "policy.safetensors").exists()
     table = Dataset.open(run / "data").table()
     it = table.column("iteration").to_numpy()
     src = np.array(table.column("source").to_pylist())
     assert (src[it == 0] == "mpc_rollout").all() and (it == 0).sum() == 12 * 60
-    for k in (1, 2):
+    for k in iterations[1:]:
         assert (src[it == k] == "dagger").all()
         assert 0 < (it == k).sum() <= 4 * 60
     # the aggregated states' labels come from the teacher: relabel a sample and compare
@@ -100,8 +127,8 @@ def test_dagger_end_to_end(tmp_path, tiny_config, cli, bicycle):
     np.testing.assert_array_equal(MPCTeacher(bicycle).label(xs[pick]).controls, us[pick])
     # training sizes grow with aggregation
     state = json.loads((run / "state.json").read_text())
-    sizes = [state["iterations"][str(i)]["train_size"] for i in range(3)]
-    assert sizes[0] < sizes[1] < sizes[2]
+    sizes = [state["iterations"][str(i)]["train_size"] for i in iterations]
+    assert all(a < b for a, b in zip(sizes, sizes[1:]))
 
 
 def _dagger_proc(config, run):
@@ -110,10 +137,9 @@ def _dagger_proc(config, run):
                             start_new_session=True)
 
 
-def test_interrupted_dagger_resumes_from_last_finished_iteration(tmp_path, tiny_config, cli):
-    config = tiny_config("dagger", iterations=3)
-    whole = tmp_path / "whole"
-    cli("dagger", "--config", config, "--out", whole, "--workers", "2", "--quiet")
+@DAGGER_RUN
+def test_interrupted_dagger_resumes_from_last_finished_iteration(tmp_path, dagger_whole, cli):
+    whole, config, _ = dagger_whole  # the uninterrupted run of the same config
     part = tmp_path / "part"
     proc = _dagger_proc(config, part)
     state = part / "state.json"
@@ -137,9 +163,9 @@ def test_interrupted_dagger_resumes_from_last_finished_iteration(tmp_path, tiny_
     assert a == b
 
 
-def test_evaluate_command(tmp_path, tiny_config, cli):
-    run = tmp_path / "bc"
-    cli("train", "--config", tiny_config("bc"), "--out", run, "--workers", "2", "--quiet")
+@BC_RUN
+def test_evaluate_command(tmp_path, bc_run, cli):
+    run = bc_run[0]
     ev = tmp_path / "ev"
     cli("evaluate", "--policy", run, "--out", ev, "--episodes-inside", "3", "--episodes-outside", "2", "--workers", "2")
     m = json.loads((ev / "metrics.json").read_text())
