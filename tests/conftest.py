@@ -24,3 +24,9 @@ def double_integrator():
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)
+
+
+def pytest_collection_modifyitems(config, items):
+    """The long tests (marked ``slow``) first, the rest in their order: under ``-n 2`` a long test
+    collected last would run alone at the end while the other worker idles."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

@@ -7,6 +7,7 @@ import pytest
 from ampc.config import ExperimentConfig, load_config, parse_config
 from ampc.errors import AmpcError
 from ampc.learners.dagger import beta_schedule
+from tests.inprocess import run_ampc
 
 
 def test_report_configs_load_and_match_the_report():
@@ -47,16 +48,14 @@ def test_bad_config_files_through_cli(tmp_path, content, message):
     path = tmp_path / "c.toml"
     if content is not None:
         path.write_text(content)
-    proc = subprocess.run([sys.executable, "-m", "ampc.cli", "train", "--config", str(path), "--out", str(tmp_path / "r")],
-                          capture_output=True, text=True)
-    assert proc.returncode != 0 and "Traceback" not in proc.stderr
-    assert proc.stderr.startswith("error:") and message in proc.stderr
+    rc, _, err = run_ampc("train", "--config", path, "--out", tmp_path / "r")  # in this process: no 4 s start
+    assert rc != 0 and "Traceback" not in err
+    assert err.startswith("error:") and message in err
 
 
 def test_dagger_config_is_refused_by_train(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "ampc.cli", "train", "--config", "configs/report/dagger.toml",
-                           "--out", str(tmp_path / "r")], capture_output=True, text=True)
-    assert proc.returncode != 0 and "ampc dagger" in proc.stderr
+    rc, _, err = run_ampc("train", "--config", "configs/report/dagger.toml", "--out", tmp_path / "r")
+    assert rc != 0 and "ampc dagger" in err
 
 
 def test_toml_defaults_are_the_library_defaults():

@@ -22,6 +22,7 @@ from ampc.errors import AmpcError, DataError
 from ampc.export import C_FILES, export_policy, resolve_policy_dir
 from ampc.policy import Policy, save_policy
 from tests.export.policies import random_policy, twice_the_box
+from tests.inprocess import run_ampc
 
 GCC = shutil.which("gcc")
 MAKE = shutil.which("make")
@@ -214,11 +215,10 @@ def _one_line_error(capsys, monkeypatch, *args, pattern):
 
 def test_cli_export(tmp_path, bicycle, capsys, monkeypatch):
     save_policy(_policy(bicycle), tmp_path / "run" / "policy")
-    proc = subprocess.run([sys.executable, "-m", "ampc.cli", "export", "--policy", str(tmp_path / "run"), "--format", "c",
-                           "--out", str(tmp_path / "c")], capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
+    rc, stdout, stderr = run_ampc("export", "--policy", tmp_path / "run", "--format", "c", "--out", tmp_path / "c")
+    assert rc == 0, stderr
     for name in C_FILES:
-        assert f"wrote {tmp_path / 'c' / name}" in proc.stdout.replace("\n", "")
+        assert f"wrote {tmp_path / 'c' / name}" in stdout.replace("\n", "")
     _one_line_error(capsys, monkeypatch, "--policy", tmp_path / "nowhere", "--format", "c", "--out", tmp_path / "x",
                     pattern="no policy at")
     _one_line_error(capsys, monkeypatch, "--policy", tmp_path / "run", "--format", "tflite", "--out", tmp_path / "x",

@@ -29,6 +29,7 @@ import pytest
 
 from ampc.data import Dataset, sample_initial_states, table_hash
 from ampc.errors import AmpcError, PlantError
+from tests.inprocess import run_ampc
 
 HAVE_RAY = importlib.util.find_spec("ray") is not None
 needs_ray = pytest.mark.skipif(not HAVE_RAY, reason="Ray is not installed (pip install 'ampc[ray]')")
@@ -222,9 +223,10 @@ def test_unreachable_address_is_one_line_error(tmp_path):
         RayExecutor(2, address=f"127.0.0.1:{port}")
     with pytest.raises(AmpcError, match="HOST:PORT"):
         RayExecutor(2, address="no-port-here")
-    done = _ampc(*_collect_args(tmp_path / "ds", "--backend", "ray", "--address", f"127.0.0.1:{port}"))
-    assert done.returncode == 2
-    assert "cannot reach a Ray cluster" in done.stderr and "Traceback" not in done.stderr
+    # the command line in this process (RAY_ENV is set here too): no 4 s interpreter start
+    rc, _, err = run_ampc(*_collect_args(tmp_path / "ds", "--backend", "ray", "--address", f"127.0.0.1:{port}"))
+    assert rc == 2
+    assert "cannot reach a Ray cluster" in err and "Traceback" not in err
     assert time.perf_counter() - t0 < 60
 
 

@@ -73,18 +73,15 @@ def test_mpc_needs_no_fallback(bicycle):
 
 
 def test_cli_evaluate_fallback(tmp_path, bicycle):
-    import subprocess
-    import sys
-
     from ampc.policy import Policy, save_policy
+    from tests.inprocess import run_ampc
 
     save_policy(Policy.from_plant(bicycle, hidden=(16, 16), seed=3), tmp_path / "pol")  # untrained
-    proc = subprocess.run([sys.executable, "-m", "ampc.cli", "evaluate", "--policy", str(tmp_path / "pol"),
-                           "--out", str(tmp_path / "ev"), "--episodes-inside", "2", "--episodes-outside", "0",
-                           "--steps", "60", "--workers", "1", "--fallback"],
-                          capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
-    assert "with MPC fallback" in proc.stdout
+    rc, stdout, stderr = run_ampc("evaluate", "--policy", tmp_path / "pol", "--out", tmp_path / "ev",  # in this process
+                                  "--episodes-inside", "2", "--episodes-outside", "0", "--steps", "60", "--workers", "1",
+                                  "--fallback")
+    assert rc == 0, stderr
+    assert "with MPC fallback" in stdout
     m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     fb = m["policy_with_fallback"]["inside"]
     assert fb["episodes"] == 2 and fb["fallback_rate"] > 0.05
