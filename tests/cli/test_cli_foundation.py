@@ -124,15 +124,16 @@ def test_unwritable_output(tmp_path):
 def test_failed_solves_are_kept_and_exit_non_zero(tmp_path):
     np.save(tmp_path / "s.npy", np.array([[1.9, 1.9, 0.9, 0.9], [0.0, 0.0, 0.0, 0.0]]))
     out = tmp_path / "o.parquet"
+    # --no-jit: two solves, and --max-iter is in the compiled library's key (a compile of its own)
     rc, _, err = ampc("label", "--states", tmp_path / "s.npy", "--plant", "bicycle", "--out", out, "--max-iter", "1",
-                      "--fallback", "none", "--quiet")
+                      "--fallback", "none", "--no-jit", "--quiet")
     one_line_error(rc, err, "of 2 MPC solves failed")
     table = pq.read_table(out)
     status = table.column("solver_status").to_pylist()
     assert len(status) == 2 and status[0].startswith("fatrop:")  # recorded with its status, not replaced
     assert table.column("solver_iterations").to_pylist()[0] >= 1
     rc, _, err = ampc("label", "--states", tmp_path / "s.npy", "--plant", "bicycle", "--out", tmp_path / "o2.parquet",
-                      "--max-iter", "1", "--fallback", "none", "--allow-failures", "--quiet")
+                      "--max-iter", "1", "--fallback", "none", "--allow-failures", "--no-jit", "--quiet")
     assert rc == 0, err
 
 

@@ -33,7 +33,8 @@ def test_solution_reports_status_iterations_and_time(bicycle):
 
 
 def test_failed_solve_is_recorded_not_replaced(bicycle):
-    teacher = MPCTeacher(bicycle, MPCConfig(max_iter=1, fallback=None))
+    # interpreted: max_iter is in the compiled library's key, and one solve needs no compile
+    teacher = MPCTeacher(bicycle, MPCConfig(max_iter=1, fallback=None, jit=False))
     labels = teacher.label(np.array([[1.9, 1.9, 0.9, 0.9]]))
     assert not labels.success[0]
     assert labels.status[0].startswith("fatrop:") and labels.iterations[0] >= 1
@@ -272,7 +273,7 @@ def test_compile_cached_generates_the_sources_only_on_a_miss(tmp_path, monkeypat
 
 @pytest.mark.skipif(teacher_jit.find_compiler() is None, reason="no C compiler")
 def test_a_cached_teacher_loads_without_generating_code(bicycle, monkeypatch):
-    config = MPCConfig(horizon=8)
+    config = MPCConfig()  # the default problem: compiled once per session, by whichever test builds it first
     built = MPCTeacher(bicycle, config)  # compiles, or loads what an earlier run compiled
 
     def no_codegen(*args, **kwargs):
