@@ -8,8 +8,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from tests.inprocess import run_ampc as ampc  # the command line in this process: no 4 s interpreter start per call
 
-def ampc(*args, cwd=None):
+
+def ampc_subprocess(*args, cwd=None):
     proc = subprocess.run([sys.executable, "-m", "ampc.cli", *map(str, args)], capture_output=True, text=True,
                           timeout=300, cwd=cwd)
     return proc.returncode, proc.stdout, proc.stderr
@@ -122,15 +124,16 @@ def test_unwritable_output(tmp_path):
 def test_failed_solves_are_kept_and_exit_non_zero(tmp_path):
     np.save(tmp_path / "s.npy", np.array([[1.9, 1.9, 0.9, 0.9], [0.0, 0.0, 0.0, 0.0]]))
     out = tmp_path / "o.parquet"
+    # --no-jit: two solves, and --max-iter is in the compiled library's key (a compile of its own)
     rc, _, err = ampc("label", "--states", tmp_path / "s.npy", "--plant", "bicycle", "--out", out, "--max-iter", "1",
-                      "--fallback", "none", "--quiet")
+                      "--fallback", "none", "--no-jit", "--quiet")
     one_line_error(rc, err, "of 2 MPC solves failed")
     table = pq.read_table(out)
     status = table.column("solver_status").to_pylist()
     assert len(status) == 2 and status[0].startswith("fatrop:")  # recorded with its status, not replaced
     assert table.column("solver_iterations").to_pylist()[0] >= 1
     rc, _, err = ampc("label", "--states", tmp_path / "s.npy", "--plant", "bicycle", "--out", tmp_path / "o2.parquet",
-                      "--max-iter", "1", "--fallback", "none", "--allow-failures", "--quiet")
+                      "--max-iter", "1", "--fallback", "none", "--allow-failures", "--no-jit", "--quiet")
     assert rc == 0, err
 
 
@@ -151,8 +154,10 @@ def test_resume_with_other_options_is_refused(tmp_path):
 
 def test_user_plant_through_the_cli(tmp_path):
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    rc, out, err = ampc("collect", "--plant", "examples.pendulum_cart:make_plant", "--out", tmp_path / "cart",
-                        "--episodes", "2", "--steps", "20", "--workers", "1", "--quiet", cwd=root)
+    # a new interpreter in the repository root (the module resolves from the current directory); --no-jit: the
+    # 40 labels take less than compiling a new plant's MPC (~90 s, cold in CI), which other tests cover
+    rc, out, err = ampc_subprocess("collect", "--plant", "examples.pendulum_cart:make_plant", "--out", tmp_path / "cart",
+                                   "--episodes", "2", "--steps", "20", "--workers", "1", "--no-jit", "--quiet", cwd=root)
     assert rc == 0, err
     table = pq.read_table(tmp_path / "cart" / "chunks")
     assert "force" in table.column_names and table.num_rows == 40
