@@ -287,6 +287,22 @@ def test_a_cached_teacher_loads_without_generating_code(bicycle, monkeypatch):
     np.testing.assert_array_equal(loaded.solve(x).control, built.solve(x).control)
 
 
+def test_runtime_limits_share_the_compiled_libraries(bicycle, monkeypatch):
+    """Iteration and time limits act when the solver runs, not in its generated C: a teacher that
+    differs from the default only in them loads the default problem's libraries, and obeys them."""
+    built = MPCTeacher(bicycle, MPCConfig())  # the default problem, compiled once per session
+
+    def no_codegen(*args, **kwargs):
+        raise AssertionError("a teacher differing only in runtime limits must not generate code")
+
+    monkeypatch.setattr(teacher_jit, "nlp_source", no_codegen)
+    monkeypatch.setattr(teacher_jit, "function_source", no_codegen)
+    limited = MPCTeacher(bicycle, MPCConfig(max_iter=1, time_limit=30))
+    assert limited.compiled and limited.libraries == built.libraries
+    x = [2.0, -1.5, 0.6, 0.4]  # far from the origin: one iteration per stage cannot converge
+    assert built.solve(x).success and not limited.solve(x).success
+
+
 def test_no_compiler_falls_back_to_the_virtual_machine(bicycle, monkeypatch):
     monkeypatch.setattr(teacher_jit, "find_compiler", lambda: None)
     teacher = MPCTeacher(bicycle, MPCConfig(horizon=5))

@@ -360,6 +360,22 @@ class _Buffered:
         self._eval()
         return self.res
 
+#: Solver options that act when the solver runs and play no part in the C source of its NLP
+#: functions (the library is loaded with the run's own options): left out of the library's cache
+#: key, so teachers differing only in tolerances, iteration or time limits share one library.
+_RUNTIME_OPTIONS = frozenset({"tol", "max_iter", "max_wall_time", "print_level", "sb", "tol_pr", "tol_du",
+                              "print_time", "print_header", "print_iteration", "print_status"})
+
+
+def _library_options(options: dict) -> dict:
+    """``options`` without the :data:`_RUNTIME_OPTIONS` (at the top level and in the solver's own dict)."""
+    out = {k: v for k, v in options.items() if k not in _RUNTIME_OPTIONS}
+    for inner in ("fatrop", "ipopt"):
+        if isinstance(out.get(inner), dict):
+            out[inner] = {k: v for k, v in out[inner].items() if k not in _RUNTIME_OPTIONS}
+    return out
+
+
 class MPCTeacher(SharedTeacher):
     """ampc's MPC on an OCP as a teacher: ``label(states)`` and ``solve(x0)``.
 
@@ -538,7 +554,7 @@ class MPCTeacher(SharedTeacher):
         for problem in problems:
             nlp = problem.nlp
             oracle = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
-            options = self._solver_options(solver, problem.equality, self._kind(problem))
+            options = _library_options(self._solver_options(solver, problem.equality, self._kind(problem)))
             jobs.append((["nlp", solver, repr(options), oracle.serialize()],
                          lambda problem=problem: [_jit.nlp_source(self._nlpsol(problem, solver))]))
         # IPOPT's functions of the full OCP, for the fallback and the polish (one library for both:
