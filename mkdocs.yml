@@ -31,6 +31,7 @@ nav:
   - Tutorials:
       - Your own plant: tutorials/own-plant.md
       - Your own MPC: tutorials/own-mpc.md
+      - Parameters and setpoints: tutorials/parameters.md
   - Reference:
       - CLI: reference/cli.md
       - Config: reference/config.md
@@ -42,6 +43,7 @@ nav:
           - ampc.learners.dagger: api/learners.md
           - ampc.evaluate: api/evaluate.md
           - ampc.runtime: api/runtime.md
+          - ampc.safety: api/safety.md
           - ampc.export: api/export.md
   - Results: results.md
   - Benchmarks: benchmarks.md
