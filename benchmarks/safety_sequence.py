@@ -104,6 +104,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--eval-episodes", type=int, default=100, help="inside starts of the closed loop (default 100)")
     p.add_argument("--horizon", type=int, default=20, help="the MPC's horizon N, the network's sequence length (default 20)")
     p.add_argument("--eval-steps", type=int, default=250, help="steps per closed-loop episode (default 250)")
+    p.add_argument("--outside-episodes", type=int, default=0,
+                   help="also run this many of the evaluator's outside starts (default 0)")
+    p.add_argument("--lqr-steps", type=int, default=0,
+                   help="terminal check: x_N must reach Omega within this many steps of the clipped LQR law, "
+                        "staying in B (SequenceSafetyConfig.lqr_steps; default 0: x_N in Omega)")
+    p.add_argument("--no-c", action="store_true", help="skip the C export and its timing")
     args = p.parse_args(argv)
     if args.quick:
         args.episodes, args.steps, args.hidden, args.epochs, args.eval_episodes, args.eval_steps = 4, 30, 16, 2, 4, 40
@@ -113,12 +119,13 @@ def main(argv: list[str] | None = None) -> int:
     from ampc.evaluate import EvaluationConfig
     from ampc.evaluate.sequence_safety import evaluate_sequence_safety
     from ampc.plants import load_plant
-    from ampc.safety.sequence import (SafeSequencePolicy, SequencePolicyConfig, teacher_terminal_set,
-                                      train_sequence_policy)
+    from ampc.safety.sequence import (SafeSequencePolicy, SequencePolicyConfig, SequenceSafetyConfig,
+                                      teacher_terminal_set, train_sequence_policy)
     from ampc.teacher import MPCConfig, MPCTeacher
 
     name = "safety_sequence" + ("" if args.horizon == 20 else f"-N{args.horizon}") + (
-        f"-random{args.random_states}" if args.random_states else "")
+        f"-random{args.random_states}" if args.random_states else "") + (
+        "" if args.hidden == 128 else f"-h{args.hidden}") + ("" if not args.lqr_steps else f"-lqr{args.lqr_steps}")
     run = Run(name + "-quick" if args.quick else name, args.results_dir)
     plant = load_plant("bicycle")
     teacher = MPCTeacher.shared(plant, MPCConfig(sequence=True, horizon=args.horizon))
@@ -140,15 +147,17 @@ def main(argv: list[str] | None = None) -> int:
         results["training"] = {"seconds": time.perf_counter() - t0,
                                "network": f"4-{args.hidden}-{args.hidden}-{2 * args.horizon}", "epochs": args.epochs}
         print(f"data {results['data']}, training {results['training']}", flush=True)
-        cfg = EvaluationConfig(episodes_inside=args.eval_episodes, episodes_outside=0, steps=args.eval_steps,
-                               workers=1)
+        cfg = EvaluationConfig(episodes_inside=args.eval_episodes, episodes_outside=args.outside_episodes,
+                               steps=args.eval_steps, workers=1)
+        safety = SequenceSafetyConfig(lqr_steps=args.lqr_steps)
         t0 = time.perf_counter()
-        results["closed_loop"] = evaluate_sequence_safety(policy, teacher, cfg, monitor=True,
-                                                          cache_dir=tmp / "cache")
+        regions = ("inside", "outside") if args.outside_episodes else ("inside",)
+        results["closed_loop"] = evaluate_sequence_safety(policy, teacher, cfg, safety=safety, regions=regions,
+                                                          monitor=True, cache_dir=tmp / "cache")
         results["closed_loop"]["seconds"] = time.perf_counter() - t0
         print("closed loop done", flush=True)
-        omega = teacher_terminal_set(teacher)
-        results["c"] = _c_timing(policy, plant, omega, tmp, cfg)
+        omega = teacher_terminal_set(teacher, safety)
+        results["c"] = {"skipped": "--no-c"} if args.no_c else _c_timing(policy, plant, omega, tmp, cfg)
         # the Python check's time per step, batch 1, for comparison
         safe = SafeSequencePolicy(predict=policy.predict_sequence, plant=plant, terminal=omega)
         x0 = np.zeros((1, 4)) + 0.5

@@ -134,3 +134,10 @@ def test_safe_step_runs_network_and_check(setup, bicycle):
         assert code == (0 if d.accepted[0] else 1 if d.fallback[0] else 2)
         np.testing.assert_allclose(u, d.controls[0], atol=1e-4)
         x = bicycle.step(xf.astype(float)[None], u.astype(float)[None])[0]
+
+
+def test_refuses_a_terminal_check_it_does_not_have(setup, bicycle, tmp_path):
+    teacher, omega, policy, out = setup
+    with pytest.raises(AmpcError, match="lqr_steps"):
+        export_safety_c(policy, bicycle, dataclasses.replace(omega, lqr_steps=5), tmp_path / "c")
+    assert not (tmp_path / "c").exists()

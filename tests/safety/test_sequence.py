@@ -133,3 +133,42 @@ def test_no_accepted_sequence_yet_is_unverified_and_counted(bicycle, omega):
         safe.decide(np.zeros((2, 4)))
     safe.reset()
     assert safe.counters["steps"] == 0 and safe.decide(np.zeros((2, 4))).unverified.all()
+
+
+def test_lqr_steps_terminal_set_is_larger_and_invariant(bicycle, omega):
+    """``X_M`` (x_N reaches Omega within M steps of the clipped LQR law inside B): it holds Omega,
+    holds box states outside Omega, lies in B, and one step of the law maps it into itself
+    (10,000 states drawn uniformly in B, those in X_M checked)."""
+    from ampc.safety.sequence import TerminalSet, terminal_reached
+
+    x_m = TerminalSet(**{**omega.__dict__, "lqr_steps": 20})
+    x = np.random.default_rng(5).uniform(bicycle.state_low, bicycle.state_high, (10_000, 4))
+    in_omega, in_x0, in_xm = omega.contains(x), terminal_reached(bicycle, omega, x), terminal_reached(bicycle, x_m, x)
+    np.testing.assert_array_equal(in_x0, in_omega & bicycle.in_box(x))  # M = 0 is Omega
+    assert np.all(in_xm[in_x0]) and np.sum(in_xm & ~in_omega) > 100  # larger than Omega
+    inside = x[in_xm]
+    assert bicycle.in_box(inside).all()
+    assert terminal_reached(bicycle, x_m, bicycle.step(inside, x_m.control(inside))).all()  # invariant
+    far = 2.5 * np.asarray(bicycle.state_high)[None, :]
+    assert not terminal_reached(bicycle, x_m, far).any()  # outside B: never
+
+
+def test_lqr_steps_check_accepts_what_omega_refuses_and_the_fallback_keeps_the_box(bicycle, teacher, omega):
+    """The MPC's sequences whose x_N misses Omega pass with M = 20 where the LQR law brings x_N
+    in; the wrong network's fallback keeps B with X_M as the terminal set."""
+    from ampc.safety.sequence import TerminalSet
+
+    x_m = TerminalSet(**{**omega.__dict__, "lqr_steps": 20})
+    x0 = np.random.default_rng(11).uniform(bicycle.state_low, bicycle.state_high, (40, 4))
+    seq = teacher.label(x0).sequence
+    plain, longer = check_sequences(bicycle, omega, x0, seq), check_sequences(bicycle, x_m, x0, seq)
+    assert np.all(longer.accepted[plain.accepted]) and np.sum(longer.accepted & ~plain.accepted) > 0
+    safe = SafeSequencePolicy(predict=WrongNetwork(teacher, bicycle), plant=bicycle, terminal=x_m)
+    start = x0[longer.accepted][:6]
+    run = safe_rollout(safe, start, 80)
+    assert run.accepted[:, 0].all() and run.fallback[:, 1:].all() and safe.counters["fallback_invalid"] == 0
+    assert bicycle.in_box(run.states).all()
+    with pytest.raises(AmpcError, match="lqr_steps"):
+        SequenceSafetyConfig(lqr_steps=-1)
+    assert terminal_set(bicycle, omega.P, omega.K, SequenceSafetyConfig(invariance_samples=500,
+                                                                         lqr_steps=7)).lqr_steps == 7

@@ -300,6 +300,9 @@ def export_safety_c(policy: Policy, plant: Plant, terminal: TerminalSet, out_dir
     clash = [n for n in SAFETY_C_FILES if (out / n).exists()]
     if clash:
         raise AmpcError(f"{out} already holds {', '.join(clash)}: choose another folder or remove them")
+    if terminal.lqr_steps:
+        raise AmpcError(f"the C check has x_N in Omega only, not lqr_steps = {terminal.lqr_steps}: "
+                        "export with a terminal set of lqr_steps = 0")
     out.mkdir(parents=True, exist_ok=True)
     files = safety_c_export(policy, plant, terminal).files
     paths = []

@@ -7,7 +7,10 @@ nominal model ``F`` (the plant's discrete map, the MPC's prediction model) and a
 
 * the candidate's first control if the candidate is **accepted** (:func:`check_sequences`): every
   control finite and within its bounds, every predicted state ``x_1..x_N`` in ``box_scale`` x B
-  (the training box, the OCP's state bounds), and ``x_N`` in the terminal set Omega;
+  (the training box, the OCP's state bounds), and ``x_N`` in the terminal set Omega (with
+  ``lqr_steps = M``: in ``X_M``, the states the clipped LQR law takes into Omega within ``M``
+  steps inside the box, :func:`terminal_reached`; also invariant under that law, so all below
+  holds with ``X_M`` for Omega);
 * otherwise (**fallback**) the next control of the last accepted sequence: that sequence shifted
   by one step and appended with the terminal controller's control ``clip(-K x_N)`` at its
   predicted last state.  On the nominal model the shifted sequence is valid by construction: its
@@ -70,6 +73,10 @@ class SequenceSafetyConfig:
         samples are drawn again.
     :param max_shrinks: give up (an error) after this many shrinks.
     :param seed: seed of the invariance samples.
+    :param lqr_steps: ``M``: the terminal check accepts ``x_N`` where the clipped LQR law on the
+        model takes it into Omega within ``M`` steps with every state on the way in the box (the
+        set ``X_M`` of :func:`terminal_reached`, invariant under that law wherever Omega is);
+        0 (default): ``x_N`` in Omega.
     """
 
     box_scale: float = 1.0
@@ -77,6 +84,7 @@ class SequenceSafetyConfig:
     shrink: float = 0.9
     max_shrinks: int = 100
     seed: int = 0
+    lqr_steps: int = 0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.box_scale) and self.box_scale > 0):
@@ -87,6 +95,8 @@ class SequenceSafetyConfig:
             raise AmpcError(f"shrink must be in (0, 1), got {self.shrink}")
         if self.max_shrinks < 0:
             raise AmpcError(f"max_shrinks must be >= 0, got {self.max_shrinks}")
+        if self.lqr_steps < 0:
+            raise AmpcError(f"lqr_steps must be >= 0, got {self.lqr_steps}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -102,6 +112,7 @@ class TerminalSet:
     :ivar u_high: ``(nu,)`` upper control bounds.
     :ivar samples: states the invariance was verified on (inside and on the boundary).
     :ivar shrinks: how often ``c`` was shrunk before every sample passed.
+    :ivar lqr_steps: ``M`` of the terminal check (:func:`terminal_reached`); 0: ``x_N`` in Omega.
     """
 
     P: np.ndarray
@@ -113,6 +124,7 @@ class TerminalSet:
     u_high: np.ndarray
     samples: int
     shrinks: int
+    lqr_steps: int = 0
 
     def value(self, states: np.ndarray) -> np.ndarray:
         """Row-wise ``x' P x``."""
@@ -142,7 +154,7 @@ class TerminalSet:
     def describe(self) -> dict:
         """A JSON-ready description."""
         return {"level": self.level, "admissible_level": self.admissible_level, "samples": self.samples,
-                "shrinks": self.shrinks, "P": self.P.tolist(), "K": self.K.tolist(), "box": self.box.tolist()}
+                "shrinks": self.shrinks, "lqr_steps": self.lqr_steps, "P": self.P.tolist(), "K": self.K.tolist(), "box": self.box.tolist()}
 
 
 def scaled_box(plant: Plant, scale: float) -> np.ndarray:
@@ -190,7 +202,8 @@ def terminal_set(plant: Plant, P: np.ndarray, K: np.ndarray, config: SequenceSaf
     level = c0
     for shrinks in range(cfg.max_shrinks + 1):
         omega = TerminalSet(P=P, K=K, level=level, admissible_level=c0, box=box, u_low=plant.u_low.copy(),
-                            u_high=plant.u_high.copy(), samples=2 * cfg.invariance_samples, shrinks=shrinks)
+                            u_high=plant.u_high.copy(), samples=2 * cfg.invariance_samples, shrinks=shrinks,
+                            lqr_steps=cfg.lqr_steps)
         x = np.concatenate([omega.sample(cfg.invariance_samples, rng),
                             omega.sample(cfg.invariance_samples, rng, boundary=True)])
         if invariant(plant, omega, x).all():
@@ -203,6 +216,30 @@ def terminal_set(plant: Plant, P: np.ndarray, K: np.ndarray, config: SequenceSaf
 def invariant(plant: Plant, omega: TerminalSet, states: np.ndarray) -> np.ndarray:
     """``(n,)`` where one step of the terminal controller on the model stays in Omega."""
     return omega.contains(plant.step(states, omega.control(states)))
+
+
+def terminal_reached(plant: Plant, omega: TerminalSet, states: np.ndarray) -> np.ndarray:
+    """``(n,)`` which rows lie in ``X_M``: the clipped LQR law on the model takes them into Omega
+    within ``M = omega.lqr_steps`` steps, every state on the way (the row itself included) in
+    ``omega.box``.  ``X_0`` is Omega (inside the box).
+
+    ``X_M`` is invariant under the clipped LQR law wherever Omega is (:func:`invariant`): from a
+    row that enters Omega at step ``j >= 1`` the next state enters it at ``j - 1``, and from one
+    in Omega the next state is in Omega.  So the shifted-sequence fallback keeps its guarantee
+    with ``X_M`` as the terminal set; the check costs ``M`` more model steps.
+    """
+    x = np.atleast_2d(np.asarray(states, dtype=float))
+    with np.errstate(invalid="ignore", over="ignore"):
+        alive = np.all(np.isfinite(x) & (x >= omega.box[:, 0]) & (x <= omega.box[:, 1]), axis=1)
+        reached = alive & omega.contains(x)
+        for _ in range(omega.lqr_steps):
+            todo = alive & ~reached
+            if not todo.any():
+                break
+            x = np.where(todo[:, None], plant.step(np.nan_to_num(x), omega.control(np.nan_to_num(x))), x)
+            alive &= np.all(np.isfinite(x) & (x >= omega.box[:, 0]) & (x <= omega.box[:, 1]), axis=1) | ~todo
+            reached |= todo & alive & omega.contains(x)
+    return np.asarray(reached, dtype=bool)
 
 
 def teacher_terminal_set(teacher: Teacher, config: SequenceSafetyConfig | None = None) -> TerminalSet:
@@ -249,7 +286,7 @@ def check_sequences(plant: Plant, omega: TerminalSet, states: np.ndarray, sequen
         controls_ok = np.all(np.isfinite(u) & (u >= omega.u_low) & (u <= omega.u_high), axis=(1, 2))
         later = traj[:, 1:]
         states_ok = np.all(np.isfinite(later) & (later >= omega.box[:, 0]) & (later <= omega.box[:, 1]), axis=(1, 2))
-        terminal_ok = omega.contains(traj[:, -1]) if len(x) else np.zeros(0, bool)
+        terminal_ok = terminal_reached(plant, omega, traj[:, -1]) if len(x) else np.zeros(0, bool)
     failed = {"controls": ~controls_ok, "states": ~states_ok, "terminal": ~terminal_ok}
     return SequenceCheck(accepted=controls_ok & states_ok & terminal_ok, failed=failed, states=traj)
 
@@ -493,4 +530,5 @@ def train_sequence_policy(
 
 __all__ = ["CHECKS", "SafeSequencePolicy", "SequenceCheck", "SequenceDecision", "SequenceRollout",
            "SequencePolicyConfig", "SequenceSafetyConfig", "TerminalSet", "admissible_level", "check_sequences", "invariant", "predict",
+           "terminal_reached",
            "safe_rollout", "scaled_box", "shifted", "teacher_terminal_set", "terminal_set", "train_sequence_policy"]
