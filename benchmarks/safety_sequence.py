@@ -28,6 +28,7 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
+import json  # noqa: E402
 import shutil  # noqa: E402
 import subprocess  # noqa: E402
 import tempfile  # noqa: E402
@@ -109,7 +110,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lqr-steps", type=int, default=0,
                    help="terminal check: x_N must reach Omega within this many steps of the clipped LQR law, "
                         "staying in B (SequenceSafetyConfig.lqr_steps; default 0: x_N in Omega)")
+    p.add_argument("--box-scale", type=float, default=1.0,
+                   help="the check's state box and Omega's, relative to B (SequenceSafetyConfig.box_scale; "
+                        "default 1.0)")
     p.add_argument("--no-c", action="store_true", help="skip the C export and its timing")
+    p.add_argument("--policy", type=Path, default=None,
+                   help="evaluate this saved sequence policy (a --keep folder's policy/) instead of collecting "
+                        "and training; its horizon must be --horizon")
+    p.add_argument("--keep", type=Path, default=None,
+                   help="keep the data set and the policy in this new folder (for --policy in a later run)")
+    p.add_argument("--cache-dir", type=Path, default=None,
+                   help="keep the MPC reference closed loops here between runs (default: a temporary folder)")
     args = p.parse_args(argv)
     if args.quick:
         args.episodes, args.steps, args.hidden, args.epochs, args.eval_episodes, args.eval_steps = 4, 30, 16, 2, 4, 40
@@ -125,35 +136,60 @@ def main(argv: list[str] | None = None) -> int:
 
     name = "safety_sequence" + ("" if args.horizon == 20 else f"-N{args.horizon}") + (
         f"-random{args.random_states}" if args.random_states else "") + (
-        "" if args.hidden == 128 else f"-h{args.hidden}") + ("" if not args.lqr_steps else f"-lqr{args.lqr_steps}")
+        "" if args.hidden == 128 or args.policy else f"-h{args.hidden}") + (
+        f"-from-{args.policy.resolve().parent.name}" if args.policy else "") + (
+        "" if not args.lqr_steps else f"-lqr{args.lqr_steps}") + ("" if args.box_scale == 1.0 else f"-box{args.box_scale}")
     run = Run(name + "-quick" if args.quick else name, args.results_dir)
     plant = load_plant("bicycle")
     teacher = MPCTeacher.shared(plant, MPCConfig(sequence=True, horizon=args.horizon))
     results: dict = {"sizes": vars(args).copy()}
     results["sizes"].pop("results_dir")
+    results["sizes"] = {k: str(v) if isinstance(v, Path) else v for k, v in results["sizes"].items()}
+    if args.keep is not None and args.keep.exists():
+        raise SystemExit(f"{args.keep} exists: choose another folder for --keep")
     with tempfile.TemporaryDirectory(prefix="ampc-safety-seq-") as tmp:
         tmp = Path(tmp)
-        t0 = time.perf_counter()
-        ds = Dataset.create(tmp / "data", plant, config={"job": "collect", "plant": "bicycle"},
-                            sequence=args.horizon)
-        jobs.collect(teacher, ds, episodes=args.episodes, steps=args.steps, region="inside", seed=0)
-        if args.random_states:
-            x = np.random.default_rng(7).uniform(plant.state_low, plant.state_high, (args.random_states, plant.nx))
-            jobs.label_into(teacher, ds, x, source="label", seed=7, key_prefix="random")
-        results["data"] = {"rows": ds.rows, "seconds": time.perf_counter() - t0}
-        t0 = time.perf_counter()
-        policy = train_sequence_policy(tmp / "data", tmp / "policy",
-                                       SequencePolicyConfig(hidden=(args.hidden, args.hidden), epochs=args.epochs))
-        results["training"] = {"seconds": time.perf_counter() - t0,
-                               "network": f"4-{args.hidden}-{args.hidden}-{2 * args.horizon}", "epochs": args.epochs}
+        if args.policy is not None:
+            from ampc.policy import load_policy
+
+            policy = load_policy(args.policy)
+            meta = json.loads((args.policy / "policy.json").read_text()) if (args.policy / "policy.json").exists() else {}
+            results["data"] = {"rows": meta.get("training", {}).get("rows"), "from": str(args.policy)}
+            widths = [policy.spec.nx, *policy.spec.hidden, policy.spec.output_width]
+            results["training"] = {"network": "-".join(str(w) for w in widths), "from": str(args.policy),
+                                   **{k: v for k, v in meta.get("training", {}).items() if k != "rows"}}
+            if policy.spec.sequence_horizon != args.horizon:
+                raise SystemExit(f"{args.policy} predicts {policy.spec.sequence_horizon} steps: pass --horizon "
+                                 f"{policy.spec.sequence_horizon}")
+        else:
+            t0 = time.perf_counter()
+            ds = Dataset.create(tmp / "data", plant, config={"job": "collect", "plant": "bicycle"},
+                                sequence=args.horizon)
+            jobs.collect(teacher, ds, episodes=args.episodes, steps=args.steps, region="inside", seed=0)
+            if args.random_states:
+                x = np.random.default_rng(7).uniform(plant.state_low, plant.state_high,
+                                                     (args.random_states, plant.nx))
+                jobs.label_into(teacher, ds, x, source="label", seed=7, key_prefix="random")
+            results["data"] = {"rows": ds.rows, "seconds": time.perf_counter() - t0}
+            t0 = time.perf_counter()
+            policy = train_sequence_policy(tmp / "data", tmp / "policy",
+                                           SequencePolicyConfig(hidden=(args.hidden, args.hidden),
+                                                                epochs=args.epochs))
+            results["training"] = {"seconds": time.perf_counter() - t0,
+                                   "network": f"4-{args.hidden}-{args.hidden}-{2 * args.horizon}",
+                                   "epochs": args.epochs}
+            if args.keep is not None:
+                args.keep.mkdir(parents=True)
+                shutil.copytree(tmp / "data", args.keep / "data")
+                shutil.copytree(tmp / "policy", args.keep / "policy")
         print(f"data {results['data']}, training {results['training']}", flush=True)
         cfg = EvaluationConfig(episodes_inside=args.eval_episodes, episodes_outside=args.outside_episodes,
                                steps=args.eval_steps, workers=1)
-        safety = SequenceSafetyConfig(lqr_steps=args.lqr_steps)
+        safety = SequenceSafetyConfig(lqr_steps=args.lqr_steps, box_scale=args.box_scale)
         t0 = time.perf_counter()
         regions = ("inside", "outside") if args.outside_episodes else ("inside",)
         results["closed_loop"] = evaluate_sequence_safety(policy, teacher, cfg, safety=safety, regions=regions,
-                                                          monitor=True, cache_dir=tmp / "cache")
+                                                          monitor=True, cache_dir=args.cache_dir or tmp / "cache")
         results["closed_loop"]["seconds"] = time.perf_counter() - t0
         print("closed loop done", flush=True)
         omega = teacher_terminal_set(teacher, safety)
@@ -205,7 +241,22 @@ def _c_timing(policy, plant, omega, tmp: Path, cfg) -> dict:
 
 
 def _show(results: dict) -> None:
-    cl = results["closed_loop"].get("inside", {})
+    for region in ("inside", "outside"):
+        if region in results["closed_loop"]:
+            _show_region(results, region)
+    c = results["c"]
+    if "step_us" in c:
+        console().print(table(f"C per call ({c['compiler']}, {c['flags']}, {c['calls']} closed-loop states)",
+                              ["part", "us per call"],
+                              [["network", f"{c['network_us']:.2f}"], ["check + fallback", f"{c['check_us']:.2f}"],
+                               ["ampc_safe_step (both)", f"{c['step_us']:.2f}"],
+                               ["Python (batch 1)", f"{results['python_step_us_median']:.0f}"]]))
+    else:
+        console().print(f"C timing skipped: {c['skipped']}")
+
+
+def _show_region(results: dict, region: str) -> None:
+    cl = results["closed_loop"].get(region, {})
     rows = []
     for name, key in (("MPC", "mpc"), ("network (first control)", "policy"), ("safe sequence policy", "safe"),
                       ("network + MPC fallback", "policy_with_mpc_fallback")):
@@ -218,7 +269,7 @@ def _show(results: dict) -> None:
                      f"{m.get('accepted_rate', float('nan')):.3f}" if "accepted_rate" in m else "-",
                      f"{m['fallback_rate']:.4f}" if "fallback_rate" in m else "-"])
     con = console()
-    con.print(table(f"bicycle, {results['sizes']['eval_steps']} steps from inside starts "
+    con.print(table(f"bicycle, {results['sizes']['eval_steps']} steps from {region} starts "
                     f"({cl.get('holdable_starts')} holdable); network {results['training']['network']} "
                     f"on {results['data']['rows']} labels",
                     ["controller", "episodes", "success", "success (holdable)", "cost median",
@@ -230,15 +281,6 @@ def _show(results: dict) -> None:
               f"success there {s.get('success_rate_first_accepted')} (MPC {s.get('mpc_success_rate_first_accepted')}), "
               f"on their holdable ones {s.get('success_rate_first_accepted_holdable')} "
               f"(MPC {s.get('mpc_success_rate_first_accepted_holdable')})")
-    c = results["c"]
-    if "step_us" in c:
-        con.print(table(f"C per call ({c['compiler']}, {c['flags']}, {c['calls']} closed-loop states)",
-                        ["part", "us per call"],
-                        [["network", f"{c['network_us']:.2f}"], ["check + fallback", f"{c['check_us']:.2f}"],
-                         ["ampc_safe_step (both)", f"{c['step_us']:.2f}"],
-                         ["Python (batch 1)", f"{results['python_step_us_median']:.0f}"]]))
-    else:
-        con.print(f"C timing skipped: {c['skipped']}")
 
 
 if __name__ == "__main__":

@@ -9,7 +9,9 @@ starts too (inside starts: :func:`ampc.evaluate.holdable.check_starts`), closed-
 violations of 1.05 x B (episodes and steps with a state outside it).  For the safe policy also:
 the share of steps whose candidate was accepted, of fallback steps, of unverified steps (no
 sequence accepted yet), and the episodes whose first candidate was accepted, with their
-violations apart (zero by construction on the nominal model).
+violations apart (zero by construction on the nominal model from the first step on; an outside
+start lies outside the box itself, so ``violation_episodes_first_accepted_after_start`` leaves
+the start out).
 """
 
 from __future__ import annotations
@@ -117,6 +119,8 @@ def evaluate_sequence_safety(
                 "unverified_rate": float(safe.unverified.mean()),
                 "first_accepted_episodes": int(first.sum()),
                 "violation_episodes_first_accepted": int(out[first].any(axis=1).sum()),
+                # the start itself is given, not controlled (outside starts begin outside B)
+                "violation_episodes_first_accepted_after_start": int(out[first][:, 1:].any(axis=1).sum()),
                 "fallback_rate_first_accepted": float(safe.fallback[first].mean()) if first.any() else None,
                 "success_rate_first_accepted": _rate(episode_success(plant, safe.states, target), first),
                 "mpc_success_rate_first_accepted": _rate(episode_success(plant, ref.states, target), first),
