@@ -172,3 +172,14 @@ def test_lqr_steps_check_accepts_what_omega_refuses_and_the_fallback_keeps_the_b
         SequenceSafetyConfig(lqr_steps=-1)
     assert terminal_set(bicycle, omega.P, omega.K, SequenceSafetyConfig(invariance_samples=500,
                                                                          lqr_steps=7)).lqr_steps == 7
+
+
+def test_terminal_set_for_the_violation_box_is_invariant_on_10000_samples(bicycle, teacher, omega):
+    """``box_scale = 1.05`` (the box whose violations the goals count): Omega grows, lies in
+    1.05 x B, and one step of the clipped LQR law keeps 10,000 fresh samples in it."""
+    wide = teacher_terminal_set(teacher, SequenceSafetyConfig(box_scale=1.05))
+    assert wide.level > omega.level
+    rng = np.random.default_rng(321)
+    x = np.concatenate([wide.sample(5_000, rng), wide.sample(5_000, rng, boundary=True)])
+    assert invariant(bicycle, wide, x).all()
+    assert bicycle.in_box(x, 1.05).all() and not bicycle.in_box(x).all()

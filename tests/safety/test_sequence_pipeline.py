@@ -112,6 +112,7 @@ def test_collect_train_evaluate_cli(bicycle, tmp_path):
     assert safe["episodes"] == 3 and safe["counters"]["steps"] == 90
     assert abs(safe["accepted_rate"] + safe["fallback_rate"] + safe["unverified_rate"] - 1) < 1e-12
     assert safe["violation_episodes_first_accepted"] == 0
+    assert safe["violation_episodes_first_accepted_after_start"] == 0  # inside starts: the same count
     again = run("safety", "--policy", str(tmp_path / "pol"), "--out", str(tmp_path / "ev"))
     assert again.returncode == 2 and "exists" in again.stderr and "Traceback" not in again.stderr
     wrong = run("collect", "--out", str(tmp_path / "d2"), "--sequence", "--teacher", "x:y", "--episodes", "1")
