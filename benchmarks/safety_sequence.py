@@ -18,7 +18,13 @@ Run from the repository root::
    network alone (``ampc_policy``), the check alone (``ampc_safe_decide`` with the held state)
    and both (``ampc_safe_step``).
 
-Output: Rich tables and ``benchmarks/results/safety_sequence.json``.
+The check: ``--lqr-steps M`` (x_N reaches Omega within M steps of the clipped LQR law, the set
+``X_M``) and ``--box-scale`` (the check's box relative to B).  ``--keep DIR`` keeps the data set
+and the network, ``--policy DIR/policy`` evaluates a kept network under another check (no data,
+no training), ``--cache-dir`` keeps the MPC's reference closed loops between runs.  The README
+section "Safety-augmented sequence prediction" lists the runs and their commands.
+
+Output: Rich tables and ``benchmarks/results/safety_sequence*.json``.
 """
 
 from __future__ import annotations
