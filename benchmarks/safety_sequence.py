@@ -116,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lqr-steps", type=int, default=0,
                    help="terminal check: x_N must reach Omega within this many steps of the clipped LQR law, "
                         "staying in B (SequenceSafetyConfig.lqr_steps; default 0: x_N in Omega)")
+    p.add_argument("--train-seed", type=int, default=0,
+                   help="seed of the network's initial weights and shuffling (default 0)")
     p.add_argument("--box-scale", type=float, default=1.0,
                    help="the check's state box and Omega's, relative to B (SequenceSafetyConfig.box_scale; "
                         "default 1.0)")
@@ -144,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
         f"-random{args.random_states}" if args.random_states else "") + (
         "" if args.hidden == 128 or args.policy else f"-h{args.hidden}") + (
         f"-from-{args.policy.resolve().parent.name}" if args.policy else "") + (
-        "" if not args.lqr_steps else f"-lqr{args.lqr_steps}") + ("" if args.box_scale == 1.0 else f"-box{args.box_scale}")
+        "" if not args.lqr_steps else f"-lqr{args.lqr_steps}") + ("" if args.box_scale == 1.0 else f"-box{args.box_scale}") + (
+        f"-seed{args.train_seed}" if args.train_seed else "")
     run = Run(name + "-quick" if args.quick else name, args.results_dir)
     plant = load_plant("bicycle")
     teacher = MPCTeacher.shared(plant, MPCConfig(sequence=True, horizon=args.horizon))
@@ -180,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             policy = train_sequence_policy(tmp / "data", tmp / "policy",
                                            SequencePolicyConfig(hidden=(args.hidden, args.hidden),
-                                                                epochs=args.epochs))
+                                                                epochs=args.epochs, seed=args.train_seed))
             results["training"] = {"seconds": time.perf_counter() - t0,
                                    "network": f"4-{args.hidden}-{args.hidden}-{2 * args.horizon}",
                                    "epochs": args.epochs}
