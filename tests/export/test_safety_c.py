@@ -29,10 +29,12 @@ def sequence_policy(plant, seed=0):
     return Policy(spec).eval()
 
 
-@pytest.fixture(scope="module")
-def setup(bicycle, tmp_path_factory):
+@pytest.fixture(scope="module", params=[0, 20], ids=["omega", "X_20"])
+def setup(request, bicycle, tmp_path_factory):
+    """The export with the terminal check x_N in Omega, and with X_20 (Omega reached within 20
+    steps of the clipped LQR law)."""
     teacher = MPCTeacher.shared(bicycle, MPCConfig(sequence=True))
-    omega = teacher_terminal_set(teacher)
+    omega = dataclasses.replace(teacher_terminal_set(teacher), lqr_steps=request.param)
     policy = sequence_policy(bicycle)
     out = tmp_path_factory.mktemp("safety_c")
     export_safety_c(policy, bicycle, omega, out)
@@ -134,10 +136,3 @@ def test_safe_step_runs_network_and_check(setup, bicycle):
         assert code == (0 if d.accepted[0] else 1 if d.fallback[0] else 2)
         np.testing.assert_allclose(u, d.controls[0], atol=1e-4)
         x = bicycle.step(xf.astype(float)[None], u.astype(float)[None])[0]
-
-
-def test_refuses_a_terminal_check_it_does_not_have(setup, bicycle, tmp_path):
-    teacher, omega, policy, out = setup
-    with pytest.raises(AmpcError, match="lqr_steps"):
-        export_safety_c(policy, bicycle, dataclasses.replace(omega, lqr_steps=5), tmp_path / "c")
-    assert not (tmp_path / "c").exists()

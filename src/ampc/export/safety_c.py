@@ -10,7 +10,9 @@
 
 ``int ampc_safe_check(x, seq, x_terminal)`` simulates ``seq`` through ``F`` from ``x`` and returns
 the failed checks as bits (``AMPC_SAFE_FAIL_CONTROLS`` 1: a control outside its bounds or NaN;
-``..._STATES`` 2: a state ``x_1..x_N`` outside the box; ``..._TERMINAL`` 4: ``x_N' P x_N > c``),
+``..._STATES`` 2: a state ``x_1..x_N`` outside the box; ``..._TERMINAL`` 4: ``x_N`` not in
+``X_M``, the states the clipped LQR law takes into ``Omega = {x'Px <= c}`` within ``M =
+terminal.lqr_steps`` steps inside the box; ``X_0`` is Omega),
 0 where the sequence is accepted.  ``int ampc_safe_decide(s, x, candidate, control_out)`` is one
 step of :class:`ampc.safety.sequence.SafeSequencePolicy` on the held state ``s`` (the last
 accepted sequence, shifted): it returns ``AMPC_SAFE_ACCEPTED`` (0), ``AMPC_SAFE_FALLBACK`` (1) or
@@ -102,7 +104,8 @@ def safety_c(plant: Plant, terminal: TerminalSet, horizon: int) -> tuple[str, st
     sz_arg, sz_res, sz_iw, sz_w = fn.sz_arg(), fn.sz_res(), fn.sz_iw(), fn.sz_w()
     nx, nu = plant.nx, plant.nu
     header = f"""/* ampc_safety.h: the online safety check of a sequence policy, exported by ampc {ampc.__version__}.
- * Generated file. Plant: {plant.name}; horizon N = {horizon}; terminal set x'Px <= {terminal.level!r}.
+ * Generated file. Plant: {plant.name}; horizon N = {horizon}; terminal set x'Px <= {terminal.level!r},
+ * reached within M = {int(terminal.lqr_steps)} steps of the clipped LQR law.
  * See ampc/export/safety_c.py for the contract; the same decisions as ampc.safety.sequence. */
 #ifndef AMPC_SAFETY_H
 #define AMPC_SAFETY_H
@@ -160,6 +163,7 @@ static const double u_high[{nu}] = {{{_doubles(terminal.u_high)}}};
 static const double P[{nx * nx}] = {{{_doubles(terminal.P)}}};  /* row-major */
 static const double K[{nu * nx}] = {{{_doubles(terminal.K)}}};  /* row-major, u = -K x */
 static const double level = {terminal.level!r};
+static const int lqr_steps = {int(terminal.lqr_steps)};  /* M of the terminal check X_M (0: x_N in Omega) */
 
 static void model_step(const double *x, const double *u, double *x_next)
 {{
@@ -175,6 +179,31 @@ static void model_step(const double *x, const double *u, double *x_next)
 
 static double clip(double v, double lo, double hi) {{ return v < lo ? lo : (v > hi ? hi : v); }}
 
+/* x in X_M: the clipped LQR law on the model takes x into Omega = {{x'Px <= level}} within M =
+   lqr_steps steps, every state on the way (x included) in the box (NaN fails); X_0 is Omega. */
+static int terminal_reached(const double x0[AMPC_SAFE_NX])
+{{
+    double x[AMPC_SAFE_NX], xn[AMPC_SAFE_NX], u[AMPC_SAFE_NU];
+    int i, j, m;
+    for (i = 0; i < AMPC_SAFE_NX; ++i) x[i] = x0[i];
+    for (m = 0;; ++m) {{
+        double v = 0.0;
+        for (i = 0; i < AMPC_SAFE_NX; ++i)
+            if (!(x[i] >= box_low[i] && x[i] <= box_high[i])) return 0;
+        for (i = 0; i < AMPC_SAFE_NX; ++i)
+            for (j = 0; j < AMPC_SAFE_NX; ++j) v += x[i] * P[i * AMPC_SAFE_NX + j] * x[j];
+        if (v <= level) return 1;
+        if (m == lqr_steps) return 0;
+        for (j = 0; j < AMPC_SAFE_NU; ++j) {{
+            double a = 0.0;
+            for (i = 0; i < AMPC_SAFE_NX; ++i) a -= K[j * AMPC_SAFE_NX + i] * x[i];
+            u[j] = clip(a, u_low[j], u_high[j]);
+        }}
+        model_step(x, u, xn);
+        for (i = 0; i < AMPC_SAFE_NX; ++i) x[i] = xn[i];
+    }}
+}}
+
 void ampc_safe_init(ampc_safe_state *s)
 {{
     int i;
@@ -186,7 +215,7 @@ void ampc_safe_init(ampc_safe_state *s)
 int ampc_safe_check(const double x0[AMPC_SAFE_NX], const double seq[AMPC_SAFE_N * AMPC_SAFE_NU],
                     double x_terminal[AMPC_SAFE_NX])
 {{
-    double x[AMPC_SAFE_NX], xn[AMPC_SAFE_NX], u[AMPC_SAFE_NU], v = 0.0;
+    double x[AMPC_SAFE_NX], xn[AMPC_SAFE_NX], u[AMPC_SAFE_NU];
     int failed = 0, i, j, k;
     for (i = 0; i < AMPC_SAFE_NX; ++i) x[i] = x0[i];
     for (k = 0; k < AMPC_SAFE_N; ++k) {{
@@ -201,9 +230,7 @@ int ampc_safe_check(const double x0[AMPC_SAFE_NX], const double seq[AMPC_SAFE_N 
             x[i] = xn[i];
         }}
     }}
-    for (i = 0; i < AMPC_SAFE_NX; ++i)
-        for (j = 0; j < AMPC_SAFE_NX; ++j) v += x[i] * P[i * AMPC_SAFE_NX + j] * x[j];
-    if (!(v <= level)) failed |= AMPC_SAFE_FAIL_TERMINAL;
+    if (!terminal_reached(x)) failed |= AMPC_SAFE_FAIL_TERMINAL;
     for (i = 0; i < AMPC_SAFE_NX; ++i) x_terminal[i] = x[i];
     return failed;
 }}
@@ -300,10 +327,6 @@ def export_safety_c(policy: Policy, plant: Plant, terminal: TerminalSet, out_dir
     clash = [n for n in SAFETY_C_FILES if (out / n).exists()]
     if clash:
         raise AmpcError(f"{out} already holds {', '.join(clash)}: choose another folder or remove them")
-    if terminal.lqr_steps:
-        raise AmpcError(f"the C check has x_N in Omega only, not lqr_steps = {terminal.lqr_steps}: "
-                        "export with a terminal set of lqr_steps = 0")
-    out.mkdir(parents=True, exist_ok=True)
     files = safety_c_export(policy, plant, terminal).files
     paths = []
     for name in SAFETY_C_FILES:
