@@ -35,6 +35,7 @@ from ampc.data.dataset import atomic_write_text
 from ampc.errors import AmpcError
 from ampc.learners import LearnerResult, LearnerSpec, RunContext, registry
 from ampc.learners.rounds import read_state
+from ampc.learners.common import needs_jacobians
 from ampc.parallel import Executor, make_executor
 from ampc.policy import Policy, load_policy, numpy_runtime
 from ampc.sim import teacher_parameters
@@ -72,6 +73,16 @@ def build_teacher(config: ExperimentConfig, *, progress: bool = False) -> Teache
     with Console(stderr=True).status("building the teacher (the first build of an MPC compiles its functions, "
                                      "about a minute; cached on disk after)"):
         return build()
+
+
+def labelling_teacher(teacher: Teacher) -> Teacher:
+    """``teacher`` labelling with sensitivities, for Sobolev training (ampc's MPC teacher only;
+    another teacher: one line, what to do)."""
+    if not isinstance(teacher, MPCTeacher):
+        raise AmpcError("[train] sobolev_weight and augment_points need the labels' sensitivities, which only "
+                        f"ampc's MPC teacher computes (this teacher is a {type(teacher).__name__}): use it, or set "
+                        "both to 0 in [train]")
+    return teacher.with_sensitivities()
 
 
 def new_policy_factory(plant, config: ExperimentConfig, parameters: tuple = ()):
@@ -338,6 +349,11 @@ def run_experiment(
     teacher = teacher or build_teacher(config, progress=progress)
     new_run = prepare_run(out, config.to_toml(), same=same, force=force)
     plant = teacher.plant
+    # Sobolev training ([train] sobolev_weight or augment_points): the learner's teacher labels with
+    # sensitivities (another fingerprint, so other shared data sets) into data sets with their columns;
+    # the evaluation keeps the plain teacher
+    sensitivities = needs_jacobians(config.train_config())
+    labeller = labelling_teacher(teacher) if sensitivities else teacher
     declared = teacher_parameters(teacher)
     data_root = Path(data_root) if data_root is not None else out / "data"
     own_executor = executor is None
@@ -348,9 +364,9 @@ def run_experiment(
 
     def shared_dataset(kind: str, data_spec: dict) -> Dataset:
         # named by the learner's kind, the plant and a hash of the spec and the teacher (one label map)
-        full = {**data_spec, "plant": config.teacher or config.plant, "teacher": teacher.fingerprint()}
+        full = {**data_spec, "plant": config.teacher or config.plant, "teacher": labeller.fingerprint()}
         return Dataset.create(data_root / f"{kind}-{plant.name}-{_short_hash(full)}", plant, config=full,
-                              parameters=declared)
+                              parameters=declared, sensitivities=sensitivities)
 
     def evaluate_round(i: int, policy: Policy, *, plots: bool | None = None) -> None:
         if i % every == 0 or i == last_expected:
@@ -359,10 +375,10 @@ def run_experiment(
                             title=f"{config.name} {spec.round_name} {i}",
                             plots=plots if plots is not None else i in (0, last // 2, last))
 
-    ctx = RunContext(config=config, teacher=teacher, train_config=config.train_config(), executor=executor,
+    ctx = RunContext(config=config, teacher=labeller, train_config=config.train_config(), executor=executor,
                      run_dir=out, new_policy=new_policy_factory(plant, config, declared), shared_dataset=shared_dataset,
                      run_dataset=lambda: Dataset.create(out / "data", plant, config=_run_data_config(
-                         out / "data", spec.name, config), parameters=declared),
+                         out / "data", spec.name, config), parameters=declared, sensitivities=sensitivities),
                      evaluate_round=evaluate_round, progress=progress)
     try:
         result: LearnerResult = spec.run(ctx)
@@ -458,8 +474,10 @@ def train_on_dataset(config: ExperimentConfig, data: str | Path, out: str | Path
     try:
         policy = new_policy_factory(plant, config, declared)()
         split = split_by_episode(dataset.table(), plant.state_names, plant.control_names,
-                                 config.data.validation_fraction, [p.name for p in declared])
-        result = fit(policy, split, config.train_config(), log_path=out / "train_log.csv", progress=progress)
+                                 config.data.validation_fraction, [p.name for p in declared],
+                                 jacobians_of=plant if needs_jacobians(config.train_config()) else None)
+        result = fit(policy, split, config.train_config(), log_path=out / "train_log.csv", progress=progress,
+                     teacher=teacher)
         save(policy, out / "policy", dataset=dataset, result=result)
         with make_executor(workers, backend, address) as executor:
             metrics = evaluate_policy(policy, teacher, config, out, executor=executor, title=config.name)

@@ -18,7 +18,7 @@ from ampc import jobs
 from ampc.data import Dataset
 from ampc.learn import TrainConfig, TrainResult
 from ampc.learners.base import LearnerResult, LearnerSpec, RunContext
-from ampc.learners.common import episodes_up_to, fit, split_by_episode
+from ampc.learners.common import episodes_up_to, fit, needs_jacobians, split_by_episode
 from ampc.parallel import Executor
 from ampc.policy import Policy
 from ampc.sim import teacher_parameter_names
@@ -55,9 +55,10 @@ def behaviour_cloning(
     # 2. the visited states and their labels
     table = dataset.table(keys=episodes_up_to(dataset, episodes))
     split = split_by_episode(table, plant.state_names, plant.control_names, validation_fraction,
-                             teacher_parameter_names(teacher))
+                             teacher_parameter_names(teacher),
+                             jacobians_of=plant if needs_jacobians(train_config) else None)
     # 3. supervised learning
-    return fit(policy, split, train_config, log_path=log_path, progress=progress)
+    return fit(policy, split, train_config, log_path=log_path, progress=progress, teacher=teacher)
 
 
 def _run(ctx: RunContext) -> LearnerResult:

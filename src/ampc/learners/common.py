@@ -10,8 +10,10 @@ import numpy as np
 import pyarrow as pa
 
 from ampc.data import Dataset, table_arrays, table_parameter_arrays
+from ampc.data.dataset import table_jacobians
 from ampc.errors import AmpcError
 from ampc.learn import TrainConfig, TrainResult, train
+from ampc.plants import Plant
 from ampc.policy import Policy, save_policy
 
 
@@ -71,6 +73,8 @@ class Split:
     :param train_params: ``(n, np)`` the parameters the training states were labelled with
         (``None``: an OCP without parameters).
     :param val_params: the validation states' parameters.
+    :param train_jacobians: ``(n, nu, nx)`` the training labels' sensitivities ``du0*/dx0``
+        (``nan`` rows: degenerate, none), for the trainer's Jacobian term; ``None``: not read.
     """
 
     train_states: np.ndarray
@@ -79,6 +83,7 @@ class Split:
     val_controls: np.ndarray
     train_params: np.ndarray | None = None
     val_params: np.ndarray | None = None
+    train_jacobians: np.ndarray | None = None
 
     def inputs(self, part: str) -> np.ndarray:
         """The network's inputs of ``part`` (``train`` or ``val``): the states, or ``[x, p]``."""
@@ -90,13 +95,22 @@ class Split:
         return {"train": len(self.train_states), "validation": len(self.val_states)}
 
 
+def needs_jacobians(config: TrainConfig) -> bool:
+    """Whether training with ``config`` needs the labels' sensitivities (the Jacobian term of
+    Sobolev training, or first-order augmentation): then the teacher labels with them."""
+    return config.sobolev_weight > 0 or config.augment_points > 0
+
+
 def split_by_episode(table: pa.Table, state_names: Sequence[str], control_names: Sequence[str],
-                     validation_fraction: float, parameter_names: Sequence[str] = ()) -> Split:
+                     validation_fraction: float, parameter_names: Sequence[str] = (), *,
+                     jacobians_of: Plant | None = None) -> Split:
     """Hold out the last ``validation_fraction`` of each (source, iteration) group's episodes.
 
     Splitting by episode keeps whole trajectories out of training (the report's 40k + 10k of D0
     and 8k + 2k per DAgger iteration); rows without an episode (-1) are split by row order.
-    Failed solves are dropped.  With ``parameter_names`` the split carries those columns too.
+    Failed solves are dropped.  With ``parameter_names`` the split carries those columns too;
+    with ``jacobians_of`` (the data set's plant) the training rows' sensitivity columns as
+    :attr:`Split.train_jacobians` (a data set without them: one line, what to do).
     """
     groups = {}
     src = table.column("source").to_numpy(zero_copy_only=False)
@@ -117,15 +131,26 @@ def split_by_episode(table: pa.Table, state_names: Sequence[str], control_names:
             if n_val:
                 val[idx[len(idx) - n_val:]] = True
         groups[key] = int(mask.sum())
+    train_jacobians = None
+    if jacobians_of is not None:
+        train_jacobians = _successful_jacobians(table.filter(pa.array(~val)), jacobians_of)
     if parameter_names:
         tr_s, tr_p, tr_u = table_parameter_arrays(table.filter(pa.array(~val)), state_names, parameter_names,
                                                   control_names)
         va_s, va_p, va_u = table_parameter_arrays(table.filter(pa.array(val)), state_names, parameter_names,
                                                   control_names)
-        return Split(tr_s, tr_u, va_s, va_u, train_params=tr_p, val_params=va_p)
+        return Split(tr_s, tr_u, va_s, va_u, train_params=tr_p, val_params=va_p, train_jacobians=train_jacobians)
     tr_s, tr_u = table_arrays(table.filter(pa.array(~val)), state_names, control_names)
     va_s, va_u = table_arrays(table.filter(pa.array(val)), state_names, control_names)
-    return Split(tr_s, tr_u, va_s, va_u)
+    return Split(tr_s, tr_u, va_s, va_u, train_jacobians=train_jacobians)
+
+
+def _successful_jacobians(table: pa.Table, plant: Plant) -> np.ndarray:
+    """The sensitivities of ``table``'s successful rows, in the order :func:`table_arrays` keeps them."""
+    if table.num_rows:
+        ok = np.asarray(table.column("solver_status").to_numpy(zero_copy_only=False) == "ok")
+        table = table.filter(pa.array(ok))
+    return table_jacobians(table, plant)
 
 
 def episodes_up_to(dataset: Dataset, episodes: int, prefix: str = "mpc_rollout") -> list[str]:
@@ -142,12 +167,17 @@ def episodes_up_to(dataset: Dataset, episodes: int, prefix: str = "mpc_rollout")
     return keys
 
 
-def fit(policy: Policy, split: Split, config: TrainConfig, *, log_path: Path | None, progress: bool) -> TrainResult:
+def fit(policy: Policy, split: Split, config: TrainConfig, *, log_path: Path | None, progress: bool,
+        teacher: object | None = None) -> TrainResult:
     """Train ``policy`` on a split with the one trainer (validation on the held-out episodes);
-    with parameters the network's inputs are ``[x, p]``."""
+    with parameters the network's inputs are ``[x, p]``; with the split's Jacobians the trainer
+    gets them (Sobolev training; ``teacher`` checks augmented samples)."""
     validation = (split.inputs("val"), split.val_controls) if len(split.val_states) else None
+    if split.train_jacobians is None:
+        return train(policy, split.inputs("train"), split.train_controls, config, log_path=log_path,
+                     progress=progress, validation=validation)
     return train(policy, split.inputs("train"), split.train_controls, config, log_path=log_path,
-                 progress=progress, validation=validation)
+                 progress=progress, validation=validation, jacobians=split.train_jacobians, teacher=teacher)
 
 
 def save(policy: Policy, directory: Path, *, dataset: Dataset, result: TrainResult, extra: dict | None = None) -> Path:
@@ -158,4 +188,5 @@ def save(policy: Policy, directory: Path, *, dataset: Dataset, result: TrainResu
     return save_policy(policy, directory, extra={**info, **(extra or {})})
 
 
-__all__ = ["DataConfig", "PolicyConfig", "Split", "episodes_up_to", "fit", "save", "split_by_episode"]
+__all__ = ["DataConfig", "PolicyConfig", "Split", "episodes_up_to", "fit", "needs_jacobians", "save",
+           "split_by_episode"]

@@ -21,7 +21,7 @@ from ampc import jobs
 from ampc.data import Dataset, table_parameter_arrays
 from ampc.learn import TrainConfig, TrainResult
 from ampc.learners.base import LearnerResult, LearnerSpec, RunContext
-from ampc.learners.common import Split, episodes_up_to, fit, split_by_episode
+from ampc.learners.common import Split, episodes_up_to, fit, needs_jacobians, split_by_episode
 from ampc.parallel import Executor
 from ampc.plants import Plant
 from ampc.policy import Policy
@@ -92,8 +92,9 @@ def perturbed_behaviour_cloning(
     table = table.filter(pa.array(table.column("episode").to_numpy() < episodes))
     if include_clean:
         table = pa.concat_tables([table, clean])
-    split: Split = split_by_episode(table, plant.state_names, plant.control_names, validation_fraction, names)
-    return fit(policy, split, train_config, log_path=log_path, progress=progress)
+    split: Split = split_by_episode(table, plant.state_names, plant.control_names, validation_fraction, names,
+                                    jacobians_of=plant if needs_jacobians(train_config) else None)
+    return fit(policy, split, train_config, log_path=log_path, progress=progress, teacher=teacher)
 
 
 def _run(ctx: RunContext) -> LearnerResult:

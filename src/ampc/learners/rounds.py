@@ -32,7 +32,7 @@ from ampc.data import Dataset
 from ampc.data.dataset import atomic_write_text
 from ampc.errors import AmpcError
 from ampc.learn import TrainConfig
-from ampc.learners.common import fit, save, split_by_episode
+from ampc.learners.common import fit, needs_jacobians, save, split_by_episode
 from ampc.parallel import Executor
 from ampc.policy import Policy, load_policy
 from ampc.sim import teacher_parameter_names
@@ -183,10 +183,14 @@ def learn_in_rounds(
         # 5. retrain on the aggregate
         table = dataset.table()
         table = table.filter(pa.array(table.column("iteration").to_numpy() <= i))
-        split = split_by_episode(table, plant.state_names, plant.control_names, validation_fraction, names)
-        fitted = fit(policy, split, train_config, log_path=it_dir(i) / "train_log.csv", progress=progress)
+        split = split_by_episode(table, plant.state_names, plant.control_names, validation_fraction, names,
+                                 jacobians_of=plant if needs_jacobians(train_config) else None)
+        fitted = fit(policy, split, train_config, log_path=it_dir(i) / "train_log.csv", progress=progress,
+                     teacher=teacher)
         info.update(train_size=split.sizes["train"], validation_size=split.sizes["validation"],
                     train_loss=fitted.train_loss, val_loss=fitted.val_loss, seconds=fitted.seconds)
+        if split.train_jacobians is not None:  # Sobolev training: the training rows with a sensitivity
+            info["sensitivity_rows"] = _finite_rows(split.train_jacobians)
         save(policy, it_dir(i) / "policy", dataset=dataset, result=fitted, extra={record_key: info})
         state["finished"] = sorted(set(state["finished"]) | {i})
         record(i, info)
@@ -194,6 +198,11 @@ def learn_in_rounds(
             on_round(i, policy, info)
     assert policy is not None
     return policy
+
+
+def _finite_rows(jacobians: np.ndarray) -> int:
+    """The rows of ``(n, nu, nx)`` sensitivities that enter the Jacobian term (finite: not degenerate)."""
+    return int(np.all(np.isfinite(jacobians.reshape(len(jacobians), -1)), axis=1).sum())
 
 
 __all__ = ["LOOP_ARGUMENTS", "RETRAIN", "Propose", "RoundStates", "last_round", "learn_in_rounds", "loop_arguments",
