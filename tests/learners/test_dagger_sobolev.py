@@ -87,3 +87,22 @@ def test_a_teacher_without_sensitivities_is_refused_in_one_line(bicycle):
 
     with pytest.raises(AmpcError, match="sobolev_weight"):
         labelling_teacher(Other())
+
+
+def test_bc_on_a_data_set_trains_with_its_sensitivities(tmp_path, tiny_config, cli):
+    """``ampc train --data`` with sobolev_weight: a data set collected with --sensitivities trains,
+    one without is refused in one line (the trainer reads its sensitivity columns)."""
+    import subprocess
+    import sys
+
+    config = tiny_config("bc")
+    small = ("--set", "train.sobolev_weight=0.1", "--set", "train.epochs=3", "--set", "evaluation.episodes_inside=1",
+             "--set", "evaluation.episodes_outside=1", "--workers", "1", "--quiet")
+    for flag, name in ((["--sensitivities"], "with"), ([], "without")):
+        cli("collect", "--plant", "bicycle", "--episodes", "3", "--steps", "20", "--out", tmp_path / name,
+            "--workers", "1", "--quiet", *flag)
+    cli("train", "--config", config, "--data", tmp_path / "with", "--out", tmp_path / "run", *small)
+    assert (tmp_path / "run" / "policy" / "policy.safetensors").exists()
+    proc = subprocess.run([sys.executable, "-m", "ampc.cli", "train", "--config", config, "--data",
+                           tmp_path / "without", "--out", tmp_path / "refused", *small], capture_output=True, text=True)
+    assert proc.returncode != 0 and "--sensitivities" in proc.stderr and "Traceback" not in proc.stderr
