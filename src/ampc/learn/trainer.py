@@ -245,8 +245,8 @@ def train(
     if sobolev:
         if jacobians is None:
             raise DataError("sobolev_weight and augment_points need the labels' sensitivities (train(..., "
-                            "jacobians=...) from MPCTeacher(..., sensitivities=True)); the built-in learners do not "
-                            "collect them yet: set both to 0 in [train]")
+                            "jacobians=...) from MPCTeacher(..., sensitivities=True)); pass them, or set both to 0 in "
+                            "[train]")
         jacobians = np.asarray(jacobians, dtype=np.float64)
         nu, nx = policy.spec.nu, policy.spec.nx
         if jacobians.shape != (len(states), nu, nx):
