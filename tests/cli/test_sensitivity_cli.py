@@ -1,9 +1,6 @@
 """``ampc label --sensitivities --check-optimality K`` and ``ampc collect --sensitivities``: the
 columns they write, and the one-line error for a teacher that cannot give them."""
 
-import subprocess
-import sys
-
 import numpy as np
 import pyarrow.parquet as pq
 
@@ -11,12 +8,12 @@ from ampc.data import Dataset
 from ampc.data.dataset import sensitivity_columns, table_jacobians
 from ampc.plants import load_plant
 from ampc.teacher import MPCTeacher
+from tests.inprocess import run_ampc
 
 
-def ampc(*args):
-    proc = subprocess.run([sys.executable, "-m", "ampc.cli", *map(str, args)], capture_output=True, text=True,
-                          timeout=300)
-    return proc.returncode, proc.stdout, proc.stderr
+def ampc(*args, cwd=None):
+    """``(exit code, stdout, stderr)`` of the command, run in this process (tests/inprocess.py)."""
+    return run_ampc(*args, cwd=cwd)
 
 
 def test_label_writes_sensitivities_and_optimality(tmp_path):
@@ -54,8 +51,7 @@ def test_sensitivities_of_a_callable_teacher_are_one_line(tmp_path):
                       "from ampc.teacher import CallableTeacher\n"
                       "def zero(states):\n    return np.zeros((len(states), 2))\n"
                       "def make():\n    return CallableTeacher(make_double_integrator(), zero)\n")
-    proc = subprocess.run([sys.executable, "-m", "ampc.cli", "label", "--teacher", "myteacher:make", "--states", "s.npy",
-                           "--out", "o.parquet", "--sensitivities"], capture_output=True, text=True, cwd=tmp_path,
-                          timeout=300)
-    assert proc.returncode != 0 and "Traceback" not in proc.stderr
-    assert proc.stderr.strip().startswith("error:") and "--sensitivities needs ampc's MPC teacher" in proc.stderr
+    rc, _, err = ampc("label", "--teacher", "myteacher:make", "--states", "s.npy", "--out", "o.parquet",
+                      "--sensitivities", cwd=tmp_path)
+    assert rc != 0 and "Traceback" not in err
+    assert err.strip().startswith("error:") and "--sensitivities needs ampc's MPC teacher" in err

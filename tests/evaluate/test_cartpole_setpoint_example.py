@@ -11,6 +11,7 @@ from ampc.config import load_config
 from ampc.evaluate.parameters import target_parameters
 from ampc.experiment import build_teacher, run_experiment
 from ampc.sim import rollout, teacher_parameter_names
+from ampc.teacher import MPCConfig
 from examples.cartpole_setpoint import make_teacher
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "examples" / "cartpole-setpoint.toml"
@@ -18,7 +19,7 @@ pytestmark = pytest.mark.xdist_group("cartpole-setpoint")
 
 
 def test_the_mpc_moves_the_cart_to_the_commanded_position():
-    teacher = make_teacher()
+    teacher = make_teacher(MPCConfig(horizon=30, jit=False))  # interpreted: 160 labels cost less than a compile
     assert teacher_parameter_names(teacher) == ("pos_ref",)
     assert target_parameters(teacher.ocp) == (0,)
     p = np.array([[0.4], [-0.3]])
@@ -30,6 +31,7 @@ def test_the_mpc_moves_the_cart_to_the_commanded_position():
 def test_dagger_on_setpoint_schedules_from_the_example_config(tmp_path):
     cfg = load_config(CONFIG)
     assert cfg.evaluation.setpoint_every > 0
+    cfg = cfg.with_updates(mpc={"jit": False})  # interpreted: ~100 labels cost less than a compile
     assert teacher_parameter_names(build_teacher(cfg)) == ("pos_ref",)
     small = cfg.with_updates(
         dagger={"d0_episodes": 3, "iterations": 1, "episodes_per_iteration": 1, "steps": 15, "evaluate_every": 1},

@@ -32,6 +32,7 @@ v_r = {v_r}
 
 [mpc]
 horizon = 10
+jit = false  # interpreted: 240 labels cost less than compiling a parametric OCP of its own
 
 [data]
 chunk_episodes = 3
@@ -54,6 +55,7 @@ batch_size = 64
 [evaluation]
 episodes_inside = 2
 episodes_outside = 2
+episodes_outside_parameters = 2
 steps = 20
 timing_samples = 5
 """
@@ -73,7 +75,7 @@ def _toml(tmp_path, name="vr", v_r="[0.5, 1.5]"):
 
 
 @pytest.fixture(scope="module")
-def dagger_run(tmp_path_factory):
+def dagger_run(tmp_path_factory):  # its tests share one worker (xdist_group "parametric-dagger")
     tmp = tmp_path_factory.mktemp("dagger-vr")
     config = _toml(tmp)
     run = tmp / "run"
@@ -87,6 +89,7 @@ def _per_episode(table):
     return {key: v[(it == key[0]) & (ep == key[1])] for key in set(zip(it.tolist(), ep.tolist()))}
 
 
+@pytest.mark.xdist_group("parametric-dagger")
 def test_dagger_with_v_r_from_a_toml(dagger_run):
     config, run = dagger_run
     ds = Dataset.open(run / "data")
@@ -118,6 +121,7 @@ def test_dagger_with_v_r_from_a_toml(dagger_run):
     assert policy.act(states[:3], params[:3]).shape == (3, 2)
 
 
+@pytest.mark.xdist_group("parametric-dagger")
 def test_a_data_set_with_other_parameters_is_refused(dagger_run, tmp_path):
     _, run = dagger_run
     other = _toml(tmp_path, "other", "[0.5, 2.0]")

@@ -3,8 +3,7 @@ policy and its trainer, the closed-loop evaluation and the CLI."""
 
 import dataclasses
 import json
-import subprocess
-import sys
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -14,6 +13,7 @@ from ampc.data.dataset import sequence_names, table_sequences
 from ampc.errors import AmpcError, DataError
 from ampc.policy import Policy, PolicySpec, load_policy, save_policy
 from ampc.teacher import Labels, MPCConfig, MPCTeacher
+from tests.inprocess import run_ampc
 
 pytestmark = pytest.mark.xdist_group("sequence-pipeline")
 
@@ -91,8 +91,9 @@ def test_sequence_policy_and_trainer(bicycle, rng, tmp_path):
 
 
 def test_collect_train_evaluate_cli(bicycle, tmp_path):
-    run = lambda *a: subprocess.run([sys.executable, "-m", "ampc.cli", *a], capture_output=True, text=True,  # noqa: E731
-                                    timeout=600)
+    def run(*a):  # in process (tests/inprocess.py): the exit code, stdout and stderr of the command
+        return SimpleNamespace(**dict(zip(("returncode", "stdout", "stderr"), run_ampc(*a))))
+
     proc = run("collect", "--out", str(tmp_path / "data"), "--episodes", "3", "--steps", "20", "--sequence",
                "--workers", "1", "--quiet")
     assert proc.returncode == 0, proc.stderr
