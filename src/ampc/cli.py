@@ -594,12 +594,9 @@ def export(
 
     if precision not in PRECISIONS:
         raise AmpcError(f"unknown precision {precision!r}: use one of {', '.join(PRECISIONS)}")
-    states = None
-    if calibration is not None:
-        from ampc.data import Dataset
+    from ampc.runs import calibration_states_of
 
-        ds = Dataset.open(calibration)
-        states, _ = ds.arrays(successful_only=False)
+    states = calibration_states_of(calibration)  # the same calibration as `ampc evaluate --precision`
     for path in export_policy(policy, out, format=format.lower(), precision=precision, calibration=states):
         console.print(f"wrote {path} ({path.stat().st_size:,} bytes)")
 

@@ -21,14 +21,14 @@ import torch
 from ampc.errors import AmpcError, DataError
 from ampc.export import C_FILES, export_policy, resolve_policy_dir
 from ampc.policy import Policy, save_policy
-from tests.export.policies import random_policy, twice_the_box
+from tests.export.policies import GCC, random_policy, twice_the_box
+from tests.export.policies import compile_example as _compile
+from tests.export.policies import run_example as _run
 from tests.inprocess import run_ampc
 
-GCC = shutil.which("gcc")
 MAKE = shutil.which("make")
 needs_gcc = pytest.mark.skipif(GCC is None, reason="gcc not found: the C export tests compile the generated code")
 needs_make = pytest.mark.skipif(GCC is None or MAKE is None, reason="gcc or make not found: the Makefile test builds with both")
-STRICT = ["-O2", "-Wall", "-Wextra", "-Werror", "-std=c99", "-pedantic-errors"]
 TOL = 1e-4
 
 
@@ -50,21 +50,6 @@ def _states(policy, n=10_000, seed=1):
 def _torch(policy, states):
     with torch.no_grad():
         return policy(torch.from_numpy(states)).numpy().astype(np.float64)
-
-
-def _run(exe, states):
-    text = "\n".join(" ".join(f"{v:.9g}" for v in row) for row in states) + "\n"
-    proc = subprocess.run([str(exe)], input=text, capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 0, proc.stderr
-    return np.loadtxt(proc.stdout.splitlines(), ndmin=2)
-
-
-def _compile(folder, flags=STRICT):
-    exe = folder / "policy_exe"
-    proc = subprocess.run([GCC, *flags, "-o", str(exe), str(folder / "main.c"), str(folder / "ampc_policy.c"), "-lm"],
-                          capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0 and not proc.stderr.strip(), proc.stderr  # warning-free
-    return exe
 
 
 def _export_c(policy, tmp_path, name="c"):

@@ -23,14 +23,14 @@ from ampc.export import C_FILES, export_policy
 from ampc.export.manifest import read_vectors_csv
 from ampc.export.templates import MAIN_C
 from ampc.policy import Policy, save_policy
-from tests.export.policies import (PARAMETERS, params_twice_the_ranges, random_parametric_policy, random_policy,
-                                   twice_the_box)
+from tests.export.policies import (GCC, PARAMETERS, params_twice_the_ranges, random_parametric_policy,
+                                   random_policy, twice_the_box)
+from tests.export.policies import compile_example as _compile
+from tests.export.policies import run_example as _run
 
-GCC = shutil.which("gcc")
 MAKE = shutil.which("make")
 needs_gcc = pytest.mark.skipif(GCC is None, reason="gcc not found: the C export tests compile the generated code")
 needs_make = pytest.mark.skipif(GCC is None or MAKE is None, reason="gcc or make not found")
-STRICT = ["-O2", "-Wall", "-Wextra", "-Werror", "-std=c99", "-pedantic-errors"]
 TOL = 1e-4
 SIGNATURE = "void ampc_policy(const float state[AMPC_NX], const float param[AMPC_NP], float control[AMPC_NU]);"
 STATE_ONLY_SIGNATURE = "void ampc_policy(const float state[AMPC_NX], float control[AMPC_NU]);"
@@ -53,23 +53,6 @@ def _inputs(policy, n=10_000, seed=1):
 def _torch(policy, x, p):
     with torch.no_grad():
         return policy(torch.from_numpy(x), torch.from_numpy(p)).numpy().astype(np.float64)
-
-
-def _run(exe, rows, check=True):
-    text = "\n".join(" ".join(f"{v:.9g}" for v in row) for row in rows) + "\n"
-    proc = subprocess.run([str(exe)], input=text, capture_output=True, text=True, timeout=60)
-    if not check:
-        return proc
-    assert proc.returncode == 0, proc.stderr
-    return np.loadtxt(proc.stdout.splitlines(), ndmin=2)
-
-
-def _compile(folder, flags=STRICT):
-    exe = folder / "policy_exe"
-    proc = subprocess.run([GCC, *flags, "-o", str(exe), str(folder / "main.c"), str(folder / "ampc_policy.c"), "-lm"],
-                          capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0 and not proc.stderr.strip(), proc.stderr  # warning-free
-    return exe
 
 
 def _export(policy, tmp_path, format="c", name="out"):

@@ -68,6 +68,11 @@ def plot_state_comparison(
         if j >= plant.nx - cols:
             ax.set_xlabel("time [s]")
     axes.flat[0].legend(loc="best", fontsize=8)
+    return _save_figure(fig, path, title)
+
+
+def _save_figure(fig: plt.Figure, path: str | Path, title: str = "") -> Path:
+    """Title (if any), lay out, write ``path`` at 110 dpi and close ``fig``."""
     if title:
         fig.suptitle(title)
     fig.tight_layout()
@@ -244,11 +249,7 @@ def plot_rmse_by_iteration(
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save_figure(fig, path)
 
 
 def _bin_x(row: dict, edges: Sequence[float]) -> float:
@@ -292,13 +293,7 @@ def plot_by_parameter(metrics: Mapping, path: str | Path, title: str = "") -> Pa
         axes[0, j].set_ylim(-0.05, 1.05)
         axes[1, j].set_ylabel("RMSE on the policy's states [control units]")
         axes[0, j].legend(fontsize=7)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save_figure(fig, path, title)
 
 
 def plot_setpoint_tracking(plant: Plant, mpc: Rollout, policy: Rollout, centres: np.ndarray, path: str | Path,
@@ -328,10 +323,4 @@ def plot_setpoint_tracking(plant: Plant, mpc: Rollout, policy: Rollout, centres:
         ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=8)
     axes[-1, 0].set_xlabel("time [s]")
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save_figure(fig, path, title)

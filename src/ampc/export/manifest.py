@@ -52,14 +52,19 @@ def vector_states(spec: PolicySpec, count: int = TEST_VECTORS, seed: int = TEST_
     :param count: how many states.
     :param seed: the generator's seed.
     """
-    box = np.asarray(spec.state_box, dtype=np.float64)
+    return _around(spec.state_box, count, seed)
+
+
+def _around(box_: object, count: int, seed: int) -> np.ndarray:
+    """``count`` float32 points of the box ``(n, 2)``: its centre, then half within 1.5x, the rest within 2.5x."""
+    box = np.asarray(box_, dtype=np.float64)
     centre, half = box.mean(axis=1), (box[:, 1] - box[:, 0]) / 2
     rng = np.random.default_rng(seed)
-    inner = (count - 1) // 2
-    states = np.vstack([centre[None, :],
-                        rng.uniform(centre - 1.5 * half, centre + 1.5 * half, size=(inner, spec.nx)),
-                        rng.uniform(centre - 2.5 * half, centre + 2.5 * half, size=(count - 1 - inner, spec.nx))])
-    return states.astype(np.float32)
+    inner, n = (count - 1) // 2, len(box)
+    points = np.vstack([centre[None, :],
+                        rng.uniform(centre - 1.5 * half, centre + 1.5 * half, size=(inner, n)),
+                        rng.uniform(centre - 2.5 * half, centre + 2.5 * half, size=(count - 1 - inner, n))])
+    return points.astype(np.float32)
 
 
 #: Seed of a parametric policy's test-vector parameters (drawn as the states are, over their ranges).
@@ -76,14 +81,7 @@ def vector_params(spec: PolicySpec, count: int = TEST_VECTORS, seed: int = TEST_
     """
     if not spec.np:
         return None
-    box = np.asarray(spec.parameter_ranges, dtype=np.float64)
-    centre, half = box.mean(axis=1), (box[:, 1] - box[:, 0]) / 2
-    rng = np.random.default_rng(seed)
-    inner = (count - 1) // 2
-    params = np.vstack([centre[None, :],
-                        rng.uniform(centre - 1.5 * half, centre + 1.5 * half, size=(inner, spec.np)),
-                        rng.uniform(centre - 2.5 * half, centre + 2.5 * half, size=(count - 1 - inner, spec.np))])
-    return params.astype(np.float32)
+    return _around(spec.parameter_ranges, count, seed)
 
 
 def tolerance(spec: PolicySpec, precision: str) -> np.ndarray:
