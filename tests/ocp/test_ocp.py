@@ -64,7 +64,8 @@ def test_the_default_ocp_is_spec_section_2(bicycle):
     np.testing.assert_allclose(ocp.R, np.diag([0.01, 0.01]))
     assert OCP(bicycle, stage_cost=lambda x, u, p: ca.sumsqr(x) + ca.sumsqr(u)).is_standard
     assert not OCP(bicycle, state_bounds="hard").is_standard
-    assert not OCP(bicycle, parameters=(Parameter("v_r", 0.5, 1.5),)).is_standard
+    assert OCP(bicycle, parameters=(Parameter("v_r", 0.5, 1.5),)).is_standard  # parameters keep the form
+    assert not OCP(bicycle, input_rate=InputRate(weight=[0.1, 0.1])).is_standard
 
 
 def test_input_rate_augments_the_label_plant(bicycle):

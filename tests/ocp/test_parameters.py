@@ -126,3 +126,22 @@ def test_a_plant_parameter_with_an_input_rate_term(bicycle):
     want = make_bicycle(v_r=0.7).step(x[None, :4], u[None])[0]
     np.testing.assert_allclose(got, np.concatenate([want, u]), atol=1e-12)
     np.testing.assert_allclose(ocp.label_plant.parametric_step(x[None], u[None], [[0.7]], ["v_r"])[0], got, atol=1e-12)
+
+
+def test_a_parametric_ocp_takes_the_fast_path_with_the_same_labels():
+    # a plant parameter keeps SPEC section 2's form: fatrop's presolve and refine steps run,
+    # and the labels are those of the fast teacher on the plant with that v_r
+    ocp = OCP(make_bicycle(), horizon=10, parameters=V_R)
+    config = MPCConfig(horizon=10, guesses=("zero",))
+    fast = MPCTeacher(ocp, config)
+    assert ocp.is_standard and fast._presolve and fast._refine
+    fixed = MPCTeacher(OCP(make_bicycle(v_r=1.3), horizon=10, P=ocp.P), config)
+    x = _states(make_bicycle(), 40, seed=5)
+    got = [fast.solve(s, [1.3]) for s in x]
+    want = fixed.label(x)
+    assert {s.stage for s in got} >= {"unbounded", "refine"}
+    np.testing.assert_allclose([s.control for s in got], want.controls, atol=1e-9, rtol=0)
+    # and they are IPOPT's labels of the parametric OCP (the general solver on the same NLP)
+    ipopt = MPCTeacher(ocp, CONFIG).label(x, np.full((len(x), 1), 1.3))
+    close = np.abs(ipopt.controls - want.controls).max(axis=1) < 1e-5
+    assert close.mean() >= 0.9

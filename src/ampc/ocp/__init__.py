@@ -327,11 +327,12 @@ class OCP:
     # ------------------------------------------------------------------ the standard form
     @property
     def is_standard(self) -> bool:
-        """Whether the problem is SPEC section 2's form: costs of ``x`` and ``u`` only, the soft
-        state box and the control bounds as the only inequalities, no parameters, no rate term
-        (the fast teacher's presolve and refine steps assume this)."""
+        """Whether the problem is SPEC section 2's form: any costs, the soft state box and the
+        control bounds as the only inequalities, no rate term (the fast teacher's presolve and
+        refine steps assume this).  Parameters (a setpoint, a plant parameter in the prediction
+        model) keep the form: they enter the costs and the model, not the inequalities."""
         return (not self.constraints and self.terminal_set is None and self.input_rate is None
-                and not self.parameters and self.state_bounds == "soft")
+                and self.state_bounds == "soft")
 
     def _dare(self) -> tuple[np.ndarray, np.ndarray]:
         a, b = self.plant.linearise()

@@ -31,6 +31,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import warnings
 from contextlib import contextmanager
 from pathlib import Path
@@ -61,6 +62,10 @@ def find_compiler() -> str | None:
         if found:
             return found
     return None
+
+
+#: Held while CasADi generates C source: callers compile several libraries from threads.
+_GENERATING = threading.Lock()
 
 
 @contextmanager
@@ -118,7 +123,9 @@ def compile_cached(tag: str, key: Sequence[str], sources: Callable[[], Sequence[
                 return lib
             with tempfile.TemporaryDirectory(dir=directory, prefix=".build-") as build:
                 files = []
-                for i, source in enumerate(sources()):
+                with _GENERATING:  # CasADi's code generator is not thread-safe; the compilers are
+                    generated = list(sources())
+                for i, source in enumerate(generated):
                     path = Path(build) / f"{safe_tag}_{i}.c"
                     path.write_text(source)
                     files.append(str(path))

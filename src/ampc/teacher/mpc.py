@@ -18,12 +18,13 @@ written on ``F(x_k, u_k)``), so the structure-exploiting solver fatrop can detec
 control structure; IPOPT and sqpmethod solve the very same NLP.
 
 **Two paths.**  The steps below are those of the *fast path*, for an OCP of SPEC section 2's form
-(:attr:`ampc.ocp.OCP.is_standard`: any costs of ``x`` and ``u``, full ``Q`` and ``R`` included, the
-soft box and the control bounds as the only inequalities).  Its presolve (step 1) and refine
+(:attr:`ampc.ocp.OCP.is_standard`: any costs of ``x``, ``u`` and the parameters, full ``Q`` and
+``R`` included, a plant parameter in the prediction model, the soft box and the control bounds as
+the only inequalities).  Its presolve (step 1) and refine
 (step 3) rest on that form: a solution of the OCP without bounds is one of the full OCP if its
 states stay in the box, and the refine step's test compares the box's multipliers with
 ``slack_linear``; neither needs a quadratic cost.  Every other OCP (path constraints, a hard or
-no box, a terminal set, an input rate, parameters) takes the *general path*: steps 2 (without
+no box, a terminal set, an input rate) takes the *general path*: steps 2 (without
 refine), 4 and 5 on the full NLP of :mod:`ampc.teacher.problem` -- fatrop from the pushed, scaled
 guess, IPOPT's polish where fatrop stalls near a solution, IPOPT's fallback from the guess.  With
 an input-rate term the labelled state is ``(x, u_prev)`` (:attr:`ampc.ocp.OCP.label_plant`, the
@@ -647,7 +648,7 @@ class MPCTeacher(SharedTeacher):
         free, full = self._gbuf[guess]
         attempts = []
         if self._presolve:
-            free.args[0][:] = x0
+            free.args[0][:], free.args[1][:] = x0, par
             w1, p0, inside, unsaturated = free()
             if inside[0]:
                 if unsaturated[0]:
@@ -697,7 +698,7 @@ class MPCTeacher(SharedTeacher):
         """Steps 3-4 from the point of the fatrop solve ``buf``: the refine step, else the polish.
         The label, or ``None`` if both failed (each solve is appended to ``attempts``)."""
         if self._refine:
-            refined = self._solve_refine(x0, buf.res[0], buf.res[3])
+            refined = self._solve_refine(x0, buf.res[0], buf.res[3], p[len(x0):-1])
             attempts.append(refined)
             if refined.success:
                 return refined
@@ -724,8 +725,9 @@ class MPCTeacher(SharedTeacher):
         attempts.append(again)
         return again if again.success else None
 
-    def _solve_refine(self, x0: np.ndarray, w: np.ndarray, lam_x: np.ndarray) -> Solution:
-        """Step 3: the refine OCP from the full OCP's point ``w`` (bound multipliers ``lam_x``).
+    def _solve_refine(self, x0: np.ndarray, w: np.ndarray, lam_x: np.ndarray, par: np.ndarray) -> Solution:
+        """Step 3: the refine OCP from the full OCP's point ``w`` (bound multipliers ``lam_x``),
+        the OCP's parameters ``par``.
 
         Success only if the result is a KKT point of the full OCP: every coordinate taken as
         violated ends beyond its (relaxed) bound, and every other coordinate's bound multiplier is
@@ -735,18 +737,18 @@ class MPCTeacher(SharedTeacher):
         """
         cfg, nx = self.config, self.plant.nx
         begin = self._ref_start
-        begin.args[0][:], begin.args[1][:], begin.args[2][:] = w, lam_x, x0
+        begin.args[0][:], begin.args[1][:], begin.args[2][:], begin.args[3][:] = w, lam_x, x0, par
         w_r, p_r = begin()
         ref = self._ref
         ref.args[0][:], ref.args[1][:] = w_r, p_r
         sigma, m = p_r[nx], len(self._r_low_t)
-        high, low = p_r[nx + 1:nx + 1 + m] > 0.5, p_r[nx + 1 + m:] > 0.5
+        high, low = p_r[nx + 1:nx + 1 + m] > 0.5, p_r[nx + 1 + m:nx + 1 + 2 * m] > 0.5
         lbg, ubg = ref.args[4], ref.args[5]
         elapsed, iterations, success = 0.0, 0, False
         for _ in range(REFINE_ROUNDS):
             lbg[self._r_ineq] = np.where(low, -np.inf, self._r_low_t)
             ubg[self._r_ineq] = np.where(high, np.inf, self._r_high_t)
-            ref.args[1][nx + 1:] = np.concatenate([high, low])
+            ref.args[1][nx + 1:nx + 1 + 2 * m] = np.concatenate([high, low])
             start = time.perf_counter()
             ref()
             elapsed += time.perf_counter() - start

@@ -286,18 +286,17 @@ class TeacherProblem:
         #: ``vector(X, U, p)``: the decision vector of a trajectory (slacks at their optimal values)
         self.vector = ca.Function("ocp_vector", [xm, um, par],
                                   [self.assemble([xm[:, k] for k in range(n + 1)], [um[:, k] for k in range(n)], par)])
-        self._symbols = (x0, sigma, xs, us)
+        self._symbols = (x0, sigma, xs, us, par)
 
     # ------------------------------------------------------------------ steps 1 and 3 (standard OCP)
     def _build_reduced(self) -> None:
         """The OCP without state bounds (step 1) and, with fatrop's refine, the refine OCP
         (step 3): stages (x_k, u_k), then x_N."""
         ocp, cfg, nx, nu, n = self.ocp, self.config, self.nx, self.nu, self.n
-        f = self.model.discrete
         lo, hi = self.low, self.high
         inf = np.full(nx, np.inf)
-        x0, sigma, xs, us = self._symbols
-        empty = ca.SX.sym("p", 0)
+        x0, sigma, xs, us, par = self._symbols
+        f = self._model(par)
         w1, lbw1, ubw1, g1 = [], [], [], []
         # The refine OCP: the bounds-free OCP's variables, the state bounds as inequalities on
         # F(x_k, u_k) (their bounds are inputs), and the penalty on the coordinates that the
@@ -321,13 +320,13 @@ class TeacherProblem:
             above, below = x_next - ca.DM(high_r), ca.DM(low_r) - x_next
             penalty += (ca.dot(mask_high[k * nx:(k + 1) * nx], ocp.slack_quadratic * above ** 2 + ocp.slack_linear * above)
                         + ca.dot(mask_low[k * nx:(k + 1) * nx], ocp.slack_quadratic * below ** 2 + ocp.slack_linear * below))
-            cost1 += ocp.functions["stage_cost"](xs[k], us[k], empty)
+            cost1 += ocp.functions["stage_cost"](xs[k], us[k], par)
         w1.append(xs[n])
         lbw1.append(-inf), ubw1.append(inf)
-        cost1 += ocp.functions["terminal_cost"](xs[n], empty)
+        cost1 += ocp.functions["terminal_cost"](xs[n], par)
         w1v = ca.vertcat(*w1)
         self.w1 = w1v
-        nlp1 = {"x": w1v, "p": x0, "f": cost1, "g": ca.vertcat(*g1)}
+        nlp1 = {"x": w1v, "p": ca.vertcat(x0, par), "f": cost1, "g": ca.vertcat(*g1)}
         ng1 = nlp1["g"].numel()
         self.bounds_free = NLP(nlp1, np.concatenate(lbw1), np.concatenate(ubw1), np.zeros(ng1), np.zeros(ng1),
                                [True] * ng1)
@@ -336,7 +335,7 @@ class TeacherProblem:
         self.low_t, self.high_t = np.tile(lo, n), np.tile(hi, n)
         if not (cfg.refine and cfg.solver == "fatrop"):
             return
-        self.p2 = p2 = ca.vertcat(x0, sigma, mask_high, mask_low)
+        self.p2 = p2 = ca.vertcat(x0, sigma, mask_high, mask_low, par)
         self.refine_cost = cost1 + penalty
         nlp2 = {"x": w1v, "p": p2, "f": sigma * (cost1 + penalty), "g": ca.vertcat(*g2)}
         ng2 = nlp2["g"].numel()
@@ -352,7 +351,8 @@ class TeacherProblem:
     def _guess_functions(self, name: str) -> tuple[ca.Function | None, ca.Function]:
         """Functions of x0 evaluating the guess (each one call from Python):
 
-        ``guess_<name>_free(x0)`` (standard OCP only): ``w1`` (OCP without state bounds), ``x0``,
+        ``guess_<name>_free(x0, p)`` (standard OCP only): ``w1`` (OCP without state bounds),
+        ``(x0, p)`` (its parameters),
         ``inside`` (1 if the guess's states x_1..x_N lie in the box, else 0) and ``unsaturated``
         (1 if its controls lie strictly inside their bounds);
         ``guess_<name>_full(x0, p)``: the main solver's start ``w0_main`` and parameters
@@ -389,7 +389,8 @@ class TeacherProblem:
             parts1 = [v for k in range(n) for v in (xs[k], us[k])] + [xs[n]]
             inside = ca.mmax(ca.vertcat(*slacks)) <= 0
             unsaturated = ca.mmin(ca.vertcat(*margins)) > 0
-            free = ca.Function(f"guess_{name}_free", [x0], [ca.vertcat(*parts1), x0, inside, unsaturated])
+            free = ca.Function(f"guess_{name}_free", [x0, par],
+                               [ca.vertcat(*parts1), ca.vertcat(x0, par), inside, unsaturated])
         if self.config.solver == "fatrop":
             lo_p, hi_p = pushed_bounds(self.full.lbx.full().ravel(), self.full.ubx.full().ravel())
             w0_main = ca.fmin(ca.fmax(w0, lo_p), hi_p)
@@ -401,11 +402,11 @@ class TeacherProblem:
         return free, full
 
     def _refine_start_function(self) -> ca.Function:
-        """``refine_start(w, lam_x, x0) -> (w_r, p_r)``: the refine problem's start and parameters
+        """``refine_start(w, lam_x, x0, p) -> (w_r, p_r)``: the refine problem's start and parameters
         from a point ``w`` of the full OCP and its bound multipliers ``lam_x``.
 
         ``w_r``: the states and controls of ``w``, moved off the control bounds by fatrop's push
-        of the refine step.  ``p_r`` = (x0, sigma, mask_high, mask_low): a coordinate of x_k
+        of the refine step.  ``p_r`` = (x0, sigma, mask_high, mask_low, p): a coordinate of x_k
         (k = 1..N) counts as violated where the slack of ``w`` is larger than its bound multiplier
         (the usual interior-point test of which of the two is zero at the solution) or than
         ``REFINE_SLACK``, and ``x_k`` is beyond the box; sigma is IPOPT's objective scaling at
@@ -431,8 +432,9 @@ class TeacherProblem:
         w_r = ca.fmin(ca.fmax(ca.vertcat(*parts), lo_p), hi_p)
         masks = ca.vertcat(*high, *low)
         grad = ca.Function("refine_grad", [self.w1, self.p2], [ca.gradient(self.refine_cost, self.w1)])
-        scale = ca.fmin(1, SCALING_MAX_GRADIENT / ca.mmax(ca.fabs(grad(w_r, ca.vertcat(x0, 1, masks)))))
-        return ca.Function("refine_start", [w, lam, x0], [w_r, ca.vertcat(x0, scale, masks)])
+        par = ca.SX.sym("p", self.n_params)
+        scale = ca.fmin(1, SCALING_MAX_GRADIENT / ca.mmax(ca.fabs(grad(w_r, ca.vertcat(x0, 1, masks, par)))))
+        return ca.Function("refine_start", [w, lam, x0, par], [w_r, ca.vertcat(x0, scale, masks, par)])
 
     # ------------------------------------------------------------------ helpers
     def parameters(self, x0: np.ndarray, params: np.ndarray, sigma: float = 1.0) -> np.ndarray:
