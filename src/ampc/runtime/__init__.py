@@ -176,6 +176,22 @@ class OnnxPolicy(_Base):
             raise PolicyError(f"{path} maps {shapes[0]} {shapes[2]} to {shapes[1]} {shapes[3]}, the spec needs "
                               f"{names} {widths} to ['control'] [{self.nu}]: the ONNX file does not fit its spec")
 
+    def _param_feed(self, params: np.ndarray | None, n: int) -> np.ndarray | None:
+        """The ``param`` input ``(n, np)`` float32 (``None`` for a state-only policy): the common
+        shapes converted at once (the per-call cost of a parametric policy is a goal of issue 11),
+        anything else through the spec's checks and their one-line errors."""
+        if self.np and params is not None:
+            try:
+                p = np.asarray(params, dtype=np.float32)
+            except (TypeError, ValueError):
+                p = None
+            if p is not None and p.shape == (n, self.np):
+                return p
+            if p is not None and p.shape == (self.np,):
+                return p[None, :] if n == 1 else np.repeat(p[None, :], n, axis=0)
+        checked = self._params(params, n)
+        return None if checked is None else checked.astype(np.float32)
+
     def act(self, states: np.ndarray, params: np.ndarray | None = None) -> np.ndarray:
         """Controls for states ``(n, nx)`` (or one state ``(nx,)``), float64, within the bounds.
 
@@ -184,10 +200,10 @@ class OnnxPolicy(_Base):
         :raises PolicyError: on a wrong state shape, or missing, unexpected or miscounted parameters.
         """
         batch, single = self._batch(states)
-        p = self._params(params, len(batch))
         feed = {"state": batch.astype(np.float32)}
+        p = self._param_feed(params, len(batch)) if self.np or params is not None else None
         if p is not None:
-            feed["param"] = p.astype(np.float32)
+            feed["param"] = p
         out: np.ndarray = self.session.run(["control"], feed)[0]
         u = np.clip(out.astype(np.float64), self.u_low, self.u_high)
         return np.asarray(u[0]) if single else u  # asarray: the row's static type (a view, not a copy)
