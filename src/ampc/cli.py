@@ -594,10 +594,17 @@ def export(
 
     if precision not in PRECISIONS:
         raise AmpcError(f"unknown precision {precision!r}: use one of {', '.join(PRECISIONS)}")
-    from ampc.runs import calibration_states_of
+    from ampc.runs import calibration_params_of, calibration_states_of
 
     states = calibration_states_of(calibration)  # the same calibration as `ampc evaluate --precision`
-    for path in export_policy(policy, out, format=format.lower(), precision=precision, calibration=states):
+    params = None
+    if calibration is not None:  # a parametric policy's calibration rows take their parameters too
+        from ampc.policy.sidecar import read_sidecar, resolve_policy_dir
+
+        names = read_sidecar(resolve_policy_dir(policy)).get("spec", {}).get("parameter_names", [])
+        params = calibration_params_of(calibration, names)
+    for path in export_policy(policy, out, format=format.lower(), precision=precision, calibration=states,
+                              calibration_params=params):
         console.print(f"wrote {path} ({path.stat().st_size:,} bytes)")
 
 

@@ -125,6 +125,12 @@ def evaluate_policy(policy, teacher: Teacher, config: ExperimentConfig, out: Pat
                                          in_policy_order(numpy_runtime(policy).act, policy, teacher), True)
     elif isinstance(policy, Policy):
         policy_act, timing_act = policy.act, numpy_runtime(policy).act
+    elif getattr(getattr(policy, "spec", None), "np", 0):
+        # a parametric controller with a spec (the quantized policy of `evaluate --precision`):
+        # fed each episode's p as a parametric Policy is
+        from ampc.evaluate.parameters import in_policy_order
+
+        policy_act, takes = in_policy_order(policy.act, policy, teacher), True
     ev = evaluate(policy_act, teacher, config.evaluation_config(executor.workers), executor=executor,
                   safety=safety, timing_act=timing_act, policy_parameters=takes)
     metrics = json_ready(dict(ev))

@@ -196,7 +196,8 @@ def evaluate_run(policy_path: str | Path, out: str | Path, *, config: str | Path
               f"sha256 {sha256_file(Path(policy_dir) / WEIGHTS_FILE)}\n# fallback = {safety is not None}\n")
     controller, described = policy, None
     if precision != "float32":  # a float32 evaluation's record stays as it was (its folder resumes)
-        controller = precision_policy(policy, precision, calibration_states)
+        controller = precision_policy(policy, precision, calibration_states,
+                                      calibration_params=calibration_params_of(calibration, policy.spec.parameter_names))
         described = _precision_record(controller, calibration)
         # a TOML table, not a comment: a refusal of another precision's folder names it
         record += (f"\n[evaluated_policy]\nprecision = {json.dumps(precision)}\n"
@@ -242,7 +243,29 @@ def calibration_states_of(calibration: str | Path | None):
     return states
 
 
-def precision_policy(policy, precision: str, calibration=None):
+def calibration_params_of(calibration: str | Path | None, parameter_names=()):
+    """The parameters ``(n, np)`` of the data set folder ``calibration``'s rows (those of
+    :func:`calibration_states_of`), columns ``parameter_names`` in that order (a parametric
+    policy's); ``None`` without a data set or without parameter names.
+
+    :raises DataError: when the folder is not a data set, or has no column of a parameter.
+    """
+    if calibration is None or not parameter_names:
+        return None
+    from ampc.data import Dataset
+    from ampc.errors import DataError
+
+    dataset = Dataset.open(calibration)
+    missing = [n for n in parameter_names if n not in dataset.parameter_names]
+    if missing:
+        raise DataError(f"the calibration data set {calibration} has no parameter column(s) {missing} of the "
+                        f"policy (it has {', '.join(dataset.parameter_names) or 'none'}): calibrate with a data set "
+                        "of the policy's experiment, or drop --calibration")
+    _, params, _ = dataset.parameter_arrays(successful_only=False)
+    return params[:, [dataset.parameter_names.index(n) for n in parameter_names]]
+
+
+def precision_policy(policy, precision: str, calibration=None, *, calibration_params=None):
     """The controller of ``policy`` at ``precision``, as the C export computes it.
 
     :param policy: an :class:`ampc.policy.Policy`.
@@ -250,6 +273,8 @@ def precision_policy(policy, precision: str, calibration=None):
         :class:`ampc.export.quantized.QuantizedPolicy` of :func:`ampc.export.quantized.quantize`,
         whose ``act`` is the NumPy reference of the exported C's integer arithmetic.
     :param calibration: calibration states ``(n, nx)``, or ``None`` for the export's default.
+    :param calibration_params: a parametric policy's parameters ``(n, np)`` of the calibration
+        states (:func:`calibration_params_of`); ``None`` with the default calibration.
     :raises AmpcError: on an unknown precision, or a network the integer export refuses.
     """
     from ampc.export.quantized import quantize
@@ -257,7 +282,7 @@ def precision_policy(policy, precision: str, calibration=None):
     _check_precision(precision, None)
     if precision == "float32":
         return policy
-    return quantize(policy, precision, calibration)
+    return quantize(policy, precision, calibration, calibration_params=calibration_params)
 
 
 def _precision_record(quantized, calibration: str | Path | None) -> dict:
@@ -355,5 +380,5 @@ def validate_run(
                             config_toml_text=cfg.to_toml(), title=f"ampc: statistical validation of {what}")
 
 
-__all__ = ["WALL_TIME", "add_wall_time", "calibration_states_of", "evaluate_run", "load_run_policy",
+__all__ = ["WALL_TIME", "add_wall_time", "calibration_params_of", "calibration_states_of", "evaluate_run", "load_run_policy",
            "precision_policy", "prepare_run", "validate_run", "wall_time"]

@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 import torch
 
-from ampc.errors import AmpcError
 from ampc.export import C_FILES, export_policy
 from ampc.export.manifest import read_vectors_csv
 from ampc.export.templates import MAIN_C
@@ -158,14 +157,6 @@ def test_example_program_checks_its_input_count(tmp_path, bicycle):
     subprocess.run([MAKE, "-C", str(folder)], check=True, capture_output=True, env=env, timeout=300)
     proc = _run(exe, np.hstack([x, p])[:1], check=False)
     assert proc.returncode == 3 and "test vectors do not match" in proc.stderr
-
-
-def test_integer_precisions_refuse_a_parametric_policy(tmp_path, bicycle):
-    save_policy(random_parametric_policy(bicycle, hidden=(8,)), tmp_path / "policy")
-    for precision in ("int8", "int16"):
-        with pytest.raises(AmpcError, match=rf"the {precision} C export does not take a policy with parameters "
-                                            r"\(v_r, L\) yet: export it at --precision float32"):
-            export_policy(tmp_path / "policy", tmp_path / precision, format="c", precision=precision)
 
 
 def test_a_state_only_policy_exports_what_the_state_only_code_writes(tmp_path, bicycle):

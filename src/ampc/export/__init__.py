@@ -56,7 +56,8 @@ _SOURCE_FILES = ("policy.safetensors", SIDECAR_FILE, ONNX_FILE)
 
 
 def export_policy(policy_dir: str | Path, out_dir: str | Path, *, format: str, plant: Plant | None = None,
-                  precision: str = "float32", calibration: np.ndarray | None = None) -> list[Path]:
+                  precision: str = "float32", calibration: np.ndarray | None = None,
+                  calibration_params: np.ndarray | None = None) -> list[Path]:
     """Write a deployable copy of a saved policy into ``out_dir`` (created if needed).
 
     :param policy_dir: a policy folder or a run directory (see :func:`resolve_policy_dir`).
@@ -69,6 +70,9 @@ def export_policy(policy_dir: str | Path, out_dir: str | Path, *, format: str, p
     :param calibration: states ``(n, nx)`` to calibrate the integer precisions' activation
         ranges on (e.g. the run's data set); ``None``: uniform samples over 1.5x the training
         box, seeded (the manifest says which).
+    :param calibration_params: a parametric policy's parameters ``(n, np)`` of the calibration
+        states (in the order of its ``parameter_names``); with the default calibration ``None``
+        draws them over 1.5x the parameter ranges (see :func:`ampc.export.quantized.quantize`).
     :returns: the paths written, in order.
     :raises AmpcError: on an unknown format or precision, a missing or inconsistent policy, or
         an ``out_dir`` that cannot be written.
@@ -84,9 +88,6 @@ def export_policy(policy_dir: str | Path, out_dir: str | Path, *, format: str, p
     if getattr(policy.spec, "sequence_horizon", None) is not None:
         raise AmpcError(f"{source} is a sequence policy (it predicts u_0..u_N-1): export it with its safety check, "
                         "ampc.export.safety_c, not as a plain state -> control policy")
-    if policy.spec.np and precision != "float32":
-        raise AmpcError(f"the {precision} C export does not take a policy with parameters "
-                        f"({', '.join(policy.spec.parameter_names)}) yet: export it at --precision float32")
     out = Path(out_dir)
     if out.resolve() == source.resolve():
         raise AmpcError(f"--out {out} is the policy folder itself: choose another folder")
@@ -114,9 +115,9 @@ def export_policy(policy_dir: str | Path, out_dir: str | Path, *, format: str, p
                                                                           torch.from_numpy(params))
             controls = policy.to("cpu", torch.float32)(*inputs).numpy()
     else:
-        quantized = quantize(policy, precision, calibration)
+        quantized = quantize(policy, precision, calibration, calibration_params=calibration_params)
         files = c_export_quantized(quantized, units=units, weights_sha256=weights, training_data=training)
-        controls = quantized.forward(states)
+        controls = quantized.forward(states) if params is None else quantized.forward(states, params)
     sources = {name: sha256_file(source / name) for name in _SOURCE_FILES if (source / name).is_file()}
     return write_c(files, out, precision=precision, spec=policy.spec, states=states, controls=controls,
                    quantized=quantized, normalisation=_normalisation(policy), source_files=sources, units=units,

@@ -43,6 +43,14 @@ between the two and recorded in the manifest (``activation_levels``, ``weight_le
 (``|x_n|`` for the normalised state, the ReLU outputs after) over calibration states: the caller's
 states (e.g. the run's data set), or by default :data:`DEFAULT_CALIBRATION` states drawn uniformly
 over 1.5 times the training box (seeded), so that states up to 1.5x the box are not clipped.
+
+**A parametric policy** (issue 11: ``spec.parameter_names``) takes ``(x, p)``: its input layer
+reads the normalised ``[x_n, p_n]`` (``p_n = (p - c_p) / h_p`` with the parameter ranges, as the
+float policy), quantized as the states are, ``v = (p - c_p) * g_p`` with ``g_p = 1 / (h_p * s_0)``
+on the same input scale ``s_0``, clamped and rounded the same way (a parameter beyond the
+calibrated range saturates; a NaN parameter gives NaN controls). The calibration takes a
+parameter row per state: the caller's (``calibration_params``), or by default rows drawn uniformly
+over 1.5 times the parameter ranges (seed ``param_seed``), with the default states.
 """
 
 from __future__ import annotations
@@ -65,7 +73,7 @@ INTEGER_PRECISIONS: tuple[str, ...] = ("int8", "int16")
 #: Every precision the C export writes.
 PRECISIONS: tuple[str, ...] = ("float32", *INTEGER_PRECISIONS)
 #: How many default calibration states, their seed, and the multiple of the training box they cover.
-DEFAULT_CALIBRATION: dict[str, Any] = {"count": 10_000, "seed": 0, "box_scale": 1.5}
+DEFAULT_CALIBRATION: dict[str, Any] = {"count": 10_000, "seed": 0, "box_scale": 1.5, "param_seed": 1}
 #: The largest level each stored type holds: (input, hidden activations, weights) per precision.
 _TYPE_LEVELS = {"int8": (127, 255, 127), "int16": (32767, 32767, 32767)}
 #: C types of (input, hidden activations, weights) per precision.
@@ -119,6 +127,9 @@ class QuantizedPolicy:
     :param control_high: float32 upper control bounds.
     :param activation_ranges: the calibrated float range of each layer's input (``s * A``).
     :param calibration: how the ranges were calibrated (source, count, seed, sha256 of the states).
+    :param param_centre: float32 ``c_p`` (the parameter ranges' centres) of a parametric policy;
+        ``None`` for a state-only policy.
+    :param param_gain: float32 ``g_p = 1 / (h_p * s_0)`` per parameter; ``None`` for a state-only policy.
     """
 
     spec: PolicySpec
@@ -132,23 +143,51 @@ class QuantizedPolicy:
     control_high: np.ndarray
     activation_ranges: tuple[float, ...]
     calibration: Mapping[str, Any]
+    param_centre: np.ndarray | None = None
+    param_gain: np.ndarray | None = None
 
     # ------------------------------------------------------------------ the exact arithmetic
-    def quantize_input(self, states: np.ndarray) -> np.ndarray:
-        """The int input levels of float32 ``states`` ``(n, nx)`` (NaN rows give 0)."""
+    def quantize_input(self, states: np.ndarray, params: np.ndarray | None = None) -> np.ndarray:
+        """The int input levels of float32 ``states`` ``(n, nx)`` (NaN rows give 0); of a
+        parametric policy, of ``[states, params]`` ``(n, nx + np)``."""
         x = np.asarray(states, dtype=_F32)
         a = _F32(self.layers[0].input_levels)
         with np.errstate(invalid="ignore", over="ignore"):
             v = (x - self.state_centre) * self.input_gain
+            if self.param_gain is not None and self.param_centre is not None:
+                p = np.asarray(self._params(params, len(x)), dtype=_F32)
+                v = np.concatenate([v, (p - self.param_centre) * self.param_gain], axis=-1)
+            elif params is not None:
+                raise DataError(f"this quantized policy takes no parameters (states {', '.join(self.spec.state_names)} "
+                                "only): drop the params argument")
             v = np.where(v > a, a, np.where(v < -a, -a, v))
             v = np.where(v >= _F32(0), v + _F32(0.5), v - _F32(0.5))
         v = np.where(np.isnan(v), _F32(0), v)
         return np.trunc(v).astype(np.int64)
 
-    def forward(self, states: np.ndarray) -> np.ndarray:
-        """Float32 controls ``(n, nu)`` for states ``(n, nx)``, bit for bit what the C computes."""
+    def _params(self, params: np.ndarray | None, n: int) -> np.ndarray:
+        """``params`` as float32 ``(n, np)`` for a parametric policy.
+
+        :raises DataError: when they are missing or of another shape.
+        """
+        if params is None:
+            raise DataError(f"this quantized policy takes {self.spec.np} parameters "
+                            f"({', '.join(self.spec.parameter_names)}) after the states, got none: pass params of "
+                            f"shape (n, {self.spec.np})")
+        p = np.atleast_2d(np.asarray(params, dtype=_F32))
+        if p.shape != (n, self.spec.np):
+            raise DataError(f"this quantized policy takes params of shape ({n}, {self.spec.np}) for {n} states "
+                            f"({', '.join(self.spec.parameter_names)}), got {np.shape(params)}")
+        return p
+
+    def forward(self, states: np.ndarray, params: np.ndarray | None = None) -> np.ndarray:
+        """Float32 controls ``(n, nu)`` for states ``(n, nx)`` (and a parametric policy's
+        ``params`` ``(n, np)``, required), bit for bit what the C computes.
+
+        :raises DataError: when a parametric policy gets no parameters, or of another shape.
+        """
         x = np.atleast_2d(np.asarray(states, dtype=_F32))
-        a = self.quantize_input(x)
+        a = self.quantize_input(x, params)
         for layer in self.layers[:-1]:
             a = requantize(accumulate(layer, a), layer.multiplier, layer.shift, layer.output_levels)
         acc = accumulate(self.layers[-1], a)
@@ -156,17 +195,23 @@ class QuantizedPolicy:
         u = np.where(u < self.control_low, self.control_low, u)
         u = np.where(u > self.control_high, self.control_high, u).astype(_F32)
         nan = np.isnan(x).any(axis=1)
+        if self.param_gain is not None:
+            nan |= np.isnan(self._params(params, len(x))).any(axis=1)
         u[nan] = np.nan
         return u
 
-    def act(self, states: np.ndarray) -> np.ndarray:
+    def act(self, states: np.ndarray, params: np.ndarray | None = None) -> np.ndarray:
         """Controls for a batch of states, float64 in and out (the ``Policy.act`` convention).
 
         :param states: ``(n, nx)``, or one state ``(nx,)`` which gives ``(nu,)``.
-        :raises DataError: when the last axis is not ``nx`` long.
+        :param params: a parametric policy's parameters (required): ``(n, np)``, or one ``(np,)``
+            for every state; ``None`` for a state-only policy.
+        :raises DataError: when the last axis is not ``nx`` long, or the parameters are missing,
+            unexpected or of the wrong count.
         """
         batch, single = self.spec.state_batch(states)
-        u = self.forward(batch).astype(np.float64)
+        pbatch = self.spec.param_batch(params, len(batch))
+        u = (self.forward(batch) if pbatch is None else self.forward(batch, pbatch)).astype(np.float64)
         return np.asarray(u[0]) if single else u  # asarray: the row's static type (a view, not a copy)
 
     __call__ = act
@@ -179,6 +224,7 @@ class QuantizedPolicy:
                       "requantisation by fixed-point multiplier and shift (single rounding, half up)",
             "precision": self.precision,
             "input_gain": [float(v) for v in self.input_gain],
+            **({"param_gain": [float(v) for v in self.param_gain]} if self.param_gain is not None else {}),
             "output_gain": [float(v) for v in self.output_gain],
             "activation_ranges": [float(v) for v in self.activation_ranges],
             "calibration": dict(self.calibration),
@@ -266,6 +312,41 @@ def calibration_states(spec: PolicySpec, calibration: np.ndarray | None = None) 
     return states, {"source": "the caller's states", "count": int(len(states)), "sha256_float64": digest}
 
 
+def calibration_parameters(spec: PolicySpec, states: np.ndarray, params: np.ndarray | None,
+                       described: Mapping[str, Any]) -> tuple[np.ndarray, dict[str, Any]]:
+    """A parametric policy's calibration parameters ``(n, np)`` float64, one row per calibration
+    state, and the manifest's description of the calibration (``described`` and the parameters').
+
+    :param spec: the policy's spec (its parameter ranges).
+    :param states: the calibration states ``(n, nx)`` (of :func:`calibration_states`).
+    :param params: the caller's parameters, or ``None`` for the default: uniform over
+        ``box_scale`` times the parameter ranges, seeded with :data:`DEFAULT_CALIBRATION`'s
+        ``param_seed`` (only with the default states).
+    :param described: :func:`calibration_states`'s description of the states.
+    :raises DataError: on a malformed array, or caller's states without their parameters.
+    """
+    d = DEFAULT_CALIBRATION
+    names = ", ".join(spec.parameter_names)
+    if params is None:
+        if described.get("source") == "the caller's states":
+            raise DataError(f"the calibration states of a parametric policy need their parameters ({names}): "
+                            f"pass calibration parameters of shape ({len(states)}, {spec.np}), or no calibration")
+        ranges = np.asarray(spec.parameter_ranges, dtype=np.float64)
+        centre, half = ranges.mean(axis=1), (ranges[:, 1] - ranges[:, 0]) / 2
+        rng = np.random.default_rng(d["param_seed"])
+        drawn = rng.uniform(centre - d["box_scale"] * half, centre + d["box_scale"] * half, size=(len(states), spec.np))
+        return drawn, {**described, "params": f"uniform samples over {d['box_scale']}x the parameter ranges (seeded)",
+                       "param_seed": d["param_seed"]}
+    values = np.asarray(params, dtype=np.float64)
+    if values.shape != (len(states), spec.np):
+        raise DataError(f"calibration parameters ({names}) must have shape ({len(states)}, {spec.np}), one row "
+                        f"per calibration state, got {values.shape}")
+    if not np.all(np.isfinite(values)):
+        raise DataError("calibration parameters hold NaN or inf: drop those rows first")
+    digest = hashlib.sha256(np.ascontiguousarray(values).tobytes()).hexdigest()
+    return values, {**described, "params": "the caller's parameters", "params_sha256_float64": digest}
+
+
 def _float_layers(policy: Policy) -> list[tuple[np.ndarray, np.ndarray]]:
     """``(weight (n_out, n_in), bias)`` float64 of each linear layer of ``policy``."""
     import torch
@@ -274,14 +355,20 @@ def _float_layers(policy: Policy) -> list[tuple[np.ndarray, np.ndarray]]:
     return [(m.weight.detach().cpu().double().numpy(), m.bias.detach().cpu().double().numpy()) for m in layers]
 
 
-def activation_ranges(policy: Policy, states: np.ndarray) -> tuple[float, ...]:
+def activation_ranges(policy: Policy, states: np.ndarray, params: np.ndarray | None = None) -> tuple[float, ...]:
     """The largest magnitude of each layer's float input over ``states`` (float64 forward pass).
 
     A layer whose inputs are all zero gets range 1 (any scale represents zero exactly).
+
+    :param params: a parametric policy's parameters ``(n, np)``, one row per state: the first
+        layer's input is then the normalised ``[x, p]``.
     """
     spec = policy.spec
     box = np.asarray(spec.state_box, dtype=np.float64)
     h = (states - box.mean(axis=1)) / ((box[:, 1] - box[:, 0]) / 2)
+    if params is not None:
+        pbox = np.asarray(spec.parameter_ranges, dtype=np.float64)
+        h = np.hstack([h, (params - pbox.mean(axis=1)) / ((pbox[:, 1] - pbox[:, 0]) / 2)])
     ranges = []
     for k, (w, b) in enumerate(_float_layers(policy)):
         peak = float(np.max(np.abs(h))) if h.size else 0.0
@@ -330,7 +417,7 @@ def _layer(w: np.ndarray, b: np.ndarray, value_range: float, precision: str, sig
 
 
 def quantize(policy: Policy, precision: str, calibration: np.ndarray | None = None, *,
-             ranges: tuple[float, ...] | None = None) -> QuantizedPolicy:
+             ranges: tuple[float, ...] | None = None, calibration_params: np.ndarray | None = None) -> QuantizedPolicy:
     """Quantize a ReLU ``policy`` to ``precision`` (see the module docstring for the scheme).
 
     :param policy: an :class:`ampc.policy.Policy` with ReLU hidden layers.
@@ -338,20 +425,26 @@ def quantize(policy: Policy, precision: str, calibration: np.ndarray | None = No
     :param calibration: states ``(n, nx)`` to calibrate the activation ranges on; ``None``: the
         default uniform samples over 1.5x the training box.
     :param ranges: the activation ranges themselves (e.g. from a manifest), instead of calibrating.
+    :param calibration_params: a parametric policy's parameters ``(n, np)`` of the calibration
+        states, in the order of ``spec.parameter_names`` (needed with ``calibration``); ``None``
+        with the default states: uniform samples over 1.5x the parameter ranges.
     :raises AmpcError: on another precision or activation, or degenerate weights.
+    :raises DataError: on malformed calibration arrays.
     """
     if precision not in INTEGER_PRECISIONS:
         raise AmpcError(f"unknown integer precision {precision!r}: use one of {', '.join(INTEGER_PRECISIONS)}")
     spec = policy.spec
-    if getattr(spec, "np", 0):  # issue 11: the integer input stage quantizes the states only
-        raise AmpcError(f"the {precision} export does not take a policy with parameters "
-                        f"({', '.join(spec.parameter_names)}) yet: export it at float32")
     if spec.activation != "relu" and spec.hidden:
         raise AmpcError(f"the {precision} export needs ReLU hidden layers, this policy uses {spec.activation}: "
                         "export it at float32")
+    if calibration_params is not None and not spec.np:
+        raise DataError("calibration parameters given for a policy without parameters: drop them")
     if ranges is None:
         states, described = calibration_states(spec, calibration)
-        ranges = activation_ranges(policy, states)
+        params = None
+        if spec.np:
+            params, described = calibration_parameters(spec, states, calibration_params, described)
+        ranges = activation_ranges(policy, states, params)
     else:
         described = {"source": "given activation ranges"}
     float_layers = _float_layers(policy)
@@ -370,6 +463,12 @@ def quantize(policy: Policy, precision: str, calibration: np.ndarray | None = No
     state_half = ((box[:, 1] - box[:, 0]) / 2).astype(_F32)
     control_half = ((ubox[:, 1] - ubox[:, 0]) / 2).astype(_F32)
     first, last = final[0], final[-1]
+    parametric: dict[str, np.ndarray] = {}
+    if spec.np:
+        pbox = np.asarray(spec.parameter_ranges)
+        param_half = ((pbox[:, 1] - pbox[:, 0]) / 2).astype(_F32)
+        parametric = {"param_centre": pbox.mean(axis=1).astype(_F32),
+                      "param_gain": (1.0 / (param_half.astype(np.float64) * first.input_scale)).astype(_F32)}
     return QuantizedPolicy(
         spec=spec, precision=precision, layers=tuple(final),
         state_centre=box.mean(axis=1).astype(_F32),
@@ -377,7 +476,7 @@ def quantize(policy: Policy, precision: str, calibration: np.ndarray | None = No
         control_centre=ubox.mean(axis=1).astype(_F32),
         output_gain=(control_half.astype(np.float64) * last.input_scale * last.weight_scale).astype(_F32),
         control_low=ubox[:, 0].astype(_F32), control_high=ubox[:, 1].astype(_F32),
-        activation_ranges=tuple(float(r) for r in ranges), calibration=described)
+        activation_ranges=tuple(float(r) for r in ranges), calibration=described, **parametric)
 
 
 def from_manifest(policy: Policy, manifest: Mapping[str, Any]) -> QuantizedPolicy:
@@ -391,7 +490,7 @@ def from_manifest(policy: Policy, manifest: Mapping[str, Any]) -> QuantizedPolic
     precision = cast(str, manifest.get("precision"))  # quantize refuses anything but int8 / int16
     rebuilt = quantize(policy, precision, ranges=tuple(quant.get("activation_ranges", ())))
     mine = rebuilt.describe()
-    for key in ("input_gain", "output_gain", "layers"):
+    for key in ("input_gain", "output_gain", "layers", *(("param_gain",) if policy.spec.np else ())):
         if mine[key] != quant.get(key):
             raise DataError(f"the manifest's quantization {key} disagrees with this policy's: it was made from "
                             "another policy or by another ampc version")
@@ -399,5 +498,5 @@ def from_manifest(policy: Policy, manifest: Mapping[str, Any]) -> QuantizedPolic
 
 
 __all__ = ["DEFAULT_CALIBRATION", "INTEGER_PRECISIONS", "PRECISIONS", "QuantizedLayer", "QuantizedPolicy",
-           "accumulate", "activation_ranges", "calibration_states", "from_manifest", "quantize",
+           "accumulate", "activation_ranges", "calibration_parameters", "calibration_states", "from_manifest", "quantize",
            "quantize_multiplier", "requantize"]
