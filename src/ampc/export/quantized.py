@@ -313,7 +313,7 @@ def calibration_states(spec: PolicySpec, calibration: np.ndarray | None = None) 
 
 
 def calibration_parameters(spec: PolicySpec, states: np.ndarray, params: np.ndarray | None,
-                       described: Mapping[str, Any]) -> tuple[np.ndarray, dict[str, Any]]:
+                           described: Mapping[str, Any]) -> tuple[np.ndarray, dict[str, Any]]:
     """A parametric policy's calibration parameters ``(n, np)`` float64, one row per calibration
     state, and the manifest's description of the calibration (``described`` and the parameters').
 
