@@ -225,21 +225,53 @@ class TorchPlantStep:
     tensors: ``states`` ``(batch, nx)``, ``controls`` ``(batch, nu)``, any floating dtype, with
     gradients with respect to both.
 
+    With ``parameter_names`` (an OCP's parameters, issue 11) a call takes the parameters of each
+    row as well, ``step(states, controls, params)`` with ``params`` ``(batch, len(parameter_names))``:
+    the names that are plant parameters (keys of the plant's ``params``) advance each row with its
+    own value (:meth:`Plant.parametric_step`'s map, ``Plant.parametric_discrete``), the others (a
+    setpoint) are not the plant's and are ignored, as :meth:`ampc.ocp.OCP.step` and
+    :func:`ampc.sim.rollout` do.  Gradients then reach ``params`` too.
+
     :param plant: the plant whose ``discrete`` function is translated.
     :param function: another CasADi map ``(x, u) -> x_next`` to use instead (e.g. a mismatched
-        simulator's ``discrete``); it must take ``nx`` and ``nu`` elements and return ``nx``.
+        simulator's ``discrete``); it must take ``nx`` and ``nu`` elements and return ``nx``
+        (with plant parameters among ``parameter_names``: ``(x, u, p) -> x_next``, ``p`` the
+        values of :attr:`plant_parameter_names` in order).
+    :param parameter_names: the names of the columns of ``params`` (default none: a call of the
+        states and controls alone, as before parameters existed).
+    :ivar plant_parameter_names: those of ``parameter_names`` that are plant parameters.
     """
 
-    def __init__(self, plant: Plant, *, function: ca.Function | None = None) -> None:
+    def __init__(self, plant: Plant, *, function: ca.Function | None = None,
+                 parameter_names: Sequence[str] = ()) -> None:
         self.plant = plant
-        self.function = TorchFunction(function if function is not None else plant.discrete)
+        self.parameter_names = tuple(parameter_names)
+        self.plant_parameter_names = tuple(n for n in self.parameter_names if n in plant.params)
+        self._columns = [self.parameter_names.index(n) for n in self.plant_parameter_names]
+        nparam = len(self.plant_parameter_names)
+        if function is None:
+            function = plant.parametric_discrete(self.plant_parameter_names) if nparam else plant.discrete
+        self.function = TorchFunction(function)
         f = self.function
-        if f.n_in != 2 or f.in_sizes != (plant.nx, plant.nu) or f.out_sizes[:1] != (plant.nx,):
-            raise AmpcError(f"the step function of plant {plant.name!r} must map (x[{plant.nx}], u[{plant.nu}]) "
+        sizes = (plant.nx, plant.nu) + ((nparam,) if nparam else ())
+        if f.in_sizes != sizes or f.out_sizes[:1] != (plant.nx,):
+            wanted = f"(x[{plant.nx}], u[{plant.nu}]" + (f", p[{nparam}])" if nparam else ")")
+            raise AmpcError(f"the step function of plant {plant.name!r} must map {wanted} "
                             f"to x_next[{plant.nx}], got inputs {f.in_sizes} and outputs {f.out_sizes}")
 
-    def __call__(self, states: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
-        out = self.function(states, controls)
+    def __call__(self, states: torch.Tensor, controls: torch.Tensor,
+                 params: torch.Tensor | None = None) -> torch.Tensor:
+        if self._columns:
+            if params is None:
+                raise AmpcError(f"the step of plant {self.plant.name!r} takes the parameters "
+                                f"{list(self.parameter_names)} of each row: pass step(states, controls, params)")
+            p = torch.as_tensor(params)
+            if p.shape[-1:] != (len(self.parameter_names),):
+                raise AmpcError(f"the step of plant {self.plant.name!r} takes {len(self.parameter_names)} parameter "
+                                f"column(s) {list(self.parameter_names)}, got shape {tuple(p.shape)}")
+            out = self.function(states, controls, p[..., self._columns])
+        else:
+            out = self.function(states, controls)
         return out[0] if isinstance(out, tuple) else out
 
 
