@@ -28,13 +28,13 @@ STEPS = 60
 BICYCLE_PARAMETERS = (Parameter("v_r", 0.5, 1.5, "m/s"), Parameter("offset", -1.0, 1.0), Parameter("L", 0.8, 1.2, "m"))
 
 
-def gain_integrators() -> Plant:
+def gain_integrators(target_centre=None) -> Plant:
     """Two integrators x' = k u (a plant parameter k) in the box [-1, 1]^2, |u| <= 2."""
     return Plant(name="gain_integrators", state_names=("a", "b"), state_units=("m", "m"), control_names=("ua", "ub"),
                  control_units=("m/s", "m/s"), state_box=[[-1.0, 1.0], [-1.0, 1.0]],
                  control_bounds=[[-2.0, 2.0], [-2.0, 2.0]], dt=0.1, params={"k": 1.0},
                  dynamics=lambda x, u, p: ca.vertcat(p["k"] * u[0], p["k"] * u[1]), cost_q=(1.0, 1.0),
-                 cost_r=(0.1, 0.1))
+                 cost_r=(0.1, 0.1), target_centre=target_centre)
 
 
 #: The gain k (a plant parameter) and a setpoint r of the first state (the target moves to (r, 0)).
@@ -128,6 +128,18 @@ def test_failure_measure_is_judged_around_the_moved_target(setup):
     np.testing.assert_array_equal(measure > 0, ~ok)
     around_origin = failure_measure(plant, states).numpy() > 0
     assert np.any(around_origin != ~ok)  # the centre matters: the origin's verdict differs
+
+
+def test_failure_measure_defaults_to_the_plants_target_centre(setup):
+    _, _, policy = setup
+    plant = gain_integrators(target_centre=(0.3, 0.0))
+    rng = np.random.default_rng(2)
+    x0 = sample_initial_states(plant, 200, "inside", rng)
+    p = np.tile([1.0, 0.3], (200, 1))  # the policy tracks (0.3, 0), the plant's target centre
+    states = _exact(policy, plant, x0, p)
+    ok = episode_success(plant, states)
+    assert 0.2 < ok.mean() < 0.95
+    np.testing.assert_array_equal(failure_measure(plant, states).numpy() > 0, ~ok)
 
 
 def _near_miss(plant, ocp, policy):
