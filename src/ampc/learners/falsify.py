@@ -344,9 +344,10 @@ def falsify(
        ``ascend_parameters``, moves it as well).
     3. Confirmation: each moved state is simulated exactly and judged as in 1.
 
-    :param policy: a ``torch.nn.Module`` mapping ``(n, nx)`` tensors to ``(n, nu)`` controls (a
-        :class:`~ampc.policy.Policy`; its ``act`` is what the exact simulation runs), or any batch
-        controller ``states -> controls`` of :mod:`ampc.sim` (e.g. ``MPCTeacher.label``).
+    :param policy: a ``torch.nn.Module`` mapping ``(n, nx)`` tensors to ``(n, nu)`` controls (with
+        ``parameters``: ``forward(x, p)``, as a parametric :class:`~ampc.policy.Policy`; its ``act``
+        is what the exact simulation runs), or any batch controller ``states -> controls`` of
+        :mod:`ampc.sim` (e.g. ``MPCTeacher.label``).
     :param plant: the plant (the exact simulation and, translated, the PyTorch one).
     :param region: ``inside`` (the box B) or ``outside`` (``outer_scale`` x B minus B).
     :param budget: closed-loop rollouts to spend (see above).
