@@ -445,7 +445,8 @@ class MPCTeacher(SharedTeacher):
 
         if self._sensitivity is None:
             prob = self.problem
-            self._sensitivity = KKTSensitivity(prob.full, prob.nx, prob.n_params, prob.u_index[0])
+            self._sensitivity = KKTSensitivity(prob.full, prob.nx, prob.n_params, prob.u_index[0],
+                                               jit=self.config.jit, name=self.plant.name)
         x0 = np.asarray(x0, dtype=float).reshape(self.plant.nx)
         par = self._params(params, 1)[0]
         return self._sensitivity(self._full_vector(solution.states, solution.controls, par), x0, par)

@@ -19,17 +19,43 @@ solver)::
 of the wrong sign, linearly dependent
 active constraints, a singular KKT matrix, or a point that is not a KKT point within the
 tolerances) is flagged and gets ``nan``: there the label map has a kink and no derivative.
+
+How it is computed (the numbers of the systems above, to rounding, in a tenth of the time or
+less):
+
+* An active bound of a variable fixes it, so its column and its identity row leave both systems:
+  its ``dw/dp`` is zero and its bound's multiplier follows from its stationarity row afterwards
+  (``lam_x = -(grad f + J_g' lam_g)`` there; the least-squares ``lam_g`` are those of the free
+  variables' rows).  Both systems are singular exactly where the full ones are.
+* What remains, the free variables and the active rows of ``g``, is banded: the rows and columns
+  of ``[H J_g'; J_g 0]`` are ordered once by reverse Cuthill-McKee, and every subset of them keeps
+  the order (bandwidth 11-15 for the bicycle at N = 20), so LAPACK's banded LU (``gbsv``, partial
+  pivoting) solves the least-squares system (``I`` in place of ``H``) and the KKT system.
+* Where those subsets come from an active set met before (consecutive states of a closed loop, or
+  the states without an active inequality), their positions in the band are reused (the last
+  :data:`CACHED_ACTIVE_SETS` active sets).
+* The CasADi functions are compiled to C and cached like the solver's (:mod:`ampc.teacher.jit`;
+  CasADi's virtual machine without a compiler, the same numbers) and evaluated into preallocated
+  arrays of their nonzeros.
 """
 
 from __future__ import annotations
 
+import warnings
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 import scipy.sparse as sparse
+from scipy.linalg import blas, lapack
+from scipy.sparse.csgraph import reverse_cuthill_mckee
 
+from ampc.teacher import jit as _jit
 from ampc.teacher.problem import NLP
+
+#: How many active sets' positions in the banded systems a :class:`KKTSensitivity` keeps.
+CACHED_ACTIVE_SETS = 256
 
 
 @dataclass(frozen=True)
@@ -81,93 +107,243 @@ class KKTSensitivity:
     :param n_params: size of ``p``.
     :param u_index: positions of the first control in the decision vector.
     :param config: tolerances.
+    :param jit: compile the derivative functions to C, cached on disk (as ``MPCConfig.jit``:
+        ``None`` when a C compiler is found, ``True`` always, with a warning if it fails,
+        ``False`` never; the numbers are the same).
+    :param name: a readable prefix of the compiled library's file name (e.g. the plant's name).
     """
 
     def __init__(self, nlp: NLP, nx: int, n_params: int, u_index: np.ndarray,
-                 config: SensitivityConfig | None = None) -> None:
-        self.config = config or SensitivityConfig()
+                 config: SensitivityConfig | None = None, *, jit: bool | None = None, name: str = "nlp") -> None:
+        from ampc.teacher.mpc import _Buffered  # here: mpc imports this module
+
+        self.config = cfg = config or SensitivityConfig()
         self.nx, self.n_params, self.u_index = nx, n_params, np.asarray(u_index)
         w, p, f, g = nlp.nlp["x"], nlp.nlp["p"], nlp.nlp["f"], nlp.nlp["g"]
         lam = ca.SX.sym("lam_g", g.numel())
         q = p[: nx + n_params]  # the differentiated parameters (not sigma)
         grad_l = ca.gradient(f + ca.dot(lam, g), w)
-        self._first = ca.Function("sens_first", [w, p], [g, ca.jacobian(g, w), ca.gradient(f, w), ca.jacobian(g, q)])
-        self._second = ca.Function("sens_second", [w, p, lam], [ca.jacobian(grad_l, w), ca.jacobian(grad_l, q)])
+        first = ca.Function("sens_first", [w, p], [g, ca.jacobian(g, w), ca.gradient(f, w), ca.jacobian(g, q)])
+        second = ca.Function("sens_second", [w, p, lam], [ca.jacobian(grad_l, w), ca.jacobian(grad_l, q)])
+        self.compiled = False
+        if jit is not False and (_jit.find_compiler() is not None or jit):
+            first, second = self._compile(first, second, name, warn=bool(jit))
+        self._first, self._second = first, second
+        self._fbuf, self._sbuf = _Buffered(first), _Buffered(second)
         lower = np.concatenate([nlp.lbg.full().ravel(), nlp.lbx.full().ravel()])
         upper = np.concatenate([nlp.ubg.full().ravel(), nlp.ubx.full().ravel()])
         self.lower, self.upper = lower, upper
         self.equality = np.isfinite(lower) & (lower == upper)
-        self.ng, self.nw = g.numel(), w.numel()
+        self.ng, self.nw = ng, nw = g.numel(), w.numel()
+        # the thresholds of the active and nearly active rows, as SensitivityConfig defines them
+        # (-inf where there is no bound: no gap is at most -inf)
+        finite_low, finite_high = np.isfinite(lower), np.isfinite(upper)
+        self._active_low = np.where(finite_low, cfg.active_tol * np.maximum(1, np.abs(lower)), -np.inf)
+        self._active_high = np.where(finite_high, cfg.active_tol * np.maximum(1, np.abs(upper)), -np.inf)
+        self._near_low = np.where(finite_low, cfg.near_tol * np.maximum(1, np.abs(lower)), -np.inf)
+        self._near_high = np.where(finite_high, cfg.near_tol * np.maximum(1, np.abs(upper)), -np.inf)
+        self._inequality = ~self.equality
+        # the nonzeros of the outputs: (row, column) of each, in CasADi's order
+        self._jg = _pattern(first.sparsity_out(1))
+        self._jgq = _pattern(first.sparsity_out(3))
+        self._h = _pattern(second.sparsity_out(0))
+        self._hq = _pattern(second.sparsity_out(1))
+        jr, jc = self._jg
+        hr, hc = self._h
+        # the entries of both systems in the rows and columns of the KKT matrix, numbered as the rows
+        # of (g(w), w): the rows of g, then the variables; first those of H, then J_g, J_g' and I
+        # (the least-squares system has I where the KKT matrix has H)
+        self._rows = np.concatenate([ng + hr, jr, ng + jc, ng + np.arange(nw)])
+        self._cols = np.concatenate([ng + hc, ng + jc, jr, ng + np.arange(nw)])
+        self._values = np.ones(len(self._rows))  # H, J_g and J_g' filled in at each call
+        self._is_variable = np.arange(ng + nw) >= ng
+        # one order of those rows and columns that is banded for every subset of them (the rows
+        # and columns an active set keeps)
+        pattern = sparse.csr_matrix((np.ones(len(self._rows)), (self._rows, self._cols)), shape=(nw + ng, nw + ng))
+        self._order = reverse_cuthill_mckee(pattern + sparse.identity(nw + ng, format="csr"),
+                                            symmetric_mode=True).astype(np.intp)
+        self._sets: OrderedDict[bytes, _ActiveSet] = OrderedDict()
+
+    def _compile(self, first: ca.Function, second: ca.Function, name: str, warn: bool) -> tuple[ca.Function, ca.Function]:
+        """``first`` and ``second`` from a cached shared library (themselves if that fails)."""
+        library = _jit.compile_cached(f"{name}_sensitivity", ["sensitivity", first.serialize(), second.serialize()],
+                                      lambda: [_jit.function_source([first, second], "sensitivity")])
+        if library is not None:
+            try:
+                loaded = ca.external(first.name(), str(library)), ca.external(second.name(), str(library))
+            except RuntimeError as exc:  # e.g. a library from an incompatible machine in a shared cache
+                warnings.warn(f"ampc: cannot load the compiled sensitivity functions ({exc}); using CasADi's "
+                              "virtual machine instead.", stacklevel=4)
+            else:
+                self.compiled = True
+                return loaded
+        if warn:
+            warnings.warn("ampc: jit=True but the sensitivity functions could not be compiled", stacklevel=4)
+        return first, second
+
+    def _active_set(self, at_low: np.ndarray, at_high: np.ndarray) -> _ActiveSet:
+        """The active set of the rows ``at_low`` and ``at_high`` of their bounds (cached)."""
+        key = np.packbits(np.concatenate([at_low, at_high])).tobytes()
+        found = self._sets.get(key)
+        if found is not None:
+            self._sets.move_to_end(key)
+            return found
+        found = _ActiveSet(self, at_low, at_high)
+        self._sets[key] = found
+        if len(self._sets) > CACHED_ACTIVE_SETS:
+            self._sets.popitem(last=False)
+        return found
 
     def __call__(self, w: np.ndarray, x0: np.ndarray, params: np.ndarray) -> Sensitivity:
         """The sensitivity at the point ``w`` of the NLP with ``x0`` and ``params``."""
-        cfg, nu, nq = self.config, len(self.u_index), self.nx + self.n_params
-        nan = Sensitivity(np.full((nu, self.nx), np.nan), np.full((nu, self.n_params), np.nan), True)
+        cfg, nw = self.config, self.nw
         p = np.concatenate([x0, params, [1.0]])
-        g, jg, grad_f, jgp = self._first(w, p)
-        c = np.concatenate([g.full().ravel(), w])
-        grad_f = grad_f.full().ravel()
-        jc = sparse.vstack([_csc(jg), sparse.identity(self.nw, format="csc")], format="csr")
-        jcp = sparse.vstack([_csc(jgp), sparse.csc_matrix((self.nw, nq))], format="csr")
+        first = self._fbuf
+        first.args[0][:], first.args[1][:] = w, p
+        g, jg, grad_f, jgq = first()
+        c = np.concatenate([g, w])
         with np.errstate(invalid="ignore"):
-            at_low = c - self.lower <= cfg.active_tol * np.maximum(1, np.abs(self.lower))
-            at_high = self.upper - c <= cfg.active_tol * np.maximum(1, np.abs(self.upper))
-        at_low &= np.isfinite(self.lower)
-        at_high &= np.isfinite(self.upper)
-        with np.errstate(invalid="ignore"):
-            near = (((c - self.lower <= cfg.near_tol * np.maximum(1, np.abs(self.lower))) & ~at_low
-                     & np.isfinite(self.lower))
-                    | ((self.upper - c <= cfg.near_tol * np.maximum(1, np.abs(self.upper))) & ~at_high
-                       & np.isfinite(self.upper)))
-        rows = np.flatnonzero(self.equality | at_low | at_high)
-        m = len(rows)
-        active = tuple(int(i) if not at_low[i] or self.equality[i] else -1 - int(i) for i in rows)
-        nan = Sensitivity(nan.jacobian_state, nan.jacobian_param, True, active_set=active)
-        if near[~self.equality].any():
-            return _with(nan, f"{int(near[~self.equality].sum())} constraints near their bounds, not active")
-        if m > self.nw:
-            return _with(nan, "more active constraints than variables")
-        ja = jc[rows].tocsc()
+            gap_low, gap_high = c - self.lower, self.upper - c
+            at_low, at_high = gap_low <= self._active_low, gap_high <= self._active_high
+            near = ((gap_low <= self._near_low) & ~at_low) | ((gap_high <= self._near_high) & ~at_high)
+        a = self._active_set(at_low, at_high)
+        near_inequalities = np.count_nonzero(near & self._inequality)
+        if near_inequalities:
+            return self._degenerate(a.active, f"{near_inequalities} constraints near their bounds, not active")
+        if a.m > nw:
+            return self._degenerate(a.active, "more active constraints than variables")
         # least-squares multipliers of J_A' lam = -grad f by the augmented system [I J_A'; J_A 0]
-        # (singular exactly where the active gradients are dependent: LICQ fails)
-        zero = sparse.csc_matrix((m, m))
-        try:
-            aug = sparse.linalg.splu(sparse.bmat([[sparse.identity(self.nw), ja.T], [ja, zero]], format="csc"))
-            lam = aug.solve(np.concatenate([-grad_f, np.zeros(m)]))[self.nw:]
-        except RuntimeError:
-            return _with(nan, "linearly dependent active constraints")
-        residual = np.abs(grad_f + ja.T @ lam).max()
-        if not np.isfinite(residual) or residual > cfg.stationarity_tol * max(1.0, np.abs(grad_f).max()):
-            return _with(nan, f"not a KKT point of its active set (residual {residual:.2g})")
-        # signs: L = f + lam' c; an upper bound's multiplier >= 0, a lower bound's <= 0
-        ineq = ~self.equality[rows]
-        signed = np.where(at_high[rows], lam, -lam)
-        floor = cfg.multiplier_tol * max(1.0, np.abs(lam).max() if m else 1.0)
-        weak = ineq & (signed <= floor)
-        if weak.any():
-            return _with(nan, f"{int(weak.sum())} active inequalities with a zero or wrong-signed multiplier")
+        # (singular exactly where the active gradients are dependent: LICQ fails), over the free
+        # variables and the active rows of g
+        values, nnz_h, nnz_j = self._values, len(self._h[0]), len(jg)
+        values[nnz_h: nnz_h + nnz_j] = jg
+        values[nnz_h + nnz_j: nnz_h + 2 * nnz_j] = jg
+        ls_rhs = np.zeros(a.n)
+        ls_rhs[a.free_position] = -grad_f[a.free_vars]
+        solution, singular = _solve_banded(a.band, _band_matrix(a.band, a.n, a.flat_ls, values[a.entries_ls]), ls_rhs)
+        if singular:
+            return self._degenerate(a.active, "linearly dependent active constraints")
         lam_g = np.zeros(self.ng)
-        in_g = rows < self.ng
-        lam_g[rows[in_g]] = lam[in_g]
-        h, hp = self._second(w, p, lam_g)
-        kkt = sparse.bmat([[_csc(h), ja.T], [ja, zero]], format="csc")
-        rhs = -np.vstack([_csc(hp).toarray(), jcp[rows].toarray()])
-        try:
-            sol = sparse.linalg.splu(kkt).solve(rhs)
-        except RuntimeError:
-            return _with(nan, "singular KKT matrix")
-        if not np.all(np.isfinite(sol)) or np.abs(kkt @ sol - rhs).max() > cfg.stationarity_tol * max(1.0, np.abs(rhs).max()):
-            return _with(nan, "singular KKT matrix")
-        du = sol[self.u_index]
-        return Sensitivity(du[:, : self.nx], du[:, self.nx:], False, active_set=active)
+        lam_g[a.rows_g] = solution[a.position_g]
+        # grad f + J_g' lam_g: zero in the free variables at a KKT point; in a fixed one, minus its
+        # bound's multiplier
+        jr, jc = self._jg
+        stationarity = grad_f + np.bincount(jc, weights=jg * lam_g[jr], minlength=nw)
+        lam = np.concatenate([lam_g[a.rows_g], -stationarity[a.fixed_vars]])
+        residual = np.abs(stationarity[a.free_vars]).max(initial=0.0)
+        if not np.isfinite(residual) or residual > cfg.stationarity_tol * max(1.0, np.abs(grad_f).max()):
+            return self._degenerate(a.active, f"not a KKT point of its active set (residual {residual:.2g})")
+        # signs: L = f + lam' c; an upper bound's multiplier >= 0, a lower bound's <= 0
+        signed = np.where(a.at_high, lam, -lam)
+        floor = cfg.multiplier_tol * max(1.0, np.abs(lam).max() if a.m else 1.0)
+        weak = np.count_nonzero(a.inequality & (signed <= floor))
+        if weak:
+            return self._degenerate(a.active, f"{weak} active inequalities with a zero or wrong-signed multiplier")
+        second = self._sbuf
+        second.args[0][:], second.args[1][:], second.args[2][:] = w, p, lam_g
+        h, hq = second()
+        # [H J_A'; J_A 0] [dw; dlam] = -[H_wq; J_Aq] over the same rows and columns (a fixed
+        # variable's dw is 0)
+        nq = self.nx + self.n_params
+        rhs = np.zeros((a.n, nq))
+        rhs[a.hq_row, a.hq_col] = -hq[a.hq_entries]
+        rhs[a.jgq_row, a.jgq_col] = -jgq[a.jgq_entries]
+        # the scale of the full system's right-hand side (with the rows of the fixed variables)
+        scale = max(1.0, np.abs(hq).max(initial=0.0), np.abs(jgq[a.jgq_entries]).max(initial=0.0))
+        values[:nnz_h] = h
+        kkt = _band_matrix(a.band, a.n, a.flat_kkt, values[a.entries_kkt])
+        solution, singular = _solve_banded(a.band, kkt.copy(order="F"), rhs.copy())
+        if singular:
+            return self._degenerate(a.active, "singular KKT matrix")
+        if not np.all(np.isfinite(solution)) or \
+                not np.abs(_band_product(a.band, kkt, solution) - rhs).max(initial=0.0) <= cfg.stationarity_tol * scale:
+            return self._degenerate(a.active, "singular KKT matrix")
+        du = np.zeros((len(self.u_index), nq))
+        du[a.u_free] = solution[a.u_position]
+        return Sensitivity(du[:, : self.nx], du[:, self.nx:], False, active_set=a.active)
+
+    def _degenerate(self, active: tuple[int, ...], reason: str) -> Sensitivity:
+        """The flagged sensitivity of a degenerate active set (``nan`` derivatives)."""
+        nu = len(self.u_index)
+        return Sensitivity(np.full((nu, self.nx), np.nan), np.full((nu, self.n_params), np.nan), True, reason,
+                           active)
 
 
-def _csc(m: ca.DM) -> sparse.csc_matrix:
-    """A CasADi sparse matrix as a SciPy one."""
-    sp = m.sparsity()
-    indptr, indices = sp.colind(), sp.row()
-    return sparse.csc_matrix((np.array(m.nonzeros()), indices, indptr), shape=(m.size1(), m.size2()))
+class _ActiveSet:
+    """One active set of a :class:`KKTSensitivity`'s NLP and where its systems' entries go.
+
+    Both systems have the free variables and the active rows of ``g`` as rows and columns, in the
+    banded order; ``entries_*`` index the entries of ``KKTSensitivity._rows`` that they keep,
+    ``flat_*`` are those entries' places in gbsv's band storage (:func:`_band_matrix`)."""
+
+    def __init__(self, s: KKTSensitivity, at_low: np.ndarray, at_high: np.ndarray) -> None:
+        ng = s.ng
+        is_active = s.equality | at_low | at_high
+        rows = np.flatnonzero(is_active)
+        self.m = len(rows)
+        #: the rows as :attr:`Sensitivity.active_set` lists them
+        self.active = tuple(np.where(at_low[rows] & s._inequality[rows], -1 - rows, rows).tolist())
+        self.at_high, self.inequality = at_high[rows], s._inequality[rows]
+        free = ~is_active[ng:]
+        self.free_vars = np.flatnonzero(free)
+        n_g = self.m - (s.nw - len(self.free_vars))  # the rows of g come first
+        self.rows_g, self.fixed_vars = rows[:n_g], rows[n_g:] - ng
+        # the banded order of the kept rows and columns, and the position of each in it
+        keep = is_active ^ s._is_variable
+        kept = s._order[keep[s._order]]
+        self.n = n = len(kept)
+        position = np.zeros(len(keep), dtype=np.intp)
+        position[kept] = np.arange(n)
+        entries = np.flatnonzero(keep[s._rows] & keep[s._cols])
+        row, col = position[s._rows[entries]], position[s._cols[entries]]
+        offset = row - col
+        self.band = band = int(np.abs(offset).max(initial=0))
+        flat = (2 * band + offset) + (3 * band + 1) * col
+        first_j = int(np.searchsorted(entries, len(s._h[0])))  # H's entries first, I's last
+        last_j = len(entries) - len(self.free_vars)
+        self.entries_ls, self.flat_ls = entries[first_j:], flat[first_j:]
+        self.entries_kkt, self.flat_kkt = entries[:last_j], flat[:last_j]
+        self.free_position, self.position_g = position[ng + self.free_vars], position[self.rows_g]
+        qr, qc = s._hq
+        self.hq_entries = np.flatnonzero(free[qr])
+        self.hq_row, self.hq_col = position[ng + qr[self.hq_entries]], qc[self.hq_entries]
+        gr, gc = s._jgq
+        self.jgq_entries = np.flatnonzero(is_active[gr])
+        self.jgq_row, self.jgq_col = position[gr[self.jgq_entries]], gc[self.jgq_entries]
+        self.u_free = free[s.u_index]
+        self.u_position = position[ng + s.u_index[self.u_free]]
 
 
-def _with(s: Sensitivity, reason: str) -> Sensitivity:
-    return Sensitivity(s.jacobian_state, s.jacobian_param, True, reason, s.active_set)
+def _pattern(sp: ca.Sparsity) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column of each nonzero of ``sp``, in CasADi's (column-major) order."""
+    return (np.asarray(sp.row(), dtype=np.intp),
+            np.repeat(np.arange(sp.size2(), dtype=np.intp), np.diff(np.asarray(sp.colind()))))
+
+
+def _band_matrix(band: int, n: int, flat: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """The ``n x n`` matrix with ``band`` sub- and super-diagonals whose entries ``values`` sit at
+    ``flat`` in LAPACK's band storage for ``gbsv``: column-major, ``3 band + 1`` rows (the top
+    ``band`` ones zero, room for the LU's fill), entry ``(i, j)`` in row ``2 band + i - j``."""
+    ab = np.zeros((3 * band + 1) * n)
+    ab[flat] = values
+    return ab.reshape(n, 3 * band + 1).T
+
+
+def _solve_banded(band: int, ab: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, bool]:
+    """The solution of the system of the band matrix ``ab`` (:func:`_band_matrix`, overwritten
+    by its LU) and ``rhs``, and whether the LU met an exactly zero pivot."""
+    if ab.shape[1] == 0:
+        return rhs, False
+    _, _, solution, info = lapack.dgbsv(band, band, ab, rhs, overwrite_ab=True, overwrite_b=True)
+    if info < 0:  # pragma: no cover - a wrong argument: a bug here, not a property of the point
+        raise ValueError(f"dgbsv: illegal argument {-info}")
+    return solution, info > 0
+
+
+def _band_product(band: int, ab: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """The band matrix ``ab`` (:func:`_band_matrix`) times the columns of ``x``."""
+    n = ab.shape[1]
+    if n == 0:
+        return x
+    # the storage's top rows are zero: as a matrix with 2 band super-diagonals
+    return np.stack([blas.dgbmv(n, n, band, 2 * band, 1.0, ab, x[:, j]) for j in range(x.shape[1])], axis=1)
