@@ -48,7 +48,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 import scipy.sparse as sparse
-from scipy.linalg import blas, lapack
+from scipy.linalg import lapack
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from ampc.teacher import jit as _jit
@@ -130,6 +130,8 @@ class KKTSensitivity:
             first, second = self._compile(first, second, name, warn=bool(jit))
         self._first, self._second = first, second
         self._fbuf, self._sbuf = _Buffered(first), _Buffered(second)
+        self._p = self._fbuf.args[1]  # (x0, p, sigma = 1), filled in at each call
+        self._p[nx + n_params:] = 1.0
         lower = np.concatenate([nlp.lbg.full().ravel(), nlp.lbx.full().ravel()])
         upper = np.concatenate([nlp.ubg.full().ravel(), nlp.ubx.full().ravel()])
         self.lower, self.upper = lower, upper
@@ -197,9 +199,10 @@ class KKTSensitivity:
     def __call__(self, w: np.ndarray, x0: np.ndarray, params: np.ndarray) -> Sensitivity:
         """The sensitivity at the point ``w`` of the NLP with ``x0`` and ``params``."""
         cfg, nw = self.config, self.nw
-        p = np.concatenate([x0, params, [1.0]])
+        p = self._p
+        p[: self.nx], p[self.nx: self.nx + self.n_params] = x0, params
         first = self._fbuf
-        first.args[0][:], first.args[1][:] = w, p
+        first.args[0][:] = w
         g, jg, grad_f, jgq = first()
         c = np.concatenate([g, w])
         with np.errstate(invalid="ignore"):
@@ -234,9 +237,8 @@ class KKTSensitivity:
         if not np.isfinite(residual) or residual > cfg.stationarity_tol * max(1.0, np.abs(grad_f).max()):
             return self._degenerate(a.active, f"not a KKT point of its active set (residual {residual:.2g})")
         # signs: L = f + lam' c; an upper bound's multiplier >= 0, a lower bound's <= 0
-        signed = np.where(a.at_high, lam, -lam)
         floor = cfg.multiplier_tol * max(1.0, np.abs(lam).max() if a.m else 1.0)
-        weak = np.count_nonzero(a.inequality & (signed <= floor))
+        weak = np.count_nonzero(lam[a.inequalities] * a.inequality_sign <= floor)
         if weak:
             return self._degenerate(a.active, f"{weak} active inequalities with a zero or wrong-signed multiplier")
         second = self._sbuf
@@ -252,11 +254,13 @@ class KKTSensitivity:
         scale = max(1.0, np.abs(hq).max(initial=0.0), np.abs(jgq[a.jgq_entries]).max(initial=0.0))
         values[:nnz_h] = h
         kkt = _band_matrix(a.band, a.n, a.flat_kkt, values[a.entries_kkt])
-        solution, singular = _solve_banded(a.band, kkt.copy(order="F"), rhs.copy())
+        solution, singular = _solve_banded(a.band, kkt, rhs.copy())
         if singular:
             return self._degenerate(a.active, "singular KKT matrix")
-        if not np.all(np.isfinite(solution)) or \
-                not np.abs(_band_product(a.band, kkt, solution) - rhs).max(initial=0.0) <= cfg.stationarity_tol * scale:
+        product = a.kkt
+        product.data[:] = values[a.entries_csr]
+        if not np.all(np.isfinite(solution)) or not np.abs(product @ solution - rhs).max(initial=0.0) <= \
+                cfg.stationarity_tol * scale:
             return self._degenerate(a.active, "singular KKT matrix")
         du = np.zeros((len(self.u_index), nq))
         du[a.u_free] = solution[a.u_position]
@@ -283,7 +287,9 @@ class _ActiveSet:
         self.m = len(rows)
         #: the rows as :attr:`Sensitivity.active_set` lists them
         self.active = tuple(np.where(at_low[rows] & s._inequality[rows], -1 - rows, rows).tolist())
-        self.at_high, self.inequality = at_high[rows], s._inequality[rows]
+        #: the active inequalities among the rows, and +1 at an upper bound, -1 at a lower one
+        self.inequalities = np.flatnonzero(s._inequality[rows])
+        self.inequality_sign = np.where(at_high[rows[self.inequalities]], 1.0, -1.0)
         free = ~is_active[ng:]
         self.free_vars = np.flatnonzero(free)
         n_g = self.m - (s.nw - len(self.free_vars))  # the rows of g come first
@@ -303,6 +309,11 @@ class _ActiveSet:
         last_j = len(entries) - len(self.free_vars)
         self.entries_ls, self.flat_ls = entries[first_j:], flat[first_j:]
         self.entries_kkt, self.flat_kkt = entries[:last_j], flat[:last_j]
+        # the KKT matrix as CSR for the residual of its solution: entries_csr in CSR's order
+        by_row = np.lexsort((col[:last_j], row[:last_j]))
+        self.entries_csr = self.entries_kkt[by_row]
+        indptr = np.concatenate([[0], np.cumsum(np.bincount(row[:last_j], minlength=n))])
+        self.kkt = sparse.csr_matrix((np.zeros(last_j), col[:last_j][by_row], indptr), shape=(n, n))
         self.free_position, self.position_g = position[ng + self.free_vars], position[self.rows_g]
         qr, qc = s._hq
         self.hq_entries = np.flatnonzero(free[qr])
@@ -338,12 +349,3 @@ def _solve_banded(band: int, ab: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarra
     if info < 0:  # pragma: no cover - a wrong argument: a bug here, not a property of the point
         raise ValueError(f"dgbsv: illegal argument {-info}")
     return solution, info > 0
-
-
-def _band_product(band: int, ab: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """The band matrix ``ab`` (:func:`_band_matrix`) times the columns of ``x``."""
-    n = ab.shape[1]
-    if n == 0:
-        return x
-    # the storage's top rows are zero: as a matrix with 2 band super-diagonals
-    return np.stack([blas.dgbmv(n, n, band, 2 * band, 1.0, ab, x[:, j]) for j in range(x.shape[1])], axis=1)
