@@ -14,14 +14,17 @@ MPCConfig())`` (fatrop with its presolve and refine steps, N = 20).  The states:
   (``sample_initial_states(plant, n, region, default_rng(seed + 1 / + 2))``).
 
 Each state is solved once (``teacher.solve(x)``, timed: the solve alone), and at its solution
-each of these computes the sensitivity (the same point ``w``, ``x0``, parameters), in an order
-rotated state by state, so that other load on the machine affects them alike:
+each of these computes the sensitivity, as a label pays for it (from the solution: the full
+NLP's point, then the systems), in an order rotated state by state, so that other load on the
+machine affects them alike:
 
-* ``old``  -- the implementation before this benchmark existed (commit 9ce1bed), kept as the
-  test reference in ``tests/teacher/sensitivity_reference.py``: the full KKT system with identity
-  rows for the active bounds, ``scipy.sparse`` assembly, SuperLU, CasADi's virtual machine;
-* ``new``  -- :class:`ampc.teacher.sensitivity.KKTSensitivity` as the teacher uses it: one
-  instance for all states, so an active set met before reuses its positions in the band;
+* ``old``  -- ``MPCTeacher.sensitivity`` before this benchmark existed (commit 9ce1bed):
+  ``teacher._full_vector`` (a CasADi call with DMs) and the previous ``KKTSensitivity``, kept as
+  the test reference in ``tests/teacher/sensitivity_reference.py`` (the full KKT system with
+  identity rows for the active bounds, ``scipy.sparse`` assembly, SuperLU, CasADi's virtual
+  machine);
+* ``new``  -- ``MPCTeacher.sensitivity`` now (:class:`ampc.teacher.sensitivity.KKTSensitivity`):
+  one instance for all states, so an active set met before reuses its positions in the band;
 * ``new, uncached`` -- the same with that cache emptied before each call (every active set new:
   the cost on states whose active sets never repeat).
 
@@ -69,21 +72,21 @@ def _timed(f: Callable[[], Sensitivity]) -> tuple[Sensitivity, float]:
     return out, time.perf_counter() - t0
 
 
-def measure(teacher: MPCTeacher, states: np.ndarray, old: Any, new: KKTSensitivity) -> dict[str, Any]:
+def measure(teacher: MPCTeacher, states: np.ndarray, old: Any) -> dict[str, Any]:
     """Times of the solve and of each method on ``states``, and the agreement of new and old."""
     par = np.zeros(0)
+    new = _kkt(teacher)
     times: dict[str, list[float]] = {m: [] for m in ("solve", *METHODS)}
     hits = differing = degenerate = 0
     worst = 0.0
-    for i, x in enumerate(states):
+    for i, x in enumerate(states.tolist()):
         t0 = time.perf_counter()
         sol = teacher.solve(x)
         solve = time.perf_counter() - t0
         if not sol.success:
             continue
-        w = teacher._full_vector(sol.states, sol.controls, par)
-        calls = {"old": lambda: old(w, x, par), "new": lambda: new(w, x, par),
-                 "new, uncached": lambda: (new._sets.clear(), new(w, x, par))[1]}
+        calls = {"old": lambda: old(teacher._full_vector(sol.states, sol.controls, par), x, par),
+                 "new": lambda: teacher.sensitivity(x, sol), "new, uncached": lambda: _uncached(teacher, x, sol)}
         out: dict[str, Sensitivity] = {}
         for k in range(len(METHODS)):
             method = METHODS[(i + k) % len(METHODS)]
@@ -116,6 +119,19 @@ def measure(teacher: MPCTeacher, states: np.ndarray, old: Any, new: KKTSensitivi
             "differing_flags_or_active_sets": int(differing), "max_relative_jacobian_difference": worst}
 
 
+def _kkt(teacher: MPCTeacher) -> KKTSensitivity:
+    """The teacher's :class:`KKTSensitivity` (built by its first ``sensitivity`` call)."""
+    kkt = teacher._sensitivity
+    assert isinstance(kkt, KKTSensitivity)
+    return kkt
+
+
+def _uncached(teacher: MPCTeacher, x: list[float], sol: Any) -> Sensitivity:
+    _kkt(teacher)._sets.clear()
+    out: Sensitivity = teacher.sensitivity(x, sol)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = parser(__doc__, "40 closed-loop (4 x 10), 40 inside and 40 outside states")
     p.add_argument("--episodes", type=int, default=10, help="closed-loop episodes (default 10)")
@@ -130,15 +146,16 @@ def main(argv: list[str] | None = None) -> int:
 
     teacher = MPCTeacher(make_bicycle(), MPCConfig())
     prob = teacher.problem
+    x = [0.0] * prob.nx
     t0 = time.perf_counter()
-    new = KKTSensitivity(prob.full, prob.nx, prob.n_params, prob.u_index[0], name=teacher.plant.name)
+    teacher.sensitivity(x, teacher.solve(x))  # builds the teacher's KKTSensitivity
     build_new = time.perf_counter() - t0
     t0 = time.perf_counter()
     old = ReferenceSensitivity(prob.full, prob.nx, prob.n_params, prob.u_index[0])
     build_old = time.perf_counter() - t0
-    sets = {name: measure(teacher, states, old, new) for name, states in _states(teacher, args).items()}
+    sets = {name: measure(teacher, states, old) for name, states in _states(teacher, args).items()}
     results = {"teacher": "MPCTeacher(make_bicycle(), MPCConfig())", "horizon": teacher.config.horizon,
-               "new_compiled": new.compiled, "build_s": {"old": build_old, "new": build_new},
+               "new_compiled": _kkt(teacher).compiled, "build_s": {"old": build_old, "new": build_new},
                "sets": sets, "load_average_at_end": load_average()}
     run.finish(results, show=_show)
     return 0
@@ -148,18 +165,18 @@ def _show(results: dict[str, Any]) -> None:
     rows = []
     for name, s in results["sets"].items():
         t = s["ms"]
-        rows.append([name, s["labels"], f"{t['solve']['median']:.2f}", f"{t['solve']['p95']:.2f}",
-                     f"{t['old']['median']:.2f}", f"{t['old']['p95']:.2f}",
-                     f"{t['new']['median']:.3f}", f"{t['new']['p95']:.3f}",
-                     f"{t['new, uncached']['median']:.3f}", f"{t['new, uncached']['p95']:.3f}",
+        rows.append([name, s["labels"], f"{t['solve']['median']:.2f} / {t['solve']['p95']:.2f}",
+                     f"{t['old']['median']:.2f} / {t['old']['p95']:.2f}",
+                     f"{t['new']['median']:.3f} / {t['new']['p95']:.3f}",
+                     f"{t['new, uncached']['median']:.3f} / {t['new, uncached']['p95']:.3f}",
                      f"{s['speedup_median_ratio']:.1f}x", f"{s['speedup_uncached_median_ratio']:.1f}x",
                      f"{s['new_over_solve_median']:.2f}", s["cache_hits"], s["degenerate"],
                      s["differing_flags_or_active_sets"], f"{s['max_relative_jacobian_difference']:.1e}"])
     console().print(table(
-        f"Sensitivity du0/dx0 per label, bicycle N = {results['horizon']} (ms; new compiled: {results['new_compiled']})",
-        ["states", "labels", "solve med", "solve p95", "old med", "old p95", "new med", "new p95",
-         "uncached med", "uncached p95", "speed-up", "uncached", "new/solve", "cache hits", "degenerate",
-         "differ", "max rel diff"], rows))
+        f"Sensitivity du0/dx0 per label, bicycle N = {results['horizon']}: ms, median / p95 "
+        f"(new compiled: {results['new_compiled']})",
+        ["states", "labels", "solve", "old", "new", "new uncached", "old/new", "old/uncached", "new/solve",
+         "cache hits", "degenerate", "differ", "max rel diff"], rows))
 
 
 if __name__ == "__main__":

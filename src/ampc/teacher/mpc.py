@@ -447,9 +447,15 @@ class MPCTeacher(SharedTeacher):
             prob = self.problem
             self._sensitivity = KKTSensitivity(prob.full, prob.nx, prob.n_params, prob.u_index[0],
                                                jit=self.config.jit, name=self.plant.name)
+            # _full_vector's function into preallocated arrays (a call with DMs costs more than
+            # the sensitivity's own systems)
+            self._sensitivity_vector = _Buffered(prob.vector)
         x0 = np.asarray(x0, dtype=float).reshape(self.plant.nx)
         par = self._params(params, 1)[0]
-        return self._sensitivity(self._full_vector(solution.states, solution.controls, par), x0, par)
+        vector = self._sensitivity_vector
+        vector.args[0][:], vector.args[1][:] = np.ravel(solution.states), np.ravel(solution.controls)
+        vector.args[2][:] = par
+        return self._sensitivity(vector()[0].copy(), x0, par)
 
     @classmethod
     def shared(cls, problem: OCP | Plant, config: MPCConfig | None = None, *,

@@ -48,7 +48,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 import scipy.sparse as sparse
-from scipy.linalg import lapack
+from scipy.linalg import blas, lapack
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from ampc.teacher import jit as _jit
@@ -254,13 +254,11 @@ class KKTSensitivity:
         scale = max(1.0, np.abs(hq).max(initial=0.0), np.abs(jgq[a.jgq_entries]).max(initial=0.0))
         values[:nnz_h] = h
         kkt = _band_matrix(a.band, a.n, a.flat_kkt, values[a.entries_kkt])
-        solution, singular = _solve_banded(a.band, kkt, rhs.copy())
+        solution, singular = _solve_banded(a.band, kkt.copy(order="F"), rhs.copy())
         if singular:
             return self._degenerate(a.active, "singular KKT matrix")
-        product = a.kkt
-        product.data[:] = values[a.entries_csr]
-        if not np.all(np.isfinite(solution)) or not np.abs(product @ solution - rhs).max(initial=0.0) <= \
-                cfg.stationarity_tol * scale:
+        if not np.all(np.isfinite(solution)) or \
+                not np.abs(_band_product(a.band, kkt, solution) - rhs).max(initial=0.0) <= cfg.stationarity_tol * scale:
             return self._degenerate(a.active, "singular KKT matrix")
         du = np.zeros((len(self.u_index), nq))
         du[a.u_free] = solution[a.u_position]
@@ -309,11 +307,6 @@ class _ActiveSet:
         last_j = len(entries) - len(self.free_vars)
         self.entries_ls, self.flat_ls = entries[first_j:], flat[first_j:]
         self.entries_kkt, self.flat_kkt = entries[:last_j], flat[:last_j]
-        # the KKT matrix as CSR for the residual of its solution: entries_csr in CSR's order
-        by_row = np.lexsort((col[:last_j], row[:last_j]))
-        self.entries_csr = self.entries_kkt[by_row]
-        indptr = np.concatenate([[0], np.cumsum(np.bincount(row[:last_j], minlength=n))])
-        self.kkt = sparse.csr_matrix((np.zeros(last_j), col[:last_j][by_row], indptr), shape=(n, n))
         self.free_position, self.position_g = position[ng + self.free_vars], position[self.rows_g]
         qr, qc = s._hq
         self.hq_entries = np.flatnonzero(free[qr])
@@ -349,3 +342,15 @@ def _solve_banded(band: int, ab: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarra
     if info < 0:  # pragma: no cover - a wrong argument: a bug here, not a property of the point
         raise ValueError(f"dgbsv: illegal argument {-info}")
     return solution, info > 0
+
+
+def _band_product(band: int, ab: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """The band matrix ``ab`` (:func:`_band_matrix`) times the columns of ``x``."""
+    n = ab.shape[1]
+    if n < 3 * band + 1:  # scipy's dgbmv wants n >= kl + ku + 1: a small matrix, multiplied dense
+        d, j = np.nonzero(ab)
+        dense = np.zeros((n, n))
+        dense[d - 2 * band + j, j] = ab[d, j]
+        return dense @ x
+    # the storage's top rows are zero: a matrix with 2 band super-diagonals
+    return np.stack([blas.dgbmv(n, n, band, 2 * band, 1.0, ab, x[:, j]) for j in range(x.shape[1])], axis=1)
