@@ -20,8 +20,8 @@ of the wrong sign, linearly dependent
 active constraints, a singular KKT matrix, or a point that is not a KKT point within the
 tolerances) is flagged and gets ``nan``: there the label map has a kink and no derivative.
 
-How it is computed (the numbers of the systems above, to rounding, in a tenth of the time or
-less):
+How it is computed (the numbers of the systems above to rounding, ~1e-11 relative; about a
+tenth of the time of assembling and factorising them as written, ``benchmarks/sensitivity.py``):
 
 * An active bound of a variable fixes it, so its column and its identity row leave both systems:
   its ``dw/dp`` is zero and its bound's multiplier follows from its stationarity row afterwards
@@ -29,8 +29,9 @@ less):
   variables' rows).  Both systems are singular exactly where the full ones are.
 * What remains, the free variables and the active rows of ``g``, is banded: the rows and columns
   of ``[H J_g'; J_g 0]`` are ordered once by reverse Cuthill-McKee, and every subset of them keeps
-  the order (bandwidth 11-15 for the bicycle at N = 20), so LAPACK's banded LU (``gbsv``, partial
-  pivoting) solves the least-squares system (``I`` in place of ``H``) and the KKT system.
+  the order (bandwidth 11-17 for the bicycle at N = 20), so LAPACK's banded LU (``gbsv``, partial
+  pivoting) solves the least-squares system (``I`` in place of ``H``) and the KKT system; the
+  residual of the latter (the check of a nearly singular matrix) is a banded product (``gbmv``).
 * Where those subsets come from an active set met before (consecutive states of a closed loop, or
   the states without an active inequality), their positions in the band are reused (the last
   :data:`CACHED_ACTIVE_SETS` active sets).
