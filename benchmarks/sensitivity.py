@@ -15,8 +15,9 @@ MPCConfig())`` (fatrop with its presolve and refine steps, N = 20).  The states:
 
 Each state is solved once (``teacher.solve(x)``, timed: the solve alone), and at its solution
 each of these computes the sensitivity, as a label pays for it (from the solution: the full
-NLP's point, then the systems), in an order rotated state by state, so that other load on the
-machine affects them alike:
+NLP's point, then the systems), in the six orders of the three taken state by state in turn, so
+that other load on the machine, and what one leaves in the CPU's caches for the next, affect them
+alike:
 
 * ``old``  -- ``MPCTeacher.sensitivity`` before this benchmark existed (commit 9ce1bed):
   ``teacher._full_vector`` (a CasADi call with DMs) and the previous ``KKTSensitivity``, kept as
@@ -42,6 +43,7 @@ from benchmarks._common import single_thread
 
 single_thread()  # before NumPy / CasADi are imported
 
+import itertools  # noqa: E402
 import time  # noqa: E402
 from typing import Any, Callable  # noqa: E402
 
@@ -55,6 +57,8 @@ from ampc.teacher.sensitivity import KKTSensitivity, Sensitivity  # noqa: E402
 from benchmarks._common import Run, console, load_average, parser, summarise, table  # noqa: E402
 
 METHODS = ("old", "new", "new, uncached")
+#: the orders the methods run in, state by state in turn
+ORDERS = tuple(itertools.permutations(METHODS))
 
 
 def _states(teacher: MPCTeacher, args: Any) -> dict[str, np.ndarray]:
@@ -88,8 +92,7 @@ def measure(teacher: MPCTeacher, states: np.ndarray, old: Any) -> dict[str, Any]
         calls = {"old": lambda: old(teacher._full_vector(sol.states, sol.controls, par), x, par),
                  "new": lambda: teacher.sensitivity(x, sol), "new, uncached": lambda: _uncached(teacher, x, sol)}
         out: dict[str, Sensitivity] = {}
-        for k in range(len(METHODS)):
-            method = METHODS[(i + k) % len(METHODS)]
+        for method in ORDERS[i % len(ORDERS)]:
             if method == "new, uncached":
                 saved = dict(new._sets)
                 out[method], seconds = _timed(calls[method])

@@ -352,6 +352,7 @@ def _band_product(band: int, ab: np.ndarray, x: np.ndarray) -> np.ndarray:
         d, j = np.nonzero(ab)
         dense = np.zeros((n, n))
         dense[d - 2 * band + j, j] = ab[d, j]
-        return dense @ x
+        product: np.ndarray = dense @ x
+        return product
     # the storage's top rows are zero: a matrix with 2 band super-diagonals
     return np.stack([blas.dgbmv(n, n, band, 2 * band, 1.0, ab, x[:, j]) for j in range(x.shape[1])], axis=1)
