@@ -33,7 +33,7 @@ Reported per set: the median and p95 of each time (ms per label), the speed-up o
 ``old`` (ratio of the medians, and the median of the per-state ratios), the sensitivity's time
 relative to the solve's, how many states ``new`` found in its cache, and the agreement: states
 whose flags or active sets differ (must be 0) and the largest relative difference of the
-jacobians (``max |J_new - J_old| / max(1, max |J_old|)``).  The machine may be shared: compare
+jacobians (``max |J_new - J_old| / max(1e-6, max |J_old|)``).  The machine may be shared: compare
 the columns of one run only; the JSON records the load average at the start and the end.
 """
 
@@ -109,7 +109,7 @@ def measure(teacher: MPCTeacher, states: np.ndarray, old: Any) -> dict[str, Any]
         differing += a.degenerate != b.degenerate or a.active_set != b.active_set
         degenerate += b.degenerate
         if not (a.degenerate or b.degenerate):
-            scale = max(1.0, float(np.abs(b.jacobian_state).max()))
+            scale = max(1e-6, float(np.abs(b.jacobian_state).max()))
             worst = max(worst, float(np.abs(a.jacobian_state - b.jacobian_state).max()) / scale)
     ratios = np.asarray(times["old"]) / np.asarray(times["new"])
     return {"states": len(states), "labels": len(times["solve"]),

@@ -33,7 +33,8 @@ def _kind(reason: str) -> str:
 
 
 def _relative(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.abs(a - b).max(initial=0.0) / max(np.abs(b).max(initial=0.0), 1.0))
+    """``max |a - b| / max |b|`` (``b`` of a saturated control can be all zero: at least 1e-6)."""
+    return float(np.abs(a - b).max(initial=0.0) / max(np.abs(b).max(initial=0.0), 1e-6))
 
 
 def _assert_same(fast: Sensitivity, reference: Sensitivity) -> None:
