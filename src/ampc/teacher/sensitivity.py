@@ -103,6 +103,9 @@ class Sensitivity:
 class KKTSensitivity:
     """The sensitivity of the first control of ``nlp`` (the teacher's full NLP).
 
+    One instance evaluates into its own buffers and keeps its own cache of active sets: like the
+    teacher's solvers, it serves one thread at a time.
+
     :param nlp: the NLP; its parameter vector is ``(x0, p, sigma)``.
     :param nx: size of ``x0``.
     :param n_params: size of ``p``.
