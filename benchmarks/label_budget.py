@@ -2,163 +2,117 @@
 
 Run from the repository root::
 
-    python -m benchmarks.label_budget --budgets 2000,5000,10000 --seeds 0      # ~10 minutes on 2 cores
-    python -m benchmarks.label_budget --quick                                  # a smoke run, ~2 minutes
+    python -m benchmarks.label_budget --quick                                   # a smoke run, minutes
+    python -m benchmarks.label_budget --budgets 25000,50000 --seeds 0           # one seed, two budgets
     python -m benchmarks.label_budget --budgets 25000,50000,100000,150000 --seeds 0,1,2 \\
-        --eval-inside 1000 --eval-outside 1000 --eval-steps 250               # issue 12's sizes (hours)
+        --eval-inside 1000 --eval-outside 1000                                  # issue 12's sizes (hours)
 
-For each budget ``B`` (MPC solves = labels) and seed, one DAgger run per variant on the bicycle:
+Every point is a run of ampc's own DAgger (:func:`ampc.experiment.run_experiment`, as ``ampc
+dagger`` runs it) on ``--config`` (default the best DAgger variant,
+``configs/variants/dagger-mixed-short.toml``: 50-step episodes, half of the rollouts from outside
+starts, 20 epochs of fine-tuning), scaled to a budget ``B`` of MPC solves: D0 gets ``B / 2``
+labels (``B / (2 * steps)`` MPC episodes), and each of the config's iterations
+``B / (2 * iterations)`` (its rollouts' states).  Two variants per budget and seed:
 
-* D0: ``B / 2`` labels from MPC episodes of ``--steps`` steps started inside the box;
-* ``--iterations`` rounds, each labelling ``B / (2 * iterations)`` states visited by the current
-  policy's rollouts (half the starts inside, half outside: the ``mixed`` region of
-  ``dagger-mixed-short``), aggregated, then ``--epochs`` epochs of fine-tuning;
-* ``plain``: the trainer's MSE; ``sobolev``: the same labels with their sensitivities
-  (``MPCTeacher(..., sensitivities=True)``) and the Jacobian term ``--sobolev-weight``
-  (:mod:`ampc.learn.sobolev`; ``--augment-points`` first-order augmented samples per label, 0 by
-  default).  Both variants share D0 (the same states and labels), so they differ only by what
-  the trainer makes of them and by the states their own policies visit.
+* ``plain``: the trainer's MSE (the config as it is);
+* ``sobolev``: ``[train] sobolev_weight`` (``--sobolev-weight``): the teacher labels with its exact
+  sensitivities and the loss adds the Jacobian term (:mod:`ampc.learn.sobolev`).
 
-The last policy of each run is evaluated by :func:`ampc.evaluate.evaluate` on the same
-evaluation starts (``--eval-inside``, ``--eval-outside``, ``--eval-steps``): ``rmse_policy_states``
-inside and outside (with and without the worst 1% of states) and the success rate.  The solves
-counted are the labels of training data only (the evaluation's own labels are not).
+Both variants of a seed draw the same D0 states (the learner's seeded streams) and are evaluated
+by the run's own evaluation at its last iteration on the same starts (``--eval-inside``,
+``--eval-outside``, 250 steps; the MPC's reference rollouts are cached and shared by every run):
+``rmse_policy_states`` inside and outside, with and without the worst 1% of states, and the
+success rate against the MPC's.  The solves counted are the labels of the training data
+(``metrics["run"]["labels"]``; the evaluation's own labels are not counted).  Each run is a run
+folder under ``--runs`` (default ``runs/label_budget``), resumed where it stopped.
 
 Output: a Rich table and ``benchmarks/results/label_budget.json``.
 """
 
 from __future__ import annotations
 
-from benchmarks._common import Run, console, parser, single_thread, table
+from pathlib import Path
 
-single_thread()
+from benchmarks._common import Run, console, parser, table
 
-
-def _dagger(teacher, plant, budget, seed, variant, args, d0):
-    """One DAgger run; returns (policy, info)."""
-    import time
-
-    import numpy as np
-    import torch
-
-    from ampc.learn.trainer import TrainConfig, train
-    from ampc.learners.dagger import rollout_starts
-    from ampc.policy.mlp import Policy
-    from ampc.sim import rollout
-
-    sobolev = variant == "sobolev"
-    config = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, learning_rate=args.learning_rate,
-                         validation_fraction=0.0, seed=seed, sobolev_weight=args.sobolev_weight if sobolev else 0.0,
-                         augment_points=args.augment_points if sobolev else 0, augment_radius=args.augment_radius)
-    torch.manual_seed(seed)
-    policy = Policy.from_plant(plant, hidden=tuple(args.hidden), activation=args.activation, seed=seed)
-    x, u, j = d0
-    started, solves, train_s = time.perf_counter(), len(x), 0.0
-    per_round = (budget - len(x)) // max(args.iterations, 1)
-    episodes = max(1, per_round // args.steps)
-    for i in range(args.iterations + 1):
-        if i > 0:
-            x0 = rollout_starts(plant, episodes, "mixed", np.random.default_rng([seed, i, 7]))
-            visited = rollout(policy.act, plant, x0, args.steps).visited()
-            keep = np.all(np.isfinite(visited), axis=1) & plant.in_box(visited, scale=args.max_box_scale)
-            visited = visited[keep][:per_round]
-            labels = teacher.label(visited)
-            ok = labels.success
-            solves += len(visited)
-            x, u = np.concatenate([x, visited[ok]]), np.concatenate([u, labels.controls[ok]])
-            if labels.jacobian_state is not None:
-                j = np.concatenate([j, labels.jacobian_state[ok]])
-        t0 = time.perf_counter()
-        train(policy, x, u, config, progress=False, jacobians=j if sobolev else None)
-        train_s += time.perf_counter() - t0
-    return policy, {"solves": int(solves), "train_samples": int(len(x)), "seconds": time.perf_counter() - started,
-                    "train_seconds": train_s}
+DEFAULT_CONFIG = Path("configs/variants/dagger-mixed-short.toml")
 
 
-def _d0(teacher, plant, n, steps, seed):
-    """D0: ``n`` labels from MPC episodes inside the box (with sensitivities where the teacher has them)."""
-    import numpy as np
+def scaled(config, budget: int, seed: int, variant: str, args):
+    """``config`` at ``budget`` MPC solves for ``seed`` and ``variant`` (see the module docstring)."""
+    from ampc.config import apply_overrides
 
-    from ampc.data import sample_initial_states
-    from ampc.sim import rollout
-
-    episodes = max(1, n // steps)
-    x0 = sample_initial_states(plant, episodes, "inside", np.random.default_rng([seed, 0, 7]))
-    run = rollout(teacher.label, plant, x0, steps)
-    ok = run.labels.success
-    return run.visited()[ok], run.labels.controls[ok], run.labels.jacobian_state[ok]
+    steps, iterations = config.dagger.steps, config.dagger.iterations
+    d0 = max(1, budget // (2 * steps))
+    per_iteration = max(1, (budget - d0 * steps) // (iterations * steps))
+    sets = [f"seed={seed}", f"dagger.d0_episodes={d0}", f"dagger.episodes_per_iteration={per_iteration}",
+            f"dagger.evaluate_every={iterations}", f"evaluation.episodes_inside={args.eval_inside}",
+            f"evaluation.episodes_outside={args.eval_outside}", f"evaluation.steps={args.eval_steps}",
+            f"train.sobolev_weight={args.sobolev_weight if variant == 'sobolev' else 0.0}"]
+    return apply_overrides(config, sets)
 
 
 def main() -> None:
-    from ampc.learn.trainer import TrainConfig
-
-    p = parser(__doc__, "budgets 1000,2000, one seed, 20 + 20 evaluation episodes of 60 steps")
-    p.add_argument("--budgets", default="2000,5000,10000", help="MPC solves per run, comma-separated")
+    p = parser(__doc__, "budgets 2000,4000, one seed, 2 iterations, 20 + 20 evaluation episodes of 60 steps")
+    p.add_argument("--budgets", default="25000,50000", help="MPC solves per run, comma-separated")
     p.add_argument("--seeds", default="0", help="seeds, comma-separated")
     p.add_argument("--variants", default="plain,sobolev", help="plain and/or sobolev")
-    p.add_argument("--iterations", type=int, default=4, help="DAgger rounds after D0")
-    p.add_argument("--steps", type=int, default=50, help="steps per training episode (D0 and rounds)")
-    p.add_argument("--epochs", type=int, default=20, help="epochs of (fine-)tuning per round")
-    p.add_argument("--batch-size", type=int, default=256)
-    p.add_argument("--learning-rate", type=float, default=1e-3)
-    p.add_argument("--hidden", default="128,128", help="hidden layer widths")
-    p.add_argument("--activation", default="tanh", help="smooth activations give the Jacobian term a gradient")
+    p.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="the DAgger config scaled to each budget")
     p.add_argument("--sobolev-weight", type=float, default=0.1)
-    p.add_argument("--augment-points", type=int, default=0)
-    p.add_argument("--augment-radius", type=float, default=TrainConfig().augment_radius)
-    p.add_argument("--max-box-scale", type=float, default=2.0)
-    p.add_argument("--eval-inside", type=int, default=50)
-    p.add_argument("--eval-outside", type=int, default=50)
-    p.add_argument("--eval-steps", type=int, default=100)
+    p.add_argument("--eval-inside", type=int, default=200)
+    p.add_argument("--eval-outside", type=int, default=200)
+    p.add_argument("--eval-steps", type=int, default=250)
+    p.add_argument("--workers", type=int, default=1, help="processes that solve MPCs")
+    p.add_argument("--runs", type=Path, default=Path("runs/label_budget"), help="folder of the run folders")
     args = p.parse_args()
+
+    from ampc.config import apply_overrides, load_config
+    from ampc.experiment import run_experiment
+
+    config = load_config(args.config)
     if args.quick:
-        args.budgets, args.eval_inside, args.eval_outside, args.eval_steps = "1000,2000", 20, 20, 60
-    args.hidden = [int(h) for h in str(args.hidden).split(",")]
+        args.budgets, args.eval_inside, args.eval_outside, args.eval_steps = "2000,4000", 20, 20, 60
+        config = apply_overrides(config, ["dagger.iterations=2", "train.epochs=5"])
     budgets = [int(b) for b in args.budgets.split(",")]
     seeds = [int(s) for s in args.seeds.split(",")]
     variants = [v.strip() for v in args.variants.split(",")]
-
-    from ampc.evaluate import evaluate
-    from ampc.evaluate.config import EvaluationConfig
-    from ampc.parallel import SerialExecutor
-    from ampc.plants import load_plant
-    from ampc.teacher import MPCTeacher
+    if not set(variants) <= {"plain", "sobolev"}:
+        raise SystemExit(f"--variants: plain and/or sobolev, got {args.variants}")
 
     run = Run("label_budget", args.results_dir)
-    plant = load_plant("bicycle")
-    plain_teacher = MPCTeacher(plant)
-    sens_teacher = plain_teacher.with_sensitivities()
-    eval_config = EvaluationConfig(episodes_inside=args.eval_inside, episodes_outside=args.eval_outside,
-                                   steps=args.eval_steps, workers=1, timing_samples=5, holdable_horizon=0)
     rows = []
     for seed in seeds:
         for budget in budgets:
-            d0 = _d0(sens_teacher, plant, budget // 2, args.steps, seed)
             for variant in variants:
-                teacher = sens_teacher if variant == "sobolev" else plain_teacher
-                policy, info = _dagger(teacher, plant, budget, seed, variant, args, d0)
-                ev = evaluate(policy.act, plain_teacher, eval_config, executor=SerialExecutor())
-                pol = ev["policy"]
-                row = {"seed": seed, "budget": budget, "variant": variant, **info}
+                cfg = scaled(config, budget, seed, variant, args)
+                out = args.runs / f"{config.name}-{budget}-{variant}-s{seed}{'-quick' if args.quick else ''}"
+                metrics = run_experiment(cfg, out, workers=args.workers, progress=False)
+                pol, mpc = metrics["policy"], metrics["mpc"]
+                row = {"seed": seed, "budget": budget, "variant": variant, "run": str(out),
+                       "solves": int(metrics["run"]["labels"]), "seconds": metrics["run"]["seconds"],
+                       "d0_episodes": cfg.dagger.d0_episodes,
+                       "episodes_per_iteration": cfg.dagger.episodes_per_iteration}
                 for region in ("inside", "outside"):
                     row[f"rmse_{region}"] = pol[region]["rmse_policy_states"]
                     row[f"rmse_{region}_without_worst_1pct"] = pol[region]["rmse_policy_states_without_worst_1pct"]
                     row[f"success_{region}"] = pol[region]["success_rate"]
-                    row[f"mpc_success_{region}"] = ev["mpc"][region]["success_rate"]
+                    row[f"mpc_success_{region}"] = mpc[region]["success_rate"]
                 rows.append(row)
                 print(row, flush=True)
 
     def show(results: dict) -> None:
         console().print(table(
-            "DAgger on the bicycle: RMSE (policy states) and success against MPC solves",
+            "ampc's DAgger on the bicycle: RMSE (policy states) and success against MPC solves",
             ["seed", "budget", "variant", "solves", "RMSE in", "RMSE in -1%", "RMSE out", "RMSE out -1%",
-             "success in", "success out", "s"],
+             "success in (MPC)", "success out (MPC)", "s"],
             [[r["seed"], r["budget"], r["variant"], r["solves"], f"{r['rmse_inside']:.4f}",
               f"{r['rmse_inside_without_worst_1pct']:.4f}", f"{r['rmse_outside']:.4f}",
-              f"{r['rmse_outside_without_worst_1pct']:.4f}", f"{r['success_inside']:.3f}",
-              f"{r['success_outside']:.3f}", f"{r['seconds']:.0f}"] for r in results["rows"]]))
+              f"{r['rmse_outside_without_worst_1pct']:.4f}",
+              f"{r['success_inside']:.3f} ({r['mpc_success_inside']:.3f})",
+              f"{r['success_outside']:.3f} ({r['mpc_success_outside']:.3f})", f"{r['seconds']:.0f}"]
+             for r in results["rows"]]))
 
-    settings = {k: v for k, v in vars(args).items() if k != "results_dir"}
+    settings = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items() if k != "results_dir"}
     run.finish({"settings": settings, "rows": rows}, show)
 
 

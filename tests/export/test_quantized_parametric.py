@@ -138,7 +138,7 @@ def test_cli_int8_export_of_a_parametric_policy(tmp_path, bicycle, ampc_cli):
                             "--precision", "int8")
     assert rc == 0, err
     folder = tmp_path / "c8"
-    assert all((folder / name).is_file() for name in C_FILES) and "ampc_policy.c" in out
+    assert all((folder / name).is_file() for name in C_FILES) and "ampc_policy.c" in out.replace("\n", "")  # Rich wraps paths
     header = (folder / "ampc_policy.h").read_text()
     assert "#define AMPC_NP 2" in header and '#define AMPC_PRECISION "int8"' in header
     assert "state and the" in header and "parameters are scaled" in header
