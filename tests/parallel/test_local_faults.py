@@ -45,6 +45,14 @@ def test_killed_worker_is_retried_in_a_fresh_pool(tmp_path):
     assert results == {i: i * i for i in range(8)}
 
 
+def test_a_task_queued_when_another_killed_its_worker_is_not_blamed(tmp_path):
+    # one worker, every task queued at once: task 3's death loses 3..7 (count 1 each), task 6's own
+    # death then loses 6 and 7 again (count 2 > retries): they run alone, and succeed
+    with LocalExecutor(1, max_in_flight=8) as ex:
+        results = dict(ex.run(_die_once, [(i, str(tmp_path), {3, 6}) for i in range(8)]))
+    assert results == {i: i * i for i in range(8)}
+
+
 def test_worker_killed_again_is_one_line(tmp_path):
     with LocalExecutor(2) as ex:
         with pytest.raises(AmpcError, match="worker died 2 times") as exc:
@@ -65,7 +73,7 @@ sys.path.insert(0, {src!r})
 from ampc.parallel import LocalExecutor
 
 def work(i):
-    print("worker", os.getpid(), flush=True)
+    os.write(1, f"worker {{os.getpid()}}\\n".encode())  # one write: the two workers' lines never interleave
     time.sleep({sleep})
     return i
 

@@ -129,7 +129,9 @@ class LocalExecutor(_Closing):
     Workers end with this process (also when it is killed), and ignore Ctrl-C: an interrupt
     raises :class:`KeyboardInterrupt` here only, and the pool is stopped at once.  Tasks lost
     with a worker that died (killed, out of memory) run again in a fresh pool, ``retries`` times;
-    then :meth:`run` raises one :class:`~ampc.errors.AmpcError` line.
+    a task lost more often beside others (a broken pool loses every task in it, also those only
+    queued) then runs alone, and when a task's worker has died with it alone more than ``retries``
+    times, :meth:`run` raises one :class:`~ampc.errors.AmpcError` line.
 
     :param workers: number of processes; each solves one task at a time on one core.
     :param max_in_flight: tasks submitted ahead of the results (default ``2 * workers``).
@@ -155,12 +157,26 @@ class LocalExecutor(_Closing):
     def run(self, fn: Callable[[Any], Any], tasks: Iterable[Any]) -> Iterator[tuple[int, Any]]:
         it = enumerate(tasks)
         again: deque[tuple[int, Any]] = deque()
-        lost_count: dict[int, int] = {}
+        lost_count: dict[int, int] = {}  # losses beside other tasks (a broken pool loses every task in it)
+        alone_count: dict[int, int] = {}  # losses as the only task in flight: its own worker died
+        # tasks lost more than ``retries`` times beside others, or lost alone: run alone, to tell a
+        # task that kills its worker from one that was only queued when another did
+        solo: deque[tuple[int, Any]] = deque()
         pending = self._pending = {}
         pool = self._pool or self._start_pool()
 
         def fill() -> None:
             nonlocal pool
+            if solo:
+                if not pending:
+                    item = solo.popleft()
+                    try:
+                        pending[pool.submit(fn, item[1])] = item
+                    except BrokenProcessPool:
+                        self._stop(pool)
+                        pool = self._start_pool()
+                        pending[pool.submit(fn, item[1])] = item
+                return
             while len(pending) < self.max_in_flight:
                 item = again.popleft() if again else next(it, None)
                 if item is None:
@@ -197,17 +213,25 @@ class LocalExecutor(_Closing):
                         else:
                             raise exc
                     pending.clear()
-                    for i, _task in lost:
-                        lost_count[i] = lost_count.get(i, 0) + 1
-                        if lost_count[i] > self.retries:
+                    retry = []
+                    for item in lost:
+                        i = item[0]
+                        if len(lost) > 1:  # lost beside others: which one killed its worker is unknown
+                            lost_count[i] = lost_count.get(i, 0) + 1
+                            (retry if lost_count[i] <= self.retries else solo).append(item)
+                            continue
+                        # lost alone: its own worker died (its work, or the worker was killed)
+                        alone_count[i] = alone_count.get(i, 0) + 1
+                        if alone_count[i] > self.retries:
                             raise AmpcError(
-                                f"a pool worker died {lost_count[i]} times while running work item {i} (was it "
-                                "killed, or out of memory?); finished chunks are saved: rerun the same command "
-                                "to resume, or use --workers 1 to see an error of the work itself"
+                                f"a pool worker died {alone_count[i]} times while running work item {i} alone "
+                                "(was it killed, or out of memory?); finished chunks are saved: rerun the same "
+                                "command to resume, or use --workers 1 to see an error of the work itself"
                             ) from None
+                        solo.append(item)
                     self._stop(pool)
                     pool = self._start_pool()
-                    again.extendleft(sorted(lost, reverse=True))
+                    again.extendleft(sorted(retry, reverse=True))
                 fill()
         except BaseException:  # an interrupt, an error of the work, or the caller stopped early
             if self._pool is pool:
