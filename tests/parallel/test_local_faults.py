@@ -92,11 +92,17 @@ if __name__ == "__main__":
 """
 
 
+def _as_from_a_terminal() -> None:
+    """In the child before exec: Ctrl-C at its default, as in a shell.  An ignored signal stays
+    ignored across exec, and the test runner's process may ignore it (so the child would too)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(tmp_path, sleep: float) -> tuple[subprocess.Popen, list[int]]:
     script = tmp_path / "pool.py"
     script.write_text(textwrap.dedent(SCRIPT.format(src=SRC, sleep=sleep)))
     proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
+                            text=True, start_new_session=True, preexec_fn=_as_from_a_terminal)
     workers: set[int] = set()
     wanted = "finished" if sleep < 1 else None
     while True:
@@ -180,6 +186,7 @@ def test_ctrl_c_of_ampc_collect(tmp_path):
     cmd = [sys.executable, "-m", "ampc.cli", "collect", "--out", str(out), "--episodes", "40", "--steps", "40",
            "--seed", "3", "--chunk-episodes", "1", "--workers", "2", "--quiet"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=_as_from_a_terminal,
                             env={**os.environ, "PYTHONPATH": SRC})
     try:
         deadline = time.time() + 240
