@@ -16,7 +16,6 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -34,6 +33,7 @@ from ampc.runs import evaluate_run, precision_policy
 from tests.export.policies import (GCC, params_twice_the_ranges, random_parametric_policy, random_policy,
                                    twice_the_box)
 from tests.export.policies import compile_example as _compile
+from tests.inprocess import run_ampc
 from tests.export.policies import run_example as _run
 
 needs_gcc = pytest.mark.skipif(GCC is None, reason="gcc not found: the C export tests compile the generated code")
@@ -113,21 +113,9 @@ def test_c_equals_the_reference_and_the_reference_the_float_policy(tmp_path, bic
 
 
 @pytest.fixture
-def ampc_cli(tmp_path, monkeypatch, capsys):
-    """``ampc_cli(*args) -> (exit code, stdout, stderr)``: ``ampc.cli.main`` in this process."""
-    from ampc import cli
-
-    monkeypatch.chdir(tmp_path)
-
-    def run(*args):
-        capsys.readouterr()
-        monkeypatch.setattr(sys, "argv", ["ampc", *map(str, args)])
-        with pytest.raises(SystemExit) as exc:
-            cli.main()
-        out, err = capsys.readouterr()
-        return exc.value.code or 0, out, err
-
-    return run
+def ampc_cli(tmp_path):
+    """``ampc_cli(*args) -> (exit code, stdout, stderr)``: ``ampc`` in this process, in ``tmp_path``."""
+    return lambda *args: run_ampc(*args, cwd=tmp_path)
 
 
 @needs_gcc
