@@ -93,6 +93,15 @@ class DaggerConfig:
     :param evaluate_every: evaluate the policy of every k-th iteration (and the last), for the
         RMSE-per-iteration table (report: every 2nd).
     :param d0_episodes: MPC episodes of D0 (report: 200).
+    :param failing_share: share of each iteration's rollouts that start from inside states where
+        the current policy alone fails in closed loop (SPEC section 5), found among
+        ``failing_search`` random inside starts by the falsifier's sampling phase (policy
+        rollouts only, no MPC solve); the rest, and all of them when fewer failures are found,
+        are drawn from ``rollout_region`` as usual.  0 (the default) draws every start from
+        ``rollout_region``.  The label budget is unchanged: each start is one rollout of ``steps``.
+    :param failing_search: random inside starts simulated (``failing_steps`` steps of the policy
+        alone) per iteration to find the failing ones.
+    :param failing_steps: episode length of that search (the evaluation's 250 by default).
     """
 
     iterations: int = 10
@@ -104,6 +113,9 @@ class DaggerConfig:
     max_box_scale: float | None = None
     evaluate_every: int = 2
     d0_episodes: int = 200
+    failing_share: float = 0.0
+    failing_search: int = 4096
+    failing_steps: int = 250
 
     def __post_init__(self) -> None:
         from ampc.errors import AmpcError
@@ -119,6 +131,10 @@ class DaggerConfig:
             raise AmpcError(f"dagger: unknown rollout_region {self.rollout_region!r}: use inside, outside or mixed")
         if self.max_box_scale is not None and not self.max_box_scale > 0:
             raise AmpcError("dagger: max_box_scale must be positive")
+        if not 0.0 <= self.failing_share <= 1.0:
+            raise AmpcError(f"dagger: failing_share must lie in [0, 1], got {self.failing_share}")
+        if min(self.failing_search, self.failing_steps) < 1:
+            raise AmpcError("dagger: failing_search and failing_steps must be >= 1")
 
 
 def rollout_starts(plant: Plant, n: int, region: str, rng: np.random.Generator) -> np.ndarray:
@@ -134,12 +150,39 @@ def rollout_starts(plant: Plant, n: int, region: str, rng: np.random.Generator) 
     return np.concatenate([inside, sample_initial_states(plant, n // 2, "outside", rng)])
 
 
+def failing_starts(policy: Policy, teacher: Teacher, n: int, rng: np.random.Generator, *, search: int = 4096,
+                   steps: int = 250, info: dict | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Up to ``n`` inside starts (with their parameters) from which ``policy`` alone fails.
+
+    ``search`` random inside starts (and parameters) are simulated for ``steps`` steps of the
+    policy alone and judged by SPEC section 5's criterion (the falsifier's sampling phase,
+    :func:`ampc.learners.falsify.falsify` with ``sample_fraction=1``: no gradient, no MPC solve);
+    a seeded random subset of ``n`` of the failures is returned (all of them when fewer fail).
+    ``n = 0`` draws nothing from ``rng``.  ``info`` gets ``failing_found`` and ``failing_used``.
+    """
+    plant = teacher.plant
+    declared = teacher_parameters(teacher)
+    if n <= 0:
+        return np.empty((0, plant.nx)), None
+    from ampc.learners.falsify import falsify
+
+    found = falsify(policy, plant, region="inside", budget=search, steps=steps, rng=rng, sample_fraction=1.0,
+                    parameters=declared, ocp=getattr(teacher, "ocp", None) if declared else None)
+    pick = np.arange(found.found)
+    if found.found > n:
+        pick = np.sort(rng.choice(found.found, size=n, replace=False))
+    if info is not None:
+        info.update(failing_found=int(found.found), failing_searched=int(search), failing_used=int(len(pick)))
+    return found.counterexamples[pick], None if found.params is None else found.params[pick]
+
+
 def dagger(
     *, teacher: Teacher, dataset: Dataset, new_policy: Callable[[], Policy],
     train_config: TrainConfig, run_dir: Path, iterations: int = 10, d0_episodes: int = 200,
     episodes_per_iteration: int = 40, steps: int = 250, beta: BetaSchedule = beta_schedule("first"),
     retrain: str = "finetune", rollout_region: str = "inside", validation_fraction: float = 0.2,
     max_box_scale: float | None = None, seed: int = 0, chunk_episodes: int = 20,
+    failing_share: float = 0.0, failing_search: int = 4096, failing_steps: int = 250,
     executor: Executor | None = None, on_iteration: Callable[[int, Policy, dict], None] | None = None,
     progress: bool = False,
 ) -> Policy:
@@ -163,6 +206,10 @@ def dagger(
         finite states are).
     :param seed: seeds D0, each iteration's initial states and the beta mixture.
     :param chunk_episodes: episodes per chunk of D0.
+    :param failing_share: share of each iteration's rollouts started from inside states where the
+        current policy fails (see :class:`DaggerConfig` and :func:`failing_starts`).
+    :param failing_search: random inside starts searched for them per iteration.
+    :param failing_steps: episode length of the search.
     :param executor: runs the MPC solves.
     :param on_iteration: called as ``on_iteration(i, policy, info)`` after each new iteration
         (evaluation, plots); not called again for iterations finished in an earlier run.
@@ -173,14 +220,22 @@ def dagger(
     names = tuple(p.name for p in declared)
 
     def propose(i: int, policy: Policy, rng: np.random.Generator) -> RoundStates:
+        info: dict = {"beta": beta(i)}
+        # 2a. (failing_share > 0) starts where the current policy alone fails, from a random search
+        x_f, p_f = failing_starts(policy, teacher, round(failing_share * episodes_per_iteration), rng,
+                                  search=failing_search, steps=failing_steps, info=info)
         # 2. roll out the beta-mixture of the MPC and the current policy (with parameters: each
         #    episode's drawn after the initial states, constant in the episode)
-        x0 = rollout_starts(plant, episodes_per_iteration, rollout_region, rng)
-        p0 = sample_parameters(declared, episodes_per_iteration, rng) if declared else None
+        rest = episodes_per_iteration - len(x_f)
+        x0 = np.concatenate([x_f, rollout_starts(plant, rest, rollout_region, rng)])
+        p0 = None
+        if declared:
+            p0 = np.concatenate([p_f if p_f is not None else np.empty((0, len(declared))),
+                                 sample_parameters(declared, rest, rng)])
         run = rollout(mixture(policy, teacher, beta(i), rng), plant, x0, steps, params=p0, parameter_names=names)
         # 3. every visited state is labelled by the loop
         return RoundStates(run.visited(), np.repeat(np.arange(episodes_per_iteration), steps),
-                           np.tile(np.arange(steps), episodes_per_iteration), {"beta": beta(i)},
+                           np.tile(np.arange(steps), episodes_per_iteration), info,
                            params=None if p0 is None else np.repeat(p0, steps, axis=0))
 
     # 1., 4., 5.: D0, aggregate, retrain -- the round loop shared with the falsifier
@@ -198,6 +253,7 @@ def _run(ctx: RunContext) -> LearnerResult:
         episodes_per_iteration=dc.episodes_per_iteration, steps=dc.steps, beta=beta_schedule(dc.beta),
         retrain=dc.retrain, rollout_region=dc.rollout_region, validation_fraction=cfg.data.validation_fraction,
         max_box_scale=dc.max_box_scale, seed=cfg.seed, chunk_episodes=cfg.data.chunk_episodes,
+        failing_share=dc.failing_share, failing_search=dc.failing_search, failing_steps=dc.failing_steps,
         executor=ctx.executor, on_iteration=lambda i, policy, info: ctx.evaluate_round(i, policy),
         progress=ctx.progress)
     return LearnerResult(policy=policy, dataset=dataset, rounds=True, last_round=dc.iterations)
