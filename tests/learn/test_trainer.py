@@ -104,8 +104,29 @@ def test_bad_inputs_are_refused(plant, data):
         train(policy, bad, u, progress=False)
     with pytest.raises(AmpcError, match="lr_schedule"):
         TrainConfig(lr_schedule="linear")
+    with pytest.raises(AmpcError, match="loss must be one of mse, l1, huber"):
+        TrainConfig(loss="mae")
+    with pytest.raises(AmpcError, match="huber_delta"):
+        TrainConfig(loss="huber", huber_delta=0.0)
     with pytest.raises(AmpcError, match="device"):
         train(policy, x, u, TrainConfig(device="tpu"), progress=False)
+
+
+def test_absolute_and_huber_losses_pick_a_branch_where_the_mse_averages(plant):
+    """Two manoeuvres for the same states (70% u0 = +8, 30% u0 = -8 of a range of +-10): the MSE
+    learns their mean (+3.2), a control that does neither; L1 and Huber learn the majority's."""
+    rng = np.random.default_rng(0)
+    x = rng.uniform(plant.state_low, plant.state_high, size=(3000, plant.nx))
+    u = np.zeros((3000, plant.nu))
+    u[:, 0] = np.where(rng.random(3000) < 0.7, 8.0, -8.0)
+    probe = rng.uniform(0.5 * plant.state_low, 0.5 * plant.state_high, size=(200, plant.nx))
+    learned = {}
+    for loss in ("mse", "l1", "huber"):
+        policy = Policy.from_plant(plant, hidden=(32,))
+        train(policy, x, u, TrainConfig(epochs=8, batch_size=64, learning_rate=3e-3, loss=loss), progress=False)
+        learned[loss] = float(np.median(policy.act(probe)[:, 0]))
+    assert abs(learned["mse"] - 3.2) < 1.0
+    assert learned["l1"] > 7.0 and learned["huber"] > 6.5
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is available here")

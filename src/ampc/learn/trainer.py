@@ -13,7 +13,7 @@ import time
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 import torch
@@ -22,6 +22,8 @@ from ampc.errors import AmpcError, DataError
 from ampc.policy.mlp import Policy
 
 LR_SCHEDULES = ("constant", "cosine", "step")
+#: The control terms of the loss (:attr:`TrainConfig.loss`).
+LOSSES = ("mse", "l1", "huber")
 LOG_COLUMNS = ("epoch", "train_loss", "val_loss", "lr", "seconds")
 #: Cosine decay ends at this fraction of the initial learning rate.
 COSINE_FLOOR = 0.01
@@ -54,6 +56,14 @@ class TrainConfig:
         teacher (:attr:`TrainResult.augmentation`); 0: none.
     :param augment_tolerance: the largest ``|u_predicted - u_exact|`` (physical control units)
         that :attr:`TrainResult.augmentation` counts as within tolerance.
+    :param loss: the control term of the loss, in normalised control units: ``"mse"`` (default,
+        the report's), ``"l1"`` (mean absolute error), or ``"huber"`` (squared below
+        ``huber_delta``, linear above).  Where nearby states' labels take two manoeuvres (a jump
+        of the MPC's control map), the MSE's minimiser is their mean, a control that does
+        neither; the absolute error's is their median, one of them.  The validation loss stays
+        the MSE, comparable across losses.
+    :param huber_delta: the Huber loss's threshold, in normalised control units (the bounds are
+        +-1).
     """
 
     epochs: int = 5
@@ -69,6 +79,8 @@ class TrainConfig:
     augment_radius: float = 0.01
     augment_check: int = 0
     augment_tolerance: float = 0.05
+    loss: str = "mse"
+    huber_delta: float = 0.1
 
     def __post_init__(self) -> None:
         problems = []
@@ -90,6 +102,10 @@ class TrainConfig:
             problems.append("augment_points and augment_check must be non-negative")
         if not (self.augment_radius > 0 and self.augment_tolerance > 0):
             problems.append("augment_radius and augment_tolerance must be positive")
+        if self.loss not in LOSSES:
+            problems.append(f"loss must be one of {', '.join(LOSSES)}, got {self.loss!r}")
+        if not self.huber_delta > 0:
+            problems.append("huber_delta must be positive")
         if problems:
             raise AmpcError("training config: " + "; ".join(problems))
 
@@ -99,7 +115,7 @@ class TrainResult:
     """What a training run reports.
 
     :param history: one dict per epoch with the keys of :data:`LOG_COLUMNS`.
-    :param train_loss: mean training MSE (normalised units) over the last epoch's batches.
+    :param train_loss: mean training loss (normalised units; the MSE unless :attr:`TrainConfig.loss` says otherwise, plus the Sobolev term) over the last epoch's batches.
     :param val_loss: validation MSE after the last epoch, or ``None`` without validation.
     :param seconds: wall time of the whole run.
     :param augmentation: the exact solves of a sample of the augmented samples
@@ -204,6 +220,16 @@ def _progress(enabled: bool, total: int):
                     disable=not enabled, transient=False)
 
 
+def _control_loss(config: TrainConfig) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+    """The control term of :attr:`TrainConfig.loss`, a mean over rows and controls."""
+    if config.loss == "l1":
+        return torch.nn.functional.l1_loss
+    if config.loss == "huber":
+        delta = config.huber_delta
+        return lambda out, target: torch.nn.functional.huber_loss(out, target, delta=delta)
+    return torch.nn.functional.mse_loss
+
+
 def train(
     policy: Policy,
     states: np.ndarray,
@@ -218,8 +244,8 @@ def train(
 ) -> TrainResult:
     """Fit ``policy`` (fresh or already trained: it is fine-tuned in place) to labelled states.
 
-    The loss is the MSE between the unsaturated network output and the labels, both in
-    normalised control units (the bounds map to +-1), averaged over controls.
+    The loss is the MSE (or :attr:`TrainConfig.loss`) between the unsaturated network output and
+    the labels, both in normalised control units (the bounds map to +-1), averaged over controls.
 
     :param policy: the policy to train; it ends in eval mode on the device it started on.
     :param states: ``(n, nx)`` states in physical units; for a policy with parameters the
@@ -304,6 +330,7 @@ def train(
 
     policy.to(device).train()
     optimiser = _adam(policy, config)
+    control_loss = _control_loss(config)
     steps_per_epoch = math.ceil(n / config.batch_size)
     total_steps = steps_per_epoch * config.epochs
     scheduler = torch.optim.lr_scheduler.LambdaLR(
@@ -326,7 +353,7 @@ def train(
             running = torch.zeros((), dtype=torch.float64, device=device)
             for i in range(0, n, config.batch_size):
                 idx = perm[i:i + config.batch_size]
-                loss = torch.nn.functional.mse_loss(policy.forward_normalised(x_train[idx]), z_train[idx])
+                loss = control_loss(policy.forward_normalised(x_train[idx]), z_train[idx])
                 if sobolev and config.sobolev_weight > 0:
                     diff = (_sobolev.network_jacobian(policy, x_train[idx]) - j_target[idx]).pow(2)
                     per_row = diff.flatten(1).mean(dim=1) * j_mask[idx]
