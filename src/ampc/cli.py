@@ -45,6 +45,13 @@ MAX_ITER = typer.Option(_mpc_default("max_iter"), "--max-iter", min=1, help="Ite
 GUESSES = typer.Option(",".join(_mpc_default("guesses")), "--guesses", help="Comma-separated deterministic initial guesses (lqr, zero); the cheapest solution is kept.")
 JIT = typer.Option(_mpc_default("jit"), "--jit/--no-jit", help="Compile the MPC's functions with the C compiler, cached on disk (default: when a compiler is found).")
 FALLBACK = typer.Option(str(_mpc_default("fallback")), "--fallback", help="Solver that retries a failed solve from the same guess, or 'none'.")
+def _safety_default(name: str):
+    from ampc.safety import SafetyConfig
+
+    return _default(SafetyConfig, name)
+
+
+LOOKAHEAD = typer.Option(_safety_default("lookahead"), "--lookahead", min=1, help="With --fallback: steps of the monitor's look-ahead on the model (the next state, then the policy's own closed loop); the MPC acts where the predicted states leave 1.05x the box.")
 WORKERS = typer.Option(None, "--workers", min=1, help="Processes that solve MPCs in parallel (default: every core).")
 BACKEND = typer.Option("local", "--backend", help="Where workers run: local (process pool) or ray (a Ray cluster).")
 ADDRESS = typer.Option(None, "--address", help="Ray cluster address HOST:PORT (with --backend ray).")
@@ -419,6 +426,7 @@ def evaluate(
     steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Steps per evaluation episode."),
     seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the evaluation's initial states."),
     fallback: bool = typer.Option(False, "--fallback", help="Also run the policy with the MPC as fallback (ampc.safety); its numbers go under policy_with_fallback."),
+    lookahead: int = LOOKAHEAD,
     precision: str = typer.Option("float32", "--precision", help="float32 (the network as trained), or int16 / int8: the policy quantized as `ampc export --precision` does, run through the NumPy reference of the exported C (give each precision its own --out)."),
     calibration: Optional[Path] = typer.Option(None, "--calibration", help="With --precision int16/int8: a data set (from `ampc collect`) whose states calibrate the quantized activations, as for `ampc export` (default: the export's, 1.5x the box)."),
     force: bool = FORCE,
@@ -431,7 +439,7 @@ def evaluate(
     overrides = {k: v for k, v in dict(episodes_inside=episodes_inside, episodes_outside=episodes_outside,
                                        steps=steps, seed=seed).items() if v is not None}
     metrics = evaluate_run(policy, out, config=config, evaluation=overrides, workers=workers, backend=backend,
-                           address=address, safety=SafetyConfig() if fallback else None, teacher=teacher,
+                           address=address, safety=SafetyConfig(lookahead=lookahead) if fallback else None, teacher=teacher,
                            force=force, precision=precision, calibration=calibration)
     at = "" if precision == "float32" else f" at {precision} (NumPy reference of the C)"
     console.print(_summary_table(metrics, f"evaluation of {policy}{at}"))
@@ -524,16 +532,19 @@ def validate(
     seed: int = typer.Option(0, "--seed", help="Seed of the initial states (a stream no learner or evaluation uses)."),
     steps: Optional[int] = typer.Option(None, "--steps", help="Steps per episode (default: the config's evaluation steps)."),
     fallback: bool = typer.Option(False, "--fallback", help="Validate the policy with the MPC as fallback (ampc.safety)."),
+    lookahead: int = LOOKAHEAD,
     holdable_horizon: Optional[int] = typer.Option(None, "--holdable-horizon", help="Steps of the check whether any controller could hold a failing inside start in 1.05x the box (default: the config's; 0 skips)."),
     config: Optional[Path] = CONFIG, teacher: Optional[str] = TEACHER,
     workers: Optional[int] = WORKERS, backend: str = BACKEND, address: Optional[str] = ADDRESS, quiet: bool = QUIET,
 ) -> None:
     """Statistical validation: success rate from N random initial states, with Hoeffding and Clopper-Pearson lower bounds."""
     from ampc.runs import validate_run
+    from ampc.safety import SafetyConfig
 
     r = validate_run(policy, out, samples=samples, confidence=confidence, region=region, seed=seed, margin=margin,
                      fallback=fallback, steps=steps, config=config, workers=workers, backend=backend, address=address,
-                     progress=not quiet, holdable_horizon=holdable_horizon, teacher=teacher)
+                     progress=not quiet, holdable_horizon=holdable_horizon, teacher=teacher,
+                     safety=SafetyConfig(lookahead=lookahead) if fallback else None)
     table = Table(title=f"validation of {policy} ({r['region']}, {r['steps']} steps)", title_justify="left")
     table.add_column("quantity")
     table.add_column("value", justify="right")

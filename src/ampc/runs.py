@@ -194,6 +194,8 @@ def evaluate_run(policy_path: str | Path, out: str | Path, *, config: str | Path
         raise AmpcError(f"--out {out} is the policy's own folder: choose another folder for the evaluation")
     record = (cfg.to_toml() + f"\n# policy = {Path(policy_dir).resolve()} "
               f"sha256 {sha256_file(Path(policy_dir) / WEIGHTS_FILE)}\n# fallback = {safety is not None}\n")
+    if safety is not None and safety.lookahead != 1:  # (the default's record stays as it was: its folders resume)
+        record += f"# fallback lookahead = {safety.lookahead}\n"
     controller, described = policy, None
     if precision != "float32":  # a float32 evaluation's record stays as it was (its folder resumes)
         controller = precision_policy(policy, precision, calibration_states,
@@ -301,7 +303,7 @@ def validate_run(
     seed: int = 0, margin: float = 0.01, fallback: bool = False, steps: int | None = None,
     config: str | Path | None = None, workers: int | None = None, backend: str = "local",
     address: str | None = None, progress: bool = False, holdable_horizon: int | None = None,
-    teacher: str | None = None,
+    teacher: str | None = None, safety=None,
 ) -> dict:
     """Validate a saved policy (or the MPC) and write the validation files into ``out``.
 
@@ -312,7 +314,9 @@ def validate_run(
     :param region: ``inside`` or ``outside``.
     :param seed: seed of the initial states.
     :param margin: margin for ``samples_needed``.
-    :param fallback: validate the policy with the MPC as fallback (default :class:`SafetyConfig`).
+    :param fallback: validate the policy with the MPC as fallback (``safety``, default
+        :class:`SafetyConfig`).
+    :param safety: the fallback monitor's settings (:class:`ampc.safety.SafetyConfig`), with ``fallback``.
     :param steps: steps per episode (default the config's evaluation steps, SPEC section 5: 250).
     :param config: experiment TOML for the teacher (default the run's ``config.toml``).
     :param workers: processes for MPC solves (default every core).
@@ -367,7 +371,7 @@ def validate_run(
     with make_executor(workers, backend, address) as executor:
         result = validate(controller, built, samples=samples, confidence=confidence, region=region,
                           seed=seed, steps=steps if steps is not None else cfg.evaluation.steps, margin=margin,
-                          safety=SafetyConfig() if fallback else None, executor=executor, progress=progress,
+                          safety=(safety or SafetyConfig()) if fallback else None, executor=executor, progress=progress,
                           holdable_horizon=(cfg.evaluation.holdable_horizon if holdable_horizon is None
                                             else holdable_horizon),
                           holdable_random_guesses=cfg.evaluation.holdable_random_guesses,

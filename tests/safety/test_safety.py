@@ -36,14 +36,38 @@ def full_throttle(x):
 
 def test_config_checks_and_json():
     assert SafetyConfig().to_dict() == {"region_scale": 1.0, "region_box": None, "next_state_scale": 1.05,
-                                        "progress_rate": 0.5}
+                                        "progress_rate": 0.5, "lookahead": 1}
     box = SafetyConfig(region_box=[[-1, 1], [-1, 1], [-0.5, 0.5], [-0.5, 0.5]])
     assert box.region_box[2] == (-0.5, 0.5)
     json.dumps(box.to_dict())
     for bad in (dict(region_scale=0.0), dict(region_scale=float("nan")), dict(next_state_scale=-1.0),
-                dict(progress_rate=-0.1), dict(region_box=[[1, -1]] * 4), dict(region_box=[1, 2, 3])):
+                dict(progress_rate=-0.1), dict(region_box=[[1, -1]] * 4), dict(region_box=[1, 2, 3]),
+                dict(lookahead=0), dict(lookahead=2.5)):
         with pytest.raises(AmpcError):
             SafetyConfig(**bad)
+
+
+def test_lookahead_sees_an_exit_the_next_state_does_not(bicycle, teacher):
+    """Full throttle and steering rate from the origin: the next state (v = gamma = 1) lies in B,
+    the one after (v = gamma = 2) beyond 1.05 x B.  One step of look-ahead passes it; two steps
+    (the policy's own closed loop on the model) flag it.  Zero controls hold the origin for ever."""
+    origin = np.zeros((1, 4))
+    no_progress = dict(progress_rate=None)
+    one = SafetyMonitor(policy=full_throttle, teacher=teacher, config=SafetyConfig(**no_progress))
+    assert not one.check(origin, full_throttle(origin))["next_state"].any()
+    for h in (2, 5):
+        ahead = SafetyMonitor(policy=full_throttle, teacher=teacher, config=SafetyConfig(lookahead=h, **no_progress))
+        assert ahead.check(origin, full_throttle(origin))["next_state"].all()
+    calls = []
+
+    def counted_zeros(x):
+        calls.append(len(x))
+        return zeros(x)
+
+    still = SafetyMonitor(policy=counted_zeros, teacher=teacher, config=SafetyConfig(lookahead=10, **no_progress))
+    rows = np.array([[0.0, 0, 0, 0], [2.5, 0, 0, 0]])  # the second's next state is already out
+    np.testing.assert_array_equal(still.check(rows, zeros(rows))["next_state"], [False, True])
+    assert calls == [1] * 9  # 9 more steps of the policy, only for the row that was still inside
 
 
 def test_region_check(bicycle, teacher):

@@ -12,8 +12,10 @@ training box:
     B scaled by ``region_scale`` (1.0), or an explicit ``region_box``.  Outside it nothing is
     known about the network (it saw only states of its training data), so the MPC acts.
 ``next_state``
-    One step of look-ahead: ``F(x, u)`` must lie in ``next_state_scale`` x B (1.05 x B, the box
-    that SPEC section 5's success criterion forbids leaving).  A non-finite control fails.
+    Look-ahead on the model: ``F(x, u)`` must lie in ``next_state_scale`` x B (1.05 x B, the box
+    that SPEC section 5's success criterion forbids leaving), and with ``lookahead = H > 1`` so
+    must the next ``H - 1`` states of the policy's own closed loop on the model from there
+    (``x_{k+1} = F(x_k, policy(x_k))``).  A non-finite control fails.
 ``progress``
     ``V(x) = x' P x``, with ``P`` the teacher's terminal weight (the Riccati solution of the
     linearisation at the origin), must fall by a share of the MPC's stage cost
@@ -36,7 +38,10 @@ inside it never rose), and the MPC's steps are never checked.  A one-step check 
 a state one step from the edge of 1.05 x B with momentum outward may be past saving, for the
 MPC's state bounds are soft (measured with the full-size DAgger policy on 200 inside starts of
 ``default_rng(5)``: success 0.945 alone, 0.97 monitored, 0.985 for the MPC; 0.98 with
-``next_state_scale=0.95``).  None of the checks is a proof of
+``next_state_scale=0.95``).  ``lookahead`` acts earlier: where the MPC rides its state
+constraints (the corners of B, its controls saturated), a first control a few percent off can
+make the exit inevitable many steps before it happens, and the policy's predicted closed loop
+shows it while the MPC can still hold the state.  None of the checks is a proof of
 safety: they are one-step tests on a model, the fallback is the MPC (whose own closed loop is
 validated only statistically, see :mod:`ampc.evaluate.validation`), and a model mismatch is not
 covered.
@@ -75,12 +80,16 @@ class SafetyConfig:
     :param progress_rate: ``rho`` of the ``progress`` check,
         ``V(x+) <= max(V(x) - rho * l(x, u), c)`` (0 asks only that ``V`` does not rise outside
         the terminal ellipsoid); ``None`` turns the check off.
+    :param lookahead: steps of the ``next_state`` check's prediction: ``F(x, u)`` and then
+        ``lookahead - 1`` steps of the policy's own closed loop on the model (1: the next state
+        alone; each further step costs one more policy call per checked row).
     """
 
     region_scale: float = 1.0
     region_box: tuple[tuple[float, float], ...] | None = None
     next_state_scale: float | None = 1.05
     progress_rate: float | None = 0.5
+    lookahead: int = 1
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.region_scale) and self.region_scale > 0):
@@ -94,6 +103,8 @@ class SafetyConfig:
             raise AmpcError(f"next_state_scale must be positive (or None: off), got {self.next_state_scale}")
         if self.progress_rate is not None and not self.progress_rate >= 0:
             raise AmpcError(f"progress_rate must be >= 0 (or None: off), got {self.progress_rate}")
+        if not (isinstance(self.lookahead, int) and self.lookahead >= 1):
+            raise AmpcError(f"lookahead must be a whole number of steps >= 1, got {self.lookahead}")
 
     def validated_box(self, plant: Plant) -> np.ndarray:
         """The validated region as an ``(nx, 2)`` array of lower and upper corners."""
@@ -208,7 +219,10 @@ class SafetyMonitor:
             if cfg.next_state_scale is None:
                 out["next_state"] = off
             else:
-                out["next_state"] = ~(finite_u & plant.in_box(x_next, cfg.next_state_scale))
+                stays = finite_u & plant.in_box(x_next, cfg.next_state_scale)
+                if cfg.lookahead > 1:
+                    stays = self._policy_stays(x_next, stays, cfg.lookahead - 1, cfg.next_state_scale)
+                out["next_state"] = ~stays
             if cfg.progress_rate is None:
                 out["progress"] = off
             else:
@@ -217,6 +231,22 @@ class SafetyMonitor:
                 bound = np.maximum(v - cfg.progress_rate * stage, self.terminal_level)
                 out["progress"] = ~(finite_u & (v_next <= bound))
         return out
+
+    def _policy_stays(self, x: np.ndarray, alive: np.ndarray, steps: int, scale: float) -> np.ndarray:
+        """Which rows of ``alive`` stay in ``scale`` x B for ``steps`` steps of the policy's closed
+        loop on the model from ``x`` (rows not alive are not simulated)."""
+        plant = self.plant
+        z, alive = x.copy(), alive.copy()
+        for _ in range(steps):
+            idx = np.flatnonzero(alive)
+            if not len(idx):
+                break
+            u = np.clip(np.asarray(self.policy(z[idx]), dtype=float).reshape(len(idx), plant.nu),
+                        plant.u_low, plant.u_high)
+            finite = np.all(np.isfinite(u), axis=1)
+            z[idx] = plant.step(z[idx], np.nan_to_num(u))
+            alive[idx] = finite & plant.in_box(z[idx], scale)
+        return alive
 
     def decide(self, states: np.ndarray) -> SafetyDecision:
         """Ask the policy, check its controls, solve the MPC at the rows that fail; count.
