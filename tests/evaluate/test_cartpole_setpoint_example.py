@@ -50,3 +50,46 @@ def test_dagger_on_setpoint_schedules_from_the_example_config(tmp_path):
     assert (plots / "by_parameter.png").is_file() and (plots / "setpoint_tracking.png").is_file()
     report = (tmp_path / "run" / "report.html").read_text()
     assert "Results per parameter bin" in report and "setpoint schedule" in report
+
+
+def test_dagger_rollouts_follow_setpoint_schedules(tmp_path):
+    """dagger.setpoint_every = K: each rollout's pos_ref changes at every multiple of K steps, and
+    each visited state is labelled with its own step's setpoint (as the evaluation's schedules)."""
+    from ampc.data import Dataset
+
+    cfg = load_config(CONFIG).with_updates(mpc={"jit": False})
+    small = cfg.with_updates(
+        dagger={"d0_episodes": 2, "iterations": 1, "episodes_per_iteration": 3, "steps": 12, "evaluate_every": 1,
+                "setpoint_every": 4},
+        policy={"hidden": [16, 16]}, train={"epochs": 2, "batch_size": 32},
+        evaluation={"episodes_inside": 1, "steps": 12, "setpoint_every": 4, "timing_samples": 2,
+                    "holdable_horizon": 0})
+    run_experiment(small, tmp_path / "run", workers=1, progress=False)
+    table = Dataset.open(tmp_path / "run" / "data").table()
+    it, ep, st = (table.column(c).to_numpy() for c in ("iteration", "episode", "step"))
+    ref = table.column("pos_ref").to_numpy()
+    for e in range(3):
+        rows = (it == 1) & (ep == e)
+        order = np.argsort(st[rows])
+        steps, p = st[rows][order], ref[rows][order]
+        assert list(steps) == list(range(12))
+        segments = [p[k:k + 4] for k in (0, 4, 8)]
+        assert all(np.all(s == s[0]) for s in segments)  # constant within a segment
+        assert len({s[0] for s in segments}) == 3  # a new draw at steps 4 and 8
+        assert np.all((p >= -0.5) & (p <= 0.5))
+    # D0 keeps one setpoint per MPC episode
+    for e in np.unique(ep[it == 0]):
+        assert len(np.unique(ref[(it == 0) & (ep == e)])) == 1
+
+
+def test_setpoint_schedules_need_a_setpoint(tmp_path):
+    from ampc.config import parse_config
+    from ampc.errors import AmpcError
+
+    cfg = parse_config({"name": "no-setpoint", "learner": "dagger", "data": {"steps": 5},
+                        "dagger": {"d0_episodes": 1, "iterations": 1, "episodes_per_iteration": 1, "steps": 5,
+                                   "setpoint_every": 2},
+                        "policy": {"hidden": [8]}, "train": {"epochs": 1},
+                        "evaluation": {"episodes_inside": 1, "episodes_outside": 0, "steps": 5}})
+    with pytest.raises(AmpcError, match="setpoint_every needs an OCP whose target"):
+        run_experiment(cfg, tmp_path / "run", workers=1, progress=False)

@@ -77,3 +77,64 @@ def parameter_rng(seed: int) -> np.random.Generator:
 
 #: The second word of :func:`parameter_rng`'s seed (the parameters' stream).
 PARAMETER_STREAM = 11
+
+
+# ------------------------------------------------ setpoint schedules (the evaluation's and DAgger's)
+def _bounds(parameters: Sequence, margin: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    low = np.array([p.low for p in parameters], dtype=float)
+    high = np.array([p.high for p in parameters], dtype=float)
+    width = high - low
+    return low - margin * width, high + margin * width
+
+
+def draw_parameters(parameters: Sequence, n: int, rng: np.random.Generator, *, outside: bool = False,
+                    margin: float = 0.1) -> np.ndarray:
+    """``(n, np)`` rows uniform in the ranges, or (``outside``) uniform in the ranges widened by
+    ``margin`` x the range at each end with at least one parameter outside its range."""
+    k = len(parameters)
+    if not outside:
+        low, high = _bounds(parameters)
+        return low + rng.uniform(0.0, 1.0, size=(n, k)) * (high - low)
+    if margin <= 0:
+        from ampc.errors import AmpcError
+
+        raise AmpcError("outside-range parameters need parameter_margin > 0")
+    low, high = _bounds(parameters, margin)
+    inner_low, inner_high = _bounds(parameters)
+    out = np.empty((0, k))
+    while len(out) < n:
+        draw = low + rng.uniform(0.0, 1.0, size=(max(2 * (n - len(out)), 16), k)) * (high - low)
+        inside = np.all((draw >= inner_low) & (draw <= inner_high), axis=1)
+        out = np.concatenate([out, draw[~inside]])
+    return out[:n]
+
+
+def target_parameters(ocp) -> tuple[int, ...]:
+    """Indices of the OCP's parameters that its ``target(p)`` depends on (the setpoints)."""
+    import casadi as ca
+
+    fn = getattr(ocp, "functions", {}).get("target")
+    if fn is None or not ocp.n_params:
+        return ()
+    p = ca.SX.sym("p", ocp.n_params)
+    r = fn(p)
+    return tuple(i for i in range(ocp.n_params) if ca.depends_on(r, p[i]))
+
+
+def setpoint_schedule(parameters: Sequence, base: np.ndarray, steps: int, every: int, indices: Sequence[int],
+                      rng: np.random.Generator, *, outside: bool = False, margin: float = 0.1) -> np.ndarray:
+    """``(n, T, np)``: ``base`` ``(n, np)`` on every step, with the columns ``indices`` redrawn
+    (as :func:`draw_parameters`, per column) at every step ``t`` that is a positive multiple of
+    ``every``; the first segment keeps ``base``."""
+    base = np.asarray(base, dtype=float)
+    n = len(base)
+    out = np.repeat(base[:, None, :], steps, axis=1)
+    indices = list(indices)
+    if every <= 0 or not indices:
+        return out
+    sub = [parameters[i] for i in indices]
+    for start in range(every, steps, every):
+        # each change draws every episode's new setpoint; outside: beyond the range, as the first
+        new = draw_parameters(sub, n, rng, outside=outside, margin=margin)
+        out[:, start:, indices] = new[:, None, :]
+    return out

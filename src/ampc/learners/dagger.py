@@ -25,6 +25,7 @@ from typing import Callable, Literal
 import numpy as np
 
 from ampc.data import Dataset, sample_initial_states, sample_parameters
+from ampc.data.sampling import setpoint_schedule, target_parameters
 from ampc.learn import TrainConfig
 from ampc.learners.base import LearnerResult, LearnerSpec, RunContext
 from ampc.learners.rounds import RoundStates, learn_in_rounds, loop_arguments
@@ -102,6 +103,12 @@ class DaggerConfig:
     :param failing_search: random inside starts simulated (``failing_steps`` steps of the policy
         alone) per iteration to find the failing ones.
     :param failing_steps: episode length of that search (the evaluation's 250 by default).
+    :param setpoint_every: K > 0: in each iteration's rollouts the OCP's setpoint parameters
+        (those its ``target(p)`` depends on) change to a new uniform draw at every multiple of K
+        steps, as the evaluation's schedules do (``[evaluation] setpoint_every``), so that the
+        policy's own states after a setpoint change are labelled; each visited state is labelled
+        with the parameters of its step.  0 (the default): constant in the episode.  D0 is not
+        changed (MPC episodes with one setpoint each).
     """
 
     iterations: int = 10
@@ -116,6 +123,7 @@ class DaggerConfig:
     failing_share: float = 0.0
     failing_search: int = 4096
     failing_steps: int = 250
+    setpoint_every: int = 0
 
     def __post_init__(self) -> None:
         from ampc.errors import AmpcError
@@ -135,6 +143,8 @@ class DaggerConfig:
             raise AmpcError(f"dagger: failing_share must lie in [0, 1], got {self.failing_share}")
         if min(self.failing_search, self.failing_steps) < 1:
             raise AmpcError("dagger: failing_search and failing_steps must be >= 1")
+        if self.setpoint_every < 0:
+            raise AmpcError("dagger: setpoint_every must be >= 0 (0: constant setpoints)")
 
 
 def rollout_starts(plant: Plant, n: int, region: str, rng: np.random.Generator) -> np.ndarray:
@@ -182,7 +192,7 @@ def dagger(
     episodes_per_iteration: int = 40, steps: int = 250, beta: BetaSchedule = beta_schedule("first"),
     retrain: str = "finetune", rollout_region: str = "inside", validation_fraction: float = 0.2,
     max_box_scale: float | None = None, seed: int = 0, chunk_episodes: int = 20,
-    failing_share: float = 0.0, failing_search: int = 4096, failing_steps: int = 250,
+    failing_share: float = 0.0, failing_search: int = 4096, failing_steps: int = 250, setpoint_every: int = 0,
     executor: Executor | None = None, on_iteration: Callable[[int, Policy, dict], None] | None = None,
     progress: bool = False,
 ) -> Policy:
@@ -210,6 +220,9 @@ def dagger(
         current policy fails (see :class:`DaggerConfig` and :func:`failing_starts`).
     :param failing_search: random inside starts searched for them per iteration.
     :param failing_steps: episode length of the search.
+    :param setpoint_every: K > 0: the rollouts' setpoints change every K steps (see
+        :class:`DaggerConfig`); the schedule draws from the iteration's generator after the starts
+        and the episodes' parameters.
     :param executor: runs the MPC solves.
     :param on_iteration: called as ``on_iteration(i, policy, info)`` after each new iteration
         (evaluation, plots); not called again for iterations finished in an earlier run.
@@ -218,6 +231,12 @@ def dagger(
     plant = teacher.plant
     declared = teacher_parameters(teacher)
     names = tuple(p.name for p in declared)
+    setpoints = target_parameters(teacher.ocp) if declared and setpoint_every > 0 else ()
+    if setpoint_every > 0 and not setpoints:
+        from ampc.errors import AmpcError
+
+        raise AmpcError("dagger: setpoint_every needs an OCP whose target(p) depends on a parameter (a setpoint); "
+                        "this teacher's has none: set it to 0")
 
     def propose(i: int, policy: Policy, rng: np.random.Generator) -> RoundStates:
         info: dict = {"beta": beta(i)}
@@ -232,11 +251,15 @@ def dagger(
         if declared:
             p0 = np.concatenate([p_f if p_f is not None else np.empty((0, len(declared))),
                                  sample_parameters(declared, rest, rng)])
+            if setpoints:  # (n, T, np): new setpoints at every multiple of setpoint_every
+                p0 = setpoint_schedule(declared, p0, steps, setpoint_every, setpoints, rng)
         run = rollout(mixture(policy, teacher, beta(i), rng), plant, x0, steps, params=p0, parameter_names=names)
-        # 3. every visited state is labelled by the loop
+        # 3. every visited state is labelled by the loop, with its step's parameters
+        per_state = None
+        if p0 is not None:
+            per_state = p0.reshape(-1, len(declared)) if p0.ndim == 3 else np.repeat(p0, steps, axis=0)
         return RoundStates(run.visited(), np.repeat(np.arange(episodes_per_iteration), steps),
-                           np.tile(np.arange(steps), episodes_per_iteration), info,
-                           params=None if p0 is None else np.repeat(p0, steps, axis=0))
+                           np.tile(np.arange(steps), episodes_per_iteration), info, params=per_state)
 
     # 1., 4., 5.: D0, aggregate, retrain -- the round loop shared with the falsifier
     return learn_in_rounds(propose=propose, rounds=iterations, source="dagger", d0_steps=steps,
@@ -254,7 +277,7 @@ def _run(ctx: RunContext) -> LearnerResult:
         retrain=dc.retrain, rollout_region=dc.rollout_region, validation_fraction=cfg.data.validation_fraction,
         max_box_scale=dc.max_box_scale, seed=cfg.seed, chunk_episodes=cfg.data.chunk_episodes,
         failing_share=dc.failing_share, failing_search=dc.failing_search, failing_steps=dc.failing_steps,
-        executor=ctx.executor, on_iteration=lambda i, policy, info: ctx.evaluate_round(i, policy),
+        setpoint_every=dc.setpoint_every, executor=ctx.executor, on_iteration=lambda i, policy, info: ctx.evaluate_round(i, policy),
         progress=ctx.progress)
     return LearnerResult(policy=policy, dataset=dataset, rounds=True, last_round=dc.iterations)
 
