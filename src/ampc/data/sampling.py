@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Literal, Sequence
+from typing import TYPE_CHECKING, Any, Literal, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -80,21 +80,22 @@ PARAMETER_STREAM = 11
 
 
 # ------------------------------------------------ setpoint schedules (the evaluation's and DAgger's)
-def _bounds(parameters: Sequence, margin: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def _bounds(parameters: Sequence[Parameter], margin: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     low = np.array([p.low for p in parameters], dtype=float)
     high = np.array([p.high for p in parameters], dtype=float)
     width = high - low
     return low - margin * width, high + margin * width
 
 
-def draw_parameters(parameters: Sequence, n: int, rng: np.random.Generator, *, outside: bool = False,
+def draw_parameters(parameters: Sequence[Parameter], n: int, rng: np.random.Generator, *, outside: bool = False,
                     margin: float = 0.1) -> np.ndarray:
     """``(n, np)`` rows uniform in the ranges, or (``outside``) uniform in the ranges widened by
     ``margin`` x the range at each end with at least one parameter outside its range."""
     k = len(parameters)
     if not outside:
         low, high = _bounds(parameters)
-        return low + rng.uniform(0.0, 1.0, size=(n, k)) * (high - low)
+        drawn: NDArray[np.float64] = low + rng.uniform(0.0, 1.0, size=(n, k)) * (high - low)
+        return drawn
     if margin <= 0:
         from ampc.errors import AmpcError
 
@@ -109,7 +110,7 @@ def draw_parameters(parameters: Sequence, n: int, rng: np.random.Generator, *, o
     return out[:n]
 
 
-def target_parameters(ocp) -> tuple[int, ...]:
+def target_parameters(ocp: Any) -> tuple[int, ...]:
     """Indices of the OCP's parameters that its ``target(p)`` depends on (the setpoints)."""
     import casadi as ca
 
@@ -121,7 +122,7 @@ def target_parameters(ocp) -> tuple[int, ...]:
     return tuple(i for i in range(ocp.n_params) if ca.depends_on(r, p[i]))
 
 
-def setpoint_schedule(parameters: Sequence, base: np.ndarray, steps: int, every: int, indices: Sequence[int],
+def setpoint_schedule(parameters: Sequence[Parameter], base: np.ndarray, steps: int, every: int, indices: Sequence[int],
                       rng: np.random.Generator, *, outside: bool = False, margin: float = 0.1) -> np.ndarray:
     """``(n, T, np)``: ``base`` ``(n, np)`` on every step, with the columns ``indices`` redrawn
     (as :func:`draw_parameters`, per column) at every step ``t`` that is a positive multiple of

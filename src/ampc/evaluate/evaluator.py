@@ -260,11 +260,12 @@ def success_upper_bound(
     return {**check, "mpc_success_rate": float(np.mean(ok)), "episodes": int(len(ok))}
 
 
-def fallback_labeller(teacher: Teacher, executor: Executor) -> Callable[[np.ndarray], Labels]:
-    """MPC labels of a safety monitor's fallback rows, split over the executor's workers."""
-    def label(states: np.ndarray) -> Labels:
+def fallback_labeller(teacher: Teacher, executor: Executor) -> Callable[..., Labels]:
+    """MPC labels of a safety monitor's fallback rows (with their parameters, where the teacher's
+    OCP declares them), split over the executor's workers."""
+    def label(states: np.ndarray, params: np.ndarray | None = None) -> Labels:
         chunk = max(1, -(-len(states) // max(1, executor.workers)))
-        return label_states(teacher, states, executor=executor, chunk_size=chunk)
+        return label_states(teacher, states, params, executor=executor, chunk_size=chunk)
 
     return label
 
@@ -395,8 +396,6 @@ def evaluate(
     declared = teacher_parameters(teacher)
     own_states = states is None
     states = states if states is not None else evaluation_states(plant, config)
-    if declared and safety is not None:
-        raise AmpcError("the safety monitor does not take the OCP's parameters yet: evaluate without a fallback")
     if policy_parameters and not declared:
         raise AmpcError("the policy takes parameters but the teacher's OCP declares none: give the OCP's parameters")
     if declared:
@@ -416,7 +415,10 @@ def evaluate(
     mpc_m, pol_m, fb_m, rollouts = {}, {}, {}, {}
     monitor = None
     if safety is not None:
-        monitor = SafetyMonitor(policy=policy_act, teacher=teacher, config=safety,
+        monitored = policy_act  # with parameters the monitor calls policy(x, p): a state-only policy ignores p
+        if declared and not policy_parameters:
+            monitored = lambda x, _p, f=policy_act: f(x)  # noqa: E731
+        monitor = SafetyMonitor(policy=monitored, teacher=teacher, config=safety,
                                 label=fallback_labeller(teacher, executor))
     try:
         for region, x0 in states.items():
@@ -437,10 +439,10 @@ def evaluate(
             pol_m[region] = _policy_region(plant, ref, pol, policy_act, executor, config, target, teacher,
                                            p, centre, policy_parameters)
             if monitor is not None:
-                run = monitored_rollout(monitor, x0, config.steps, simulator=simulator)
+                run = monitored_rollout(monitor, x0, config.steps, simulator=simulator, params=p)
                 rollouts[region]["policy_with_fallback"] = run.rollout
-                fb_m[region] = {**_closed_loop(plant, ref, run.rollout, target, teacher, config.diverged_scale),
-                                **run.summary()}
+                fb_m[region] = {**_closed_loop(plant, ref, run.rollout, target, teacher, config.diverged_scale,
+                                               p, centre), **run.summary()}
             if config.holdable_horizon > 0 and len(x0) and np.all(plant.in_box(x0)):
                 _holdable(teacher, x0, rollouts[region], target, config, simulator,
                           mpc_m[region], pol_m[region], fb_m.get(region), p, centre)

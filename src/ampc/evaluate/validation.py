@@ -386,8 +386,6 @@ def validate(
     plant = teacher.plant
     x0 = validation_states(plant, samples, region, seed, outer_scale=outer_scale)
     declared = teacher_parameters(teacher)
-    if declared and safety is not None:
-        raise AmpcError("the safety monitor does not take the OCP's parameters yet: validate without --fallback")
     if controller_parameters and not declared:
         raise AmpcError("the controller takes parameters but the teacher's OCP declares none")
     names = [p.name for p in declared]
@@ -396,8 +394,11 @@ def validate(
     target = target_half_widths(plant, target_set)
     own = executor is None
     executor = executor or make_executor()
+    monitored = controller  # with parameters the monitor calls controller(x, p); a state-only one ignores p
+    if declared and not controller_parameters and not is_mpc:
+        monitored = lambda x, _p, f=controller: f(x)  # type: ignore[misc,operator]  # noqa: E731
     monitor = None if safety is None else SafetyMonitor(
-        policy=controller, teacher=teacher, config=safety, label=fallback_labeller(teacher, executor))
+        policy=monitored, teacher=teacher, config=safety, label=fallback_labeller(teacher, executor))
     size = chunk_episodes or (max(1, min(50, -(-samples // (4 * max(1, executor.workers))))) if is_mpc else 500)
     parts = [slice(i, min(i + size, samples)) for i in range(0, samples, size)]
     success = np.zeros(samples, dtype=bool)
@@ -448,7 +449,8 @@ def validate(
                     elif monitor is None:
                         ro = rollout(controller, plant, x0[s], steps, simulator=simulator)
                     else:
-                        run = monitored_rollout(monitor, x0[s], steps, simulator=simulator)
+                        run = monitored_rollout(monitor, x0[s], steps, simulator=simulator,
+                                                params=None if params is None else params[s])
                         ro = run.rollout
                         fb_steps[s] = run.fallback.sum(axis=1)
                         for r, m in run.reasons.items():

@@ -46,6 +46,13 @@ safety: they are one-step tests on a model, the fallback is the MPC (whose own c
 validated only statistically, see :mod:`ampc.evaluate.validation`), and a model mismatch is not
 covered.
 
+With an OCP that declares parameters (``ampc.ocp.Parameter``: a setpoint, a plant constant) the
+policy is called ``policy(states, params)`` and every check takes each row's ``p``: ``region``
+also asks that ``p`` lie in the declared ranges, the model is the OCP's label plant with the
+row's plant parameters (``OCP.step``), ``V`` and ``l`` are taken about the row's target centre
+``OCP.target_centre(p)`` (``P`` from the nominal parameters' linearisation), and the fallback
+rows are solved with their ``p``.
+
 The monitor is stateless apart from its counters: the decision at a state depends only on the
 state (and the deterministic policy and teacher), so a batch of episodes can be stepped at once.
 """
@@ -188,6 +195,10 @@ class SafetyMonitor:
         self.policy = policy
         self.teacher = teacher
         self.plant: Plant = teacher.plant
+        self.ocp = getattr(teacher, "ocp", None)
+        self.parameters = tuple(getattr(self.ocp, "parameters", ()))
+        self._p_low = np.array([q.low for q in self.parameters], dtype=float)
+        self._p_high = np.array([q.high for q in self.parameters], dtype=float)
         self.config = config or SafetyConfig()
         self._label = label or teacher.label
         box = self.config.validated_box(self.plant)
@@ -200,39 +211,68 @@ class SafetyMonitor:
         self.reset()
 
     # ------------------------------------------------------------------ checks
-    def check(self, states: np.ndarray, controls: np.ndarray) -> dict[str, np.ndarray]:
+    def _params(self, params: np.ndarray | None, n: int) -> np.ndarray | None:
+        if not self.parameters:
+            if params is not None and np.size(params):
+                raise AmpcError("the safety monitor was given parameters, but the teacher's OCP declares none")
+            return None
+        if params is None:
+            names = ", ".join(q.name for q in self.parameters)
+            raise AmpcError(f"the teacher's OCP declares parameters ({names}): give the safety monitor each row's params")
+        p = np.asarray(params, dtype=float)
+        if p.shape != (n, len(self.parameters)):
+            raise AmpcError(f"the safety monitor expects params of shape ({n}, {len(self.parameters)}), got {p.shape}")
+        return p
+
+    def _step(self, x: np.ndarray, u: np.ndarray, p: np.ndarray | None) -> np.ndarray:
+        """One step of the model (with each row's plant parameters)."""
+        if not len(x):
+            return x
+        return self.plant.step(x, u) if p is None else self.ocp.step(x, u, p)
+
+    def _policy(self, x: np.ndarray, p: np.ndarray | None) -> np.ndarray:
+        out = self.policy(x) if p is None else self.policy(x, p)  # type: ignore[call-arg]
+        return np.asarray(out, dtype=float).reshape(len(x), self.plant.nu)
+
+    def check(self, states: np.ndarray, controls: np.ndarray, params: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Which rows fail each check, for proposed ``controls`` at ``states`` (no counting).
 
         :param states: ``(n, nx)`` states.
         :param controls: ``(n, nu)`` proposed controls (used as given: saturate them first).
+        :param params: ``(n, np)`` each row's parameters, where the teacher's OCP declares them.
         :returns: ``{reason: (n,) bool}`` for every check of :data:`REASONS`; a check that is
             off never fails.
         """
         x = np.atleast_2d(np.asarray(states, dtype=float))
         u = np.atleast_2d(np.asarray(controls, dtype=float))
+        p = self._params(params, len(x))
         plant, cfg = self.plant, self.config
         off = np.zeros(len(x), dtype=bool)
         with np.errstate(invalid="ignore", over="ignore"):
             out = {"region": ~np.all(np.abs(x - self._region_centre) <= self._region_half, axis=1)}
+            if p is not None:  # parameters beyond their ranges: nothing is known of the network there
+                out["region"] |= ~np.all((p >= self._p_low) & (p <= self._p_high), axis=1)
             finite_u = np.all(np.isfinite(u), axis=1)
-            x_next = plant.step(x, np.nan_to_num(u)) if len(x) else x
+            x_next = self._step(x, np.nan_to_num(u), p)
             if cfg.next_state_scale is None:
                 out["next_state"] = off
             else:
                 stays = finite_u & plant.in_box(x_next, cfg.next_state_scale)
                 if cfg.lookahead > 1:
-                    stays = self._policy_stays(x_next, stays, cfg.lookahead - 1, cfg.next_state_scale)
+                    stays = self._policy_stays(x_next, stays, cfg.lookahead - 1, cfg.next_state_scale, p)
                 out["next_state"] = ~stays
             if cfg.progress_rate is None:
                 out["progress"] = off
             else:
-                v, v_next = _quadratic(x, self._p), _quadratic(x_next, self._p)
-                stage = _quadratic(x, self._q) + _quadratic(u, self._r)
+                c = 0.0 if p is None else self.ocp.target_centre(p)  # V and l about each row's target
+                v, v_next = _quadratic(x - c, self._p), _quadratic(x_next - c, self._p)
+                stage = _quadratic(x - c, self._q) + _quadratic(u, self._r)
                 bound = np.maximum(v - cfg.progress_rate * stage, self.terminal_level)
                 out["progress"] = ~(finite_u & (v_next <= bound))
         return out
 
-    def _policy_stays(self, x: np.ndarray, alive: np.ndarray, steps: int, scale: float) -> np.ndarray:
+    def _policy_stays(self, x: np.ndarray, alive: np.ndarray, steps: int, scale: float,
+                      p: np.ndarray | None = None) -> np.ndarray:
         """Which rows of ``alive`` stay in ``scale`` x B for ``steps`` steps of the policy's closed
         loop on the model from ``x`` (rows not alive are not simulated)."""
         plant = self.plant
@@ -241,30 +281,32 @@ class SafetyMonitor:
             idx = np.flatnonzero(alive)
             if not len(idx):
                 break
-            u = np.clip(np.asarray(self.policy(z[idx]), dtype=float).reshape(len(idx), plant.nu),
-                        plant.u_low, plant.u_high)
+            p_idx = None if p is None else p[idx]
+            u = np.clip(self._policy(z[idx], p_idx), plant.u_low, plant.u_high)
             finite = np.all(np.isfinite(u), axis=1)
-            z[idx] = plant.step(z[idx], np.nan_to_num(u))
+            z[idx] = self._step(z[idx], np.nan_to_num(u), p_idx)
             alive[idx] = finite & plant.in_box(z[idx], scale)
         return alive
 
-    def decide(self, states: np.ndarray) -> SafetyDecision:
+    def decide(self, states: np.ndarray, params: np.ndarray | None = None) -> SafetyDecision:
         """Ask the policy, check its controls, solve the MPC at the rows that fail; count.
 
         :param states: ``(n, nx)`` states.
+        :param params: ``(n, np)`` each row's parameters, where the teacher's OCP declares them
+            (the policy is then called ``policy(states, params)``).
         """
         x = np.atleast_2d(np.asarray(states, dtype=float))
         if x.ndim != 2 or x.shape[1] != self.plant.nx:
             raise AmpcError(f"the safety monitor expects states of shape (n, {self.plant.nx}), got {np.shape(states)}")
         plant = self.plant
-        u_pol = np.asarray(self.policy(x), dtype=float).reshape(len(x), plant.nu)
-        u_pol = np.clip(u_pol, plant.u_low, plant.u_high)
-        reasons = self.check(x, u_pol)
+        p = self._params(params, len(x))
+        u_pol = np.clip(self._policy(x, p), plant.u_low, plant.u_high)
+        reasons = self.check(x, u_pol, p)
         fallback = np.logical_or.reduce([reasons[r] for r in REASONS])
         controls = u_pol.copy()
         labels = None
         if fallback.any():
-            labels = self._label(x[fallback])
+            labels = self._label(x[fallback]) if p is None else self._label(x[fallback], p[fallback])  # type: ignore[call-arg]
             controls[fallback] = np.clip(labels.controls, plant.u_low, plant.u_high)
             self._mpc_failures += int(np.sum(~np.asarray(labels.success, dtype=bool)))
         self._calls += 1
@@ -275,10 +317,13 @@ class SafetyMonitor:
         return SafetyDecision(controls=controls, policy_controls=u_pol, fallback=fallback, reasons=reasons,
                               labels=labels)
 
-    def act(self, states: np.ndarray) -> np.ndarray:
-        """The controls to apply at ``states`` (``(n, nx)``, or one state ``(nx,)``)."""
+    def act(self, states: np.ndarray, params: np.ndarray | None = None) -> np.ndarray:
+        """The controls to apply at ``states`` (``(n, nx)``, or one state ``(nx,)``), with each
+        row's ``params`` where the teacher's OCP declares parameters."""
         single = np.ndim(states) == 1
-        u = self.decide(states).controls
+        if single and params is not None:
+            params = np.atleast_2d(params)
+        u = self.decide(states, params).controls
         return u[0] if single else u
 
     __call__ = act
@@ -323,6 +368,7 @@ class MonitoredRollout:
 
 def monitored_rollout(
     monitor: SafetyMonitor, initial_states: np.ndarray, steps: int, *, simulator: Plant | None = None,
+    params: np.ndarray | None = None,
 ) -> MonitoredRollout:
     """:func:`ampc.sim.rollout` of ``monitor``, recording its decision at every step.
 
@@ -330,15 +376,19 @@ def monitored_rollout(
     :param initial_states: ``(n, nx)`` initial states.
     :param steps: control steps per episode.
     :param simulator: the simulated plant, if not the monitor's model (a model mismatch).
+    :param params: with an OCP's parameters: ``(n, np)`` per episode or ``(n, T, np)`` per step
+        (a setpoint schedule), simulated and given to the monitor as :func:`ampc.sim.rollout` does.
     """
     decisions: list[SafetyDecision] = []
     before = monitor.counters.mpc_failures
 
-    def controller(x: np.ndarray) -> np.ndarray:
-        decisions.append(monitor.decide(x))
+    def controller(x: np.ndarray, p: np.ndarray | None = None) -> np.ndarray:
+        decisions.append(monitor.decide(x, p))
         return decisions[-1].controls
 
-    ro = rollout(controller, monitor.plant, initial_states, steps, simulator=simulator)
+    names = [q.name for q in monitor.parameters] if params is not None else []
+    ro = rollout(controller, monitor.plant, initial_states, steps, simulator=simulator, params=params,
+                 parameter_names=names)
     n = ro.episodes
 
     def stacked(get: Callable[[SafetyDecision], np.ndarray]) -> np.ndarray:
