@@ -11,7 +11,7 @@ Every point is a run of ampc's own DAgger (:func:`ampc.experiment.run_experiment
 dagger`` runs it) on ``--config`` (default the best DAgger variant,
 ``configs/variants/dagger-mixed-short.toml``: 50-step episodes, half of the rollouts from outside
 starts, 20 epochs of fine-tuning), scaled to a budget ``B`` of MPC solves: D0 gets ``B / 2``
-labels (``B / (2 * steps)`` MPC episodes), and each of the config's iterations
+labels (``B / (2 * s)`` MPC episodes of ``s = [dagger] d0_steps`` steps, default ``steps``), and each of the config's iterations
 ``B / (2 * iterations)`` (its rollouts' states).  Two variants per budget and seed:
 
 * ``plain``: the trainer's MSE (the config as it is);
@@ -43,8 +43,9 @@ def scaled(config, budget: int, seed: int, variant: str, args):
     from ampc.config import apply_overrides
 
     steps, iterations = config.dagger.steps, config.dagger.iterations
-    d0 = max(1, budget // (2 * steps))
-    per_iteration = max(1, (budget - d0 * steps) // (iterations * steps))
+    d0_steps = config.dagger.d0_steps or steps
+    d0 = max(1, budget // (2 * d0_steps))
+    per_iteration = max(1, (budget - d0 * d0_steps) // (iterations * steps))
     sets = [f"seed={seed}", f"dagger.d0_episodes={d0}", f"dagger.episodes_per_iteration={per_iteration}",
             f"dagger.evaluate_every={iterations}", f"evaluation.episodes_inside={args.eval_inside}",
             f"evaluation.episodes_outside={args.eval_outside}", f"evaluation.steps={args.eval_steps}",

@@ -98,3 +98,28 @@ def test_dagger_rolls_out_from_the_policys_failing_starts(tmp_path):
     # the first two episodes start where iteration 0's policy alone fails within 40 steps
     pi0 = load_policy(run / "iterations" / "it00" / "policy")
     assert not episode_success(plant, rollout(pi0.act, plant, starts[:2], 40).states).any()
+
+
+def test_d0_of_single_states(tmp_path):
+    """d0_steps = 1: D0 is d0_episodes uniform box states labelled once each (BC's data), while the
+    iterations' rollouts keep their own steps."""
+    import pytest
+
+    from ampc.config import parse_config
+    from ampc.data import Dataset
+    from ampc.errors import AmpcError
+    from ampc.experiment import run_experiment
+    from ampc.learners.dagger import DaggerConfig
+
+    with pytest.raises(AmpcError, match="d0_steps must be >= 1"):
+        DaggerConfig(d0_steps=0)
+    cfg = parse_config({"name": "single", "learner": "dagger", "data": {"chunk_episodes": 4},
+                        "dagger": {"d0_episodes": 8, "d0_steps": 1, "iterations": 1, "episodes_per_iteration": 2,
+                                   "steps": 6, "evaluate_every": 1},
+                        "policy": {"hidden": [8]}, "train": {"epochs": 1, "batch_size": 16},
+                        "evaluation": {"episodes_inside": 1, "episodes_outside": 0, "steps": 6, "timing_samples": 2}})
+    run_experiment(cfg, tmp_path / "run", workers=1, progress=False)
+    table = Dataset.open(tmp_path / "run" / "data").table()
+    it, st = table.column("iteration").to_numpy(), table.column("step").to_numpy()
+    assert (it == 0).sum() == 8 and np.all(st[it == 0] == 0)
+    assert (it == 1).sum() == 2 * 6

@@ -103,6 +103,8 @@ class DaggerConfig:
     :param failing_search: random inside starts simulated (``failing_steps`` steps of the policy
         alone) per iteration to find the failing ones.
     :param failing_steps: episode length of that search (the evaluation's 250 by default).
+    :param d0_steps: steps per D0 episode (``None``: ``steps``, as the report); 1 makes D0 a set of
+        ``d0_episodes`` states uniform in B, each labelled once (behaviour cloning's data).
     :param setpoint_every: K > 0: in each iteration's rollouts the OCP's setpoint parameters
         (those its ``target(p)`` depends on) change to a new uniform draw at every multiple of K
         steps, as the evaluation's schedules do (``[evaluation] setpoint_every``), so that the
@@ -123,6 +125,7 @@ class DaggerConfig:
     failing_share: float = 0.0
     failing_search: int = 4096
     failing_steps: int = 250
+    d0_steps: int | None = None
     setpoint_every: int = 0
 
     def __post_init__(self) -> None:
@@ -143,6 +146,8 @@ class DaggerConfig:
             raise AmpcError(f"dagger: failing_share must lie in [0, 1], got {self.failing_share}")
         if min(self.failing_search, self.failing_steps) < 1:
             raise AmpcError("dagger: failing_search and failing_steps must be >= 1")
+        if self.d0_steps is not None and self.d0_steps < 1:
+            raise AmpcError("dagger: d0_steps must be >= 1 (or unset: steps)")
         if self.setpoint_every < 0:
             raise AmpcError("dagger: setpoint_every must be >= 0 (0: constant setpoints)")
 
@@ -193,7 +198,7 @@ def dagger(
     retrain: str = "finetune", rollout_region: str = "inside", validation_fraction: float = 0.2,
     max_box_scale: float | None = None, seed: int = 0, chunk_episodes: int = 20,
     failing_share: float = 0.0, failing_search: int = 4096, failing_steps: int = 250, setpoint_every: int = 0,
-    executor: Executor | None = None, on_iteration: Callable[[int, Policy, dict], None] | None = None,
+    d0_steps: int | None = None, executor: Executor | None = None, on_iteration: Callable[[int, Policy, dict], None] | None = None,
     progress: bool = False,
 ) -> Policy:
     """Run DAgger; returns the last policy.  Policies go to ``run_dir/iterations/itNN/``.
@@ -220,6 +225,7 @@ def dagger(
         current policy fails (see :class:`DaggerConfig` and :func:`failing_starts`).
     :param failing_search: random inside starts searched for them per iteration.
     :param failing_steps: episode length of the search.
+    :param d0_steps: steps per D0 episode (``None``: ``steps``).
     :param setpoint_every: K > 0: the rollouts' setpoints change every K steps (see
         :class:`DaggerConfig`); the schedule draws from the iteration's generator after the starts
         and the episodes' parameters.
@@ -262,7 +268,7 @@ def dagger(
                            np.tile(np.arange(steps), episodes_per_iteration), info, params=per_state)
 
     # 1., 4., 5.: D0, aggregate, retrain -- the round loop shared with the falsifier
-    return learn_in_rounds(propose=propose, rounds=iterations, source="dagger", d0_steps=steps,
+    return learn_in_rounds(propose=propose, rounds=iterations, source="dagger", d0_steps=d0_steps or steps,
                            on_round=on_iteration, record_key="dagger", **loop_arguments(locals()))
 
 
@@ -277,7 +283,7 @@ def _run(ctx: RunContext) -> LearnerResult:
         retrain=dc.retrain, rollout_region=dc.rollout_region, validation_fraction=cfg.data.validation_fraction,
         max_box_scale=dc.max_box_scale, seed=cfg.seed, chunk_episodes=cfg.data.chunk_episodes,
         failing_share=dc.failing_share, failing_search=dc.failing_search, failing_steps=dc.failing_steps,
-        setpoint_every=dc.setpoint_every, executor=ctx.executor, on_iteration=lambda i, policy, info: ctx.evaluate_round(i, policy),
+        setpoint_every=dc.setpoint_every, d0_steps=dc.d0_steps, executor=ctx.executor, on_iteration=lambda i, policy, info: ctx.evaluate_round(i, policy),
         progress=ctx.progress)
     return LearnerResult(policy=policy, dataset=dataset, rounds=True, last_round=dc.iterations)
 
