@@ -414,11 +414,12 @@ def evaluate(
     executor = executor or make_executor(config.workers)
     mpc_m, pol_m, fb_m, rollouts = {}, {}, {}, {}
     monitor = None
+    # with parameters the controller is called (x, p): a state-only policy ignores p
+    act_with_parameters = policy_act
+    if declared and not policy_parameters and not isinstance(policy_act, str):
+        act_with_parameters = lambda x, _p, f=policy_act: f(x)  # noqa: E731
     if safety is not None:
-        monitored = policy_act  # with parameters the monitor calls policy(x, p): a state-only policy ignores p
-        if declared and not policy_parameters:
-            monitored = lambda x, _p, f=policy_act: f(x)  # noqa: E731
-        monitor = SafetyMonitor(policy=monitored, teacher=teacher, config=safety,
+        monitor = SafetyMonitor(policy=act_with_parameters, teacher=teacher, config=safety,
                                 label=fallback_labeller(teacher, executor))
     try:
         for region, x0 in states.items():
@@ -431,8 +432,7 @@ def evaluate(
             elif p is None:
                 pol = rollout(policy_act, plant, x0, config.steps, simulator=simulator)
             else:  # the simulated plant takes each episode's p; the policy too where it is parametric
-                act = policy_act if policy_parameters else (lambda x, _p, f=policy_act: f(x))
-                pol = rollout(act, plant, x0, config.steps, simulator=simulator, params=p,
+                pol = rollout(act_with_parameters, plant, x0, config.steps, simulator=simulator, params=p,
                               parameter_names=[q.name for q in declared])
             rollouts[region] = {"mpc": ref, "policy": pol}
             mpc_m[region] = _mpc_region(plant, ref, target, teacher, config.diverged_scale, p, centre)

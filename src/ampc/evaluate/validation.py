@@ -394,11 +394,11 @@ def validate(
     target = target_half_widths(plant, target_set)
     own = executor is None
     executor = executor or make_executor()
-    monitored = controller  # with parameters the monitor calls controller(x, p); a state-only one ignores p
+    act_with_parameters = controller  # with parameters it is called (x, p); a state-only one ignores p
     if declared and not controller_parameters and not is_mpc:
-        monitored = lambda x, _p, f=controller: f(x)  # type: ignore[misc,operator]  # noqa: E731
+        act_with_parameters = lambda x, _p, f=controller: f(x)  # type: ignore[misc,operator]  # noqa: E731
     monitor = None if safety is None else SafetyMonitor(
-        policy=monitored, teacher=teacher, config=safety, label=fallback_labeller(teacher, executor))
+        policy=act_with_parameters, teacher=teacher, config=safety, label=fallback_labeller(teacher, executor))
     size = chunk_episodes or (max(1, min(50, -(-samples // (4 * max(1, executor.workers))))) if is_mpc else 500)
     parts = [slice(i, min(i + size, samples)) for i in range(0, samples, size)]
     success = np.zeros(samples, dtype=bool)
@@ -443,8 +443,7 @@ def validate(
             else:
                 for s in parts:
                     if monitor is None and params is not None:
-                        act = controller if controller_parameters else (lambda x, _p, f=controller: f(x))
-                        ro = rollout(act, plant, x0[s], steps, simulator=simulator, params=params[s],
+                        ro = rollout(act_with_parameters, plant, x0[s], steps, simulator=simulator, params=params[s],
                                      parameter_names=names)
                     elif monitor is None:
                         ro = rollout(controller, plant, x0[s], steps, simulator=simulator)
