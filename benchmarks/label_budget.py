@@ -65,12 +65,17 @@ def main() -> None:
     p.add_argument("--eval-steps", type=int, default=250)
     p.add_argument("--workers", type=int, default=1, help="processes that solve MPCs")
     p.add_argument("--runs", type=Path, default=Path("runs/label_budget"), help="folder of the run folders")
+    p.add_argument("--name", default=None,
+                   help="the runs' name (folder prefix and the config's name; default the config's own): "
+                        "reuses runs made under another name with the same settings")
     args = p.parse_args()
 
     from ampc.config import apply_overrides, load_config
     from ampc.experiment import run_experiment
 
     config = load_config(args.config)
+    if args.name:
+        config = apply_overrides(config, [f"name={args.name}"])
     if args.quick:
         args.budgets, args.eval_inside, args.eval_outside, args.eval_steps = "2000,4000", 20, 20, 60
         config = apply_overrides(config, ["dagger.iterations=2", "train.epochs=5"])

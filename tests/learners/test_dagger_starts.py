@@ -123,3 +123,43 @@ def test_d0_of_single_states(tmp_path):
     it, st = table.column("iteration").to_numpy(), table.column("step").to_numpy()
     assert (it == 0).sum() == 8 and np.all(st[it == 0] == 0)
     assert (it == 1).sum() == 2 * 6
+
+
+def test_rollout_labels_are_the_minimum_nearest_the_policy(tmp_path):
+    """label_selection = "nearest": the iterations' states are labelled by the multi-start teacher
+    anchored at the policy that rolled out (pi_0 for iteration 1); D0 keeps the teacher's labels."""
+    import pytest
+
+    from ampc.config import parse_config
+    from ampc.data import Dataset
+    from ampc.errors import AmpcError
+    from ampc.experiment import run_experiment
+    from ampc.learners.dagger import DaggerConfig, PolicyReference
+    from ampc.policy import load_policy
+    from ampc.teacher import MPCTeacher
+    from ampc.teacher.multistart import MultiStartConfig, MultiStartTeacher
+
+    with pytest.raises(AmpcError, match="label_selection"):
+        DaggerConfig(label_selection="best")
+    cfg = parse_config({"name": "nearest", "learner": "dagger", "data": {"chunk_episodes": 2},
+                        "dagger": {"d0_episodes": 4, "iterations": 1, "episodes_per_iteration": 2, "steps": 4,
+                                   "evaluate_every": 1, "rollout_region": "outside", "label_selection": "nearest",
+                                   "label_starts": 3, "label_tolerance": 0.05},
+                        "policy": {"hidden": [8]}, "train": {"epochs": 1, "batch_size": 16},
+                        "evaluation": {"episodes_inside": 1, "episodes_outside": 0, "steps": 4, "timing_samples": 2}})
+    run = tmp_path / "run"
+    run_experiment(cfg, run, workers=1, progress=False)
+    table = Dataset.open(run / "data").table()
+    plant = load_plant("bicycle")
+    x = np.stack([table.column(n).to_numpy() for n in plant.state_names], axis=1)
+    u = np.stack([table.column(n).to_numpy() for n in plant.control_names], axis=1)
+    it = table.column("iteration").to_numpy()
+    teacher = MPCTeacher(plant)
+    np.testing.assert_allclose(u[it == 0], teacher.label(x[it == 0]).controls, atol=1e-9)
+    pi0 = load_policy(run / "iterations" / "it00" / "policy")
+    again = MultiStartTeacher(teacher, MultiStartConfig(starts=3, selection="nearest", tolerance=0.05),
+                              reference=PolicyReference(pi0)).label(x[it == 1])
+    np.testing.assert_allclose(u[it == 1], again.controls, atol=1e-9)
+    assert (it == 1).sum() == 8
+    solver = table.column("solver").to_numpy(zero_copy_only=False)
+    assert any("+start" in s for s in solver[it == 1]) and not any("+start" in s for s in solver[it == 0])

@@ -111,6 +111,16 @@ class DaggerConfig:
         policy's own states after a setpoint change are labelled; each visited state is labelled
         with the parameters of its step.  0 (the default): constant in the episode.  D0 is not
         changed (MPC episodes with one setpoint each).
+    :param label_selection: which local minimum labels the rollouts' states (D0 keeps the
+        teacher's): ``teacher`` (the default: the teacher's own solve), ``cheapest`` (the cheapest
+        of ``label_starts`` starts: :class:`ampc.teacher.multistart.MultiStartTeacher`) or
+        ``nearest`` (among the minima within ``label_tolerance`` of the cheapest, the one whose
+        first control is nearest the current policy's; the policy's own predicted rollout is one
+        of the starts): a label map that stays continuous along the policy's trajectories.
+        ampc's MPC teacher only.  Each label then costs up to ``label_starts`` solves.
+    :param label_starts: solves per rollout state for ``cheapest`` / ``nearest`` (the teacher's
+        own included; ``nearest``: then the policy's rollout, zero controls, random sequences).
+    :param label_tolerance: ``nearest``'s relative cost window above the cheapest minimum found.
     """
 
     iterations: int = 10
@@ -127,6 +137,9 @@ class DaggerConfig:
     failing_steps: int = 250
     d0_steps: int | None = None
     setpoint_every: int = 0
+    label_selection: Literal["teacher", "cheapest", "nearest"] = "teacher"
+    label_starts: int = 3
+    label_tolerance: float = 0.01
 
     def __post_init__(self) -> None:
         from ampc.errors import AmpcError
@@ -150,6 +163,10 @@ class DaggerConfig:
             raise AmpcError("dagger: d0_steps must be >= 1 (or unset: steps)")
         if self.setpoint_every < 0:
             raise AmpcError("dagger: setpoint_every must be >= 0 (0: constant setpoints)")
+        if self.label_selection not in ("teacher", "cheapest", "nearest"):
+            raise AmpcError(f"dagger: unknown label_selection {self.label_selection!r}: use teacher, cheapest or nearest")
+        if self.label_starts < 1 or not self.label_tolerance >= 0:
+            raise AmpcError("dagger: label_starts must be >= 1 and label_tolerance >= 0")
 
 
 def rollout_starts(plant: Plant, n: int, region: str, rng: np.random.Generator) -> np.ndarray:
@@ -191,6 +208,37 @@ def failing_starts(policy: Policy, teacher: Teacher, n: int, rng: np.random.Gene
     return found.counterexamples[pick], None if found.params is None else found.params[pick]
 
 
+class PolicyReference:
+    """The current policy as the multi-start teacher's reference: ``(states, params) -> controls``
+    (a picklable object, so that worker processes can call it)."""
+
+    def __init__(self, policy: Policy) -> None:
+        self.policy = policy
+
+    def __call__(self, states: np.ndarray, params: np.ndarray | None = None) -> np.ndarray:
+        return self.policy.act(states) if params is None else self.policy.act(states, params)
+
+
+def round_labeller(teacher: Teacher, policy: Policy, selection: str, starts: int, tolerance: float,
+                   seed: int) -> Teacher | None:
+    """The teacher of one iteration's rollout states: ``None`` (the teacher itself) for
+    ``selection = "teacher"``, else a :class:`ampc.teacher.multistart.MultiStartTeacher` whose
+    fingerprint names the policy's weights (see :class:`DaggerConfig`)."""
+    if selection == "teacher":
+        return None
+    import hashlib
+
+    from ampc.teacher.multistart import MultiStartConfig, MultiStartTeacher
+
+    weights = hashlib.sha256()
+    for tensor in policy.state_dict().values():
+        weights.update(tensor.detach().cpu().numpy().tobytes())
+    return MultiStartTeacher(teacher, MultiStartConfig(starts=starts, selection=selection, tolerance=tolerance,
+                                                       seed=seed),
+                             reference=PolicyReference(policy) if selection == "nearest" else None,
+                             version=weights.hexdigest()[:16])
+
+
 def dagger(
     *, teacher: Teacher, dataset: Dataset, new_policy: Callable[[], Policy],
     train_config: TrainConfig, run_dir: Path, iterations: int = 10, d0_episodes: int = 200,
@@ -198,7 +246,8 @@ def dagger(
     retrain: str = "finetune", rollout_region: str = "inside", validation_fraction: float = 0.2,
     max_box_scale: float | None = None, seed: int = 0, chunk_episodes: int = 20,
     failing_share: float = 0.0, failing_search: int = 4096, failing_steps: int = 250, setpoint_every: int = 0,
-    d0_steps: int | None = None, executor: Executor | None = None, on_iteration: Callable[[int, Policy, dict], None] | None = None,
+    d0_steps: int | None = None, label_selection: str = "teacher", label_starts: int = 3,
+    label_tolerance: float = 0.01, executor: Executor | None = None, on_iteration: Callable[[int, Policy, dict], None] | None = None,
     progress: bool = False,
 ) -> Policy:
     """Run DAgger; returns the last policy.  Policies go to ``run_dir/iterations/itNN/``.
@@ -226,6 +275,9 @@ def dagger(
     :param failing_search: random inside starts searched for them per iteration.
     :param failing_steps: episode length of the search.
     :param d0_steps: steps per D0 episode (``None``: ``steps``).
+    :param label_selection: ``teacher``, ``cheapest`` or ``nearest`` (see :class:`DaggerConfig`).
+    :param label_starts: solves per rollout state for ``cheapest`` / ``nearest``.
+    :param label_tolerance: ``nearest``'s relative cost window.
     :param setpoint_every: K > 0: the rollouts' setpoints change every K steps (see
         :class:`DaggerConfig`); the schedule draws from the iteration's generator after the starts
         and the episodes' parameters.
@@ -264,8 +316,10 @@ def dagger(
         per_state = None
         if p0 is not None:
             per_state = p0.reshape(-1, len(declared)) if p0.ndim == 3 else np.repeat(p0, steps, axis=0)
+        labeller = round_labeller(teacher, policy, label_selection, label_starts, label_tolerance, seed)
         return RoundStates(run.visited(), np.repeat(np.arange(episodes_per_iteration), steps),
-                           np.tile(np.arange(steps), episodes_per_iteration), info, params=per_state)
+                           np.tile(np.arange(steps), episodes_per_iteration), info, params=per_state,
+                           labeller=labeller)
 
     # 1., 4., 5.: D0, aggregate, retrain -- the round loop shared with the falsifier
     return learn_in_rounds(propose=propose, rounds=iterations, source="dagger", d0_steps=d0_steps or steps,
@@ -283,7 +337,8 @@ def _run(ctx: RunContext) -> LearnerResult:
         retrain=dc.retrain, rollout_region=dc.rollout_region, validation_fraction=cfg.data.validation_fraction,
         max_box_scale=dc.max_box_scale, seed=cfg.seed, chunk_episodes=cfg.data.chunk_episodes,
         failing_share=dc.failing_share, failing_search=dc.failing_search, failing_steps=dc.failing_steps,
-        setpoint_every=dc.setpoint_every, d0_steps=dc.d0_steps, executor=ctx.executor, on_iteration=lambda i, policy, info: ctx.evaluate_round(i, policy),
+        setpoint_every=dc.setpoint_every, d0_steps=dc.d0_steps, label_selection=dc.label_selection,
+        label_starts=dc.label_starts, label_tolerance=dc.label_tolerance, executor=ctx.executor, on_iteration=lambda i, policy, info: ctx.evaluate_round(i, policy),
         progress=ctx.progress)
     return LearnerResult(policy=policy, dataset=dataset, rounds=True, last_round=dc.iterations)
 

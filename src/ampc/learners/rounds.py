@@ -53,6 +53,8 @@ class RoundStates:
         loop records ``info`` and stops; the last policy stands.
     :param params: ``(n, np)`` the parameters of each state's episode, labelled with it (a
         teacher whose OCP declares parameters); ``None`` without.
+    :param labeller: the teacher that labels this round's states (``None``: the loop's own), such
+        as DAgger's multi-start teacher anchored at the current policy.
     """
 
     states: np.ndarray
@@ -61,6 +63,7 @@ class RoundStates:
     info: dict = field(default_factory=dict)
     stop: bool = False
     params: np.ndarray | None = None
+    labeller: Teacher | None = None
 
     @staticmethod
     def nothing(info: dict) -> "RoundStates":
@@ -174,7 +177,7 @@ def learn_in_rounds(
                                     "learner proposed states without them")
                 params = np.asarray(proposal.params, dtype=float).reshape(len(visited), len(names))[keep]
             # 4. aggregate into the one data set
-            jobs.label_into(teacher, dataset, visited[keep], source=source, seed=seed, iteration=i,
+            jobs.label_into(proposal.labeller or teacher, dataset, visited[keep], source=source, seed=seed, iteration=i,
                             key_prefix=f"{source}-it{i:03d}", executor=executor,
                             episode=np.asarray(proposal.episode)[keep], step=np.asarray(proposal.step)[keep],
                             progress=progress, params=params)
