@@ -26,7 +26,13 @@ success rate against the MPC's.  The solves counted are the labels of the traini
 (``metrics["run"]["labels"]``; the evaluation's own labels are not counted).  Each run is a run
 folder under ``--runs`` (default ``runs/label_budget``), resumed where it stopped.
 
-Output: a Rich table and ``benchmarks/results/label_budget.json``.
+Where a run folder holds ``ampc validate``'s ``validate-inside`` / ``validate-outside`` (1000
+fresh starts each: ``ampc validate --policy RUN --out RUN/validate-inside --samples 1000``), each
+row also gets their success rates (inside: on the holdable starts), and ``--mpc-validation
+IN,OUT`` (``ampc validate --policy mpc`` on the same starts) the MPC's.  ``--plot PNG`` draws
+RMSE and success against the solves, every seed a point and the mean a line.
+
+Output: a Rich table, ``benchmarks/results/label_budget.json`` and, with ``--plot``, the figure.
 """
 
 from __future__ import annotations
@@ -65,6 +71,9 @@ def main() -> None:
     p.add_argument("--eval-steps", type=int, default=250)
     p.add_argument("--workers", type=int, default=1, help="processes that solve MPCs")
     p.add_argument("--runs", type=Path, default=Path("runs/label_budget"), help="folder of the run folders")
+    p.add_argument("--mpc-validation", default=None,
+                   help="IN,OUT: ampc validate --policy mpc's folders on the validation's starts")
+    p.add_argument("--plot", type=Path, default=None, help="write the curve to this PNG")
     p.add_argument("--name", default=None,
                    help="the runs' name (folder prefix and the config's name; default the config's own): "
                         "reuses runs made under another name with the same settings")
@@ -103,6 +112,7 @@ def main() -> None:
                     row[f"rmse_{region}_without_worst_1pct"] = pol[region]["rmse_policy_states_without_worst_1pct"]
                     row[f"success_{region}"] = pol[region]["success_rate"]
                     row[f"mpc_success_{region}"] = mpc[region]["success_rate"]
+                row.update(_validations(out))
                 rows.append(row)
                 print(row, flush=True)
 
@@ -110,16 +120,79 @@ def main() -> None:
         console().print(table(
             "ampc's DAgger on the bicycle: RMSE (policy states) and success against MPC solves",
             ["seed", "budget", "variant", "solves", "RMSE in", "RMSE in -1%", "RMSE out", "RMSE out -1%",
-             "success in (MPC)", "success out (MPC)", "s"],
+             "success in (MPC)", "success out (MPC)", "1000 in / out", "s"],
             [[r["seed"], r["budget"], r["variant"], r["solves"], f"{r['rmse_inside']:.4f}",
               f"{r['rmse_inside_without_worst_1pct']:.4f}", f"{r['rmse_outside']:.4f}",
               f"{r['rmse_outside_without_worst_1pct']:.4f}",
               f"{r['success_inside']:.3f} ({r['mpc_success_inside']:.3f})",
-              f"{r['success_outside']:.3f} ({r['mpc_success_outside']:.3f})", f"{r['seconds']:.0f}"]
+              f"{r['success_outside']:.3f} ({r['mpc_success_outside']:.3f})",
+              f"{r.get('validated_inside', float('nan')):.3f} / {r.get('validated_outside', float('nan')):.3f}",
+              f"{r['seconds']:.0f}"]
              for r in results["rows"]]))
 
+    mpc = {}
+    if args.mpc_validation:
+        for region, folder in zip(("inside", "outside"), args.mpc_validation.split(",")):
+            mpc[region] = _validations(Path(folder), plain=True).get(f"validated_{region}")
     settings = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items() if k != "results_dir"}
-    run.finish({"settings": settings, "rows": rows}, show)
+    results = {"settings": settings, "rows": rows, "mpc_validation": mpc}
+    if args.plot is not None:
+        plot(results, args.plot)
+    run.finish(results, show)
+
+
+def _validations(run_dir: Path, plain: bool = False) -> dict:
+    """``validated_inside`` (success on the holdable starts) and ``validated_outside`` from the run's
+    ``ampc validate`` folders (``plain``: ``run_dir`` is itself one)."""
+    import json
+
+    out = {}
+    for region in ("inside", "outside"):
+        path = run_dir / "validation.json" if plain else run_dir / f"validate-{region}" / "validation.json"
+        if path.is_file():
+            v = json.loads(path.read_text())
+            if v.get("region") != region:
+                continue
+            rate = v.get("success_rate_holdable") if region == "inside" else None
+            out[f"validated_{region}"] = rate if rate is not None else v["success_rate"]
+            out[f"validated_{region}_samples"] = v["samples"]
+    return out
+
+
+def plot(results: dict, path: Path) -> None:
+    """RMSE inside and outside and validated success against the solves: a point per seed, the mean a line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    rows = results["rows"]
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    panels = [("rmse_inside", "RMSE inside (policy states)", 0.10), ("rmse_outside", "RMSE outside", 0.30),
+              ("validated_inside", "success, holdable inside starts", None)]
+    for ax, (key, title, goal) in zip(axes, panels):
+        for variant in sorted({r["variant"] for r in rows}):
+            pts = [(r["solves"], r[key]) for r in rows if r["variant"] == variant and r.get(key) is not None]
+            if not pts:
+                continue
+            x, y = np.array(pts, dtype=float).T
+            ax.plot(x / 1000, y, "o", alpha=0.5)
+            xs = np.unique(x)
+            ax.plot(xs / 1000, [y[x == v].mean() for v in xs], "-", label=f"{variant} (mean of seeds)")
+        if goal is not None:
+            ax.axhline(goal, color="grey", ls="--", lw=1, label="issue 12's goal")
+        if key == "validated_inside" and results["mpc_validation"].get("inside") is not None:
+            m = results["mpc_validation"]["inside"]
+            ax.axhline(m, color="k", lw=1, label="the MPC")
+            ax.axhline(m - 0.005, color="grey", ls="--", lw=1, label="the MPC - 0.5 points")
+        ax.set_title(title)
+        ax.set_xlabel("MPC solves (thousands)")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 if __name__ == "__main__":
