@@ -177,9 +177,9 @@ def plot(results: dict, path: Path) -> None:
             if not pts:
                 continue
             x, y = np.array(pts, dtype=float).T
-            ax.plot(x / 1000, y, "o", alpha=0.5)
             xs = np.unique(x)
-            ax.plot(xs / 1000, [y[x == v].mean() for v in xs], "-", label=f"{variant} (mean of seeds)")
+            (line,) = ax.plot(xs / 1000, [y[x == v].mean() for v in xs], "-", label=f"{variant} (mean of seeds)")
+            ax.plot(x / 1000, y, "o", alpha=0.5, color=line.get_color())
         if goal is not None:
             ax.axhline(goal, color="grey", ls="--", lw=1, label="issue 12's goal")
         if key == "validated_inside" and results["mpc_validation"].get("inside") is not None:

@@ -1,6 +1,7 @@
 """What the export tests share: random-init policies, states in twice the training box, and
 compiling and running the exported example program."""
 
+import os
 import shutil
 import subprocess
 
@@ -77,3 +78,13 @@ def run_example(exe, rows, check=True):
         return proc
     assert proc.returncode == 0, proc.stderr
     return np.loadtxt(proc.stdout.splitlines(), ndmin=2)
+
+
+MAKE = shutil.which("make")
+
+
+def make(folder, *targets: str, timeout: int = 300) -> subprocess.CompletedProcess:
+    """``make -C folder targets`` with the Makefile's own compiler and flags (``CC``, ``CFLAGS``
+    and ``MAKEFLAGS`` of the test's environment removed), its output captured as text."""
+    env = {k: v for k, v in os.environ.items() if k not in ("CC", "CFLAGS", "MAKEFLAGS")}
+    return subprocess.run([MAKE, "-C", str(folder), *targets], capture_output=True, text=True, env=env, timeout=timeout)

@@ -8,9 +8,7 @@ controls must agree with the PyTorch policy to 1e-4.
 from __future__ import annotations
 
 import json
-import os
 import re
-import shutil
 import subprocess
 import sys
 
@@ -21,12 +19,11 @@ import torch
 from ampc.errors import AmpcError, DataError
 from ampc.export import C_FILES, export_policy, resolve_policy_dir
 from ampc.policy import Policy, save_policy
-from tests.export.policies import GCC, random_policy, twice_the_box
+from tests.export.policies import GCC, MAKE, make, random_policy, twice_the_box
 from tests.export.policies import compile_example as _compile
 from tests.export.policies import run_example as _run
 from tests.inprocess import run_ampc
 
-MAKE = shutil.which("make")
 needs_gcc = pytest.mark.skipif(GCC is None, reason="gcc not found: the C export tests compile the generated code")
 needs_make = pytest.mark.skipif(GCC is None or MAKE is None, reason="gcc or make not found: the Makefile test builds with both")
 TOL = 1e-4
@@ -105,8 +102,7 @@ def test_c_full_size_policy_matches_and_header_documents_it(tmp_path, bicycle):
 def test_makefile_builds_example_stdin_and_bench(tmp_path, bicycle):
     policy = _policy(bicycle, hidden=(64, 64))
     folder = _export_c(policy, tmp_path)
-    env = {k: v for k, v in os.environ.items() if k not in ("CC", "CFLAGS", "MAKEFLAGS")}
-    build = subprocess.run([MAKE, "-C", str(folder)], capture_output=True, text=True, env=env, timeout=300)
+    build = make(folder)
     assert build.returncode == 0, build.stderr
     assert "-Werror -std=c99" in build.stdout
     exe = folder / "ampc_policy_example"
@@ -120,14 +116,13 @@ def test_makefile_builds_example_stdin_and_bench(tmp_path, bicycle):
     bad = subprocess.run([str(exe)], input="1 2 x 4\n", capture_output=True, text=True, timeout=60)
     assert bad.returncode == 1 and "not a number" in bad.stderr
     assert subprocess.run([str(exe), "--bench", "0"], capture_output=True, timeout=60).returncode == 2
-    bench = subprocess.run([MAKE, "-C", str(folder), "bench", "BENCH_N=2000"], capture_output=True, text=True, env=env,
-                           timeout=300)
+    bench = make(folder, "bench", "BENCH_N=2000")
     assert bench.returncode == 0, bench.stderr
     match = re.search(r"2000 calls, ([0-9.]+) ns per call", bench.stdout)
     assert match and float(match.group(1)) > 0, bench.stdout
-    shared = subprocess.run([MAKE, "-C", str(folder), "shared"], capture_output=True, text=True, env=env, timeout=300)
+    shared = make(folder, "shared")
     assert shared.returncode == 0 and (folder / "libampc_policy.so").is_file(), shared.stderr
-    subprocess.run([MAKE, "-C", str(folder), "clean"], check=True, capture_output=True, env=env, timeout=60)
+    assert make(folder, "clean", timeout=60).returncode == 0
     assert sorted(p.name for p in folder.iterdir()) == sorted(C_FILES)
 
 

@@ -22,12 +22,11 @@ from ampc.export import C_FILES, export_policy
 from ampc.export.manifest import read_vectors_csv
 from ampc.export.templates import MAIN_C
 from ampc.policy import Policy, save_policy
-from tests.export.policies import (GCC, PARAMETERS, params_twice_the_ranges, random_parametric_policy,
+from tests.export.policies import (MAKE, make, GCC, PARAMETERS, params_twice_the_ranges, random_parametric_policy,
                                    random_policy, twice_the_box)
 from tests.export.policies import compile_example as _compile
 from tests.export.policies import run_example as _run
 
-MAKE = shutil.which("make")
 needs_gcc = pytest.mark.skipif(GCC is None, reason="gcc not found: the C export tests compile the generated code")
 needs_make = pytest.mark.skipif(GCC is None or MAKE is None, reason="gcc or make not found")
 TOL = 1e-4
@@ -136,8 +135,7 @@ def test_c_header_documents_the_parameters(tmp_path, bicycle):
 def test_example_program_checks_its_input_count(tmp_path, bicycle):
     policy = random_parametric_policy(bicycle, hidden=(64, 64))
     folder = _export(policy, tmp_path)
-    env = {k: v for k, v in os.environ.items() if k not in ("CC", "CFLAGS", "MAKEFLAGS")}
-    build = subprocess.run([MAKE, "-C", str(folder)], capture_output=True, text=True, env=env, timeout=300)
+    build = make(folder)
     assert build.returncode == 0 and "-Werror" in build.stdout, build.stderr
     exe = folder / "ampc_policy_example"
     x, p = _inputs(policy, n=50)
@@ -154,7 +152,7 @@ def test_example_program_checks_its_input_count(tmp_path, bicycle):
     source = folder / "ampc_policy.c"
     source.write_text(source.read_text().replace("static const float ampc_param_half[2] = {",
                                                  "static const float ampc_param_half[2] = {2.0f * "))
-    subprocess.run([MAKE, "-C", str(folder)], check=True, capture_output=True, env=env, timeout=300)
+    assert make(folder).returncode == 0
     proc = _run(exe, np.hstack([x, p])[:1], check=False)
     assert proc.returncode == 3 and "test vectors do not match" in proc.stderr
 

@@ -17,6 +17,7 @@ continues from the last one that finished.
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -330,15 +331,14 @@ def _run(ctx: RunContext) -> LearnerResult:
     """DAgger as an experiment: the run's own aggregated data set, every iteration evaluated by the run."""
     cfg, dc = ctx.config, ctx.config.dagger
     dataset = ctx.run_dataset()
+    # every [dagger] setting is a keyword of dagger() under its own name (the beta schedule built
+    # from its string); evaluate_every belongs to the run's evaluation
+    settings = {f.name: getattr(dc, f.name) for f in dataclasses.fields(dc) if f.name != "evaluate_every"}
     policy = dagger(
         teacher=ctx.teacher, dataset=dataset, new_policy=ctx.new_policy, train_config=ctx.train_config,
-        run_dir=ctx.run_dir, iterations=dc.iterations, d0_episodes=dc.d0_episodes,
-        episodes_per_iteration=dc.episodes_per_iteration, steps=dc.steps, beta=beta_schedule(dc.beta),
-        retrain=dc.retrain, rollout_region=dc.rollout_region, validation_fraction=cfg.data.validation_fraction,
-        max_box_scale=dc.max_box_scale, seed=cfg.seed, chunk_episodes=cfg.data.chunk_episodes,
-        failing_share=dc.failing_share, failing_search=dc.failing_search, failing_steps=dc.failing_steps,
-        setpoint_every=dc.setpoint_every, d0_steps=dc.d0_steps, label_selection=dc.label_selection,
-        label_starts=dc.label_starts, label_tolerance=dc.label_tolerance, executor=ctx.executor, on_iteration=lambda i, policy, info: ctx.evaluate_round(i, policy),
+        run_dir=ctx.run_dir, **{**settings, "beta": beta_schedule(dc.beta)},
+        validation_fraction=cfg.data.validation_fraction, seed=cfg.seed, chunk_episodes=cfg.data.chunk_episodes,
+        executor=ctx.executor, on_iteration=lambda i, policy, info: ctx.evaluate_round(i, policy),
         progress=ctx.progress)
     return LearnerResult(policy=policy, dataset=dataset, rounds=True, last_round=dc.iterations)
 
