@@ -78,3 +78,15 @@ def test_bad_settings_are_refused(double_integrator):
         MultiStartConfig(starts=0)
     with pytest.raises(TeacherError, match="ampc's MPC teacher"):
         MultiStartTeacher(CallableTeacher(double_integrator, lambda s: np.zeros((len(s), 1))))
+
+
+def test_sequences_follow_the_chosen_minimum(bicycle, two_minima):
+    """A teacher that gives whole control sequences: each row's sequence is the chosen solution's."""
+    from ampc.teacher import MPCConfig
+
+    _, x, _, opt = two_minima
+    teacher = MPCTeacher(bicycle, MPCConfig(sequence=True))
+    moved = np.flatnonzero(opt.cost_excess > 1e-3)[:2]
+    out = MultiStartTeacher(teacher, MultiStartConfig(starts=3)).label(x[moved])
+    assert out.sequence is not None and out.sequence.shape == (len(moved), teacher.config.horizon, bicycle.nu)
+    np.testing.assert_allclose(out.sequence[:, 0], out.controls)

@@ -137,7 +137,9 @@ class MultiStartTeacher:
         cost = np.where(labels.success, labels.cost, np.inf)[:, None].repeat(1 + len(guesses), axis=1)
         cost[:, 1:] = np.inf
         control = np.repeat(np.asarray(labels.controls, dtype=float)[:, None], 1 + len(guesses), axis=1)
-        sequence = None if labels.sequence is None else np.array(labels.sequence, dtype=float)
+        sequence = None  # (n, starts, N, nu) where the teacher gives whole sequences
+        if labels.sequence is not None:
+            sequence = np.repeat(np.asarray(labels.sequence, dtype=float)[:, None], 1 + len(guesses), axis=1)
         solver = np.repeat(np.asarray(labels.solver, dtype=object)[:, None], 1 + len(guesses), axis=1)
         iterations = np.asarray(labels.iterations, dtype=np.int64).copy()
         for j, seq in enumerate(guesses, start=1):
@@ -146,8 +148,8 @@ class MultiStartTeacher:
                 iterations[i] += max(int(sol.iterations), 0)
                 if sol.success and np.isfinite(sol.cost):
                     cost[i, j], control[i, j], solver[i, j] = sol.cost, sol.control, f"{sol.solver}+start{j}"
-                    if sequence is not None and sol.cost < cost[i, :j].min():
-                        sequence[i] = sol.controls  # only read where this start is chosen
+                    if sequence is not None:
+                        sequence[i, j] = sol.controls
         best = cost.min(axis=1)
         if cfg.selection == "cheapest":
             choice = cost.argmin(axis=1)  # ties: the teacher's own (the first)
@@ -165,7 +167,7 @@ class MultiStartTeacher:
             success=labels.success | found,
             status=np.where(found, "ok", labels.status).astype(object),
             solver=solver[rows, choice],
-            sequence=sequence, iterations=iterations, solve_time_s=np.full(n, (time.perf_counter() - t0) / max(n, 1)))
+            sequence=None if sequence is None else sequence[rows, choice], iterations=iterations, solve_time_s=np.full(n, (time.perf_counter() - t0) / max(n, 1)))
         if moved.any():
             if out.jacobian_state is not None:
                 out = dataclasses.replace(out, jacobian_state=_drop(out.jacobian_state, moved),
