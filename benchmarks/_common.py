@@ -215,3 +215,17 @@ class scratch_cwd:
     def __exit__(self, *exc: object) -> None:
         os.chdir(self._cwd)
         self._tmp.cleanup()
+
+
+def unholdable_starts(mpc_validation: Path | None, samples: int) -> Any:
+    """``(samples,)`` bool: the starts that ``ampc validate --policy mpc``'s folder found
+    unholdable (its ``failing_states.parquet``); all ``False`` without a folder."""
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    unholdable = np.zeros(samples, dtype=bool)
+    if mpc_validation is not None:
+        failing = pq.read_table(Path(mpc_validation) / "failing_states.parquet").to_pandas()
+        gone = failing.episode[~failing.holdable].to_numpy()
+        unholdable[gone[gone < samples]] = True
+    return unholdable

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks._common import Run, console, parser, table
+from benchmarks._common import Run, console, parser, table, unholdable_starts
 
 
 def _mlp(n_in: int, hidden: tuple[int, ...], n_out: int):
@@ -80,7 +80,6 @@ def main() -> None:
 
     import dataclasses
 
-    import pyarrow.parquet as pq
     import torch
 
     from ampc.config import load_config
@@ -99,10 +98,7 @@ def main() -> None:
     split = split_by_episode(data, plant.state_names, plant.control_names, config.data.validation_fraction)
     tc = dataclasses.replace(config.train_config(), epochs=args.epochs)
     x0 = validation_states(plant, args.samples, "inside", 0)
-    unholdable = np.zeros(args.samples, dtype=bool)
-    failing = pq.read_table(args.mpc_validation / "failing_states.parquet").to_pandas()
-    gone = failing.episode[~failing.holdable].to_numpy()
-    unholdable[gone[gone < args.samples]] = True
+    unholdable = unholdable_starts(args.mpc_validation, args.samples)
     half = (plant.u_high - plant.u_low) / 2
     run = Run("mixture_of_experts", args.results_dir)
     rows = []

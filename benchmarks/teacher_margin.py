@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks._common import Run, console, parser, table
+from benchmarks._common import Run, console, parser, table, unholdable_starts
 
 #: Second entry of the seed sequence of the control errors ("nois" in ASCII).
 NOISE_STREAM = 0x6E6F6973
@@ -75,8 +75,6 @@ def main() -> None:
     if args.quick:
         args.samples, args.errors, args.steps = 60, "0.05,0.1", 100
 
-    import pyarrow.parquet as pq
-
     from ampc.config import load_config
     from ampc.evaluate.validation import validation_states
     from ampc.experiment import build_teacher
@@ -90,11 +88,7 @@ def main() -> None:
     plant = teacher.plant
     x0 = validation_states(plant, args.samples, "inside", args.seed)
     half = (plant.u_high - plant.u_low) / 2
-    unholdable = np.zeros(args.samples, dtype=bool)
-    if args.mpc_validation is not None:
-        failing = pq.read_table(args.mpc_validation / "failing_states.parquet").to_pandas()
-        gone = failing.episode[~failing.holdable].to_numpy()
-        unholdable[gone[gone < args.samples]] = True
+    unholdable = unholdable_starts(args.mpc_validation, args.samples)
     errors = [0.0] + [float(e) for e in args.errors.split(",")]
     run = Run("teacher_margin", args.results_dir)
     rows = []

@@ -35,6 +35,7 @@ from ampc.plants import Plant
 from ampc.policy import Policy
 from ampc.sim import rollout, teacher_parameters
 from ampc.teacher import Teacher, cached_teacher
+from ampc.teacher.multistart import SELECTIONS, MultiStartConfig, MultiStartTeacher
 
 #: Table 1 of the report: ``rmse_policy_states`` per DAgger iteration.
 REPORT_TABLE1: dict[int, float] = {0: 0.3208, 2: 0.4332, 4: 0.2552, 6: 0.2539, 8: 0.2441, 10: 0.2324}
@@ -139,8 +140,8 @@ class DaggerConfig:
     d0_steps: int | None = None
     setpoint_every: int = 0
     label_selection: Literal["teacher", "cheapest", "nearest"] = "teacher"
-    label_starts: int = 3
-    label_tolerance: float = 0.01
+    label_starts: int = MultiStartConfig.starts
+    label_tolerance: float = MultiStartConfig.tolerance
 
     def __post_init__(self) -> None:
         from ampc.errors import AmpcError
@@ -164,10 +165,10 @@ class DaggerConfig:
             raise AmpcError("dagger: d0_steps must be >= 1 (or unset: steps)")
         if self.setpoint_every < 0:
             raise AmpcError("dagger: setpoint_every must be >= 0 (0: constant setpoints)")
-        if self.label_selection not in ("teacher", "cheapest", "nearest"):
-            raise AmpcError(f"dagger: unknown label_selection {self.label_selection!r}: use teacher, cheapest or nearest")
-        if self.label_starts < 1 or not self.label_tolerance >= 0:
-            raise AmpcError("dagger: label_starts must be >= 1 and label_tolerance >= 0")
+        if self.label_selection not in ("teacher", *SELECTIONS):
+            raise AmpcError(f"dagger: unknown label_selection {self.label_selection!r}: use teacher or "
+                            f"{' or '.join(SELECTIONS)}")
+        MultiStartConfig(starts=self.label_starts, tolerance=self.label_tolerance)  # raises on bad values
 
 
 def rollout_starts(plant: Plant, n: int, region: str, rng: np.random.Generator) -> np.ndarray:
@@ -229,8 +230,6 @@ def round_labeller(teacher: Teacher, policy: Policy, selection: str, starts: int
         return None
     import hashlib
 
-    from ampc.teacher.multistart import MultiStartConfig, MultiStartTeacher
-
     weights = hashlib.sha256()
     for tensor in policy.state_dict().values():
         weights.update(tensor.detach().cpu().numpy().tobytes())
@@ -247,8 +246,8 @@ def dagger(
     retrain: str = "finetune", rollout_region: str = "inside", validation_fraction: float = 0.2,
     max_box_scale: float | None = None, seed: int = 0, chunk_episodes: int = 20,
     failing_share: float = 0.0, failing_search: int = 4096, failing_steps: int = 250, setpoint_every: int = 0,
-    d0_steps: int | None = None, label_selection: str = "teacher", label_starts: int = 3,
-    label_tolerance: float = 0.01, executor: Executor | None = None, on_iteration: Callable[[int, Policy, dict], None] | None = None,
+    d0_steps: int | None = None, label_selection: str = "teacher", label_starts: int = MultiStartConfig.starts,
+    label_tolerance: float = MultiStartConfig.tolerance, executor: Executor | None = None, on_iteration: Callable[[int, Policy, dict], None] | None = None,
     progress: bool = False,
 ) -> Policy:
     """Run DAgger; returns the last policy.  Policies go to ``run_dir/iterations/itNN/``.

@@ -134,8 +134,8 @@ class MultiStartTeacher:
             assert self.reference is not None
             anchor = np.asarray(self.reference(states, params), dtype=float).reshape(n, plant.nu)
             guesses.insert(0, reference_rollout(plant, self.reference, states, params, base.config.horizon))
-        cost = np.where(labels.success, labels.cost, np.inf)[:, None].repeat(1 + len(guesses), axis=1)
-        cost[:, 1:] = np.inf
+        cost = np.full((n, 1 + len(guesses)), np.inf)  # per start; the teacher's own is start 0
+        cost[:, 0] = np.where(labels.success, labels.cost, np.inf)
         control = np.repeat(np.asarray(labels.controls, dtype=float)[:, None], 1 + len(guesses), axis=1)
         sequence = None  # (n, starts, N, nu) where the teacher gives whole sequences
         if labels.sequence is not None:
