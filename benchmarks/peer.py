@@ -449,7 +449,7 @@ def main(argv: list[str] | None = None) -> dict:
     import torch
 
     results: dict[str, Any] = {
-        "plant": PLANT, "horizon": config.horizon, "budget": args.budget, "args": vars(args),
+        "plant": PLANT, "horizon": MPCTeacher.shared(plant, config).ocp.horizon, "budget": args.budget, "args": vars(args),
         "dompc_version": dompc["version"], "torch_threads": torch.get_num_threads(),
         "sampling": {**{n: r["sampling"] for n, r in ampc.items()}, "do-mpc": dompc["sampling"]},
         "training": {**{n: r["training"] for n, r in ampc.items()},

@@ -137,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     from ampc.data import Dataset
     from ampc.evaluate import EvaluationConfig
     from ampc.evaluate.sequence_safety import evaluate_sequence_safety
+    from ampc.ocp import OCP
     from ampc.plants import load_plant
     from ampc.safety.sequence import (SafeSequencePolicy, SequencePolicyConfig, SequenceSafetyConfig,
                                       teacher_terminal_set, train_sequence_policy)
@@ -150,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         f"-seed{args.train_seed}" if args.train_seed else "")
     run = Run(name + "-quick" if args.quick else name, args.results_dir)
     plant = load_plant("bicycle")
-    teacher = MPCTeacher.shared(plant, MPCConfig(sequence=True, horizon=args.horizon))
+    teacher = MPCTeacher.shared(OCP(plant, horizon=args.horizon), MPCConfig(sequence=True))
     results: dict = {"sizes": vars(args).copy()}
     results["sizes"].pop("results_dir")
     results["sizes"] = {k: str(v) if isinstance(v, Path) else v for k, v in results["sizes"].items()}

@@ -45,7 +45,7 @@ safe, and the in-process run leaves a teacher in this process that a later fork 
 Part (b): solve time over the horizon
 -------------------------------------
 For ``N`` in ``--horizons`` and each of ``--solvers`` (default: the default solver, fatrop with
-its presolve and IPOPT fallback, and IPOPT), ``MPCConfig(horizon=N, solver=...)`` solves the first
+its presolve and IPOPT fallback, and IPOPT), ``MPCTeacher(OCP(plant, horizon=N), MPCConfig(solver=...))`` solves the first
 ``--horizon-states // 2`` states of each set, one state at a time in this process (one core).  The
 configurations take turns chunk by chunk (10 states, rotating the order) so that load changes on
 the machine affect them alike.  Reported per configuration: the teacher's build time (compiling a
@@ -77,6 +77,7 @@ import numpy as np  # noqa: E402
 
 from ampc.teacher.batch import label_states  # noqa: E402
 from ampc.data.sampling import sample_initial_states  # noqa: E402
+from ampc.ocp import OCP  # noqa: E402
 from ampc.parallel import make_executor  # noqa: E402
 from ampc.plants import Plant, load_plant  # noqa: E402
 from ampc.sim import rollout  # noqa: E402
@@ -225,7 +226,7 @@ def part_b(plant: Plant, states: dict[str, np.ndarray], args: argparse.Namespace
             key = f"{solver} N={n}"
             print(f"[horizon] build {key}", flush=True)
             t0 = time.perf_counter()
-            teachers[key] = MPCTeacher(plant, MPCConfig(horizon=n, solver=solver))
+            teachers[key] = MPCTeacher(OCP(plant, horizon=n), MPCConfig(solver=solver))
             info[key] = {"horizon": n, "solver": solver, "build_time_s": time.perf_counter() - t0}
             teachers[key].solve(probe["random"][0])  # warm-up, untimed
     records: dict[str, dict[str, list]] = {k: {name: [] for name in SETS} for k in teachers}
@@ -345,7 +346,7 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"[states] {args.states} random + {args.states} closed-loop (through a 2-process pool)", flush=True)
         states = benchmark_states(plant, config, args.states, args.steps, args.seed)
         results: dict[str, Any] = {
-            "plant": PLANT, "label_config": asdict(config), "args": vars(args),
+            "plant": PLANT, "label_config": {"horizon": OCP(plant).horizon, **asdict(config)}, "args": vars(args),
             "states": {"random": {"n": len(states["random"]), "region": "inside", "seed": args.seed},
                        "closed-loop": {"n": len(states["closed-loop"]), "episodes": states["episodes"],
                                        "steps": args.steps, "seed": args.seed + 1, "teacher": "default"}},

@@ -63,12 +63,12 @@ def make_plant(system: str):
     raise SystemExit(f"unknown system {system!r}: use some of {', '.join(SYSTEMS)}")
 
 
-def solver_config(solver: str, horizon: int, jit: bool):
+def solver_config(solver: str, jit: bool):
     from ampc.teacher import MPCConfig
 
     if solver == "fast":
-        return MPCConfig(horizon=horizon, jit=jit)
-    return MPCConfig(horizon=horizon, solver="ipopt", fallback=None, jit=jit)
+        return MPCConfig(jit=jit)
+    return MPCConfig(solver="ipopt", fallback=None, jit=jit)
 
 
 def measure(system: str, horizon: int, solver: str, samples: int, jit: bool, seed: int = 0) -> dict:
@@ -84,7 +84,7 @@ def measure(system: str, horizon: int, solver: str, samples: int, jit: bool, see
         os.environ["AMPC_CACHE_DIR"] = cache
         try:
             begin = time.perf_counter()
-            teacher = MPCTeacher(OCP(plant, horizon=horizon), solver_config(solver, horizon, jit))
+            teacher = MPCTeacher(OCP(plant, horizon=horizon), solver_config(solver, jit))
             build = time.perf_counter() - begin
             rng = np.random.default_rng(seed)
             states = rng.uniform(plant.state_low, plant.state_high, (samples, plant.nx))

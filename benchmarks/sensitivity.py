@@ -157,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     old = ReferenceSensitivity(prob.full, prob.nx, prob.n_params, prob.u_index[0])
     build_old = time.perf_counter() - t0
     sets = {name: measure(teacher, states, old) for name, states in _states(teacher, args).items()}
-    results = {"teacher": "MPCTeacher(make_bicycle(), MPCConfig())", "horizon": teacher.config.horizon,
+    results = {"teacher": "MPCTeacher(make_bicycle(), MPCConfig())", "horizon": teacher.ocp.horizon,
                "new_compiled": _kkt(teacher).compiled, "build_s": {"old": build_old, "new": build_new},
                "sets": sets, "load_average_at_end": load_average()}
     run.finish(results, show=_show)

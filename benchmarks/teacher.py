@@ -264,7 +264,7 @@ def build_dompc(plant: Plant, teacher: MPCTeacher, *, expand: bool = False, rk4:
 
     mpc = do_mpc.controller.MPC(model)
     s = mpc.settings
-    s.n_horizon = cfg.horizon
+    s.n_horizon = teacher.ocp.horizon
     s.t_step = plant.dt
     # do-mpc defaults kept: state_discretization='collocation', collocation_type='radau',
     # collocation_deg=2, collocation_ni=1, nl_cons_check_colloc_points=False, store_full_solution=False.
@@ -276,7 +276,7 @@ def build_dompc(plant: Plant, teacher: MPCTeacher, *, expand: bool = False, rk4:
 
     lo, hi = ca.DM(plant.state_low), ca.DM(plant.state_high)
     violation = ca.fmax(0, ca.fmax(x - hi, lo - x))
-    quad = cfg.slack_quadratic * ca.sumsqr(violation)
+    quad = teacher.ocp.slack_quadratic * ca.sumsqr(violation)
     mpc.set_objective(
         lterm=ca.bilin(ca.DM(teacher.q), x) + ca.bilin(ca.DM(teacher.r), u) + quad,
         mterm=ca.bilin(ca.DM(teacher.P), x) + quad,
@@ -285,8 +285,8 @@ def build_dompc(plant: Plant, teacher: MPCTeacher, *, expand: bool = False, rk4:
     for i, n in enumerate(plant.control_names):
         mpc.bounds["lower", "_u", n] = plant.u_low[i]
         mpc.bounds["upper", "_u", n] = plant.u_high[i]
-    mpc.set_nl_cons("x_above_box", x - hi, ub=0.0, soft_constraint=True, penalty_term_cons=cfg.slack_linear)
-    mpc.set_nl_cons("x_below_box", lo - x, ub=0.0, soft_constraint=True, penalty_term_cons=cfg.slack_linear)
+    mpc.set_nl_cons("x_above_box", x - hi, ub=0.0, soft_constraint=True, penalty_term_cons=teacher.ocp.slack_linear)
+    mpc.set_nl_cons("x_below_box", lo - x, ub=0.0, soft_constraint=True, penalty_term_cons=teacher.ocp.slack_linear)
     mpc.setup()
     return mpc
 
@@ -606,7 +606,7 @@ def run_benchmark(args: argparse.Namespace, plant: Plant) -> dict:
     runs = measure(benches, states)
     ref = runs[REFERENCE]
     results: dict[str, Any] = {
-        "plant": PLANT, "horizon": ref_teacher.config.horizon,
+        "plant": PLANT, "horizon": ref_teacher.ocp.horizon,
         "states": {"episodes": args.episodes, "steps": args.steps, "seed": args.seed,
                    "region": "inside", "generated_by": f"ampc {REFERENCE} closed loop"},
         "configs": {name: asdict(CONFIGS[name]) for name in args.solvers},
@@ -626,7 +626,7 @@ def run_benchmark(args: argparse.Namespace, plant: Plant) -> dict:
             for n, d in results["dompc"].items()
         } if base else {}
         results["dompc_settings"] = {
-            "n_horizon": ref_teacher.config.horizon, "t_step": plant.dt,
+            "n_horizon": ref_teacher.ocp.horizon, "t_step": plant.dt,
             "state_discretization": "collocation", "collocation_type": "radau",
             "collocation_deg": 2, "collocation_ni": 1, "nl_cons_check_colloc_points": False,
             "soft_constraints": "set_nl_cons(x-high<=0 and low-x<=0, soft_constraint=True, "

@@ -33,10 +33,9 @@ def make_ocp(horizon: int = 30) -> OCP:
     return OCP(make_plant(), horizon=horizon, parameters=(POS_REF,), target=setpoint)
 
 
-def make_teacher(config: MPCConfig | None = None) -> MPCTeacher:
-    """The MPC teacher of :func:`make_ocp` (its horizon from ``config``, default 30 steps = 1.5 s)."""
-    config = config or MPCConfig(horizon=30)
-    return MPCTeacher(make_ocp(config.horizon), config)
+def make_teacher(config: MPCConfig | None = None, *, horizon: int = 30) -> MPCTeacher:
+    """The MPC teacher of :func:`make_ocp` (default horizon 30 steps = 1.5 s), solved as ``config`` says."""
+    return MPCTeacher(make_ocp(horizon), config)
 
 
 def main(episodes: int = 20, steps: int = 150, every: int = 50, seed: int = 0) -> dict:

@@ -154,14 +154,14 @@ def make_ocp(n_mass: int = 4, horizon: int = HORIZON) -> OCP:
     return OCP(make_plant(n_mass), horizon=horizon)
 
 
-def make_teacher(config: MPCConfig | None = None, n_mass: int = 4) -> MPCTeacher:
-    """The MPC teacher of :func:`make_ocp` (horizon from ``config``, default 20 = 4 s).
+def make_teacher(config: MPCConfig | None = None, n_mass: int = 4, *, horizon: int = HORIZON) -> MPCTeacher:
+    """The MPC teacher of :func:`make_ocp` (default horizon 20 = 4 s), solved as ``config`` says.
 
     Without ``config``, 5 and 6 masses are interpreted (``jit=False``): compiling the fast path's
     functions of 6 masses ran three C compilers at 6-8 GB each for over 30 minutes on a 23 GB
     machine (one was killed for memory), see docs/tutorials/larger-systems.md."""
-    config = config or MPCConfig(horizon=HORIZON, jit=False if n_mass >= 5 else None)
-    return MPCTeacher(make_ocp(n_mass, config.horizon), config)
+    config = config or MPCConfig(jit=False if n_mass >= 5 else None)
+    return MPCTeacher(make_ocp(n_mass, horizon), config)
 
 
 def make_teacher_3() -> MPCTeacher:

@@ -33,7 +33,7 @@ less ``R`` (and 0.01 on the rates) IPOPT met its 200-iteration limit on 3 of 30 
 Two OCPs (the default OCP's defaults, diagonal weights from :func:`make_plant`):
 
 * hover regulation, :func:`make_ocp` / :func:`make_teacher` (also ``--plant
-  examples.quadrotor:make_plant`` with ``[mpc]`` of a config);
+  examples.quadrotor:make_plant`` with ``[ocp]`` and ``[mpc]`` of a config);
 * a position setpoint ``p_ref = (x_ref, y_ref, z_ref)``, each in [-0.5, 0.5] m, as three OCP
   parameters and the policy's input (as ``examples/cartpole_setpoint.py``):
   :func:`make_setpoint_ocp` / :func:`make_setpoint_teacher`.
@@ -82,7 +82,7 @@ def default_config() -> MPCConfig:
     """The example's MPC settings: IPOPT, not fatrop.  On this plant fatrop stops short of the full
     OCP's solution on most states (status 1 after ~20-50 iterations) and the polish step finishes
     them with IPOPT, which then costs ~3x IPOPT alone (measured in docs/tutorials/larger-systems.md)."""
-    return MPCConfig(horizon=HORIZON, solver="ipopt")
+    return MPCConfig(solver="ipopt")
 
 
 #: The commanded position, each coordinate in [-0.5, 0.5] m.
@@ -150,11 +150,10 @@ def make_ocp(horizon: int = HORIZON) -> OCP:
     return OCP(make_plant(), horizon=horizon)
 
 
-def make_teacher(config: MPCConfig | None = None) -> MPCTeacher:
-    """The MPC teacher of hover regulation, :func:`make_ocp` (horizon from ``config``; default
+def make_teacher(config: MPCConfig | None = None, *, horizon: int = HORIZON) -> MPCTeacher:
+    """The MPC teacher of hover regulation, :func:`make_ocp`, solved as ``config`` says (default
     :func:`default_config`)."""
-    config = config or default_config()
-    return MPCTeacher(make_ocp(config.horizon), config)
+    return MPCTeacher(make_ocp(horizon), config or default_config())
 
 
 def setpoint(p: ca.SX) -> ca.SX:
@@ -167,10 +166,9 @@ def make_setpoint_ocp(horizon: int = HORIZON) -> OCP:
     return OCP(make_plant(), horizon=horizon, parameters=P_REF, target=setpoint)
 
 
-def make_setpoint_teacher(config: MPCConfig | None = None) -> MPCTeacher:
-    """The MPC teacher of :func:`make_setpoint_ocp` (horizon from ``config``; default :func:`default_config`)."""
-    config = config or default_config()
-    return MPCTeacher(make_setpoint_ocp(config.horizon), config)
+def make_setpoint_teacher(config: MPCConfig | None = None, *, horizon: int = HORIZON) -> MPCTeacher:
+    """The MPC teacher of :func:`make_setpoint_ocp`, solved as ``config`` says (default :func:`default_config`)."""
+    return MPCTeacher(make_setpoint_ocp(horizon), config or default_config())
 
 
 def main(samples: int = 50, seed: int = 0) -> dict:

@@ -58,7 +58,7 @@ PLANT = typer.Option(None, "--plant", help="Built-in plant name (see `ampc plant
 SENSITIVITIES = typer.Option(False, "--sensitivities", help="Also write each label's sensitivity du0*/dx0 (exact, from the KKT system at the solution) as columns d<u>_d<x>, and sensitivity_degenerate (then they are nan); ampc's MPC teacher only.")
 TEACHER = typer.Option(None, "--teacher", help="An import path module:function returning an ampc Teacher (your MPC: ampc.teacher.MPCTeacher on an OCP, from_do_mpc(...), CallableTeacher); it names its plant, so --plant and the MPC options do not apply.")
 SOLVER = typer.Option(None, "--solver", show_default=False, help=f"NLP solver of the MPC: fatrop (fast), ipopt (reference) or sqpmethod (default: [mpc] solver, {_mpc_default('solver')}).")
-HORIZON = typer.Option(None, "--horizon", min=1, show_default=False, help=f"MPC prediction horizon N (control intervals; default: [mpc] horizon, {_mpc_default('horizon')}).")
+HORIZON = typer.Option(None, "--horizon", min=1, show_default=False, help="MPC prediction horizon N (control intervals; default: [ocp] horizon, see `ampc config show`).")
 MAX_ITER = typer.Option(None, "--max-iter", min=1, show_default=False, help=f"Iteration limit of one MPC solve (default: [mpc] max_iter, {_mpc_default('max_iter')}).")
 GUESSES = typer.Option(None, "--guesses", show_default=False, help=f"Comma-separated deterministic initial guesses (lqr, zero); the cheapest solution is kept (default: [mpc] guesses, {','.join(_mpc_default('guesses'))}).")
 JIT = typer.Option(None, "--jit/--no-jit", show_default=False, help="Compile the MPC's functions with the C compiler, cached on disk (default: [mpc] jit, when a compiler is found).")
@@ -151,6 +151,7 @@ def _job_config(config: Optional[Path], overrides: Optional[list[str]], *, plant
     cfg = _load_experiment(config, overrides=overrides)  # --config with --set (checked before heavy imports)
     top = {k: v for k, v in (("plant", plant), ("teacher", teacher), ("seed", seed)) if v is not None}
     mpc = {k: v for k, v in mpc_flags.items() if v is not None}
+    ocp = {"horizon": mpc.pop("horizon")} if "horizon" in mpc else {}  # --horizon: the OCP's, not the solver's
     if "guesses" in mpc:
         mpc["guesses"] = [g.strip() for g in mpc["guesses"].split(",") if g.strip()]
     if "fallback" in mpc and str(mpc["fallback"]).lower() == "none":
@@ -160,13 +161,13 @@ def _job_config(config: Optional[Path], overrides: Optional[list[str]], *, plant
         import dataclasses
 
         del mpc["fallback"]
-        cfg = cfg.with_updates(**top, mpc=mpc, data=data)
+        cfg = cfg.with_updates(**top, ocp=ocp, mpc=mpc, data=data)
         return dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, fallback=None))
-    return cfg.with_updates(**top, mpc=mpc, data=data)
+    return cfg.with_updates(**top, ocp=ocp, mpc=mpc, data=data)
 
 
 def _teacher(cfg, *, quiet: bool):
-    """The teacher of a command's config: ``teacher``, else ampc's MPC of ``plant`` with ``[mpc]``."""
+    """The teacher of a command's config: ``teacher``, else ampc's MPC of ``plant`` (``[ocp]``, ``[mpc]``)."""
     from ampc.run.build import build_teacher
 
     return build_teacher(cfg, progress=not quiet), (cfg.teacher or cfg.plant)
@@ -214,7 +215,7 @@ def collect(
     address: Optional[str] = ADDRESS, allow_failures: bool = ALLOW_FAILURES, quiet: bool = QUIET,
     sequence: bool = typer.Option(_mpc_default("sequence"), "--sequence", help="Also store the MPC's whole control sequence u_0..u_{N-1} (columns <control>_<k> for k >= 1), to train a sequence policy (ampc.safety.sequence)."),
     sensitivities: bool = SENSITIVITIES,
-    config: Optional[Path] = typer.Option(None, "--config", help="Experiment TOML file: its plant or teacher, seed, [mpc] and [data] (every key: `ampc config show`); the flags above override it."),
+    config: Optional[Path] = typer.Option(None, "--config", help="Experiment TOML file: its plant or teacher, seed, [ocp], [mpc] and [data] (every key: `ampc config show`); the flags above override it."),
     overrides: Optional[list[str]] = typer.Option(None, "--set", help="Override one config key, e.g. --set data.episodes=10 --set mpc.solver=ipopt (repeatable)."),
 ) -> None:
     """Run the MPC in closed loop and write every visited state with its label to a data set."""
@@ -244,13 +245,13 @@ def collect(
     if teacher:
         config["teacher_ref"] = teacher
     else:
-        config["mpc"] = _plain_mpc(mpc)
+        config["ocp"], config["mpc"] = _plain_settings(cfg.ocp), _plain_settings(mpc)
     if sensitivities:
         config["sensitivities"] = True
     from ampc.sim import teacher_parameters
 
     # a teacher whose OCP declares parameters: each episode draws its own, stored beside the states
-    ds = Dataset.create(out, t.plant, config=config, sequence=mpc.horizon if sequence else 0,
+    ds = Dataset.create(out, t.plant, config=config, sequence=cfg.ocp.horizon if sequence else 0,
                         sensitivities=sensitivities, parameters=teacher_parameters(t))
     executor = make_executor(workers, backend, address)
     t0 = time.perf_counter()
@@ -282,11 +283,11 @@ def _with_sensitivities(teacher):
     return teacher.with_sensitivities()
 
 
-def _plain_mpc(mpc) -> dict:
+def _plain_settings(settings) -> dict:
     import dataclasses
 
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(mpc).items()
-            if k != "sequence" or v}  # recorded only when set: data sets of before resume
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(settings).items()
+            if k != "sequence" or v}  # recorded only when set
 
 
 @app.command()
@@ -299,7 +300,7 @@ def label(
     workers: Optional[int] = WORKERS, backend: str = BACKEND,
     address: Optional[str] = ADDRESS, allow_failures: bool = ALLOW_FAILURES, quiet: bool = QUIET,
     sensitivities: bool = SENSITIVITIES,
-    config: Optional[Path] = typer.Option(None, "--config", help="Experiment TOML file: its plant or teacher and [mpc] (every key: `ampc config show`); the flags above override it."),
+    config: Optional[Path] = typer.Option(None, "--config", help="Experiment TOML file: its plant or teacher, [ocp] and [mpc] (every key: `ampc config show`); the flags above override it."),
     overrides: Optional[list[str]] = typer.Option(None, "--set", help="Override one config key, e.g. --set mpc.solver=ipopt (repeatable)."),
     check_optimality: int = typer.Option(1, "--check-optimality", min=1, help="Solve each state also from K-1 more deterministic guesses (zero controls, the clipped LQR law, seeded random control sequences) and write best_cost and cost_excess = (cost - best_cost) / max(1, |best_cost|); 1: no check. ampc's MPC teacher only."),
 ) -> None:
@@ -614,15 +615,17 @@ def safety(
     from ampc.evaluate.sequence_safety import evaluate_sequence_safety
     from ampc.plants import load_plant
     from ampc.policy import load_policy
-    from ampc.teacher import MPCConfig, MPCTeacher
+    from ampc.ocp import OCP
+    from ampc.teacher import MPCTeacher
 
     if (out / "metrics.json").exists():
         raise AmpcError(f"{out / 'metrics.json'} exists: choose another --out")
     pol = load_policy(policy)
     plant = load_plant(pol.spec.plant_ref or pol.spec.plant)
     cfg = EvaluationConfig(episodes_inside=episodes_inside, episodes_outside=0, steps=steps, seed=seed, workers=workers)
-    mpc = MPCConfig(horizon=pol.spec.sequence_horizon or _mpc_default("horizon"))  # the MPC the network imitates
-    metrics = evaluate_sequence_safety(pol, MPCTeacher.shared(plant, mpc), cfg, monitor=monitor)
+    horizon = pol.spec.sequence_horizon  # the MPC the network imitates predicts this many controls
+    ocp = OCP(plant, horizon=horizon) if horizon else OCP(plant)
+    metrics = evaluate_sequence_safety(pol, MPCTeacher.shared(ocp), cfg, monitor=monitor)
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     table = Table(title=f"safety-augmented sequence policy {policy} ({steps} steps, inside starts)", title_justify="left")

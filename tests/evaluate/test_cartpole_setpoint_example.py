@@ -20,7 +20,7 @@ pytestmark = pytest.mark.xdist_group("cartpole-setpoint")
 
 
 def test_the_mpc_moves_the_cart_to_the_commanded_position():
-    teacher = make_teacher(MPCConfig(horizon=30, jit=False))  # interpreted: 160 labels cost less than a compile
+    teacher = make_teacher(MPCConfig(jit=False), horizon=30)  # interpreted: 160 labels cost less than a compile
     assert teacher_parameter_names(teacher) == ("pos_ref",)
     assert target_parameters(teacher.ocp) == (0,)
     p = np.array([[0.4], [-0.3]])

@@ -6,6 +6,7 @@ import pytest
 import ampc.sim as sim
 from ampc.evaluate import default_cache_dir, load_rollout, mpc_reference, reference_key
 from ampc.parallel import make_executor
+from ampc.ocp import OCP
 from ampc.plants import make_bicycle
 from ampc.teacher import MPCConfig, MPCTeacher
 
@@ -40,14 +41,14 @@ def test_reference_cache_reused_and_invalidated(tmp_path, counted):
 
     changes = [
         (plant.with_mismatch(L=1.1), cfg, X0, STEPS),
-        (plant, MPCConfig(horizon=10), X0, STEPS),
+        (OCP(plant, horizon=10), cfg, X0, STEPS),
         (plant, cfg, X0 + np.array([0.0, 0.0, 0.0, 1e-9]), STEPS),
         (plant, cfg, X0, STEPS + 1),
     ]
     for p, c, x, s in changes:
         before = len(counted)
         mpc_reference(MPCTeacher.shared(p, c), x, s, ex, cache_dir=tmp_path)
-        assert len(counted) > before, (p.params, c.horizon, s)
+        assert len(counted) > before, (p, c, s)
     assert len(list(tmp_path.glob("*.npz"))) == 1 + len(changes)
     assert not list(tmp_path.glob("*.tmp"))  # written atomically, no leftovers
 

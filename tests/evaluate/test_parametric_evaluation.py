@@ -33,7 +33,7 @@ def plant():
 def teacher(plant):
     """An MPC that moves the first position to the setpoint x_ref."""
     ocp = OCP(plant, horizon=10, parameters=(X_REF,), target=lambda p: ca.vertcat(p[0], 0, 0, 0))
-    return MPCTeacher(ocp, MPCConfig(horizon=10))
+    return MPCTeacher(ocp, MPCConfig())
 
 
 @pytest.fixture(scope="module")
@@ -175,7 +175,7 @@ def test_per_step_plant_parameters_match_per_episode():
 
 
 def test_state_only_evaluation_ignores_the_parameter_options(plant, tmp_path):
-    teacher = MPCTeacher(OCP(plant, horizon=10), MPCConfig(horizon=10))
+    teacher = MPCTeacher(OCP(plant, horizon=10), MPCConfig())
     lqr = clipped_lqr_act(teacher)
     base = EvaluationConfig(episodes_inside=3, episodes_outside=2, steps=30, workers=1, timing_samples=0,
                             holdable_horizon=0)

@@ -42,8 +42,8 @@ def test_labels_match_an_independent_ipopt_solve(reference):
     plant = make_plant(3)
     rng = np.random.default_rng(5)
     states = rng.uniform(plant.state_low, plant.state_high, (4, plant.nx))
-    fast = make_teacher(MPCConfig(horizon=horizon, jit=False), n_mass=3).label(states)
-    ipopt = make_teacher(MPCConfig(horizon=horizon, solver="ipopt", fallback=None, jit=False), n_mass=3).label(states)
+    fast = make_teacher(MPCConfig(jit=False), n_mass=3, horizon=horizon).label(states)
+    ipopt = make_teacher(MPCConfig(solver="ipopt", fallback=None, jit=False), n_mass=3, horizon=horizon).label(states)
     assert fast.success.all() and ipopt.success.all()
     for i, x in enumerate(states):
         u0, _ = reference(plant, x, horizon, plant.cost_q, plant.cost_r)
@@ -63,11 +63,11 @@ def test_the_mpc_keeps_its_predicted_states_off_the_wall():
     starts = np.zeros((2, plant.nx))
     starts[1, 1:3 * (M + 1):3] = Y_WALL + 0.01
     starts[0, 3 * (M + 1) + 1::3], starts[1, 3 * (M + 1) + 1::3] = -0.3, -0.1
-    teacher = make_teacher(MPCConfig(horizon=horizon, jit=False), n_mass=n_mass)
+    teacher = make_teacher(MPCConfig(jit=False), n_mass=n_mass, horizon=horizon)
     box = plant.state_box.copy()
     box[1:3 * (M + 1):3, 0] = -1.0
     free = MPCTeacher(dataclasses.replace(make_ocp(n_mass, horizon), plant=dataclasses.replace(plant, state_box=box)),
-                      MPCConfig(horizon=horizon, jit=False))
+                      MPCConfig(jit=False))
     for x in starts:
         sol, loose = teacher.solve(x), free.solve(x)
         assert sol.success and loose.success

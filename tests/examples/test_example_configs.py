@@ -28,4 +28,4 @@ def test_the_config_validates_and_names_its_factory(name, key, ref):
     module, function = ref.split(":")
     assert callable(getattr(importlib.import_module(module), function))
     if name.startswith("quadrotor") and key == "plant":
-        assert shown["mpc"]["solver"] == "ipopt" and shown["mpc"]["horizon"] == 25
+        assert shown["mpc"]["solver"] == "ipopt" and shown["ocp"]["horizon"] == 25 and "horizon" not in shown["mpc"]

@@ -49,7 +49,7 @@ def test_the_linearisation_at_hover_is_stabilisable_and_lqr_stabilises_it(plant,
     a, b = plant.linearise()
     assert np.abs(np.linalg.eigvals(a)).max() >= 1 - 1e-9  # integrators: not stable by itself
     assert is_stabilisable(a, b)
-    teacher = make_teacher(MPCConfig(horizon=5, solver="ipopt", jit=False))
+    teacher = make_teacher(MPCConfig(solver="ipopt", jit=False), horizon=5)
     assert np.abs(np.linalg.eigvals(a - b @ teacher.ocp.lqr_gain)).max() < 1
 
 
@@ -59,10 +59,10 @@ def test_hover_labels_match_an_independent_ipopt_solve(plant, reference):
     horizon = 10
     rng = np.random.default_rng(3)
     states = rng.uniform(plant.state_low, plant.state_high, (4, 12)) * 0.6
-    teacher = make_teacher(MPCConfig(horizon=horizon, solver="ipopt", jit=False))
+    teacher = make_teacher(MPCConfig(solver="ipopt", jit=False), horizon=horizon)
     labels = teacher.label(states)
     assert labels.success.all()
-    fast = make_teacher(MPCConfig(horizon=horizon, jit=False)).label(states[:2])
+    fast = make_teacher(MPCConfig(jit=False), horizon=horizon).label(states[:2])
     assert fast.success.all()
     for i, x in enumerate(states):
         u0, _ = reference(plant, x, horizon, plant.cost_q, plant.cost_r)
@@ -74,7 +74,7 @@ def test_hover_labels_match_an_independent_ipopt_solve(plant, reference):
 def test_the_setpoint_label_flies_to_p_ref(reference):
     """The setpoint OCP's labels drive the quadrotor from hover at the origin to p_ref (and its
     first label equals the independent solve around the target (p_ref, 0, ..., 0))."""
-    teacher = make_setpoint_teacher(MPCConfig(horizon=HORIZON, solver="ipopt", jit=False))
+    teacher = make_setpoint_teacher(MPCConfig(solver="ipopt", jit=False), horizon=HORIZON)
     plant = teacher.plant
     assert teacher.ocp.parameter_names == ("x_ref", "y_ref", "z_ref")
     assert [(p.low, p.high) for p in teacher.ocp.parameters] == [(-0.5, 0.5)] * 3

@@ -231,8 +231,10 @@ seed = 0
 [parameters]
 v_r = [0.5, 1.5]
 
-[mpc]
+[ocp]
 horizon = 10
+
+[mpc]
 jit = false
 """
 SMALL = {"episodes_inside": 2, "episodes_outside": 1, "episodes_outside_parameters": 1, "steps": 12,

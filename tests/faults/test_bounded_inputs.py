@@ -35,12 +35,12 @@ def test_a_policy_spec_beyond_the_maximum_is_refused():
 
 def test_episode_counts_and_horizons_beyond_their_maximum_are_one_line(tmp_path):
     from ampc.learners.config import DataConfig
-    from ampc.teacher import MPCConfig
+    from ampc.ocp.config import OCPConfig
 
     with pytest.raises(AmpcError, match="episodes x steps = 1e\\+10 is more than the maximum"):
         DataConfig(episodes=10**7, steps=1000)
     with pytest.raises(AmpcError, match="horizon = 1000000 is more than the maximum"):
-        MPCConfig(horizon=10**6)
+        OCPConfig(horizon=10**6)
     code, out, err = run_ampc("collect", "--plant", "double_integrator", "--episodes", str(10**12), "--steps", "10",
                               "--out", "d", "--quiet", cwd=tmp_path)
     assert code != 0 and "episodes = 1e+12 is more than the maximum" in err and "Traceback" not in err

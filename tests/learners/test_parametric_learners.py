@@ -31,8 +31,10 @@ seed = 0
 [parameters]
 v_r = {v_r}
 
-[mpc]
+[ocp]
 horizon = 10
+
+[mpc]
 jit = false  # interpreted: 240 labels cost less than compiling a parametric OCP of its own
 
 [data]
@@ -165,7 +167,7 @@ def test_a_parameter_the_plant_does_not_have_is_one_line(tmp_path):
 
 @pytest.fixture(scope="module")
 def small_teacher():
-    return MPCTeacher(OCP(make_bicycle(), horizon=5, parameters=V_R), MPCConfig(solver="ipopt", horizon=5))
+    return MPCTeacher(OCP(make_bicycle(), horizon=5, parameters=V_R), MPCConfig(solver="ipopt"))
 
 
 def _policy(plant):

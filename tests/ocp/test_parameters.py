@@ -10,7 +10,7 @@ from ampc.sim import rollout, teacher_rollout
 from ampc.teacher import MPCConfig, MPCTeacher
 
 # the zero-control guess: the same start for both (the LQR guess of a parametric OCP is the nominal plant's)
-CONFIG = MPCConfig(solver="ipopt", horizon=10, guesses=("zero",))
+CONFIG = MPCConfig(solver="ipopt", guesses=("zero",))
 V_R = (Parameter("v_r", 0.5, 1.5, "m/s"),)
 
 
@@ -132,7 +132,7 @@ def test_a_parametric_ocp_takes_the_fast_path_with_the_same_labels():
     # a plant parameter keeps SPEC section 2's form: fatrop's presolve and refine steps run,
     # and the labels are those of the fast teacher on the plant with that v_r
     ocp = OCP(make_bicycle(), horizon=10, parameters=V_R)
-    config = MPCConfig(horizon=10, guesses=("zero",))
+    config = MPCConfig(guesses=("zero",))
     fast = MPCTeacher(ocp, config)
     assert ocp.is_standard and fast._presolve and fast._refine
     fixed = MPCTeacher(OCP(make_bicycle(v_r=1.3), horizon=10, P=ocp.P), config)

@@ -4,7 +4,7 @@ import sys
 
 import pytest
 
-from ampc.run.config import ExperimentConfig, load_config, parse_config
+from ampc.run.config import ExperimentConfig, apply_overrides, load_config, parse_config
 from ampc.errors import AmpcError
 from ampc.learners.dagger import beta_schedule
 from tests.inprocess import run_ampc
@@ -30,7 +30,7 @@ def test_round_trip_through_toml(tmp_path):
     ({"learnr": "bc"}, "learnr"), ({"train": {"epochs": 0}}, r"\[train\].*epochs"),
     ({"dagger": {"beta": "sometimes"}}, "beta"), ({"mpc": {"solver": "cplex"}}, r"\[mpc\].*solver"),
     ({"train": {"epochs": "five"}}, "train.epochs"), ({"policy": {"hidden": [64, "x"]}}, "policy.hidden"),
-    ({"learner": "boosting"}, "unknown learner"), ({"mpc": {"horizon": 20.5}}, "mpc.horizon"),
+    ({"learner": "boosting"}, "unknown learner"), ({"ocp": {"horizon": 20.5}}, "ocp.horizon"), ({"ocp": {"state_bounds": "loose"}}, "state_bounds"),
 ])
 def test_bad_configs_name_the_key(raw, message):
     with pytest.raises(AmpcError, match=message):
@@ -120,7 +120,7 @@ def test_set_overrides_and_config_show(tmp_path):
     with pytest.raises(AmpcError, match="section.key=value"):
         apply_overrides(cfg, ["dagger.iterations"])
     shown = __import__("tomllib").loads(default_toml("dagger"))
-    assert shown["dagger"]["iterations"] == 10 and "falsify" not in shown and shown["mpc"]["horizon"] == 20
+    assert shown["dagger"]["iterations"] == 10 and "falsify" not in shown and shown["ocp"]["horizon"] == 20
     proc = subprocess.run([sys.executable, "-m", "ampc", "config", "show", "--learner", "falsify"],
                           capture_output=True, text=True)
     assert proc.returncode == 0 and "[falsify]" in proc.stdout and "[dagger]" not in proc.stdout
@@ -156,3 +156,15 @@ def test_config_show_explains_every_key_and_which_table_decides(tmp_path):
     assert "episodes_per_iteration = 40  # rollouts of the current policy per iteration" in out
     assert "episodes = 1600  # " in out and "(not read by dagger: [dagger] decides)" in out
     assert "validation_fraction = 0.2  # share of *episodes* held out for validation (the last ones)\n" in out
+
+
+def test_the_ocp_table_holds_what_is_optimised_and_older_mpc_keys_are_read_into_it():
+    cfg = parse_config({"ocp": {"horizon": 12, "slack_linear": 5.0}, "mpc": {"solver": "ipopt"}})
+    assert cfg.ocp.horizon == 12 and cfg.ocp.slack_linear == 5.0 and cfg.mpc.solver == "ipopt"
+    assert "[ocp]" in cfg.to_toml() and "horizon" not in cfg.to_dict()["mpc"]
+    older = parse_config({"mpc": {"horizon": 12, "slack_linear": 5.0, "solver": "ipopt"}})  # a config of before [ocp]
+    assert older == cfg
+    assert parse_config({"mpc": {"horizon": 12}, "ocp": {"horizon": 12}}).ocp.horizon == 12
+    with pytest.raises(AmpcError, match=r"mpc.horizon = 12 and ocp.horizon = 30.*remove it from \[mpc\]"):
+        parse_config({"mpc": {"horizon": 12}, "ocp": {"horizon": 30}})
+    assert apply_overrides(cfg, ["ocp.horizon=7"]).ocp.horizon == 7

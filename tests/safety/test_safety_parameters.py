@@ -22,7 +22,7 @@ def teacher():
     """An MPC that moves the first position to the setpoint x_ref."""
     plant = make_double_integrator()
     ocp = OCP(plant, horizon=10, parameters=(X_REF,), target=lambda p: ca.vertcat(p[0], 0, 0, 0))
-    return MPCTeacher(ocp, MPCConfig(horizon=10))
+    return MPCTeacher(ocp, MPCConfig())
 
 
 def tracking(teacher):

@@ -158,17 +158,20 @@ def test_a_parameter_in_the_cost_moves_the_label(bicycle, solver):
         teacher(OCP(bicycle, horizon=HORIZON)).label(rest, np.zeros((3, 1)))
 
 
-def test_ocp_fields_of_the_config_must_agree_with_a_given_ocp(bicycle):
-    with pytest.raises(TeacherError, match="horizon=10.*set the horizon, weights and slack penalties on the OCP"):
-        MPCTeacher(OCP(bicycle), MPCConfig(horizon=10, jit=False))
-    with pytest.raises(TeacherError, match="q="):
-        MPCTeacher(OCP(bicycle), MPCConfig(q=(1, 1, 1, 1), jit=False))
-    agreeing = MPCTeacher(OCP(bicycle, horizon=10), MPCConfig(horizon=10, q=(0.25, 0.25, 1, 1), jit=False))
-    assert agreeing.config.horizon == 10
-    again = MPCTeacher(agreeing.ocp, agreeing.config)  # a teacher's own config fits its OCP
-    assert again.fingerprint() == agreeing.fingerprint()
-    from_plant = MPCTeacher(bicycle, MPCConfig(horizon=10, slack_linear=5.0, jit=False))
-    assert from_plant.ocp.horizon == 10 and from_plant.ocp.slack_linear == 5.0 and from_plant.ocp.is_standard
+def test_what_is_optimised_is_the_ocps_and_how_it_is_solved_the_configs(bicycle):
+    import dataclasses
+
+    from ampc.ocp.config import OCPConfig
+
+    assert not {"horizon", "q", "r", "slack_quadratic", "slack_linear"} & {f.name for f in dataclasses.fields(MPCConfig)}
+    with pytest.raises(TypeError):
+        MPCConfig(horizon=10)
+    # the [ocp] table's defaults are the OCP's own
+    assert OCPConfig().build(bicycle).fingerprint == OCP(bicycle).fingerprint
+    built = OCPConfig(horizon=10, q=(0.25, 0.25, 1, 1), slack_linear=5.0).build(bicycle)
+    assert built.horizon == 10 and built.slack_linear == 5.0 and np.allclose(np.diag(built.Q), [0.25, 0.25, 1, 1])
+    from_plant = MPCTeacher(bicycle, MPCConfig(jit=False))  # a plant: its default OCP
+    assert from_plant.ocp.fingerprint == OCP(bicycle).fingerprint and from_plant.ocp.is_standard
     with pytest.raises(TeacherError, match="needs an ampc.ocp.OCP or an ampc.plants.Plant"):
         MPCTeacher("bicycle")
 

@@ -6,6 +6,7 @@ import pytest
 from ampc.data import sample_initial_states
 from ampc.errors import AmpcError
 from ampc.jobs import label_states
+from ampc.ocp import OCP
 from ampc.parallel import make_executor
 from ampc.teacher import MPCConfig, MPCTeacher, lqr
 from ampc.teacher import jit as teacher_jit
@@ -305,7 +306,7 @@ def test_runtime_limits_share_the_compiled_libraries(bicycle, monkeypatch):
 
 def test_no_compiler_falls_back_to_the_virtual_machine(bicycle, monkeypatch):
     monkeypatch.setattr(teacher_jit, "find_compiler", lambda: None)
-    teacher = MPCTeacher(bicycle, MPCConfig(horizon=5))
+    teacher = MPCTeacher(OCP(bicycle, horizon=5), MPCConfig())
     assert not teacher.compiled
     assert teacher.solve([0.5, -0.5, 0.2, 0.1]).success
 

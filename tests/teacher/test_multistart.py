@@ -89,5 +89,5 @@ def test_sequences_follow_the_chosen_minimum(bicycle, two_minima):
     teacher = MPCTeacher(bicycle, MPCConfig(sequence=True))
     moved = np.flatnonzero(opt.cost_excess > 1e-3)[:2]
     out = MultiStartTeacher(teacher, MultiStartConfig(starts=3)).label(x[moved])
-    assert out.sequence is not None and out.sequence.shape == (len(moved), teacher.config.horizon, bicycle.nu)
+    assert out.sequence is not None and out.sequence.shape == (len(moved), teacher.ocp.horizon, bicycle.nu)
     np.testing.assert_allclose(out.sequence[:, 0], out.controls)

@@ -44,7 +44,7 @@ def test_an_mpc_teacher_pickles_as_its_recipe_and_is_built_once_per_process(doub
     import subprocess
     import sys
 
-    teacher = MPCTeacher.shared(double_integrator, MPCConfig(horizon=6, jit=False))
+    teacher = MPCTeacher.shared(OCP(double_integrator, horizon=6), MPCConfig(jit=False))
     blob = pickle.dumps(teacher)
     assert len(blob) < 200_000  # the OCP and settings, not compiled solvers
     assert pickle.loads(blob) is teacher and cached_teacher(teacher) is teacher  # this process has it
@@ -60,12 +60,12 @@ def test_an_mpc_teacher_pickles_as_its_recipe_and_is_built_once_per_process(doub
 
 def test_the_fingerprint_follows_what_is_optimised(double_integrator):
     # an interpreted teacher (no compile: the fingerprint is what is compared, and jit is not in it)
-    base = MPCTeacher.shared(double_integrator, MPCConfig(horizon=6, jit=False)).fingerprint()
-    assert base == MPCTeacher._key(OCP(double_integrator, horizon=6), MPCConfig(horizon=6))
-    assert base != MPCTeacher._key(OCP(double_integrator, horizon=6, Q=[1.0, 2.0, 1.0, 1.0]), MPCConfig(horizon=6))
-    assert base != MPCTeacher._key(OCP(double_integrator, horizon=6), MPCConfig(horizon=6, solver="ipopt"))
+    base = MPCTeacher.shared(OCP(double_integrator, horizon=6), MPCConfig(jit=False)).fingerprint()
+    assert base == MPCTeacher._key(OCP(double_integrator, horizon=6), MPCConfig())
+    assert base != MPCTeacher._key(OCP(double_integrator, horizon=6, Q=[1.0, 2.0, 1.0, 1.0]), MPCConfig())
+    assert base != MPCTeacher._key(OCP(double_integrator, horizon=6), MPCConfig(solver="ipopt"))
     # compiled or interpreted, the same label map
-    assert base == MPCTeacher._key(OCP(double_integrator, horizon=6), MPCConfig(horizon=6, jit=True))
+    assert base == MPCTeacher._key(OCP(double_integrator, horizon=6), MPCConfig(jit=True))
 
 
 def test_ocp_errors_are_one_line(double_integrator):
@@ -109,7 +109,7 @@ def test_teachers_of_plants_that_differ_only_in_their_bounds_are_not_shared(doub
     import dataclasses
 
     narrow = dataclasses.replace(double_integrator, control_bounds=[[-2.0, 2.0], [-2.0, 2.0]])
-    wide_teacher = MPCTeacher.shared(double_integrator, MPCConfig(horizon=6, jit=False))  # interpreted: no compile
-    narrow_teacher = MPCTeacher.shared(narrow, MPCConfig(horizon=6, jit=False))
+    wide_teacher = MPCTeacher.shared(OCP(double_integrator, horizon=6), MPCConfig(jit=False))  # interpreted: no compile
+    narrow_teacher = MPCTeacher.shared(OCP(narrow, horizon=6), MPCConfig(jit=False))
     assert narrow_teacher is not wide_teacher and narrow_teacher.plant.u_high[0] == 2.0
     assert OCP(narrow).fingerprint != OCP(double_integrator).fingerprint

@@ -185,6 +185,20 @@ def _symbolic(fn: Callable, args: list[ca.SX], rows: int | None, what: str) -> c
     return out
 
 
+def check_scalars(horizon: int, state_bounds: str, slack_quadratic: float, slack_linear: float) -> None:
+    """Raise :class:`OCPError` unless the OCP's scalar settings are valid (also checked by
+    :class:`ampc.ocp.config.OCPConfig`, before any plant is built)."""
+    if int(horizon) != horizon or horizon < 1:
+        raise OCPError(f"horizon must be a whole number >= 1, got {horizon}")
+    if horizon > MAX_HORIZON:
+        raise OCPError(f"horizon = {horizon} is more than the maximum {MAX_HORIZON} (the NLP, its build and "
+                       "every solve grow with it); choose a shorter horizon")
+    if state_bounds not in ("soft", "hard", "none"):
+        raise OCPError(f"state_bounds must be soft, hard or none, got {state_bounds!r}")
+    if not (slack_quadratic >= 0 and slack_linear >= 0):
+        raise OCPError("slack weights must be non-negative")
+
+
 @dataclass(frozen=True)
 class OCP:
     """The optimal control problem of an MPC on ``plant`` (see the module docstring).
@@ -236,15 +250,7 @@ class OCP:
         if not isinstance(plant, Plant):
             raise OCPError(f"an OCP needs an ampc.plants.Plant, got a {type(plant).__name__}")
         nx, nu = plant.nx, plant.nu
-        if int(self.horizon) != self.horizon or self.horizon < 1:
-            raise OCPError(f"horizon must be a whole number >= 1, got {self.horizon}")
-        if self.horizon > MAX_HORIZON:
-            raise OCPError(f"horizon = {self.horizon} is more than the maximum {MAX_HORIZON} (the NLP, its build and "
-                           "every solve grow with it); choose a shorter horizon")
-        if self.state_bounds not in ("soft", "hard", "none"):
-            raise OCPError(f"state_bounds must be soft, hard or none, got {self.state_bounds!r}")
-        if not (self.slack_quadratic >= 0 and self.slack_linear >= 0):
-            raise OCPError("slack weights must be non-negative")
+        check_scalars(self.horizon, self.state_bounds, self.slack_quadratic, self.slack_linear)
         object.__setattr__(self, "constraints", tuple(self.constraints))
         object.__setattr__(self, "parameters", tuple(self.parameters))
         names = [p.name for p in self.parameters]
@@ -543,9 +549,9 @@ def default_ocp(plant: Plant, **overrides) -> OCP:
     return OCP(plant, **overrides)
 
 
-__all__ = ["OCP", "OCPError", "InputRate", "Parameter", "PathConstraint", "TerminalSet", "default_ocp", "function_digest"]#: The largest one-step drift of the origin under zero control, as a share of each state's box
+#: The largest one-step drift of the origin under zero control, as a share of each state's box
 #: half-width, that still counts as an equilibrium (rounding of the RK4 map).
 EQUILIBRIUM_TOLERANCE = 1e-9
 
 
-
+__all__ = ["OCP", "OCPError", "InputRate", "Parameter", "PathConstraint", "TerminalSet", "check_scalars", "default_ocp", "function_digest"]

@@ -11,19 +11,14 @@ from ampc.teacher import MPCTeacher, Teacher, load_teacher
 
 def build_teacher(config: ExperimentConfig, *, progress: bool = False) -> Teacher:
     """The experiment's teacher: ``config.teacher`` (``module:function``), else ampc's MPC of
-    ``config.plant`` with ``[mpc]``.  Building an MPC compiles its functions the first time a
-    problem is seen (about a minute, cached on disk); the console says so."""
+    ``config.plant``: the OCP of ``[ocp]``, solved as ``[mpc]`` says.  Building an MPC compiles its
+    functions the first time a problem is seen (about a minute, cached on disk); the console says so."""
 
     def build() -> Teacher:
         if config.teacher:
             return load_teacher(config.teacher)
-        plant = load_plant(config.plant)
-        if config.parameters:  # [parameters]: the OCP declares them (a plant parameter enters its model)
-            import dataclasses
-
-            ocp = dataclasses.replace(config.mpc.default_ocp(plant), parameters=config.parameters)
-            return MPCTeacher(ocp, config.mpc)
-        return MPCTeacher(plant, config.mpc)
+        # [parameters]: the OCP declares them (a plant parameter enters its model)
+        return MPCTeacher(config.ocp.build(load_plant(config.plant), config.parameters), config.mpc)
 
     if not progress:
         return build()

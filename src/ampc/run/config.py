@@ -6,10 +6,11 @@ configures, and its keys are that dataclass's fields::
     name = "dagger"          # a label for reports
     learner = "dagger"       # a registered learner (ampc.learners: bc, perturbed, dagger, falsify)
     plant = "bicycle"        # built-in name or module:factory
-    teacher = "mod:fn"       # optional: a function returning a Teacher (replaces plant and [mpc])
+    teacher = "mod:fn"       # optional: a function returning a Teacher (replaces plant, [ocp] and [mpc])
     seed = 0                 # seeds data, training and the learners' rollouts
 
-    [mpc]        ampc.teacher.MPCConfig          (the MPC teacher of the plant)
+    [ocp]        ampc.ocp.config.OCPConfig       (what the MPC of the plant optimises)
+    [mpc]        ampc.teacher.MPCConfig          (how it is solved)
     [data]       ampc.learners.common.DataConfig (teacher rollouts; every learner's split)
     [policy]     ampc.learners.common.PolicyConfig
     [train]      ampc.learn.TrainConfig          (seed and validation_fraction come from above)
@@ -23,6 +24,8 @@ Unknown keys are errors (a typo must not silently fall back to a default), and s
 the wrong type; each error is one line naming the file and the key.  ``ampc config show`` prints
 every default (:func:`default_toml`); ``--set section.key=value`` overrides one key
 (:func:`apply_overrides`).  The config as run is written to each run directory as ``config.toml``.
+Configs written before ``[ocp]`` existed gave the horizon, weights and slack penalties in
+``[mpc]``: they are read as ``[ocp]`` keys (:data:`MOVED_TO_OCP`).
 """
 
 from __future__ import annotations
@@ -41,10 +44,12 @@ from ampc.evaluate.config import EvaluationConfig
 from ampc.learn import TrainConfig
 from ampc.learners.config import DataConfig, PolicyConfig
 from ampc.ocp import Parameter
+from ampc.ocp.config import OCPConfig
 from ampc.teacher import MPCConfig
 
 #: The tables every experiment has, with their dataclass and the fields that are not TOML keys.
 CORE_SECTIONS: dict[str, tuple[type, tuple[str, ...]]] = {
+    "ocp": (OCPConfig, ()),
     "mpc": (MPCConfig, ()),
     "data": (DataConfig, ()),
     "policy": (PolicyConfig, ()),
@@ -52,6 +57,8 @@ CORE_SECTIONS: dict[str, tuple[type, tuple[str, ...]]] = {
     "evaluation": (EvaluationConfig, ("workers",)),
 }
 TOP_LEVEL = ("name", "learner", "plant", "teacher", "seed")
+#: ``[mpc]`` keys of older configs that are ``[ocp]`` keys now (what is optimised, not how).
+MOVED_TO_OCP: tuple[str, ...] = ("horizon", "q", "r", "slack_quadratic", "slack_linear")
 #: The table of the OCP's parameters (:func:`parse_parameters`): keys are parameter names.
 PARAMETERS = "parameters"
 
@@ -75,9 +82,10 @@ class ExperimentConfig:
     :param learner: the learner (a name in :func:`ampc.learners.registry`).
     :param plant: the plant: a built-in name or ``module:factory``.
     :param teacher: ``module:function`` returning a :class:`ampc.teacher.Teacher`; when given,
-        the teacher names the plant and ``[mpc]`` is not used.
+        the teacher names the plant and ``[ocp]`` and ``[mpc]`` are not used.
     :param seed: seeds data, training and the learners' rollouts.
-    :param mpc: ampc's MPC teacher of ``plant`` (without ``teacher``).
+    :param ocp: what ampc's MPC of ``plant`` optimises (without ``teacher``).
+    :param mpc: how ampc's MPC solves it.
     :param data: teacher rollouts (BC's data set, D0) and the validation split.
     :param policy: the network.
     :param train: the one trainer.
@@ -94,6 +102,7 @@ class ExperimentConfig:
     plant: str = "bicycle"
     teacher: str | None = None
     seed: int = 0
+    ocp: OCPConfig = field(default_factory=OCPConfig)
     mpc: MPCConfig = field(default_factory=MPCConfig)
     data: DataConfig = field(default_factory=DataConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
@@ -250,6 +259,7 @@ def parse_config(raw: Mapping, *, source: str = "config") -> ExperimentConfig:
     if not isinstance(raw, Mapping):
         raise AmpcError(f"{source}: a config is a table of keys, got {type(raw).__name__}")
     sections = _sections()
+    raw = _moved_to_ocp(raw, source)
     top, tables, own = {}, {}, {}
     parameters: tuple[Parameter, ...] = ()
     for key, value in raw.items():
@@ -279,6 +289,25 @@ def parse_config(raw: Mapping, *, source: str = "config") -> ExperimentConfig:
         return ExperimentConfig(**top, **tables, sections=own, parameters=parameters)
     except AmpcError as exc:
         raise AmpcError(f"{source}: {exc}") from None
+
+
+def _moved_to_ocp(raw: Mapping, source: str) -> Mapping:
+    """``raw`` with the ``[mpc]`` keys of :data:`MOVED_TO_OCP` moved into ``[ocp]`` (refused
+    when both tables give the key different values)."""
+    mpc = raw.get("mpc")
+    if not isinstance(mpc, Mapping) or not set(mpc) & set(MOVED_TO_OCP):
+        return raw
+    ocp = raw.get("ocp", {})
+    if not isinstance(ocp, Mapping):
+        return raw  # parse_section names the bad [ocp]
+    ocp = dict(ocp)
+    for key in MOVED_TO_OCP:
+        if key in mpc:
+            if key in ocp and ocp[key] != mpc[key]:
+                raise AmpcError(f"{source}: mpc.{key} = {mpc[key]!r} and ocp.{key} = {ocp[key]!r}: the OCP's "
+                                f"{key} belongs in [ocp]; remove it from [mpc]")
+            ocp[key] = mpc[key]
+    return {**raw, "mpc": {k: v for k, v in mpc.items() if k not in MOVED_TO_OCP}, "ocp": ocp}
 
 
 def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> ExperimentConfig:

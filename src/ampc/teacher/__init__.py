@@ -22,7 +22,7 @@ if TYPE_CHECKING:
 _HOMES = {
     **dict.fromkeys(("CallableTeacher", "Labels", "SharedTeacher", "Teacher", "cached_teacher", "check_teacher",
                      "load_teacher", "lqr_gain", "quadratic_weights", "stage_cost"), "base"),
-    "TeacherError": "config",
+    "TeacherError": "base",
     **dict.fromkeys(("GUESSES", "SOLVERS", "MPCConfig"), "config"),
     **dict.fromkeys(("DoMPCProblem", "DoMPCTeacher", "from_do_mpc"), "do_mpc"),
     **dict.fromkeys(("MPCTeacher", "Solution", "lqr"), "mpc"),

@@ -8,13 +8,10 @@ and the solvers (:mod:`ampc.teacher.mpc`) both read it.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
-from ampc.errors import MAX_HORIZON, AmpcError, TeacherError
+from ampc.errors import AmpcError
 
-if TYPE_CHECKING:  # the settings load without CasADi (the command line reads their defaults at start-up)
-    from ampc.ocp import OCP
-    from ampc.plants import Plant
 
 SolverName = Literal["fatrop", "ipopt", "sqpmethod"]
 SOLVERS: tuple[str, ...] = ("fatrop", "ipopt", "sqpmethod")
@@ -31,7 +28,7 @@ FULL_FATROP_OPTIONS: dict = {"acceptable_iter": 3}
 FATROP_ACCEPTABLE = 2
 #: At most this many refine solves per label: after each one whose active set was wrong (a
 #: coordinate assumed violated that ends inside, or one held at its bound whose multiplier exceeds
-#: the penalty ``slack_linear``), those coordinates switch sides and it solves again.
+#: the OCP's penalty ``slack_linear``), those coordinates switch sides and it solves again.
 REFINE_ROUNDS = 3
 #: IPOPT options of the polish (step 3): start at the given primal-dual point, barely moved.
 POLISH_IPOPT_OPTIONS: dict = {
@@ -44,25 +41,14 @@ POLISH_IPOPT_OPTIONS: dict = {
 #: interrupts (a NaN in its first Hessian kept it in a C loop for good), so this bounds it; a label
 #: has at most three IPOPT solves (polish, fallback), each bounded by ``time_limit`` itself.
 LABEL_TIME_LIMIT_FACTOR = 4.0
-#: MPCConfig's fields that describe the OCP rather than how it is solved: they build the default
-#: OCP of a plant (:meth:`MPCConfig.default_ocp`) and must keep their defaults when an OCP is given.
-OCP_FIELDS: tuple[str, ...] = ("horizon", "q", "r", "slack_quadratic", "slack_linear")
 
 @dataclass(frozen=True)
 class MPCConfig:
-    """Settings of the MPC teacher; every default lives here.
+    """How ampc's MPC teacher solves its OCP; every default lives here.
 
-    The first five fields (:data:`OCP_FIELDS`) describe the OCP, not its solution: they build a
-    plant's default OCP (:meth:`default_ocp`, used by ``MPCTeacher(plant, config)``).  Given an
-    OCP (``MPCTeacher(ocp, config)``) the OCP is the truth: these fields must then keep their
-    defaults or agree with the OCP (else :class:`TeacherError`), and the teacher's ``config``
-    carries the OCP's horizon and slack weights.
+    What is optimised (horizon, weights, the box and its penalty) is the OCP's
+    (:class:`ampc.ocp.OCP`; in a config, the ``[ocp]`` table, :class:`ampc.ocp.config.OCPConfig`).
 
-    :param horizon: prediction horizon N (control intervals) of the default OCP.
-    :param q: diagonal of the state weight Q of the default OCP; ``None`` takes the plant's default.
-    :param r: diagonal of the control weight R of the default OCP; ``None`` takes the plant's default.
-    :param slack_quadratic: weight of the squared slack of the default OCP's soft state bounds.
-    :param slack_linear: weight of the slack itself (an exact L1 penalty).
     :param solver: ``fatrop`` (default, structure-exploiting interior point), ``ipopt``
         (the reference) or ``sqpmethod`` (SQP with the qrqp QP solver).
     :param tol: KKT tolerance of IPOPT, sqpmethod and fatrop's refine step (default 1e-10).
@@ -115,11 +101,6 @@ class MPCConfig:
         the fingerprint only when True, so the fingerprints of other teachers stay as they were.
     """
 
-    horizon: int = 20
-    q: tuple[float, ...] | None = None
-    r: tuple[float, ...] | None = None
-    slack_quadratic: float = 1e3
-    slack_linear: float = 1e2
     solver: str = "fatrop"
     tol: float = 1e-10
     max_iter: int = 200
@@ -136,41 +117,9 @@ class MPCConfig:
     time_limit: float = 60.0
     sequence: bool = field(default=False, repr=False)
 
-    def default_ocp(self, plant: Plant) -> OCP:
-        """The default OCP of ``plant`` with this config's horizon, weights and slack penalty."""
-        from ampc.ocp import OCP
-
-        return OCP(plant, horizon=self.horizon, Q=self.q, R=self.r, slack_quadratic=self.slack_quadratic,
-                   slack_linear=self.slack_linear)
-
-    def check_ocp(self, ocp: OCP) -> None:
-        """Raise :class:`TeacherError` unless this config's OCP fields (:data:`OCP_FIELDS`) are
-        at their defaults or agree with ``ocp``: given an OCP, the OCP says what is optimised."""
-        import numpy as np
-
-        default = MPCConfig()
-        ocp_value = {"horizon": ocp.horizon, "q": ocp.Q, "r": ocp.R, "slack_quadratic": ocp.slack_quadratic,
-                     "slack_linear": ocp.slack_linear}
-        differ = []
-        for name in OCP_FIELDS:
-            value = getattr(self, name)
-            if value == getattr(default, name):
-                continue
-            mine = np.diag(value) if name in ("q", "r") else value
-            if np.shape(mine) != np.shape(ocp_value[name]) or not np.array_equal(mine, ocp_value[name]):
-                differ.append(f"{name}={value!r}")
-        if differ:
-            raise TeacherError(f"the MPC settings give {', '.join(differ)}, but an OCP was given: set the horizon, "
-                               "weights and slack penalties on the OCP (ampc.ocp.OCP), not on MPCConfig")
-
     def __post_init__(self) -> None:
         if self.solver not in SOLVERS:
             raise AmpcError(f"unknown solver {self.solver!r}: use one of {', '.join(SOLVERS)}")
-        if self.horizon < 1:
-            raise AmpcError(f"horizon must be at least 1, got {self.horizon}")
-        if self.horizon > MAX_HORIZON:
-            raise AmpcError(f"horizon = {self.horizon} is more than the maximum {MAX_HORIZON} (the NLP, its build and "
-                            "every solve grow with it); choose a shorter horizon")
         if self.fallback is not None and self.fallback not in SOLVERS:
             raise AmpcError(f"unknown fallback solver {self.fallback!r}: use one of {', '.join(SOLVERS)}")
         bad = [g for g in self.guesses if g not in GUESSES]
@@ -183,7 +132,3 @@ class MPCConfig:
         if self.max_iter < 1 or self.fatrop_max_iter < 1 or self.refine_max_iter < 1:
             raise AmpcError("iteration limits must be at least 1")
         object.__setattr__(self, "guesses", tuple(self.guesses))
-        for name in ("q", "r"):
-            value = getattr(self, name)
-            if value is not None:
-                object.__setattr__(self, name, tuple(float(v) for v in value))

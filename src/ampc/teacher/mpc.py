@@ -146,7 +146,6 @@ from ampc.teacher.config import (  # noqa: F401 (re-exported: the settings and t
     FULL_FATROP_OPTIONS,
     GUESSES,
     LABEL_TIME_LIMIT_FACTOR,
-    OCP_FIELDS,
     POLISH_IPOPT_OPTIONS,
     PRESOLVE_FATROP_OPTIONS,
     REFINE_ROUNDS,
@@ -230,11 +229,20 @@ def _fatrop(buf: _jit.Buffered) -> None:
         raise
 
 
+def _as_ocp(problem: OCP | Plant) -> OCP:
+    """``problem`` if it is an OCP, else a plant's default OCP."""
+    if isinstance(problem, OCP):
+        return problem
+    if isinstance(problem, Plant):
+        return OCP(problem)
+    raise TeacherError(f"an MPCTeacher needs an ampc.ocp.OCP or an ampc.plants.Plant, got a {type(problem).__name__}")
+
+
 class MPCTeacher(SharedTeacher):
     """ampc's MPC on an OCP as a teacher: ``label(states)`` and ``solve(x0)``.
 
-    :param problem: the OCP (:class:`ampc.ocp.OCP`), or a plant for the default OCP of it
-        (built by :meth:`MPCConfig.default_ocp`).
+    :param problem: the OCP (:class:`ampc.ocp.OCP`: what is optimised), or a plant for its
+        default OCP, ``OCP(plant)``.
     :param config: how it is solved (every default: :class:`MPCConfig`).
     :param sensitivities: also compute each label's sensitivities ``du0*/dx0`` and ``du0*/dp``
         (:mod:`ampc.teacher.sensitivity`; the fields ``jacobian_state``, ``jacobian_param`` and
@@ -247,22 +255,11 @@ class MPCTeacher(SharedTeacher):
         self.sensitivities = bool(sensitivities)
         self._recipe = ((problem, config), {"sensitivities": True} if sensitivities else {})
         self._sensitivity = None
-        if isinstance(problem, OCP):
-            ocp = problem
-            config.check_ocp(ocp)
-        elif isinstance(problem, Plant):
-            ocp = config.default_ocp(problem)
-        else:
-            raise TeacherError(f"an MPCTeacher needs an ampc.ocp.OCP or an ampc.plants.Plant, got a "
-                               f"{type(problem).__name__}")
-        self.ocp = ocp
+        self.ocp = ocp = _as_ocp(problem)
         #: the plant whose states are labelled: the OCP's plant, or with an input-rate term that
         #: plant with its previous control as more states (``ocp.label_plant``)
         self.plant = ocp.label_plant
         self.name = f"mpc-{config.solver}"
-        # the OCP is the truth for what is optimised
-        self.config = config = dataclasses.replace(config, horizon=ocp.horizon, slack_quadratic=ocp.slack_quadratic,
-                                                   slack_linear=ocp.slack_linear)
         self.q, self.r, self.P = ocp.Q, ocp.R, ocp.P
         # u = -K x on the labelled states (the previous controls, if any, get zero gain)
         self.K = np.hstack([ocp.lqr_gain, np.zeros((ocp.nu, self.plant.nx - ocp.nx))])
@@ -272,10 +269,15 @@ class MPCTeacher(SharedTeacher):
     def _key(ocp: OCP, config: MPCConfig) -> str:
         import hashlib
 
-        cfg = dataclasses.replace(config, jit=None, horizon=ocp.horizon, slack_quadratic=ocp.slack_quadratic,
-                                  slack_linear=ocp.slack_linear, q=None, r=None)  # the OCP says these
+        # The text keeps the form it had when MPCConfig also carried the OCP's horizon and slack
+        # weights (the weights themselves are in the OCP's fingerprint), so that data sets and
+        # caches labelled before stay valid; ``jit`` changes no label and is left out.
+        cfg = dataclasses.replace(config, jit=None)
+        solve = ", ".join(f"{f.name}={getattr(cfg, f.name)!r}" for f in dataclasses.fields(cfg) if f.repr)
+        text = (f"MPCConfig(horizon={ocp.horizon!r}, q=None, r=None, slack_quadratic={ocp.slack_quadratic!r}, "
+                f"slack_linear={ocp.slack_linear!r}, {solve})")
         seq = "|sequence" if config.sequence else ""  # only when set: other fingerprints unchanged
-        return hashlib.sha256(f"{ocp.fingerprint}|{cfg!r}{seq}".encode()).hexdigest()
+        return hashlib.sha256(f"{ocp.fingerprint}|{text}{seq}".encode()).hexdigest()
 
     def fingerprint(self) -> str:
         """Digest of the OCP and the solver settings: equal fingerprints, equal label maps."""
@@ -317,12 +319,12 @@ class MPCTeacher(SharedTeacher):
         from ampc.teacher.base import _TEACHERS
 
         config = config or MPCConfig()
-        ocp = problem if isinstance(problem, OCP) else config.default_ocp(problem)
+        ocp = _as_ocp(problem)
         key = cls._key(ocp, config)
         if sensitivities:
             key = _with_sensitivities_key(key)
         if key not in _TEACHERS:
-            _TEACHERS[key] = cls(problem, config, sensitivities=sensitivities)
+            _TEACHERS[key] = cls(ocp, config, sensitivities=sensitivities)
         return _TEACHERS[key]
 
     def describe(self) -> dict:
@@ -650,7 +652,7 @@ class MPCTeacher(SharedTeacher):
                 break
             later, lam = ref.res[0][self._later], ref.res[4][self._r_ineq] / sigma
             wrong_high, wrong_low = high & ~(later >= self._r_high_v), low & ~(later <= self._r_low_v)
-            over_high, over_low = lam > cfg.slack_linear, lam < -cfg.slack_linear
+            over_high, over_low = lam > self.ocp.slack_linear, lam < -self.ocp.slack_linear
             if not (wrong_high.any() or wrong_low.any() or over_high.any() or over_low.any()):
                 success = bool(np.isfinite(ref.res[0]).all())
                 break
@@ -681,7 +683,7 @@ class MPCTeacher(SharedTeacher):
         # x_1..x_N in the box; NaN fails the comparison, so a non-finite trajectory never passes
         later = w[self._later]
         success = stats["success"] and cost == cost and bool(((later >= self._low_t) & (later <= self._high_t)).all())
-        nx, n = self.plant.nx, self.config.horizon
+        nx, n = self.plant.nx, self.ocp.horizon
         if unbounded and success:
             u = w[: n * (nx + self.plant.nu)].reshape(n, -1)[:, nx:]
             success = bool(((u > self._u_low) & (u < self._u_high)).all())
@@ -691,7 +693,7 @@ class MPCTeacher(SharedTeacher):
     def _reduced_solution(self, w: np.ndarray, cost: float, success: bool, stage: str, iterations: int,
                           elapsed: float) -> Solution:
         """The Solution of a point ``w`` of the reduced problems (stages (x_k, u_k), then x_N)."""
-        nx, n, stride = self.plant.nx, self.config.horizon, self.plant.nx + self.plant.nu
+        nx, n, stride = self.plant.nx, self.ocp.horizon, self.plant.nx + self.plant.nu
         body = w[: n * stride].reshape(n, stride)
         states = np.concatenate([body[:, :nx], w[None, n * stride :]])
         return Solution(
@@ -815,7 +817,7 @@ class MPCTeacher(SharedTeacher):
 
     def _failed(self, status: str, states: np.ndarray | None = None) -> Solution:
         """A failed label without a solve (status ``status``)."""
-        nx, nu, n = self.plant.nx, self.plant.nu, self.config.horizon
+        nx, nu, n = self.plant.nx, self.plant.nu, self.ocp.horizon
         return Solution(control=np.full(nu, np.nan), success=False, status=status, iterations=0, solve_time_s=0.0,
                         cost=float("nan"), solver=self.config.solver,
                         states=np.full((n + 1, nx), np.nan) if states is None else states,
@@ -860,7 +862,7 @@ class MPCTeacher(SharedTeacher):
     def _sequences(self, sols: list[Solution]) -> np.ndarray:
         """``(n, N, nu)`` the solutions' predicted controls, clipped to the bounds (NaN where a
         solve gave a non-finite point): ``Labels.sequence``, whichever path solved each."""
-        n, nu = self.config.horizon, self.plant.nu
+        n, nu = self.ocp.horizon, self.plant.nu
         out = np.full((len(sols), n, nu), np.nan)
         for i, s in enumerate(sols):
             u = np.asarray(s.controls, dtype=float).reshape(-1, nu)[:n]

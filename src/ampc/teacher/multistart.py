@@ -133,7 +133,7 @@ class MultiStartTeacher:
         if use_reference:
             assert self.reference is not None
             anchor = np.asarray(self.reference(states, params), dtype=float).reshape(n, plant.nu)
-            guesses.insert(0, reference_rollout(plant, self.reference, states, params, base.config.horizon))
+            guesses.insert(0, reference_rollout(plant, self.reference, states, params, base.ocp.horizon))
         cost = np.full((n, 1 + len(guesses)), np.inf)  # per start; the teacher's own is start 0
         cost[:, 0] = np.where(labels.success, labels.cost, np.inf)
         control = np.repeat(np.asarray(labels.controls, dtype=float)[:, None], 1 + len(guesses), axis=1)

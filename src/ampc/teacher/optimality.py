@@ -84,7 +84,7 @@ def extra_guess_names(teacher, k: int, *, held: bool = False) -> list[str]:
 
 def guess_controls(teacher, x0: np.ndarray, name: str, seed: int) -> np.ndarray:
     """The control sequence ``(N, nu)`` of guess ``name`` from ``x0`` (LQR: closed loop, clipped)."""
-    plant, n = teacher.plant, teacher.config.horizon
+    plant, n = teacher.plant, teacher.ocp.horizon
     if name in ("zero", HELD):
         return np.zeros((n, plant.nu))
     if name == "lqr":
