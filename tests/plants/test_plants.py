@@ -71,6 +71,16 @@ def test_model_mismatch_changes_the_step(bicycle):
         bicycle.with_mismatch(mass=2.0)
 
 
+
+def test_model_mismatch_reaches_a_plant_augmented_with_its_previous_control(bicycle):
+    """with_mismatch of the augmented plant steps its physical states with the new values."""
+    augmented = bicycle.with_previous_control()
+    x, u = np.array([[0.5, 0.5, 0.5, 0.5, 0.1, -0.1]]), np.array([[0.3, 0.2]])
+    longer = augmented.with_mismatch(L=1.5)
+    np.testing.assert_allclose(longer.step(x, u)[:, :4], bicycle.with_mismatch(L=1.5).step(x[:, :4], u), atol=1e-12)
+    np.testing.assert_array_equal(longer.step(x, u)[:, 4:], u)
+    assert not np.allclose(longer.step(x, u), augmented.step(x, u))
+
 def test_user_plant_loads_from_import_path():
     plant = load_plant("examples.pendulum_cart:make_plant")
     assert isinstance(plant, Plant) and plant.name == "cart_pendulum"

@@ -60,7 +60,7 @@ class Plant:
     :param substeps: RK4 steps per control interval.
     :param cost_q: default diagonal of the MPC state weight Q.
     :param cost_r: default diagonal of the MPC control weight R.
-    :param target_set: per-state half-widths of the target set around the origin that an
+    :param target_set: per-state half-widths of the target set around ``target_centre`` that an
         episode must end in to succeed; ``None``: 5% of the box half-width.
     :param description: one line shown by ``ampc plants``.
     :param target_centre: the centre of the target set (default: the origin).
@@ -314,6 +314,7 @@ class PreviousControl:
         nx = self.plant.nx
         if self.continuous:
             return ca.vertcat(self.plant.xdot(x[:nx], u), ca.DM.zeros(self.plant.nu))
-        if any(isinstance(v, (ca.SX, ca.MX)) for v in params.values()):  # a parametric prediction model
+        # a parametric prediction model (symbols), or other values (with_mismatch of the augmented plant)
+        if any(isinstance(v, (ca.SX, ca.MX)) for v in params.values()) or dict(params) != self.plant.params:
             return ca.vertcat(self.plant.discrete_expression(x[:nx], u, params), u)
         return ca.vertcat(self.plant.discrete(x[:nx], u), u)
