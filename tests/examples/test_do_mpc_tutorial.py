@@ -84,7 +84,8 @@ def test_the_options_the_page_names_exist():
     import inspect
 
     names = set(inspect.signature(from_do_mpc).parameters) - {"plant_options"}
-    assert names == {"mpc", "state_box", "name", "control_bounds", "substeps", "state_units", "control_units"}
+    assert names == {"mpc", "state_box", "name", "control_bounds", "substeps", "state_units", "control_units",
+                     "params"}
     text = PAGE.read_text()
     for name in names | {"target_centre", "target_set", "description"}:
         assert f"`{name}`" in text, name

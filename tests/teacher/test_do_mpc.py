@@ -131,6 +131,39 @@ def test_no_rterm_labels_equal_make_step_with_fixed_parameter(symvar_type):
     assert np.abs(other.label(states).controls - labels.controls).max() > 1e-3
 
 
+def test_params_set_the_model_parameters_in_the_nlp_and_the_plant():
+    """``params=`` gives a parameter's value as set_uncertainty_values would: labels and plant
+    equal those of the MPC set up with that value; the plant's ``params`` are the model's ``_p``."""
+    given = from_do_mpc(small_mpc(small_model(p=True), p_values=(0.5,)), state_box=BOX, params={"damping": 1.7})
+    built = from_do_mpc(small_mpc(small_model(p=True), p_values=(1.7,)), state_box=BOX)
+    default = from_do_mpc(small_mpc(small_model(p=True), p_values=(0.5,)), state_box=BOX)
+    assert given.problem.plant.params == built.problem.plant.params == {"damping": 1.7}
+    assert default.problem.plant.params == {"damping": 0.5}
+    states = np.random.default_rng(3).uniform(-1, 1, (10, 2))
+    labels = given.label(states)
+    assert labels.success.all()
+    np.testing.assert_allclose(labels.controls, make_step_controls(
+        small_mpc(small_model(p=True), p_values=(1.7,)), states, 2), rtol=0, atol=1e-5)
+    assert np.abs(labels.controls - default.label(states).controls).max() > 1e-3
+    u = labels.controls
+    np.testing.assert_array_equal(given.plant.step(states, u), built.plant.step(states, u))
+    assert np.abs(given.plant.step(states, u) - default.plant.step(states, u)).max() > 1e-3
+    # the plant parameter reaches the dynamics: a mismatched simulator steps as the MPC of that value
+    mismatched = default.plant.with_mismatch(damping=1.7)
+    np.testing.assert_allclose(mismatched.step(states, u), built.plant.step(states, u), rtol=0, atol=1e-12)
+    blob = pickle.loads(pickle.dumps(given.plant))
+    np.testing.assert_array_equal(blob.step(states, u), given.plant.step(states, u))
+
+
+def test_params_must_name_model_parameters():
+    with pytest.raises(TeacherError, match=r"^params names dampin, not a parameter \(_p\) .*\(its parameters: damping\)"):
+        from_do_mpc(small_mpc(small_model(p=True)), state_box=BOX, params={"dampin": 1.0})
+    with pytest.raises(TeacherError, match=r"its parameters: none"):
+        from_do_mpc(small_mpc(small_model()), state_box=BOX, params={"damping": 1.0})
+    with pytest.raises(TeacherError, match=r"^params\['damping'\] must be a finite number, got nan"):
+        from_do_mpc(small_mpc(small_model(p=True)), state_box=BOX, params={"damping": float("nan")})
+
+
 def test_rterm_makes_the_previous_control_a_state():
     mpc = small_mpc(small_model(), rterm=True)
     teacher = from_do_mpc(mpc, state_box=BOX)
@@ -228,6 +261,7 @@ def test_unbounded_inputs_need_control_bounds():
         from_do_mpc(mpc, state_box=BOX)
     teacher = from_do_mpc(mpc, state_box=BOX, control_bounds=[[-2.0, 2.0]])
     np.testing.assert_array_equal(teacher.plant.control_bounds, [[-2.0, 2.0]])
+
 
 
 def test_label_bad_states_and_params():

@@ -9,7 +9,8 @@
 ``setup()`` built them: same discretisation, scaling, soft constraints, solver options).  For
 each state the adapter fills do-mpc's parameter vector exactly as ``make_step`` does (``_x0`` the
 state, ``_u_prev`` the previous control, ``_p`` from ``p_fun`` evaluated once, at ``mpc.t0``
-when ``from_do_mpc`` is called: one value per parameter; time-varying parameters are refused) and
+when ``from_do_mpc`` is called, or from its ``params``: one value per parameter; time-varying
+parameters are refused) and
 starts the solver from the guess ``set_initial_guess()`` makes after ``mpc.x0 = x`` (and, with
 an input-rate term, ``mpc.u0 = u_prev``): every state, algebraic state and control of the
 horizon set to ``x``, ``u0`` and ``z0``, slacks zero -- the rule of do-mpc's own
@@ -35,11 +36,12 @@ each worker, would tie a teacher to a module on disk and re-run ``setup()`` (sec
 **The simulation plant.**  Names from the model (a vector variable ``pos`` of 2 entries gives
 ``pos_0``, ``pos_1``; do-mpc has no units, so ``state_units``/``control_units`` are optional),
 ``state_box`` from the user (do-mpc's state bounds are often partial or absent), control bounds
-from the MPC's input bounds, ``dt = t_step``.  Dynamics: a continuous model's right-hand side
-(``tvp``/``p`` fixed as in the NLP, ``w = 0``) integrated by ampc's RK4 with ``substeps`` steps,
-where the MPC predicts with its orthogonal collocation: the two one-step maps differ by their
-discretisation errors (measured in ``examples/cstr_do_mpc.py``); a discrete model's map is used
-as it is.
+from the MPC's input bounds, ``dt = t_step``, the model's parameters ``_p`` as the plant's
+``params`` (the NLP's values; ``with_mismatch`` changes them in the simulation alone).
+Dynamics: a continuous model's right-hand side (``tvp`` fixed as in the NLP, ``w = 0``)
+integrated by ampc's RK4 with ``substeps`` steps, where the MPC predicts with its orthogonal
+collocation: the two one-step maps differ by their discretisation errors (measured in
+``examples/cstr_do_mpc.py``); a discrete model's map is used as it is.
 """
 
 from __future__ import annotations
@@ -60,15 +62,17 @@ from ampc.teacher.base import Labels, SharedTeacher, TeacherError, non_finite_st
 
 # ---------------------------------------------------------------------- picklable CasADi dynamics
 class CasadiDynamics:
-    """Plant dynamics from a serialised CasADi ``Function(x, u) -> value`` (picklable, unlike a closure).
+    """Plant dynamics from a serialised CasADi ``Function(x, u, p) -> value`` (picklable, unlike a closure).
 
-    :param text: ``Function.serialize()`` of an SX function of ``(x, u)``.
+    :param text: ``Function.serialize()`` of an SX function of ``(x, u, p)``.
     :param name: what the function is, for cache keys (a digest of ``text`` is appended).
+    :param param_names: the plant parameters that make up ``p``, in order: a call reads their
+        values (numbers, or CasADi symbols for a parametric model) from its ``params``.
     """
 
-    def __init__(self, text: str, name: str) -> None:
-        self.text = text
-        digest = hashlib.sha256(text.encode()).hexdigest()[:16]
+    def __init__(self, text: str, name: str, param_names: Sequence[str] = ()) -> None:
+        self.text, self.param_names = text, tuple(param_names)
+        digest = hashlib.sha256(repr((text, self.param_names)).encode()).hexdigest()[:16]
         #: identifies the dynamics in cache keys (ampc keys plants on their dynamics' qualname)
         self.__qualname__ = f"{name}[{digest}]"
         self.__module__ = __name__
@@ -77,10 +81,12 @@ class CasadiDynamics:
     def __call__(self, x: object, u: object, params: Mapping[str, float]) -> object:
         if self._fn is None:
             self._fn = ca.Function.deserialize(self.text)
-        return self._fn(x, u)
+        p = ca.vertcat(*[params[n] for n in self.param_names]) if self.param_names else ca.DM.zeros(0)
+        return self._fn(x, u, p)
 
     def __getstate__(self) -> dict:
-        return {"text": self.text, "__qualname__": self.__qualname__, "__module__": self.__module__}
+        return {"text": self.text, "param_names": self.param_names, "__qualname__": self.__qualname__,
+                "__module__": self.__module__}
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
@@ -278,7 +284,7 @@ def _units(given: Sequence[str] | None, n: int, what: str) -> tuple[str, ...]:
 def from_do_mpc(mpc: Any, *, state_box: Sequence[Sequence[float]], name: str | None = None,
                 control_bounds: Sequence[Sequence[float]] | None = None, substeps: int = 1,
                 state_units: Sequence[str] | None = None, control_units: Sequence[str] | None = None,
-                **plant_options: Any) -> DoMPCTeacher:
+                params: Mapping[str, float] | None = None, **plant_options: Any) -> DoMPCTeacher:
     """A teacher that labels states with a configured do-mpc MPC's NLP (see the module's text).
 
     :param mpc: a ``do_mpc.controller.MPC`` after ``mpc.setup()``; later changes to it (bounds,
@@ -290,6 +296,12 @@ def from_do_mpc(mpc: Any, *, state_box: Sequence[Sequence[float]], name: str | N
     :param substeps: RK4 steps per ``t_step`` of the simulation plant (continuous models).
     :param state_units: one unit per state (do-mpc has none; default ``""``).
     :param control_units: one unit per control.
+    :param params: values of some of the model's parameters (``_p``, by scalar name such as
+        ``damping`` or ``k_0``), replacing those ``p_fun`` gives at ``mpc.t0`` in the NLP and in
+        the simulation plant (default: ``p_fun``'s, that is the values of
+        ``set_uncertainty_values``).  Every parameter of the model becomes a plant parameter
+        (``teacher.problem.plant.params``), so ``with_mismatch(name=value)`` simulates another value
+        while the NLP keeps this one.
     :param plant_options: further :class:`ampc.plants.Plant` fields (``target_set``, ``description``).
     """
     try:
@@ -338,6 +350,9 @@ def from_do_mpc(mpc: Any, *, state_box: Sequence[Sequence[float]], name: str | N
     p_template = np.asarray(p_num.cat, dtype=float).ravel()
     p_template[p_x0] = 0.0
     p_template[p_u_prev] = 0.0
+    values = _parameter_values(model, p0, params)
+    if values:  # the model's parameters: p_fun's values, or the given ones
+        p_template[_slot(mpc._opt_p, ("_p", 0), model.n_p)] = list(values.values())
 
     # the initial guess of set_initial_guess(): x, u, z copied to every instance, slacks zero
     n_opt = mpc._opt_x.shape[0]
@@ -358,7 +373,7 @@ def from_do_mpc(mpc: Any, *, state_box: Sequence[Sequence[float]], name: str | N
                            "a model with CasADi Callbacks or external functions cannot be sent to workers") from None
     plant = _plant(mpc, label, state_names, control_names, box, ubox, substeps,
                    _units(state_units, nx, "state_units"), _units(control_units, nu, "control_units"),
-                   tvp0, p0, plant_options)
+                   tvp0, values, plant_options)
     problem = DoMPCProblem(
         solver=solver, solver_name="bonmin" if mpc.flags.get("MINLP") else "ipopt",
         lbx=np.asarray(mpc._lb_opt_x.cat, dtype=float).ravel(), ubx=np.asarray(mpc._ub_opt_x.cat, dtype=float).ravel(),
@@ -370,30 +385,54 @@ def from_do_mpc(mpc: Any, *, state_box: Sequence[Sequence[float]], name: str | N
     return DoMPCTeacher(problem, name=name or "do-mpc")
 
 
+def _parameter_values(model: Any, p0: Any, given: Mapping[str, float] | None) -> dict[str, float]:
+    """The model's parameters ``_p`` by scalar name: ``p_fun``'s values with ``given`` replacing some."""
+    names = _names(model._p) if model.n_p else []
+    values = dict(zip(names, np.asarray(p0["_p", 0], dtype=float).ravel().tolist())) if names else {}
+    if given is None:
+        return values
+    if not isinstance(given, Mapping):
+        raise TeacherError(f"params must map parameter names to numbers, got a {type(given).__name__}")
+    unknown = sorted(set(given) - set(values))
+    if unknown:
+        known = ", ".join(names) or "none"
+        raise TeacherError(f"params names {', '.join(map(str, unknown))}, not a parameter (_p) of the do-mpc model "
+                           f"(its parameters: {known}): use those names, or set_variable('_p', ...) in the model")
+    for key, value in given.items():
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            number = float("nan")
+        if not np.isfinite(number):
+            raise TeacherError(f"params[{key!r}] must be a finite number, got {value!r}")
+        values[key] = number
+    return values
+
+
 def _plant(mpc: Any, name: str, state_names: list[str], control_names: list[str], box: np.ndarray,
            ubox: np.ndarray, substeps: int, state_units: tuple[str, ...], control_units: tuple[str, ...],
-           tvp0: Any, p0: Any, options: dict) -> Plant:
-    """The simulation plant of the do-mpc model: its right-hand side with tvp, p as in the NLP, w = 0."""
+           tvp0: Any, params: dict[str, float], options: dict) -> Plant:
+    """The simulation plant of the do-mpc model: its right-hand side with tvp as in the NLP, w = 0,
+    and the model's parameters ``_p`` as the plant's ``params`` (their values: the NLP's)."""
     model = mpc.model
-    x, u = ca.SX.sym("x", model.n_x), ca.SX.sym("u", model.n_u)
+    x, u, p = ca.SX.sym("x", model.n_x), ca.SX.sym("u", model.n_u), ca.SX.sym("p", len(params))
     tvp = np.asarray(tvp0["_tvp", 0], dtype=float).ravel() if model.n_tvp else ca.DM.zeros(0)
-    p = np.asarray(p0["_p", 0], dtype=float).ravel() if model.n_p else ca.DM.zeros(0)
     rhs_fun = model._rhs_fun
     if rhs_fun.is_a("MXFunction"):  # an MX model: expand to SX, as ampc's plant maps are SX
         rhs_fun = rhs_fun.expand()
     rhs = rhs_fun(x, u, ca.DM.zeros(model.n_z), tvp, p, ca.DM.zeros(model.n_w))
-    fn = ca.Function("rhs", [x, u], [rhs], ["x", "u"], ["value"])
-    dt = float(mpc.settings.t_step)
+    fn = ca.Function("rhs", [x, u, p], [rhs], ["x", "u", "p"], ["value"])
+    dt, names = float(mpc.settings.t_step), tuple(params)
     fields: dict[str, Any] = dict(
         name=name, state_names=tuple(state_names), state_units=state_units, control_names=tuple(control_names),
-        control_units=control_units, state_box=box, control_bounds=ubox, dt=dt,
+        control_units=control_units, state_box=box, control_bounds=ubox, dt=dt, params=params,
         description=options.pop("description", f"a do-mpc model ({model.model_type}), t_step {dt}"))
     if model.model_type == "discrete":
-        xdot = ca.Function("xdot", [x, u], [(rhs - x) / dt])
-        fields.update(dynamics=CasadiDynamics(xdot.serialize(), f"{name}.difference_quotient"),
-                      discrete_dynamics=CasadiDynamics(fn.serialize(), f"{name}.do_mpc_discrete_rhs"))
+        xdot = ca.Function("xdot", [x, u, p], [(rhs - x) / dt])
+        fields.update(dynamics=CasadiDynamics(xdot.serialize(), f"{name}.difference_quotient", names),
+                      discrete_dynamics=CasadiDynamics(fn.serialize(), f"{name}.do_mpc_discrete_rhs", names))
     else:
-        fields.update(dynamics=CasadiDynamics(fn.serialize(), f"{name}.do_mpc_rhs"), substeps=int(substeps))
+        fields.update(dynamics=CasadiDynamics(fn.serialize(), f"{name}.do_mpc_rhs", names), substeps=int(substeps))
     try:
         return Plant(**fields, **options)
     except TypeError as exc:
