@@ -264,6 +264,18 @@ def test_unbounded_inputs_need_control_bounds():
 
 
 
+def test_control_bounds_replace_the_plants_not_the_nlps():
+    """Given control_bounds bound the plant (clipping, u_prev's box); the labels keep the MPC's [-1, 1]."""
+    mpc_default = from_do_mpc(small_mpc(small_model(), rterm=True), state_box=BOX)
+    wide = from_do_mpc(small_mpc(small_model(), rterm=True), state_box=BOX, control_bounds=[[-3.0, 3.0]])
+    np.testing.assert_array_equal(wide.plant.control_bounds, [[-3.0, 3.0]])
+    np.testing.assert_array_equal(wide.plant.state_box[2], [-3.0, 3.0])
+    states = np.array([[0.9, 0.9, 0.0], [-0.9, -0.9, 0.0]])
+    np.testing.assert_array_equal(wide.label(states).controls, mpc_default.label(states).controls)
+    assert np.abs(wide.label(states).controls).max() <= 1.0 + 1e-8
+    with pytest.raises(TeacherError, match=r"^control_bounds must be finite, .*\(force\), got \[\[-inf, 1.0\]\]"):
+        from_do_mpc(small_mpc(small_model()), state_box=BOX, control_bounds=[[-np.inf, 1.0]])
+
 def test_label_bad_states_and_params():
     teacher = from_do_mpc(small_mpc(small_model()), state_box=BOX)
     with pytest.raises(TeacherError, match=r"labels states of 2 columns \(pos, vel\), got shape \(1, 3\)"):

@@ -291,8 +291,12 @@ def from_do_mpc(mpc: Any, *, state_box: Sequence[Sequence[float]], name: str | N
         settings) are not seen by the teacher: call ``from_do_mpc`` again.
     :param state_box: ``(nx, 2)`` training box of the model's states (without ``u_prev``).
     :param name: the plant's and the teacher's name (default: plant ``"do_mpc"``, teacher ``"do-mpc"``).
-    :param control_bounds: ``(nu, 2)`` control bounds of the plant, if the MPC's input bounds are
-        not all finite (default: the MPC's).
+    :param control_bounds: ``(nu, 2)``, one finite ``[low, high]`` row per input: the simulation
+        plant's control bounds, which the closed loop clips controls to, the policy saturates its
+        outputs to and, with an input-rate term, the box of ``u_prev``.  Needed when an input of
+        the MPC has no finite lower or upper bound; when given, they replace the MPC's input bounds
+        in the plant even where those are finite, while the NLP keeps its own (default: the MPC's
+        ``bounds['lower'/'upper', '_u', ...]``).
     :param substeps: RK4 steps per ``t_step`` of the simulation plant (continuous models).
     :param state_units: one unit per state (do-mpc has none; default ``""``).
     :param control_units: one unit per control.
@@ -302,7 +306,11 @@ def from_do_mpc(mpc: Any, *, state_box: Sequence[Sequence[float]], name: str | N
         ``set_uncertainty_values``).  Every parameter of the model becomes a plant parameter
         (``teacher.problem.plant.params``), so ``with_mismatch(name=value)`` simulates another value
         while the NLP keeps this one.
-    :param plant_options: further :class:`ampc.plants.Plant` fields (``target_set``, ``description``).
+    :param plant_options: further :class:`ampc.plants.Plant` fields, of the model's states
+        (without ``u_prev``): ``target_centre`` (one value per state: the centre of the target set
+        an episode must end in; default the origin), ``target_set`` (one half-width per state around
+        that centre; default 5% of each box half-width) and ``description``.  With an input-rate
+        term the target set leaves ``u_prev`` free.
     """
     try:
         from do_mpc.controller import MPC
@@ -340,6 +348,9 @@ def from_do_mpc(mpc: Any, *, state_box: Sequence[Sequence[float]], name: str | N
         ubox = np.asarray(control_bounds, dtype=float)
         if ubox.shape != (nu, 2):
             raise TeacherError(f"control_bounds must have shape ({nu}, 2), got {ubox.shape}")
+        if not np.all(np.isfinite(ubox)):
+            raise TeacherError(f"control_bounds must be finite, one [low, high] row per input "
+                               f"({', '.join(control_names)}), got {ubox.tolist()}")
 
     # the values make_step puts in the NLP's parameters: tvp and p from the MPC's functions
     tvp0, p0 = mpc.tvp_fun(mpc._t0), mpc.p_fun(mpc._t0)
