@@ -181,19 +181,23 @@ def project(plant: Plant, states: np.ndarray, region: str, *, outer_scale: float
     """The nearest states of ``region``: into B (``inside``) or into the shell 1.5 x B minus B.
 
     For ``outside``, a state is clipped to ``outer_scale`` x B; if it is then in B, the coordinate
-    closest to B's boundary (in box units) is moved just past it.
+    closest to B's boundary (in box units) is moved just past it.  Previous controls (the
+    ``<control>_prev`` states of an input-rate plant) are clipped to their bounds, as
+    :func:`ampc.data.sample_initial_states` draws them: only the physical states leave B.
     """
     centre = plant.state_box.mean(axis=1)
     half = (plant.state_box[:, 1] - plant.state_box[:, 0]) / 2
     z = (np.asarray(states, dtype=float) - centre) / half
+    base = plant.base_nx
     if region == "inside":
         z = np.clip(z, -1.0, 1.0)
     else:
-        z = np.clip(z, -outer_scale, outer_scale)
+        z[:, :base] = np.clip(z[:, :base], -outer_scale, outer_scale)
+        z[:, base:] = np.clip(z[:, base:], -1.0, 1.0)
         inside = np.all(np.abs(z) <= 1.0, axis=1)
         if inside.any():
             zi = z[inside]
-            j = np.argmax(np.abs(zi), axis=1)
+            j = np.argmax(np.abs(zi[:, :base]), axis=1)
             rows = np.arange(len(zi))
             sign = np.where(zi[rows, j] >= 0, 1.0, -1.0)
             zi[rows, j] = sign * (1.0 + 1e-6)

@@ -26,6 +26,23 @@ def test_sampling_regions(bicycle, rng):
                                   sample_initial_states(bicycle, 9, "outside", np.random.default_rng(5)))
 
 
+
+def test_outside_starts_keep_previous_controls_within_the_control_bounds(bicycle):
+    """An input-rate plant's outside starts: the physical states leave B (up to 1.5 x B), the
+    ``<control>_prev`` states stay within the control bounds and fill them."""
+    augmented = bicycle.with_previous_control()
+    assert augmented.state_names[4:] == ("u1_prev", "u2_prev")
+    outside = sample_initial_states(augmented, 4000, "outside", np.random.default_rng(3))
+    low, high = bicycle.u_low, bicycle.u_high
+    assert np.all((outside[:, 4:] >= low) & (outside[:, 4:] <= high))
+    span = high - low
+    assert np.all(outside[:, 4:].min(axis=0) < low + 0.01 * span) and np.all(outside[:, 4:].max(axis=0) > high - 0.01 * span)
+    assert not bicycle.in_box(outside[:, :4]).any() and bicycle.in_box(outside[:, :4], scale=1.5).all()
+    assert np.all(np.abs(outside[:, :4] - bicycle.state_box.mean(axis=1)).max(axis=0)
+                  > 1.45 * (bicycle.state_high - bicycle.state_low) / 2)
+    inside = sample_initial_states(augmented, 500, "inside", np.random.default_rng(3))
+    assert augmented.in_box(inside).all()
+
 def test_round_trip_and_append(tmp_path, bicycle):
     ds = Dataset.create(tmp_path / "ds", bicycle, config={"job": "test"})
     jobs.collect(MPCTeacher.shared(bicycle, MPCConfig()), ds, episodes=3, steps=5, region="inside", seed=1, chunk_episodes=2)

@@ -155,6 +155,17 @@ def test_project_into_the_regions(bicycle):
     assert out[2, 0] > 2.0 and np.allclose(out[2, 1:], x[2, 1:])  # the coordinate nearest the edge moved
 
 
+
+def test_project_outside_keeps_previous_controls_within_their_bounds(bicycle):
+    """Outside projection of an input-rate plant's states moves a physical state past B, never u_prev."""
+    augmented = bicycle.with_previous_control()
+    u_edge = bicycle.u_high * 1.4  # u_prev beyond the bounds, physical states inside B
+    x = np.array([[0.5, 0.5, 0.5, 0.5, *u_edge], [3.0, 0.1, -5.0, 0.2, *(-u_edge)]])
+    out = project(augmented, x, "outside")
+    np.testing.assert_allclose(out[:, 4:], [bicycle.u_high, bicycle.u_low])
+    assert not bicycle.in_box(out[:, :4]).any() and bicycle.in_box(out[:, :4], 1.5).all()
+    np.testing.assert_allclose(out[1, :4], project(bicycle, x[1:, :4], "outside")[0])
+
 def test_same_seed_same_result_and_bad_input(plant, k_lqr):
     bad = LinearPolicy(plant, k_lqr, corner=0.6)
     a = falsify(bad, plant, budget=64, steps=30, rng=np.random.default_rng(9))

@@ -177,6 +177,11 @@ def test_rterm_makes_the_previous_control_a_state():
                                atol=2e-5)
     # the augmented plant carries u_prev forward
     np.testing.assert_allclose(teacher.plant.step(x, labels.controls)[:, 2], labels.controls[:, 0])
+    # outside starts leave the box in (pos, vel) only: force_prev stays within the input bounds
+    from ampc.data import sample_initial_states
+
+    outside = sample_initial_states(teacher.plant, 200, "outside", np.random.default_rng(0))
+    assert np.abs(outside[:, 2]).max() <= 1.0 and np.abs(outside[:, :2]).max(axis=1).min() > 1.0
 
 
 # ---------------------------------------------------------------------- the simulation plant

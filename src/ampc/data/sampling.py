@@ -23,7 +23,10 @@ def sample_initial_states(
 
     * ``inside``: uniform in the training box B.
     * ``outside``: uniform in ``outer_scale`` x B with at least one coordinate outside B
-      (rejection sampling).
+      (rejection sampling).  The previous controls of a plant augmented with them (an input-rate
+      term's ``<control>_prev`` states, :meth:`ampc.plants.Plant.with_previous_control`) stay
+      uniform in their rows of B, the control bounds: a deployed controller feeds back controls
+      it applied, which are within the bounds, so only the physical states leave B.
 
     :param plant: gives the box B.
     :param n: number of states.
@@ -44,9 +47,12 @@ def sample_initial_states(
     half: NDArray[np.float64] = (plant.state_box[:, 1] - plant.state_box[:, 0]) / 2
     if region == "inside":
         return centre + rng.uniform(-1.0, 1.0, size=(n, plant.nx)) * half
+    prev = slice(plant.base_nx, plant.nx)  # the previous controls, if any: kept to their bounds
     out = np.empty((0, plant.nx))
     while len(out) < n:
-        draw = centre + rng.uniform(-outer_scale, outer_scale, size=(max(2 * (n - len(out)), 16), plant.nx)) * half
+        offset = rng.uniform(-outer_scale, outer_scale, size=(max(2 * (n - len(out)), 16), plant.nx))
+        offset[:, prev] /= outer_scale  # the same draws, mapped into [-1, 1]: the physical states' unchanged
+        draw = centre + offset * half
         draw = draw[~plant.in_box(draw)]
         out = np.concatenate([out, draw])
     return out[:n]
