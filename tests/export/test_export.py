@@ -56,6 +56,25 @@ def _export_c(policy, tmp_path, name="c"):
     return tmp_path / name
 
 
+
+@pytest.mark.parametrize("precision", ["float32", "int8"])
+def test_c_header_documents_the_previous_control_inputs(tmp_path, bicycle, precision):
+    """An input-rate policy's header says which inputs are the previous control to feed back; a
+    policy without them gets no such note."""
+    save_policy(_policy(bicycle.with_previous_control()), tmp_path / "prev")
+    export_policy(tmp_path / "prev", tmp_path / "c", format="c", precision=precision)
+    header = (tmp_path / "c" / "ampc_policy.h").read_text()
+    assert "#define AMPC_NX 6" in header and "#define AMPC_NU 2" in header
+    assert re.search(r"\[4\] u1_prev\s+m/s\^2\s+training box \[-10, 10\]", header)
+    note = " ".join(line.lstrip(" *") for line in header.splitlines())
+    assert "state[4..5] (u1_prev, u2_prev) are the previous control, not measurements" in note
+    assert "pass the control[] the previous call returned (what was applied, within the bounds)" in note
+    assert "before the first call, the values the actuators hold" in note
+    assert note.index("u2_prev) are the previous control") < note.index("Output control[AMPC_NU]")
+    save_policy(_policy(bicycle), tmp_path / "plain")
+    export_policy(tmp_path / "plain", tmp_path / "plain_c", format="c", precision=precision)
+    assert "previous control" not in (tmp_path / "plain_c" / "ampc_policy.h").read_text()
+
 @needs_gcc
 @pytest.mark.parametrize("activation", ["relu", "tanh", "elu"])
 def test_c_matches_pytorch(tmp_path, bicycle, activation):

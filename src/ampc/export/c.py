@@ -26,7 +26,9 @@ Design choices, for a controller that runs in a loop on a small computer:
 A parametric policy (the spec's ``parameter_names``) gets the entry point
 ``void ampc_policy(const float state[AMPC_NX], const float param[AMPC_NP], float control[AMPC_NU])``,
 the parameters normalised with their ranges (``p_n = (p - param_centre) / param_half``) and read
-by the first layer after the states; a state-only policy's files are as they were before.
+by the first layer after the states; a state-only policy's files are as they were before.  The
+header of an input-rate policy (its last ``nu`` states named ``<control>_prev``) says that those
+inputs are the previous control, to be fed back from the last call's output.
 
 Float32 sums are formed in another order than PyTorch's, so outputs differ from the PyTorch
 policy by float32 rounding only (about ``1e-6`` of the control range).
@@ -54,6 +56,7 @@ import numpy as np
 
 import ampc
 from ampc.errors import AmpcError
+from ampc.plants import previous_control_names
 
 if TYPE_CHECKING:
     from ampc.export.quantized import QuantizedPolicy
@@ -234,6 +237,7 @@ def _header(spec: PolicySpec, units: tuple[Sequence[str], Sequence[str]] | None,
         " *",
         " * Input state[AMPC_NX], physical units; states outside the training box are not clipped:",
         *rows(spec.state_names, sunits, spec.state_box, "training box"),
+        *_previous_control_rows(spec),
         *param_rows,
         " * Output control[AMPC_NU], saturated to the bounds:",
         *rows(spec.control_names, cunits, spec.control_bounds, "bounds"),
@@ -276,6 +280,21 @@ def _header(spec: PolicySpec, units: tuple[Sequence[str], Sequence[str]] | None,
         "#endif /* AMPC_POLICY_H */",
         "",
     ])
+
+
+def _previous_control_rows(spec: PolicySpec) -> list[str]:
+    """The header's note on the previous-control inputs of an input-rate policy: its last
+    ``nu`` states named ``<control>_prev`` (:meth:`ampc.plants.Plant.with_previous_control`)."""
+    nx, nu = spec.nx, spec.nu
+    prev = previous_control_names(spec.control_names)
+    if nx <= nu or tuple(spec.state_names[nx - nu:]) != prev:
+        return []
+    where = f"state[{nx - nu}]" if nu == 1 else f"state[{nx - nu}..{nx - 1}]"
+    return [f" * {where} ({_comment(', '.join(prev))}) are the previous control, not measurements: the",
+            " * teacher penalised input changes, so the control depends on the one applied before. At every",
+            " * call pass the control[] the previous call returned (what was applied, within the bounds), in",
+            " * control[]'s order; before the first call, the values the actuators hold.",
+            ]
 
 
 def _signature(spec: PolicySpec) -> str:

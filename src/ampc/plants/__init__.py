@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import Callable
 
 from ampc.errors import PlantError
-from ampc.plants.base import Plant, rk4
+from ampc.plants.base import Plant, previous_control_names, rk4
 from ampc.plants.bicycle import make_bicycle
 from ampc.plants.double_integrator import make_double_integrator
 
@@ -69,4 +69,5 @@ def check_plant(plant: Plant, ref: str | None = None) -> Plant:
     return plant
 
 
-__all__ = ["BUILTIN", "Plant", "check_plant", "load_plant", "make_bicycle", "make_double_integrator", "rk4"]
+__all__ = ["BUILTIN", "Plant", "check_plant", "load_plant", "make_bicycle", "make_double_integrator",
+           "previous_control_names", "rk4"]

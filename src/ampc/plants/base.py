@@ -247,7 +247,7 @@ class Plant:
         """
         if self.discrete_dynamics is not None and isinstance(self.discrete_dynamics, PreviousControl):
             return self
-        prev = tuple(f"{c}_prev" for c in self.control_names)
+        prev = previous_control_names(self.control_names)
         clash = set(prev) & set(self.state_names)
         if clash:
             from ampc.errors import PlantError
@@ -295,6 +295,11 @@ class Plant:
             "substeps": self.substeps,
             "params": dict(self.params),
         }
+
+
+def previous_control_names(control_names: Sequence[str]) -> tuple[str, ...]:
+    """The names of the previous-control states of :meth:`Plant.with_previous_control`: ``<control>_prev``."""
+    return tuple(f"{c}_prev" for c in control_names)
 
 
 class PreviousControl:
