@@ -9,28 +9,19 @@ import io
 import re
 import shutil
 import subprocess
-import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-do_mpc = pytest.importorskip("do_mpc")
-
-import casadi as ca  # noqa: E402
+pytest.importorskip("do_mpc")
 
 from ampc.teacher import TeacherError, from_do_mpc  # noqa: E402
+from tests.do_mpc_models import quiet, small_model, small_mpc  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 PAGE = ROOT / "docs" / "tutorials" / "do-mpc.md"
 pytestmark = pytest.mark.xdist_group("do-mpc-tutorial")
-
-
-@contextlib.contextmanager
-def quiet():
-    with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        yield
 
 
 def blocks(lang: str) -> list[str]:
@@ -179,46 +170,10 @@ def test_the_c_snippet_feeds_back_the_previous_control(policy_dir, tmp_path):
 
 
 # ---------------------------------------------------------------------- section 5: the errors
-def _model(kind: str = ""):
-    model = do_mpc.model.Model("continuous")
-    pos, vel = model.set_variable("_x", "pos"), model.set_variable("_x", "vel")
-    force = model.set_variable("_u", "force")
-    damping = 0.5
-    if kind == "tvp":
-        damping = model.set_variable("_tvp", "damping")
-    if kind == "p":
-        damping = model.set_variable("_p", "damping")
-    model.set_rhs("pos", vel)
-    if kind == "z":
-        acc = model.set_variable("_z", "acc")
-        model.set_rhs("vel", acc)
-        model.set_alg("acc", acc - (-pos - damping * vel + force))
-    else:
-        model.set_rhs("vel", -pos - damping * vel + ca.sin(pos) + force)
-    model.setup()
-    return model
-
-
 def _mpc(kind: str = "", *, setup: bool = True, bounds: bool = True, p_values=(0.5, 0.4, 0.6)):
-    model = _model(kind)
-    mpc = do_mpc.controller.MPC(model)
-    mpc.set_param(n_horizon=10, t_step=0.1, store_full_solution=False)
-    mpc.settings.supress_ipopt_output()
-    mpc.set_objective(mterm=model.x["pos"] ** 2, lterm=model.x["pos"] ** 2 + model.x["vel"] ** 2)
-    mpc.set_rterm(force=0.1)
-    if bounds:
-        mpc.bounds["lower", "_u", "force"] = -1.0
-        mpc.bounds["upper", "_u", "force"] = 1.0
-    if kind == "tvp":
-        template = mpc.get_tvp_template()
-        template["_tvp", :, "damping"] = 0.5
-        mpc.set_tvp_fun(lambda t: template)
-    if kind == "p":
-        mpc.set_uncertainty_values(damping=np.array(p_values))
-    with quiet():
-        if setup:
-            mpc.setup()
-    return mpc
+    """The shared small MPC, with an input-rate term, of a model with a ``tvp``, a ``p`` or a ``z``."""
+    model = small_model(tvp=kind == "tvp", p=kind == "p", z=kind == "z")
+    return small_mpc(model, rterm=True, setup=setup, u_bounds=bounds, p_values=p_values)
 
 
 BOX = [[-1.0, 1.0], [-1.0, 1.0]]

@@ -2,27 +2,16 @@
 
 from __future__ import annotations
 
-import contextlib
-import io
 import pickle
-import warnings
 
 import numpy as np
 import pytest
 
-do_mpc = pytest.importorskip("do_mpc")
-
-import casadi as ca  # noqa: E402
+pytest.importorskip("do_mpc")
 
 from ampc.teacher import DoMPCTeacher, TeacherError, check_teacher, from_do_mpc  # noqa: E402
 from ampc.teacher import base  # noqa: E402
-
-
-@contextlib.contextmanager
-def quiet():
-    with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        yield
+from tests.do_mpc_models import quiet, small_model, small_mpc  # noqa: E402
 
 
 def make_step_controls(mpc, states: np.ndarray, nx: int) -> np.ndarray:
@@ -45,52 +34,6 @@ def cstr():
 
     with quiet():
         return make_teacher(), make_mpc()
-
-
-def small_model(*, tvp: bool = False, p: bool = False, discrete: bool = False, symvar_type: str = "SX"):
-    """A damped oscillator with one input (optionally a tvp or a parameter in its damping)."""
-    model = do_mpc.model.Model("discrete" if discrete else "continuous", symvar_type)
-    pos = model.set_variable("_x", "pos")
-    vel = model.set_variable("_x", "vel")
-    force = model.set_variable("_u", "force")
-    damping = 0.5
-    if tvp:
-        damping = model.set_variable("_tvp", "damping")
-    if p:
-        damping = model.set_variable("_p", "damping")
-    if discrete:
-        model.set_rhs("pos", pos + 0.1 * vel)
-        model.set_rhs("vel", vel + 0.1 * (-pos - damping * vel + force))
-    else:
-        model.set_rhs("pos", vel)
-        model.set_rhs("vel", -pos - damping * vel + ca.sin(pos) + force)
-    model.setup()
-    return model
-
-
-def small_mpc(model, *, rterm: bool = False, setup: bool = True, u_bounds: bool = True,
-              p_values: tuple[float, ...] = (0.5,)):
-    mpc = do_mpc.controller.MPC(model)
-    mpc.set_param(n_horizon=10, t_step=0.1, store_full_solution=False)
-    mpc.settings.supress_ipopt_output()
-    x = model.x
-    mpc.set_objective(mterm=x["pos"] ** 2 + x["vel"] ** 2,
-                      lterm=x["pos"] ** 2 + 0.1 * x["vel"] ** 2 + 0.2 * model.u["force"] ** 2)
-    mpc.set_rterm(force=0.1 if rterm else 0.0)
-    if u_bounds:
-        mpc.bounds["lower", "_u", "force"] = -1.0
-        mpc.bounds["upper", "_u", "force"] = 1.0
-    mpc.bounds["upper", "_x", "vel"] = 1.5
-    if "damping" in model.tvp.keys():
-        template = mpc.get_tvp_template()
-        template["_tvp", :, "damping"] = 0.5
-        mpc.set_tvp_fun(lambda t: template)
-    if "damping" in model.p.keys():
-        mpc.set_uncertainty_values(damping=np.array(p_values))
-    with quiet():
-        if setup:
-            mpc.setup()
-    return mpc
 
 
 BOX = [[-1.0, 1.0], [-1.0, 1.0]]
