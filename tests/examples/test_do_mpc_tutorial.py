@@ -186,6 +186,9 @@ CASES = {
     "box size": lambda: from_do_mpc(_mpc(), state_box=[[-1, 1]] * 3),
     "box order": lambda: from_do_mpc(_mpc(), state_box=[[1, -1], [-1, 1]]),
     "units": lambda: from_do_mpc(_mpc(), state_box=BOX, state_units=["m"]),
+    "params name": lambda: from_do_mpc(_mpc("p", p_values=(0.5,)), state_box=BOX, params={"dampin": 1.0}),
+    "infinite control bounds": lambda: from_do_mpc(_mpc(bounds=False), state_box=BOX,
+                                                   control_bounds=[[-np.inf, 1.0]]),
 }
 
 
