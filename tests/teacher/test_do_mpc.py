@@ -2,27 +2,16 @@
 
 from __future__ import annotations
 
-import contextlib
-import io
 import pickle
-import warnings
 
 import numpy as np
 import pytest
 
-do_mpc = pytest.importorskip("do_mpc")
-
-import casadi as ca  # noqa: E402
+pytest.importorskip("do_mpc")
 
 from ampc.teacher import DoMPCTeacher, TeacherError, check_teacher, from_do_mpc  # noqa: E402
 from ampc.teacher import base  # noqa: E402
-
-
-@contextlib.contextmanager
-def quiet():
-    with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        yield
+from tests.do_mpc_models import quiet, small_model, small_mpc  # noqa: E402
 
 
 def make_step_controls(mpc, states: np.ndarray, nx: int) -> np.ndarray:
@@ -45,52 +34,6 @@ def cstr():
 
     with quiet():
         return make_teacher(), make_mpc()
-
-
-def small_model(*, tvp: bool = False, p: bool = False, discrete: bool = False, symvar_type: str = "SX"):
-    """A damped oscillator with one input (optionally a tvp or a parameter in its damping)."""
-    model = do_mpc.model.Model("discrete" if discrete else "continuous", symvar_type)
-    pos = model.set_variable("_x", "pos")
-    vel = model.set_variable("_x", "vel")
-    force = model.set_variable("_u", "force")
-    damping = 0.5
-    if tvp:
-        damping = model.set_variable("_tvp", "damping")
-    if p:
-        damping = model.set_variable("_p", "damping")
-    if discrete:
-        model.set_rhs("pos", pos + 0.1 * vel)
-        model.set_rhs("vel", vel + 0.1 * (-pos - damping * vel + force))
-    else:
-        model.set_rhs("pos", vel)
-        model.set_rhs("vel", -pos - damping * vel + ca.sin(pos) + force)
-    model.setup()
-    return model
-
-
-def small_mpc(model, *, rterm: bool = False, setup: bool = True, u_bounds: bool = True,
-              p_values: tuple[float, ...] = (0.5,)):
-    mpc = do_mpc.controller.MPC(model)
-    mpc.set_param(n_horizon=10, t_step=0.1, store_full_solution=False)
-    mpc.settings.supress_ipopt_output()
-    x = model.x
-    mpc.set_objective(mterm=x["pos"] ** 2 + x["vel"] ** 2,
-                      lterm=x["pos"] ** 2 + 0.1 * x["vel"] ** 2 + 0.2 * model.u["force"] ** 2)
-    mpc.set_rterm(force=0.1 if rterm else 0.0)
-    if u_bounds:
-        mpc.bounds["lower", "_u", "force"] = -1.0
-        mpc.bounds["upper", "_u", "force"] = 1.0
-    mpc.bounds["upper", "_x", "vel"] = 1.5
-    if "damping" in model.tvp.keys():
-        template = mpc.get_tvp_template()
-        template["_tvp", :, "damping"] = 0.5
-        mpc.set_tvp_fun(lambda t: template)
-    if "damping" in model.p.keys():
-        mpc.set_uncertainty_values(damping=np.array(p_values))
-    with quiet():
-        if setup:
-            mpc.setup()
-    return mpc
 
 
 BOX = [[-1.0, 1.0], [-1.0, 1.0]]
@@ -131,6 +74,39 @@ def test_no_rterm_labels_equal_make_step_with_fixed_parameter(symvar_type):
     assert np.abs(other.label(states).controls - labels.controls).max() > 1e-3
 
 
+def test_params_set_the_model_parameters_in_the_nlp_and_the_plant():
+    """``params=`` gives a parameter's value as set_uncertainty_values would: labels and plant
+    equal those of the MPC set up with that value; the plant's ``params`` are the model's ``_p``."""
+    given = from_do_mpc(small_mpc(small_model(p=True), p_values=(0.5,)), state_box=BOX, params={"damping": 1.7})
+    built = from_do_mpc(small_mpc(small_model(p=True), p_values=(1.7,)), state_box=BOX)
+    default = from_do_mpc(small_mpc(small_model(p=True), p_values=(0.5,)), state_box=BOX)
+    assert given.problem.plant.params == built.problem.plant.params == {"damping": 1.7}
+    assert default.problem.plant.params == {"damping": 0.5}
+    states = np.random.default_rng(3).uniform(-1, 1, (10, 2))
+    labels = given.label(states)
+    assert labels.success.all()
+    np.testing.assert_allclose(labels.controls, make_step_controls(
+        small_mpc(small_model(p=True), p_values=(1.7,)), states, 2), rtol=0, atol=1e-5)
+    assert np.abs(labels.controls - default.label(states).controls).max() > 1e-3
+    u = labels.controls
+    np.testing.assert_array_equal(given.plant.step(states, u), built.plant.step(states, u))
+    assert np.abs(given.plant.step(states, u) - default.plant.step(states, u)).max() > 1e-3
+    # the plant parameter reaches the dynamics: a mismatched simulator steps as the MPC of that value
+    mismatched = default.plant.with_mismatch(damping=1.7)
+    np.testing.assert_allclose(mismatched.step(states, u), built.plant.step(states, u), rtol=0, atol=1e-12)
+    blob = pickle.loads(pickle.dumps(given.plant))
+    np.testing.assert_array_equal(blob.step(states, u), given.plant.step(states, u))
+
+
+def test_params_must_name_model_parameters():
+    with pytest.raises(TeacherError, match=r"^params names dampin, not a parameter \(_p\) .*\(its parameters: damping\)"):
+        from_do_mpc(small_mpc(small_model(p=True)), state_box=BOX, params={"dampin": 1.0})
+    with pytest.raises(TeacherError, match=r"its parameters: none"):
+        from_do_mpc(small_mpc(small_model()), state_box=BOX, params={"damping": 1.0})
+    with pytest.raises(TeacherError, match=r"^params\['damping'\] must be a finite number, got nan"):
+        from_do_mpc(small_mpc(small_model(p=True)), state_box=BOX, params={"damping": float("nan")})
+
+
 def test_rterm_makes_the_previous_control_a_state():
     mpc = small_mpc(small_model(), rterm=True)
     teacher = from_do_mpc(mpc, state_box=BOX)
@@ -144,6 +120,11 @@ def test_rterm_makes_the_previous_control_a_state():
                                atol=2e-5)
     # the augmented plant carries u_prev forward
     np.testing.assert_allclose(teacher.plant.step(x, labels.controls)[:, 2], labels.controls[:, 0])
+    # outside starts leave the box in (pos, vel) only: force_prev stays within the input bounds
+    from ampc.data import sample_initial_states
+
+    outside = sample_initial_states(teacher.plant, 200, "outside", np.random.default_rng(0))
+    assert np.abs(outside[:, 2]).max() <= 1.0 and np.abs(outside[:, :2]).max(axis=1).min() > 1.0
 
 
 # ---------------------------------------------------------------------- the simulation plant
@@ -229,6 +210,19 @@ def test_unbounded_inputs_need_control_bounds():
     teacher = from_do_mpc(mpc, state_box=BOX, control_bounds=[[-2.0, 2.0]])
     np.testing.assert_array_equal(teacher.plant.control_bounds, [[-2.0, 2.0]])
 
+
+
+def test_control_bounds_replace_the_plants_not_the_nlps():
+    """Given control_bounds bound the plant (clipping, u_prev's box); the labels keep the MPC's [-1, 1]."""
+    mpc_default = from_do_mpc(small_mpc(small_model(), rterm=True), state_box=BOX)
+    wide = from_do_mpc(small_mpc(small_model(), rterm=True), state_box=BOX, control_bounds=[[-3.0, 3.0]])
+    np.testing.assert_array_equal(wide.plant.control_bounds, [[-3.0, 3.0]])
+    np.testing.assert_array_equal(wide.plant.state_box[2], [-3.0, 3.0])
+    states = np.array([[0.9, 0.9, 0.0], [-0.9, -0.9, 0.0]])
+    np.testing.assert_array_equal(wide.label(states).controls, mpc_default.label(states).controls)
+    assert np.abs(wide.label(states).controls).max() <= 1.0 + 1e-8
+    with pytest.raises(TeacherError, match=r"^control_bounds must be finite, .*\(force\), got \[\[-inf, 1.0\]\]"):
+        from_do_mpc(small_mpc(small_model()), state_box=BOX, control_bounds=[[-np.inf, 1.0]])
 
 def test_label_bad_states_and_params():
     teacher = from_do_mpc(small_mpc(small_model()), state_box=BOX)

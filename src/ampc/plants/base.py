@@ -60,7 +60,7 @@ class Plant:
     :param substeps: RK4 steps per control interval.
     :param cost_q: default diagonal of the MPC state weight Q.
     :param cost_r: default diagonal of the MPC control weight R.
-    :param target_set: per-state half-widths of the target set around the origin that an
+    :param target_set: per-state half-widths of the target set around ``target_centre`` that an
         episode must end in to succeed; ``None``: 5% of the box half-width.
     :param description: one line shown by ``ampc plants``.
     :param target_centre: the centre of the target set (default: the origin).
@@ -247,7 +247,7 @@ class Plant:
         """
         if self.discrete_dynamics is not None and isinstance(self.discrete_dynamics, PreviousControl):
             return self
-        prev = tuple(f"{c}_prev" for c in self.control_names)
+        prev = previous_control_names(self.control_names)
         clash = set(prev) & set(self.state_names)
         if clash:
             from ampc.errors import PlantError
@@ -297,6 +297,11 @@ class Plant:
         }
 
 
+def previous_control_names(control_names: Sequence[str]) -> tuple[str, ...]:
+    """The names of the previous-control states of :meth:`Plant.with_previous_control`: ``<control>_prev``."""
+    return tuple(f"{c}_prev" for c in control_names)
+
+
 class PreviousControl:
     """The dynamics of a plant augmented with its previous control (picklable, unlike a lambda).
 
@@ -314,6 +319,7 @@ class PreviousControl:
         nx = self.plant.nx
         if self.continuous:
             return ca.vertcat(self.plant.xdot(x[:nx], u), ca.DM.zeros(self.plant.nu))
-        if any(isinstance(v, (ca.SX, ca.MX)) for v in params.values()):  # a parametric prediction model
+        # a parametric prediction model (symbols), or other values (with_mismatch of the augmented plant)
+        if any(isinstance(v, (ca.SX, ca.MX)) for v in params.values()) or dict(params) != self.plant.params:
             return ca.vertcat(self.plant.discrete_expression(x[:nx], u, params), u)
         return ca.vertcat(self.plant.discrete(x[:nx], u), u)
