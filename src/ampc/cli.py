@@ -123,23 +123,13 @@ def _default_data(name: str):
 def _preflight(config: Optional[Path], overrides: Optional[list[str]]) -> None:
     """Refuse a config path that is not a TOML file and a malformed ``--set`` before any heavy import
     (the run layer's config pulls in the learners): a typo answers at once."""
-    for item in overrides or ():
-        key, sep, _ = item.partition("=")
-        if not sep or not key.strip():
-            raise AmpcError(f"--set {item!r}: write it as section.key=value (e.g. --set dagger.iterations=3)")
-    if config is None:
-        return
-    if not config.is_file():
-        raise AmpcError(f"config file {config} does not exist" if not config.exists()
-                        else f"--config {config} is not a file: give a TOML file")
-    import tomllib
+    from ampc.files import read_toml
+    from ampc.run.overrides import parse_assignment
 
-    try:
-        tomllib.loads(config.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise AmpcError(f"{config} is not valid TOML: {exc}") from None
-    except OSError as exc:
-        raise AmpcError(f"cannot read {config} ({exc.strerror or exc}); check its permissions") from None
+    for item in overrides or ():
+        parse_assignment(item)
+    if config is not None:
+        read_toml(config)
 
 
 def _job_config(config: Optional[Path], overrides: Optional[list[str]], *, plant: Optional[str],

@@ -16,7 +16,7 @@ import tempfile
 import threading
 from pathlib import Path
 
-from ampc.errors import DataError
+from ampc.errors import AmpcError, DataError
 
 
 _UMASK_GUARD = threading.Lock()
@@ -193,3 +193,20 @@ def probe_writable(path: Path, what: str = "a data set") -> None:
     except OSError as exc:
         raise DataError(f"cannot write to {path} ({exc.strerror or exc}): writing or resuming {what} "
                         "needs a writable folder; make it writable, or choose another --out") from None
+
+
+def read_toml(path: Path, what: str = "config file") -> dict:
+    """The TOML table of the file ``path``, or :class:`AmpcError` in one line: it does not exist,
+    it is not a file, it cannot be read, or it is not valid TOML."""
+    import tomllib
+
+    path = Path(path)
+    if not path.is_file():
+        raise AmpcError(f"{what} {path} does not exist" if not path.exists()
+                        else f"{what} {path} is not a file: give a TOML file")
+    try:
+        return tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise AmpcError(f"{path} is not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise AmpcError(f"cannot read {path} ({exc.strerror or exc}); check its permissions") from None

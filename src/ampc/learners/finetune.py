@@ -108,6 +108,7 @@ class FinetuneConfig:
         start states.
     """
 
+    # the curriculum and the optimiser
     horizons: tuple[int, ...] = (5, 10, 20)
     epochs: int | tuple[int, ...] = 20
     starts: int = 2048
@@ -115,13 +116,16 @@ class FinetuneConfig:
     learning_rate: float = 1e-4
     lr_schedule: str = "cosine"
     grad_clip: float | None = 10.0
+    # the imitation term
     imitation_weight: float = 1.0
     imitation_batch: int = 256
+    # the penalties on the box and on the success envelope
     box_quadratic: float = 1e3
     box_linear: float = 1e2
     envelope_scale: float = EXIT_SCALE
     envelope_quadratic: float = 1e4
     envelope_linear: float = 1e3
+    # where the rollouts start
     dataset_share: float = 0.5
     falsifier_share: float = 0.0
     uniform_scale: float = 1.0

@@ -41,10 +41,12 @@ import tomli_w
 
 from ampc.errors import AmpcError
 from ampc.evaluate.config import EvaluationConfig
+from ampc.files import read_toml
 from ampc.learn import TrainConfig
 from ampc.learners.config import DataConfig, PolicyConfig
 from ampc.ocp import Parameter
 from ampc.ocp.config import OCPConfig
+from ampc.run.overrides import parse_assignment
 from ampc.teacher import MPCConfig
 
 #: The tables every experiment has, with their dataclass and the fields that are not TOML keys.
@@ -315,12 +317,7 @@ def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
     values *before* validation (so a bad value in the file can be corrected from the command line);
     errors name the file (or ``--set``) and the key."""
     path = Path(path)
-    if not path.is_file():
-        raise AmpcError(f"config file {path} does not exist")
-    try:
-        raw = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise AmpcError(f"{path} is not valid TOML: {exc}") from None
+    raw = read_toml(path)
     if overrides:
         raw = _set_values(raw, overrides)
     return parse_config(raw, source=f"{path} with --set" if overrides else str(path))
@@ -341,14 +338,7 @@ def _set_values(data: dict, assignments: list[str] | tuple[str, ...]) -> dict:
 
     data = copy.deepcopy(dict(data))
     for item in assignments:
-        key, sep, text = item.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise AmpcError(f"--set {item!r}: write it as section.key=value (e.g. --set dagger.iterations=3)")
-        try:
-            value = tomllib.loads(f"v = {text}")["v"]
-        except tomllib.TOMLDecodeError:
-            value = text.strip()
+        key, value = parse_assignment(item)
         section, dot, name = key.rpartition(".")
         if dot:
             table = data.setdefault(section, {})
