@@ -156,6 +156,16 @@ def test_config_show_explains_every_key_and_which_table_decides(tmp_path):
     assert "episodes_per_iteration = 40  # rollouts of the current policy per iteration" in out
     assert "episodes = 1600  # " in out and "(not read by dagger: [dagger] decides)" in out
     assert "validation_fraction = 0.2  # share of *episodes* held out for validation (the last ones)\n" in out
+    # keys that are unset (no TOML value) are listed too, as comments: every key of every table
+    assert "# q = (unset)  # diagonal of the state weight Q" in out and "# jit = (unset)  # " in out
+    from dataclasses import fields
+
+    from ampc.ocp.config import OCPConfig
+    from ampc.teacher import MPCConfig
+
+    for table, cls in (("ocp", OCPConfig), ("mpc", MPCConfig)):
+        for f in fields(cls):
+            assert f"\n{f.name} = " in out or f"\n# {f.name} = (unset)" in out, (table, f.name)
 
 
 def test_the_ocp_table_holds_what_is_optimised_and_older_mpc_keys_are_read_into_it():

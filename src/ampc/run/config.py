@@ -425,11 +425,16 @@ def explained_toml(cfg: ExperimentConfig, learner: str | None = None) -> str:
         text = f"{key} = {inline(value)}"
         return f"{text}  # {meaning}" if meaning else text
 
+    def unset(given: Mapping, keys: Sequence[str], docs: Mapping[str, str]) -> list[str]:
+        """The keys that are unset (``None``: TOML has no null), as comments with their meaning."""
+        return [f"# {k} = (unset)  # {docs.get(k, '')}" for k in keys if k not in given]
+
     out = ["# Every key with its default (or the given config's value) and its meaning; `--set table.key=value`",
            "# overrides one.  Definitions of success and the metrics: docs/definitions.md.", ""]
     for key, value in data.items():
         if not isinstance(value, dict):
             out.append(line(key, value, top_docs.get(key, "")))
+    out += unset(data, TOP_LEVEL, top_docs)
     for table, values in data.items():
         if not isinstance(values, dict):
             continue
@@ -448,6 +453,9 @@ def explained_toml(cfg: ExperimentConfig, learner: str | None = None) -> str:
                     meaning += (f" (not read by {', '.join(skip)}: "
                                 f"{'; '.join(f'[{specs[n].section}] decides' for n in skip)})")
             out.append(line(key, value, meaning))
+        if cls is not None and table != PARAMETERS:
+            exclude = CORE_SECTIONS[table][1] if table in CORE_SECTIONS else ()
+            out += unset(values, [f.name for f in fields(cls) if f.init and f.name not in exclude], docs)
     return "\n".join(out) + "\n"
 
 
