@@ -18,6 +18,10 @@ polish and fallback) and ``ipopt`` (IPOPT alone) --
   on ``--samples`` states drawn uniformly in the training box (seeded), one core, and the share
   of successful solves.
 
+With ``--stages``, per system at N = 20, the other stages: labels per second on 2 local workers
+and the workers' peak memory, training seconds per epoch per 100k rows (the default network), and
+the evaluator's wall time per 100 episodes (measured on ``--episodes``, scaled linearly).
+
 Then, per solver, the exponent ``a`` of ``median label time ~ c * (N (nx + nu)^3)^a`` fitted by
 least squares on the logs over every (system, N) measured: a dense solve of the whole horizon
 costs ``(N (nx + nu))^3``, a Riccati-structured one ``N (nx + nu)^3`` (a = 1); what the
@@ -104,6 +108,64 @@ def measure(system: str, horizon: int, solver: str, samples: int, jit: bool, see
             "solvers_used": {str(k): int(v) for k, v in zip(*np.unique(labels.solver.astype(str), return_counts=True))}}
 
 
+def stage_costs(system: str, horizon: int, samples: int, train_rows: int, episodes: int, steps: int,
+                seed: int = 0) -> dict:
+    """The other stages' costs on ``system`` (compiled teacher of the default solver, horizon N):
+    labels per second on 2 local workers and their peak memory, training seconds per epoch per
+    100k rows (the default network and trainer on ``train_rows`` rows of random states and
+    controls: the time does not depend on the values), and the evaluator's wall time per 100
+    episodes (``episodes`` inside starts of ``steps`` steps: the MPC reference and the judged
+    controller's closed loops, the RMSE on the default subsample, no holdable check), scaled
+    linearly from ``episodes`` to 100.  The judged controller is the clipped LQR law ``-K x``: an
+    untrained network would leave the box, where labels cost what they do on no trained policy's
+    states."""
+    import dataclasses
+    import resource
+
+    import numpy as np
+
+    from ampc.evaluate import EvaluationConfig, evaluate
+    from ampc.learn import TrainConfig, train
+    from ampc.ocp import OCP
+    from ampc.parallel import make_executor
+    from ampc.policy import Policy
+    from ampc.teacher import MPCTeacher
+    from ampc.teacher.batch import label_states
+
+    plant = make_plant(system)
+    ocp = OCP(plant, horizon=horizon)
+    teacher = MPCTeacher.shared(ocp, solver_config("fast", True))
+    rng = np.random.default_rng(seed)
+    states = rng.uniform(plant.state_low, plant.state_high, (samples, plant.nx))
+    with make_executor(2) as executor:
+        label_states(teacher, states[:4], executor=executor, chunk_size=2)  # start-up (each worker builds), untimed
+        begin = time.perf_counter()
+        label_states(teacher, states, executor=executor, chunk_size=max(1, samples // 8))
+        labelling = time.perf_counter() - begin
+    worker_peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # KiB -> MiB (Linux)
+
+    policy = Policy.from_plant(plant)
+    x = rng.uniform(plant.state_low, plant.state_high, (train_rows, plant.nx))
+    u = rng.uniform(plant.u_low, plant.u_high, (train_rows, plant.nu))
+    begin = time.perf_counter()
+    train(policy, x, u, dataclasses.replace(TrainConfig(), epochs=1, validation_fraction=0.0), progress=False)
+    epoch = time.perf_counter() - begin
+
+    config = EvaluationConfig(episodes_inside=episodes, episodes_outside=0, steps=steps, seed=seed,
+                              holdable_horizon=0, timing_samples=10)
+    gain = teacher.K  # the judged controller: the clipped LQR law, which stays near the MPC as a trained policy does
+    lqr = lambda x: np.clip(np.atleast_2d(x) @ -gain.T, plant.u_low, plant.u_high)  # noqa: E731
+    begin = time.perf_counter()
+    with make_executor(2) as executor:
+        evaluate(lqr, teacher, config, executor=executor, reference_cache=False)
+    evaluation = time.perf_counter() - begin
+    return {"system": system, "nx": plant.nx, "nu": plant.nu, "horizon": horizon,
+            "labels_per_s_2_workers": samples / labelling, "worker_peak_rss_mib": worker_peak,
+            "train_s_per_epoch_per_100k_rows": epoch * 100_000 / train_rows, "train_rows": train_rows,
+            "evaluation_s_per_100_episodes": evaluation * 100 / episodes, "evaluation_episodes": episodes,
+            "evaluation_steps": steps}
+
+
 def fit_exponent(rows: list[dict]) -> dict:
     """Per solver: ``a`` and ``c`` of ``median = c * size^a`` (least squares on the logs)."""
     import numpy as np
@@ -126,6 +188,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--solvers", nargs="+", default=list(SOLVERS), choices=SOLVERS)
     p.add_argument("--samples", type=int, default=None, help="random box states labelled per row (default 50)")
     p.add_argument("--no-jit", action="store_true", help="interpreted CasADi functions (no C compile)")
+    p.add_argument("--stages", action="store_true",
+                   help="also each system's other stages at N = 20: labels/s on 2 workers and their peak memory, "
+                        "training s per epoch per 100k rows, evaluation s per 100 episodes")
+    p.add_argument("--train-rows", type=int, default=20_000, help="rows of the timed training epoch (--stages)")
+    p.add_argument("--episodes", type=int, default=10, help="evaluation episodes of the timed evaluation (--stages)")
+    p.add_argument("--steps", type=int, default=100, help="steps per evaluation episode (--stages)")
     args = p.parse_args(argv)
     if args.quick:
         args.systems, args.horizons = ["bicycle", "chain-3"], [10]
@@ -140,9 +208,20 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{system} N={horizon} {solver}: build {row['build_s']:.1f} s, label median "
                       f"{1e3 * row['label_s']['median']:.2f} ms, p95 {1e3 * row['label_s']['p95']:.2f} ms, "
                       f"success {row['success']:.2f}", flush=True)
-    results = {"rows": rows, "fit": fit_exponent(rows),
+    stages = []
+    for system in args.systems if args.stages else ():
+        row = stage_costs(system, 20, args.samples, 2_000 if args.quick else args.train_rows,
+                          2 if args.quick else args.episodes, 20 if args.quick else args.steps)
+        stages.append(row)
+        print(f"{system} stages: {row['labels_per_s_2_workers']:.1f} labels/s on 2 workers "
+              f"({row['worker_peak_rss_mib']:.0f} MiB peak), training {row['train_s_per_epoch_per_100k_rows']:.1f} s "
+              f"per epoch per 100k rows, evaluation {row['evaluation_s_per_100_episodes']:.1f} s per 100 episodes",
+              flush=True)
+    results = {"rows": rows, "fit": fit_exponent(rows), "stages": stages,
                "settings": {"systems": args.systems, "horizons": args.horizons, "solvers": args.solvers,
-                            "samples": args.samples, "jit": not args.no_jit, "quick": args.quick}}
+                            "samples": args.samples, "jit": not args.no_jit, "quick": args.quick,
+                            "stages": args.stages, "train_rows": args.train_rows, "episodes": args.episodes,
+                            "steps": args.steps}}
 
     def show(res: dict) -> None:
         c = console()
@@ -156,6 +235,13 @@ def main(argv: list[str] | None = None) -> int:
             c.print(table("median label time ~ c (N (nx+nu)^3)^a",
                           ["solver", "a", "c (s)", "points"],
                           [[k, f"{v['exponent']:.2f}", f"{v['c_s']:.3g}", v["points"]] for k, v in res["fit"].items()]))
+        if res.get("stages"):
+            c.print(table("The other stages at N = 20 (default solver, compiled)",
+                          ["system", "nx", "labels/s, 2 workers", "worker peak MiB", "train s / epoch / 100k rows",
+                           "evaluation s / 100 episodes (steps)"],
+                          [[r["system"], r["nx"], f"{r['labels_per_s_2_workers']:.1f}", f"{r['worker_peak_rss_mib']:.0f}",
+                            f"{r['train_s_per_epoch_per_100k_rows']:.1f}",
+                            f"{r['evaluation_s_per_100_episodes']:.1f} ({r['evaluation_steps']})"] for r in res["stages"]]))
 
     run.finish(results, show)
     return 0
