@@ -320,13 +320,24 @@ def test_several_guesses_keep_the_cheapest(bicycle):
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    ({"solver": "cplex"}, "unknown solver"), ({"horizon": 0}, "horizon"), ({"guesses": ("warm",)}, "initial guess"),
+    ({"solver": "cplex"}, "unknown solver"), ({"guesses": ("warm",)}, "initial guess"),
     ({"fatrop_tol": 0.0}, "tolerance"), ({"fatrop_max_iter": 0}, "iteration"),
     ({"refine_tol": -1e-4}, "refine_tol"), ({"refine_max_iter": 0}, "iteration"),
 ])
 def test_bad_mpc_settings(kwargs, message):
     with pytest.raises(AmpcError, match=message):
         MPCConfig(**kwargs)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"horizon": 0}, "horizon must be a whole number >= 1"), ({"horizon": 2.5}, "whole number"),
+    ({"state_bounds": "loose"}, "state_bounds"), ({"slack_linear": -1.0}, "non-negative"),
+])
+def test_bad_ocp_settings_are_refused_before_any_plant_is_built(kwargs, message):
+    from ampc.ocp.config import OCPConfig
+
+    with pytest.raises(AmpcError, match=message):
+        OCPConfig(**kwargs)
 
 
 def test_bicycle_mpc_closed_loop_meets_the_success_criterion(bicycle, capsys):
