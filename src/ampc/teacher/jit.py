@@ -16,6 +16,10 @@ process or any other (forked workers, later runs), load the library in milliseco
   the compiler command and flags, and the platform.
 * Writes are atomic (compiled to a temporary name in the cache directory, then renamed) and
   guarded by a lock file, so concurrent processes compile a problem once.
+* Several libraries compile in parallel (:class:`Compiles`, in a thread of their own, so that an
+  MPC teacher labels on CasADi's virtual machine meanwhile), as many at once as the cores allow
+  and as fit in the available memory by an estimate from the sources' size
+  (:func:`compiler_memory`: a large OCP's functions hold gcc at 100+ times their source's size).
 * Compiler: ``$CC`` if set, else ``cc`` or ``gcc`` on the ``PATH``.  Without one (or if
   compilation fails) :func:`compile_functions` returns ``None`` and the caller evaluates the
   functions with CasADi's virtual machine instead: the same operations in the same order, so the
@@ -95,6 +99,24 @@ def compile_functions(tag: str, sources: Sequence[str]) -> Path | None:
     return compile_cached(tag, sources, lambda: sources)
 
 
+def library_path(tag: str, key: Sequence[str]) -> Path | None:
+    """Where the cached shared library named by ``key`` lives (it may not exist yet), or ``None``
+    without a C compiler.  Arguments as :func:`compile_cached`."""
+    cc = find_compiler()
+    if cc is None:
+        return None
+    digest = hashlib.sha256()
+    for part in (ca.__version__, cc, " ".join(CFLAGS), sys.platform, platform.machine(), *key):
+        digest.update(part.encode())
+        digest.update(b"\0")
+    return cache_dir() / f"{_safe(tag)}_{digest.hexdigest()[:24]}.so"
+
+
+def _safe(tag: str) -> str:
+    """``tag`` as a file-name prefix."""
+    return "".join(c if c.isalnum() else "_" for c in tag)[:40]
+
+
 def compile_cached(tag: str, key: Sequence[str], sources: Callable[[], Sequence[str]]) -> Path | None:
     """The cached shared library named by ``key``, compiled from ``sources()`` if it is not in the
     cache yet; its path, or ``None`` on failure.
@@ -105,18 +127,12 @@ def compile_cached(tag: str, key: Sequence[str], sources: Callable[[], Sequence[
         its flags, and the platform.
     :param sources: returns the C translation units; called only on a cache miss.
     """
-    cc = find_compiler()
-    if cc is None:
+    lib, cc = library_path(tag, key), find_compiler()
+    if lib is None or cc is None:
         return None
-    digest = hashlib.sha256()
-    for part in (ca.__version__, cc, " ".join(CFLAGS), sys.platform, platform.machine(), *key):
-        digest.update(part.encode())
-        digest.update(b"\0")
-    directory = cache_dir()
-    safe_tag = "".join(c if c.isalnum() else "_" for c in tag)[:40]
-    lib = directory / f"{safe_tag}_{digest.hexdigest()[:24]}.so"
     if lib.is_file():
         return lib
+    directory = lib.parent
     try:
         directory.mkdir(parents=True, exist_ok=True)
         with _locked(directory / f"{lib.stem}.lock"):
@@ -124,10 +140,9 @@ def compile_cached(tag: str, key: Sequence[str], sources: Callable[[], Sequence[
                 return lib
             with tempfile.TemporaryDirectory(dir=directory, prefix=".build-") as build:
                 files = []
-                with _GENERATING:  # CasADi's code generator is not thread-safe; the compilers are
-                    generated = list(sources())
+                generated = generate(sources)  # CasADi's code generator is not thread-safe; the compilers are
                 for i, source in enumerate(generated):
-                    path = Path(build) / f"{safe_tag}_{i}.c"
+                    path = Path(build) / f"{_safe(tag)}_{i}.c"
                     path.write_text(source)
                     files.append(str(path))
                 out = Path(build) / lib.name
@@ -143,6 +158,137 @@ def compile_cached(tag: str, key: Sequence[str], sources: Callable[[], Sequence[
         warnings.warn(f"ampc: cannot compile or cache the MPC functions in {directory} ({exc}); "
                       "using CasADi's virtual machine instead.", stacklevel=3)
         return None
+
+
+#: A C compiler's peak memory, estimated from the size of its sources: gcc 12 at ``-O1`` held
+#: 130 to 150 bytes per byte of CasADi-generated source (``/usr/bin/time -v`` on the quadrotor's
+#: and the chains' NLP functions, 1 to 60 MB of C each), plus its own ~100 MB.
+COMPILER_BYTES_PER_SOURCE_BYTE = 160
+COMPILER_BASE_BYTES = 200 * 2**20
+
+
+def compiler_memory(sources: Sequence[str]) -> int:
+    """Estimated peak bytes of one compiler on ``sources`` (see :data:`COMPILER_BYTES_PER_SOURCE_BYTE`)."""
+    return COMPILER_BASE_BYTES + COMPILER_BYTES_PER_SOURCE_BYTE * sum(len(s) for s in sources)
+
+
+def available_memory() -> int | None:
+    """Bytes that new processes can use now (``MemAvailable`` in ``/proc/meminfo``, else the free
+    physical pages), or ``None`` where neither is known."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+class Compiles:
+    """Several libraries compiled (cached, locked and written atomically as by
+    :func:`compile_cached`) in a thread of their own, so that the caller can go on meanwhile.
+
+    At most ``workers`` compilers run at once, and together no more than ``memory`` bytes by
+    :func:`compiler_memory`'s estimate (one always runs, however large): the largest sources first,
+    then any that fits beside those running.  Each ``sources`` is generated already (CasADi's
+    code generator is not thread-safe; the compilers are).
+
+    In a process forked while the compile runs (a worker), the thread does not exist: there
+    :meth:`done` is whether every library is in the cache, which the parent's thread fills.
+
+    :param jobs: ``(tag, key, sources)`` per library, as :func:`compile_cached`'s arguments (here
+        the sources themselves).
+    :param workers: most compilers at once (default: the cores this process may use).
+    :param memory: most bytes the compilers may hold together (default: 80% of
+        :func:`available_memory`; unbounded where that is unknown).
+    """
+
+    def __init__(self, jobs: Sequence[tuple[str, Sequence[str], Sequence[str]]], *,
+                 workers: int | None = None, memory: int | None = None) -> None:
+        self.jobs = [(tag, list(key), list(sources)) for tag, key, sources in jobs]
+        self.paths = [library_path(tag, key) for tag, key, _ in self.jobs]
+        self.estimates = [compiler_memory(sources) for _, _, sources in self.jobs]
+        self.workers = max(1, workers or _cores())
+        if memory is None:
+            available = available_memory()
+            memory = int(0.8 * available) if available is not None else None
+        self.memory = memory
+        self.results: list[Path | None] = [None] * len(self.jobs)
+        #: the largest number of compilers and estimated bytes that ran at once
+        self.peak = (0, 0)
+        self._pid = os.getpid()
+        # not a daemon: at exit the interpreter waits for the compile, so that later runs find it cached
+        self._thread = threading.Thread(target=self._run, name="ampc-compile")
+        self._thread.start()
+
+    def _fits(self, i: int, count: int, held: int) -> bool:
+        if count == 0:
+            return True
+        return count < self.workers and (self.memory is None or held + self.estimates[i] <= self.memory)
+
+    def _run(self) -> None:
+        waiting = sorted(range(len(self.jobs)), key=lambda i: -self.estimates[i])
+        state = {"count": 0, "held": 0}
+        changed = threading.Condition()
+
+        def one(i: int) -> None:
+            tag, key, sources = self.jobs[i]
+            try:
+                self.results[i] = compile_cached(tag, key, lambda: sources)
+            finally:
+                with changed:
+                    state["count"] -= 1
+                    state["held"] -= self.estimates[i]
+                    changed.notify_all()
+
+        threads = []
+        with changed:
+            while waiting:
+                fitting = [i for i in waiting if self._fits(i, state["count"], state["held"])]
+                if not fitting:
+                    changed.wait()
+                    continue
+                i = fitting[0]
+                waiting.remove(i)
+                state["count"] += 1
+                state["held"] += self.estimates[i]
+                self.peak = (max(self.peak[0], state["count"]), max(self.peak[1], state["held"]))
+                thread = threading.Thread(target=one, args=(i,), name="ampc-compile-one")
+                thread.start()
+                threads.append(thread)
+        for thread in threads:
+            thread.join()
+
+    def done(self) -> bool:
+        """Whether the compile has ended (successfully or not)."""
+        if os.getpid() != self._pid:
+            return all(p is not None and p.is_file() for p in self.paths)
+        return not self._thread.is_alive()
+
+    def result(self, timeout: float | None = None) -> list[Path | None] | None:
+        """Each library's path (``None`` where it failed), once the compile has ended; ``None``
+        if it has not within ``timeout`` seconds (in a forked process: if a library is missing)."""
+        if os.getpid() != self._pid:
+            return list(self.paths) if self.done() else None
+        self._thread.join(timeout)
+        return None if self._thread.is_alive() else list(self.results)
+
+
+def generate(sources: Callable[[], Sequence[str]]) -> list[str]:
+    """``sources()``, the C source generated by CasADi (one thread at a time)."""
+    with _GENERATING:
+        return list(sources())
 
 
 def nlp_source(solver: ca.Function) -> str:
