@@ -201,7 +201,7 @@ def test_compiled_and_interpreted_teachers_give_identical_labels(bicycle):
     states = sample_initial_states(bicycle, 30, "inside", np.random.default_rng(5))
     compiled = MPCTeacher(bicycle)
     interpreted = MPCTeacher(bicycle, MPCConfig(jit=False))
-    assert compiled.compiled and not interpreted.compiled
+    assert compiled.wait_compiled() and not interpreted.compiled
     a, b = compiled.label(states), interpreted.label(states)
     np.testing.assert_array_equal(a.controls, b.controls)
     np.testing.assert_array_equal(a.iterations, b.iterations)
@@ -220,6 +220,7 @@ def test_compiled_ipopt_fallback_and_polish_give_identical_labels(bicycle):
     the same numbers as CasADi's virtual machine, bit for bit (on states that need both)."""
     states = sample_initial_states(bicycle, 20, "outside", np.random.default_rng(41))
     compiled, interpreted = MPCTeacher(bicycle), MPCTeacher(bicycle, MPCConfig(jit=False))
+    assert compiled.wait_compiled()
     assert compiled._ipopt_library in map(str, compiled.libraries) and interpreted._ipopt_library is None
     a, b = [compiled.solve(x) for x in states], [interpreted.solve(x) for x in states]
     assert {"fallback", "polish"} <= {s.stage for s in a}
@@ -276,6 +277,7 @@ def test_compile_cached_generates_the_sources_only_on_a_miss(tmp_path, monkeypat
 def test_a_cached_teacher_loads_without_generating_code(bicycle, monkeypatch):
     config = MPCConfig()  # the default problem: compiled once per session, by whichever test builds it first
     built = MPCTeacher(bicycle, config)  # compiles, or loads what an earlier run compiled
+    built.wait_compiled()
 
     def no_codegen(*args, **kwargs):
         raise AssertionError("a cached problem must not be generated again")
@@ -292,6 +294,7 @@ def test_runtime_limits_share_the_compiled_libraries(bicycle, monkeypatch):
     """Iteration and time limits act when the solver runs, not in its generated C: a teacher that
     differs from the default only in them loads the default problem's libraries, and obeys them."""
     built = MPCTeacher(bicycle, MPCConfig())  # the default problem, compiled once per session
+    built.wait_compiled()
 
     def no_codegen(*args, **kwargs):
         raise AssertionError("a teacher differing only in runtime limits must not generate code")

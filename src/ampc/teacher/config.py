@@ -55,8 +55,11 @@ class MPCConfig:
     :param max_iter: iteration limit of one solve (default 200).
     :param guesses: deterministic initial guesses, tried in order; lowest cost is kept.
     :param jit: compile the problem's functions to C, cached on disk (:mod:`ampc.teacher.jit`):
-        ``None`` (default) when a C compiler is found, ``True`` always (a warning and no
-        compilation if it fails), ``False`` never (CasADi's virtual machine, same numbers).
+        ``None`` (default) when a C compiler is found, in the background (a library not in the
+        cache yet compiles while the teacher labels on CasADi's virtual machine, and replaces
+        it between two solves once compiled: the same labels, bit for bit), ``True`` always and
+        before the first label (the build waits for the compile; a warning and no compilation if
+        it fails), ``False`` never (CasADi's virtual machine, same numbers).
     :param fallback: solver that re-solves, from the same guess, a problem the main solver
         failed on (``None``: no second attempt).  The label records which solver produced it.
     :param fatrop_tol: KKT tolerance of fatrop (default 1e-9, on the scaled problem; see the

@@ -113,7 +113,9 @@ definition: two solvers started from the same guesses may still reach different 
 
 The problem's functions (and the guesses) are compiled to C once per problem and cached on disk
 (``jit``, see :mod:`ampc.teacher.jit`); without a C compiler CasADi's virtual machine evaluates
-the same expressions.
+the same expressions.  A teacher whose libraries are not cached yet labels on the virtual machine
+while they compile in the background, and switches to them between two solves (or at
+:meth:`MPCTeacher.wait_compiled`): the labels are the same bit for bit, only faster after.
 """
 
 from __future__ import annotations
@@ -121,7 +123,6 @@ from __future__ import annotations
 import dataclasses
 import time
 import warnings
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -359,24 +360,15 @@ class MPCTeacher(SharedTeacher):
 
         # Main solver and IPOPT's fallback and polish (compiled when jit allows: IPOPT's ~45
         # iterations of a fallback take ~16% less time with the compiled functions, same numbers);
-        # a sqpmethod fallback runs on CasADi's VM.
+        # a sqpmethod fallback runs on CasADi's VM.  With jit=None a library missing from the cache
+        # compiles in the background while the teacher labels on CasADi's VM (the same numbers).
         self._polish = cfg.polish and cfg.solver == "fatrop"
         self.compiled = False
         self._ipopt_library: str | None = None
+        self._compiling: tuple[_jit.Compiles, list[int], list] | None = None
+        self._interpreted = (dict(self._guess), self._refine_start if self._refine else None)
         use_jit = cfg.jit is not False and (_jit.find_compiler() is not None or cfg.jit)
-        if use_jit:
-            self.compiled = self._build_compiled(cfg.solver, guesses)
-        if not self.compiled:
-            for problem in self._main_problems():
-                problem.solvers[cfg.solver] = self._nlpsol(problem, cfg.solver)
-            if self._refine:
-                self._loose = self._nlpsol(self._full, cfg.solver, kind="loose")
-        if cfg.fallback is not None and cfg.fallback != cfg.solver:
-            library = self._ipopt_library if cfg.fallback == "ipopt" else None
-            self._full.solvers[cfg.fallback] = self._nlpsol(self._full, cfg.fallback, library)
-        if self._polish:
-            self._full.solvers["polish"] = self._nlpsol(self._full, "polish", self._ipopt_library)
-        self._buffers()
+        self._install(self._build_compiled(cfg.solver, guesses) if use_jit else None)
 
     def _main_problems(self) -> list[NLP]:
         """The NLPs the main solver solves: the full OCP, then the presolve's and refine's."""
@@ -404,12 +396,15 @@ class MPCTeacher(SharedTeacher):
         opts.pop("expand", None)
         return ca.nlpsol(name, solver, library, opts)
 
-    def _build_compiled(self, solver: str, guesses: list[ca.Function]) -> bool:
-        """Compile the main solver's NLP functions, IPOPT's on the full OCP (for the fallback and
-        the polish) and the guesses once, cached on disk.
+    def _build_compiled(self, solver: str, guesses: list[ca.Function]) -> list | None:
+        """The libraries of the main solver's NLP functions, IPOPT's on the full OCP (for the
+        fallback and the polish) and the guesses, compiled once and cached on disk; ``None`` where
+        they are not (all) ready.
 
         One library per NLP and solver and one for the guesses, so that teachers differing only in
-        their guesses share the (larger) NLP libraries."""
+        their guesses share the (larger) NLP libraries.  The sources of the libraries missing from
+        the cache are generated here; ``jit=True`` waits for their compile, ``jit=None`` leaves it
+        running (:meth:`_switch_if_compiled` loads them when it has ended)."""
         problems = self._main_problems()
         # Each library is keyed by what its C source is generated from (the serialized NLP or
         # functions, and the nlpsol options), so a cached one loads without generating the source.
@@ -422,9 +417,7 @@ class MPCTeacher(SharedTeacher):
                          lambda problem=problem: [_jit.nlp_source(self._nlpsol(problem, solver))]))
         # IPOPT's functions of the full OCP, for the fallback and the polish (one library for both:
         # the functions do not depend on IPOPT's own options, the "ipopt" dict)
-        cfg = self.config
-        ipopt = solver != "ipopt" and (cfg.fallback == "ipopt" or self._polish)
-        if ipopt:
+        if self._uses_ipopt_library(solver):
             nlp = self._full.nlp
             oracle = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
             options = {k: v for k, v in self._solver_options("ipopt", self._full.equality).items() if k != "ipopt"}
@@ -432,31 +425,96 @@ class MPCTeacher(SharedTeacher):
                          lambda: [_jit.nlp_source(self._nlpsol(self._full, "ipopt"))]))
         jobs.append((["functions", *(g.serialize() for g in guesses)],
                      lambda: [_jit.function_source(guesses, "guesses")]))
-        tag = f"{self.plant.name}_{solver}"
-        with ThreadPoolExecutor(len(jobs)) as pool:  # the compilers run in parallel
-            libraries = list(pool.map(lambda job: _jit.compile_cached(tag, *job), jobs))
-        if any(lib is None for lib in libraries):
+        tag = f"{self.plant.name}_{self.config.solver}"
+        paths = [_jit.library_path(tag, key) for key, _ in jobs]
+        missing = [i for i, path in enumerate(paths) if path is None or not path.is_file()]
+        if missing:
+            # the compilers run in parallel, as many as the cores and the memory allow
+            compiles = _jit.Compiles([(tag, jobs[i][0], _jit.generate(jobs[i][1])) for i in missing])
+            self._compiling = (compiles, missing, paths)
+            return self._compiled_libraries(compiles.result()) if self.config.jit else None
+        return paths
+
+    def _uses_ipopt_library(self, solver: str) -> bool:
+        """Whether IPOPT's compiled functions of the full OCP are built (fallback or polish)."""
+        return solver != "ipopt" and (self.config.fallback == "ipopt" or self._polish)
+
+    def _compiled_libraries(self, compiled: list | None) -> list | None:
+        """Every library's path once the compile in flight has ended with ``compiled`` (its
+        result), or ``None`` (a warning where ``jit=True``) if one failed."""
+        compiles, missing, paths = self._compiling
+        self._compiling = None
+        paths = list(paths)
+        for i, path in zip(missing, compiled or [None] * len(missing)):
+            paths[i] = path
+        if any(path is None for path in paths):
             if self.config.jit:
-                warnings.warn("ampc: jit=True but the MPC functions could not be compiled", stacklevel=4)
-            return False
-        try:
-            loaded = [self._nlpsol(problem, solver, str(lib)) for problem, lib in zip(problems, libraries)]
-            guess = {name: tuple(None if g is None else ca.external(g.name(), str(libraries[-1])) for g in pair)
-                     for name, pair in self._guess.items()}
-        except RuntimeError as exc:  # e.g. a library from an incompatible machine in a shared cache
-            warnings.warn(f"ampc: cannot load the compiled MPC functions ({exc}); using CasADi's "
-                          "virtual machine instead.", stacklevel=4)
-            return False
+                warnings.warn("ampc: jit=True but the MPC functions could not be compiled", stacklevel=5)
+            return None
+        return paths
+
+    def _install(self, libraries: list | None) -> None:
+        """The solvers and the guesses: from the compiled ``libraries`` (in
+        :meth:`_build_compiled`'s order), or on CasADi's VM where ``None`` (or not loadable)."""
+        cfg, solver = self.config, self.config.solver
+        problems = self._main_problems()
+        guesses, refine_start = self._interpreted
+        self.compiled, self._ipopt_library = False, None
+        if libraries is not None:
+            try:
+                loaded = [self._nlpsol(problem, solver, str(lib)) for problem, lib in zip(problems, libraries)]
+                guess = {name: tuple(None if g is None else ca.external(g.name(), str(libraries[-1])) for g in pair)
+                         for name, pair in guesses.items()}
+                loose = self._nlpsol(self._full, solver, str(libraries[0]), kind="loose") if self._refine else None
+                if self._refine:
+                    refine_start = ca.external(refine_start.name(), str(libraries[-1]))
+            except RuntimeError as exc:  # e.g. a library from an incompatible machine in a shared cache
+                warnings.warn(f"ampc: cannot load the compiled MPC functions ({exc}); using CasADi's "
+                              "virtual machine instead.", stacklevel=4)
+                libraries = None
+        if libraries is None:
+            loaded = [self._nlpsol(problem, solver) for problem in problems]
+            guess = guesses
+            loose = self._nlpsol(self._full, solver, kind="loose") if self._refine else None
+        else:
+            self.compiled, self.libraries = True, libraries
+            if self._uses_ipopt_library(solver):
+                self._ipopt_library = str(libraries[-2])
         for problem, nlpsol in zip(problems, loaded):
             problem.solvers[solver] = nlpsol
-        if self._refine:
-            self._loose = self._nlpsol(self._full, solver, str(libraries[0]), kind="loose")
-            self._refine_start = ca.external(self._refine_start.name(), str(libraries[-1]))
-        if ipopt:
-            self._ipopt_library = str(libraries[-2])
         self._guess = guess
-        self.libraries = libraries
-        return True
+        if self._refine:
+            self._loose, self._refine_start = loose, refine_start
+        if cfg.fallback is not None and cfg.fallback != solver:
+            library = self._ipopt_library if cfg.fallback == "ipopt" else None
+            self._full.solvers[cfg.fallback] = self._nlpsol(self._full, cfg.fallback, library)
+        if self._polish:
+            self._full.solvers["polish"] = self._nlpsol(self._full, "polish", self._ipopt_library)
+        self._buffers()
+
+    def _switch_if_compiled(self) -> None:
+        """Once a compile left running by the build has ended, its libraries replace CasADi's VM
+        (between two solves; the same numbers)."""
+        if self._compiling is not None and self._compiling[0].done():
+            libraries = self._compiled_libraries(self._compiling[0].result())
+            if libraries is not None:
+                self._install(libraries)
+
+    @property
+    def compiling(self) -> "_jit.Compiles | None":
+        """The compile of this teacher's libraries still in flight (``None``: none is)."""
+        return None if self._compiling is None else self._compiling[0]
+
+    def wait_compiled(self, timeout: float | None = None) -> bool:
+        """Wait (at most ``timeout`` seconds) for a compile left running by the build, and label
+        with its libraries from then on; whether the teacher is compiled now."""
+        if self._compiling is not None:
+            compiled = self._compiling[0].result(timeout)
+            if compiled is not None or self._compiling[0].done():
+                libraries = self._compiled_libraries(compiled)
+                if libraries is not None:
+                    self._install(libraries)
+        return self.compiled
 
     def _solver_options(self, solver: str, equality: list[bool], kind: str = "full") -> dict:
         """nlpsol options of ``solver`` on the ``kind`` of NLP: ``full`` (to ``fatrop_tol``),
@@ -812,6 +870,7 @@ class MPCTeacher(SharedTeacher):
         bad = non_finite_status(self.plant, x0)
         if bad is not None:  # the plant's (a simulation that diverged): no solver is started on it
             return self._failed(bad)
+        self._switch_if_compiled()
         with watch(f"the MPC teacher of {self.plant.name}", x0, self.config.time_limit * LABEL_TIME_LIMIT_FACTOR):
             return self._solve_guesses(x0, par)
 

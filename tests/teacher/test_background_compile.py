@@ -1,0 +1,107 @@
+"""A teacher whose compiled libraries are not cached yet labels on CasADi's virtual machine while
+they compile, then switches to them with the same labels; the compilers' memory is bounded."""
+
+import multiprocessing as mp
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from ampc.data import sample_initial_states
+from ampc.teacher import MPCConfig, MPCTeacher
+from ampc.teacher import jit as teacher_jit
+
+needs_cc = pytest.mark.skipif(teacher_jit.find_compiler() is None, reason="no C compiler")
+
+
+def _label_until_compiled(teacher, states, timeout=120.0):
+    """Solves until ``teacher`` switched to its compiled libraries (a solve switches once they exist)."""
+    deadline = time.monotonic() + timeout
+    while not teacher.compiled and time.monotonic() < deadline:
+        teacher.solve(states[0])
+        time.sleep(0.05)
+    return teacher.compiled, teacher.label(states)
+
+
+def _in_forked_worker(teacher, states, queue):
+    compiled, labels = _label_until_compiled(teacher, states)
+    queue.put((compiled, labels.controls, labels.iterations))
+
+
+@needs_cc
+def test_a_cold_teacher_labels_before_its_compile_ends_and_the_same_after(bicycle, tmp_path, monkeypatch):
+    monkeypatch.setenv("AMPC_CACHE_DIR", str(tmp_path))
+    release, run = threading.Event(), teacher_jit.subprocess.run
+
+    def held_compiler(*args, **kwargs):  # the compilers start only when the test says so
+        assert release.wait(120)
+        return run(*args, **kwargs)
+
+    monkeypatch.setattr(teacher_jit.subprocess, "run", held_compiler)
+    teacher = MPCTeacher(bicycle, MPCConfig(horizon=6))
+    states = sample_initial_states(bicycle, 12, "inside", np.random.default_rng(3))
+    before = teacher.label(states)
+    assert not teacher.compiled and before.success.all()
+    # a worker forked while the compile runs: its copy has no compile thread, and switches once
+    # the parent's thread has put the libraries into the cache
+    queue = mp.get_context("fork").Queue()
+    worker = mp.get_context("fork").Process(target=_in_forked_worker, args=(teacher, states, queue))
+    worker.start()
+    release.set()
+    compiled, after = _label_until_compiled(teacher, states)
+    assert compiled and len(teacher.libraries) == 5
+    for field in ("controls", "iterations", "status", "solver", "cost"):
+        np.testing.assert_array_equal(getattr(after, field), getattr(before, field))
+    in_worker, controls, iterations = queue.get(timeout=120)
+    worker.join(30)
+    assert in_worker
+    np.testing.assert_array_equal(controls, before.controls)
+    np.testing.assert_array_equal(iterations, before.iterations)
+    # a later teacher of the same problem loads the cached libraries at once
+    assert MPCTeacher(bicycle, MPCConfig(horizon=6)).compiled
+
+
+@needs_cc
+def test_jit_true_waits_for_the_compile(bicycle, tmp_path, monkeypatch):
+    monkeypatch.setenv("AMPC_CACHE_DIR", str(tmp_path))
+    teacher = MPCTeacher(bicycle, MPCConfig(horizon=4, guesses=("zero",), jit=True))
+    assert teacher.compiled and teacher.wait_compiled(0)
+    assert all(lib.is_file() for lib in teacher.libraries)
+
+
+def test_compilers_run_within_the_memory_bound(monkeypatch):
+    running, peak, lock = [0], [0], threading.Lock()
+
+    def fake_compile(tag, key, sources):
+        with lock:
+            running[0] += 1
+            peak[0] = max(peak[0], running[0])
+        time.sleep(0.2)
+        with lock:
+            running[0] -= 1
+        return teacher_jit.Path(f"/nonexistent/{key[0]}.so")
+
+    monkeypatch.setattr(teacher_jit, "compile_cached", fake_compile)
+    monkeypatch.setattr(teacher_jit, "find_compiler", lambda: "/bin/true")
+    source = ["x" * 1_000_000]
+    one = teacher_jit.compiler_memory(source)
+    jobs = [("t", [f"k{i}"], source) for i in range(5)]
+    bounded = teacher_jit.Compiles(jobs, workers=8, memory=int(2.5 * one))
+    assert [p.name for p in bounded.result(60)] == [f"k{i}.so" for i in range(5)]
+    assert peak[0] == 2 and bounded.peak == (2, 2 * one)
+    peak[0] = 0
+    by_cores = teacher_jit.Compiles(jobs, workers=3, memory=None)
+    by_cores.result(60)
+    assert peak[0] == 3 and by_cores.peak[0] == 3
+    peak[0] = 0
+    alone = teacher_jit.Compiles(jobs[:2], workers=8, memory=one // 2)  # larger than the bound: one at a time
+    alone.result(60)
+    assert peak[0] == 1
+
+
+def test_compiler_memory_grows_with_the_source():
+    small, large = teacher_jit.compiler_memory(["x" * 1000]), teacher_jit.compiler_memory(["x" * 10**7])
+    assert large - small == teacher_jit.COMPILER_BYTES_PER_SOURCE_BYTE * (10**7 - 1000)
+    available = teacher_jit.available_memory()
+    assert available is None or available > 0
