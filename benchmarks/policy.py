@@ -62,6 +62,15 @@ from typing import Any  # noqa: E402
 import numpy as np  # noqa: E402
 
 
+def _compiled_teacher(plant: Any, config: Any) -> Any:
+    """An ``MPCTeacher`` with its compiled libraries (a cold cache: after their compile)."""
+    from ampc.teacher import MPCTeacher
+
+    teacher = MPCTeacher(plant, config)
+    teacher.wait_compiled()
+    return teacher
+
+
 def _latency(fn, states: np.ndarray, warmup: int = 20) -> np.ndarray:
     for x in states[:warmup]:
         fn(x)
@@ -312,7 +321,7 @@ def main(argv: list[str] | None = None) -> dict:
     from ampc.data import sample_initial_states
     from ampc.plants import load_plant
     from ampc.policy import Policy, save_policy
-    from ampc.teacher import MPCConfig, MPCTeacher
+    from ampc.teacher import MPCConfig
 
     torch.set_num_threads(1)
     plant = load_plant("bicycle")
@@ -341,7 +350,7 @@ def main(argv: list[str] | None = None) -> dict:
         lat[f"C ctypes ({list(C_BUILDS)[-1]})"] = _latency(c_policy.act, states)
     mpc_states = states[: args.mpc_samples]
     solvers = {"fatrop": MPCConfig(), "ipopt": MPCConfig(solver="ipopt", fallback=None)}
-    mpc_lat = {name: _latency(MPCTeacher(plant, cfg).solve, mpc_states, warmup=3) for name, cfg in solvers.items()}
+    mpc_lat = {name: _latency(_compiled_teacher(plant, cfg).solve, mpc_states, warmup=3) for name, cfg in solvers.items()}
     batch = sample_initial_states(plant, args.batch, "inside", rng)
     thr = {name: _throughput(fn, batch, args.repeats) for name, fn in runtimes.items()}
     rate = _sgemm_rate()

@@ -102,7 +102,9 @@ def _episodes(task: tuple[str, MPCConfig, np.ndarray, int]) -> tuple[np.ndarray,
 def _warm_up(task: tuple[str, MPCConfig, np.ndarray]) -> int:
     """Worker task: build this worker's teacher and label one state; returns the worker's pid."""
     plant_name, config, state = task
-    MPCTeacher.shared(load_plant(plant_name), config).label(state[None, :])
+    teacher = MPCTeacher.shared(load_plant(plant_name), config)
+    teacher.wait_compiled()  # a cold cache: the warm-up includes the compile
+    teacher.label(state[None, :])
     return os.getpid()
 
 
@@ -227,6 +229,7 @@ def part_b(plant: Plant, states: dict[str, np.ndarray], args: argparse.Namespace
             print(f"[horizon] build {key}", flush=True)
             t0 = time.perf_counter()
             teachers[key] = MPCTeacher(OCP(plant, horizon=n), MPCConfig(solver=solver))
+            teachers[key].wait_compiled()  # a cold cache: the build includes the compile
             info[key] = {"horizon": n, "solver": solver, "build_time_s": time.perf_counter() - t0}
             teachers[key].solve(probe["random"][0])  # warm-up, untimed
     records: dict[str, dict[str, list]] = {k: {name: [] for name in SETS} for k in teachers}

@@ -148,6 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     from tests.teacher.sensitivity_reference import ReferenceSensitivity
 
     teacher = MPCTeacher(make_bicycle(), MPCConfig())
+    teacher.wait_compiled()  # a cold cache: time the compiled solves
     prob = teacher.problem
     x = [0.0] * prob.nx
     t0 = time.perf_counter()

@@ -225,6 +225,7 @@ class AmpcBench:
         self.name = name
         start = time.perf_counter()
         self.teacher = MPCTeacher(plant, config)
+        self.teacher.wait_compiled()  # a cold cache: the build includes the compile, the solves are compiled
         self.build_time_s = time.perf_counter() - start
         self.cost = ocp_cost_function(self.teacher)
 
@@ -369,6 +370,7 @@ def _label_chunk(task: tuple[str, MPCConfig, np.ndarray]) -> dict[str, float]:
     plant_name, config, chunk = task
     start = time.perf_counter()
     teacher = MPCTeacher.shared(load_plant(plant_name), config)
+    teacher.wait_compiled()  # a cold cache: the worker's build includes the compile
     built = time.perf_counter()
     labels = teacher.label(chunk)
     return {

@@ -187,6 +187,7 @@ def main(samples: int = 30, seed: int = 0) -> dict:
     for n in SIZES:
         begin = time.perf_counter()
         teacher = make_teacher(n_mass=n)
+        teacher.wait_compiled()  # a cold cache: the build includes the compile
         build = time.perf_counter() - begin
         states = rng.uniform(teacher.plant.state_low, teacher.plant.state_high, (samples, teacher.plant.nx))
         labels = teacher.label(states)

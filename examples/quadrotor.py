@@ -182,6 +182,7 @@ def main(samples: int = 50, seed: int = 0) -> dict:
     for name, factory in (("hover", make_teacher), ("setpoint", make_setpoint_teacher)):
         begin = time.perf_counter()
         teacher = factory()
+        teacher.wait_compiled()  # a cold cache: the build includes the compile
         build = time.perf_counter() - begin
         states = rng.uniform(teacher.plant.state_low, teacher.plant.state_high, (samples, teacher.plant.nx))
         params = rng.uniform(-0.5, 0.5, (samples, 3)) if teacher.ocp.n_params else None
