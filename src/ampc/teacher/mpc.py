@@ -368,7 +368,10 @@ class MPCTeacher(SharedTeacher):
         self._compiling: tuple[_jit.Compiles, list[int], list] | None = None
         self._interpreted = (dict(self._guess), self._refine_start if self._refine else None)
         use_jit = cfg.jit is not False and (_jit.find_compiler() is not None or cfg.jit)
-        self._install(self._build_compiled(cfg.solver, guesses) if use_jit else None)
+        if use_jit:
+            self._build_compiled(cfg.solver, guesses)
+        else:
+            self._install(None)
 
     def _main_problems(self) -> list[NLP]:
         """The NLPs the main solver solves: the full OCP, then the presolve's and refine's."""
@@ -396,15 +399,15 @@ class MPCTeacher(SharedTeacher):
         opts.pop("expand", None)
         return ca.nlpsol(name, solver, library, opts)
 
-    def _build_compiled(self, solver: str, guesses: list[ca.Function]) -> list | None:
-        """The libraries of the main solver's NLP functions, IPOPT's on the full OCP (for the
-        fallback and the polish) and the guesses, compiled once and cached on disk; ``None`` where
-        they are not (all) ready.
+    def _build_compiled(self, solver: str, guesses: list[ca.Function]) -> None:
+        """The solvers, from the libraries of the main solver's NLP functions, IPOPT's on the full
+        OCP (for the fallback and the polish) and the guesses, compiled once and cached on disk.
 
         One library per NLP and solver and one for the guesses, so that teachers differing only in
         their guesses share the (larger) NLP libraries.  The sources of the libraries missing from
-        the cache are generated here; ``jit=True`` waits for their compile, ``jit=None`` leaves it
-        running (:meth:`_switch_if_compiled` loads them when it has ended)."""
+        the cache are generated here; ``jit=True`` waits for their compile, ``jit=None`` installs
+        the solvers on CasADi's VM (and generates the sources from them) and leaves the compile
+        running (:meth:`_switch_if_compiled` loads the libraries when it has ended)."""
         problems = self._main_problems()
         # Each library is keyed by what its C source is generated from (the serialized NLP or
         # functions, and the nlpsol options), so a cached one loads without generating the source.
@@ -414,26 +417,34 @@ class MPCTeacher(SharedTeacher):
             oracle = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
             options = _library_options(self._solver_options(solver, problem.equality, self._kind(problem)))
             jobs.append((["nlp", solver, repr(options), oracle.serialize()],
-                         lambda problem=problem: [_jit.nlp_source(self._nlpsol(problem, solver))]))
+                         lambda problem=problem: [_jit.nlp_source(problem.solvers.get(solver)
+                                                                  or self._nlpsol(problem, solver))]))
         # IPOPT's functions of the full OCP, for the fallback and the polish (one library for both:
         # the functions do not depend on IPOPT's own options, the "ipopt" dict)
         if self._uses_ipopt_library(solver):
             nlp = self._full.nlp
             oracle = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
             options = {k: v for k, v in self._solver_options("ipopt", self._full.equality).items() if k != "ipopt"}
+            # from the fallback's or the polish's nlpsol where installed: the functions are the same
+            installed = "ipopt" if self.config.fallback == "ipopt" else "polish"
             jobs.append((["nlp", "ipopt", repr(options), oracle.serialize()],
-                         lambda: [_jit.nlp_source(self._nlpsol(self._full, "ipopt"))]))
+                         lambda: [_jit.nlp_source(self._full.solvers.get(installed)
+                                                  or self._nlpsol(self._full, "ipopt"))]))
         jobs.append((["functions", *(g.serialize() for g in guesses)],
                      lambda: [_jit.function_source(guesses, "guesses")]))
         tag = f"{self.plant.name}_{self.config.solver}"
         paths = [_jit.library_path(tag, key) for key, _ in jobs]
         missing = [i for i, path in enumerate(paths) if path is None or not path.is_file()]
-        if missing:
-            # the compilers run in parallel, as many as the cores and the memory allow
-            compiles = _jit.Compiles([(tag, jobs[i][0], _jit.generate(jobs[i][1])) for i in missing])
-            self._compiling = (compiles, missing, paths)
-            return self._compiled_libraries(compiles.result()) if self.config.jit else None
-        return paths
+        if not missing:
+            self._install(paths)
+            return
+        if not self.config.jit:
+            self._install(None)  # label on the VM meanwhile
+        # the compilers run in parallel, as many as the cores and the memory allow
+        compiles = _jit.Compiles([(tag, jobs[i][0], _jit.generate(jobs[i][1])) for i in missing])
+        self._compiling = (compiles, missing, paths)
+        if self.config.jit:
+            self._install(self._compiled_libraries(compiles.result()))
 
     def _uses_ipopt_library(self, solver: str) -> bool:
         """Whether IPOPT's compiled functions of the full OCP are built (fallback or polish)."""
