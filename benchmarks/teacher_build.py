@@ -25,7 +25,7 @@ temporary folder):
   the compiled libraries (*after*), one core;
 * **identical**: whether both passes gave bitwise the same controls, iterations, statuses,
   solvers and costs;
-* the compile's CPU time (the compilers' user + system time), the largest compiler's peak
+* the compile's CPU time (the user + system time of the compilers that have ended), the largest compiler's peak
   resident memory, the compilers that ran at once and their estimated memory, and the size of
   the generated C.
 
@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -74,10 +75,14 @@ def measure(system: str, horizon: int, samples: int, wait: float | None, seed: i
             first_label = time.perf_counter() - begin
     compiled = teacher.wait_compiled(wait)
     compiled_s = time.perf_counter() - begin
-    after = teacher.label(states)
-    children = resource.getrusage(resource.RUSAGE_CHILDREN)
-    before = {f: np.concatenate([getattr(lab, f) for lab in first]) for f in FIELDS}
-    identical = all(np.array_equal(before[f], getattr(after, f), equal_nan=f in ("controls", "cost")) for f in FIELDS)
+    before = {f: np.concatenate([getattr(lab, f) for lab in first]) for f in FIELDS + ("success",)}
+    identical, after_times, success = None, np.empty(0), float(np.mean(before["success"]))
+    if compiled:
+        after = teacher.label(states)
+        identical = all(np.array_equal(before[f], getattr(after, f), equal_nan=f in ("controls", "cost"))
+                        for f in FIELDS)
+        after_times, success = after.solve_time_s, float(np.mean(after.success))
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)  # the compilers that have ended
     t_before = np.concatenate([lab.solve_time_s for lab in first])
     on_vm = np.asarray(on_vm)
     return {
@@ -85,8 +90,8 @@ def measure(system: str, horizon: int, samples: int, wait: float | None, seed: i
         "ready_s": ready, "ready_cpu_s": ready_cpu, "first_label_s": first_label, "compiled": bool(compiled),
         "compiled_s": compiled_s if compiled else None,
         "labels_before_switch": int(on_vm.sum()),
-        "label_before_s": summarise(t_before[on_vm]), "label_after_s": summarise(after.solve_time_s),
-        "identical": bool(identical), "success": float(np.mean(after.success)),
+        "label_before_s": summarise(t_before[on_vm]), "label_after_s": summarise(after_times),
+        "identical": identical, "success": success,
         "compile_cpu_s": children.ru_utime + children.ru_stime,
         "compiler_max_rss_mb": children.ru_maxrss / 1024,
         "libraries_compiled": 0 if compiles is None else len(compiles.jobs),
@@ -104,10 +109,17 @@ def row(system: str, horizon: int, samples: int, wait: float | None) -> dict:
         cmd = [sys.executable, "-m", "benchmarks.teacher_build", "--row", system, "--horizon", str(horizon),
                "--samples", str(samples)] + ([] if wait is None else ["--wait", str(wait)])
         begin = time.perf_counter()
-        done = subprocess.run(cmd, env=env, capture_output=True, text=True)
-        if done.returncode != 0:
-            raise SystemExit(f"{system}: the measuring process failed:\n{done.stderr[-3000:]}")
-        out = json.loads(done.stdout.strip().splitlines()[-1])
+        # a session of its own: a compile still running after --wait is ended with it
+        child = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                 start_new_session=True)
+        stdout, stderr = child.communicate()
+        try:
+            os.killpg(child.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+        if child.returncode != 0:
+            raise SystemExit(f"{system}: the measuring process failed:\n{stderr[-3000:]}")
+        out = json.loads(stdout.strip().splitlines()[-1])
         out["process_s"] = time.perf_counter() - begin
         return out
 
@@ -116,16 +128,20 @@ def main(argv: list[str] | None = None) -> int:
     p = parser(__doc__, "the bicycle only, N = 10, 5 states")
     p.add_argument("--systems", nargs="+", default=["bicycle", "quadrotor", "chain-3"], choices=SYSTEMS)
     p.add_argument("--horizon", type=int, default=20)
-    p.add_argument("--samples", type=int, default=50, help="random box states labelled per system")
+    p.add_argument("--samples", type=int, default=None, help="random box states labelled per system (default 50)")
     p.add_argument("--wait", type=float, default=None, help="seconds to wait for a compile (default: until it ends)")
     p.add_argument("--row", choices=SYSTEMS, help=argparse_suppress())
     args = p.parse_args(argv)
+    if args.quick:
+        args.systems, args.horizon = ["bicycle"], 10
+    args.samples = args.samples or (5 if args.quick else 50)
     if args.row:  # the child process of row()
         single_thread()
-        print(json.dumps(measure(args.row, args.horizon, args.samples, args.wait)))
+        out = measure(args.row, args.horizon, args.samples, args.wait)
+        print(json.dumps(out), flush=True)
+        if not out["compiled"]:  # --wait ran out: leave without waiting for the compile (row() ends it)
+            os._exit(0)
         return 0
-    if args.quick:
-        args.systems, args.horizon, args.samples = ["bicycle"], 10, 5
     run = Run("teacher_build", args.results_dir)
     rows = []
     for system in args.systems:
@@ -133,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(r)
         print(f"{system}: ready {r['ready_s']:.1f} s, first label {r['first_label_s']:.1f} s, compiled "
               f"{r['compiled_s'] if r['compiled_s'] is None else round(r['compiled_s'], 1)} s, label median "
-              f"{1e3 * r['label_before_s']['median']:.1f} -> {1e3 * r['label_after_s']['median']:.1f} ms, "
+              f"{1e3 * r['label_before_s']['median']:.1f} -> {1e3 * r['label_after_s'].get('median', float('nan')):.1f} ms, "
               f"identical {r['identical']}", flush=True)
     results = {"rows": rows, "settings": {"systems": args.systems, "horizon": args.horizon,
                                           "samples": args.samples, "wait": args.wait, "quick": args.quick}}
