@@ -160,9 +160,10 @@ def compile_cached(tag: str, key: Sequence[str], sources: Callable[[], Sequence[
         return None
 
 
-#: A C compiler's peak memory, estimated from the size of its sources: gcc 12 at ``-O1`` held
-#: 130 to 150 bytes per byte of CasADi-generated source (``/usr/bin/time -v`` on the quadrotor's
-#: and the chains' NLP functions, 1 to 60 MB of C each), plus its own ~100 MB.
+#: A C compiler's peak memory, estimated from the size of its sources: gcc 12 held 125 to 145
+#: bytes per byte of CasADi-generated source (peak resident memory at ``-O0`` and ``-O1`` of the
+#: quadrotor's and the 3-ball chain's NLP functions, 8 to 12 MB of C each), plus its own ~100 MB;
+#: the estimate errs high (by ~35% there).
 COMPILER_BYTES_PER_SOURCE_BYTE = 160
 COMPILER_BASE_BYTES = 200 * 2**20
 
