@@ -25,7 +25,8 @@ def _label_until_compiled(teacher, states, timeout=120.0):
 
 
 def _in_forked_worker(teacher, states, queue):
-    compiled, labels = _label_until_compiled(teacher, states)
+    compiled = teacher.wait_compiled(120)  # polls the cache: the compile runs in the parent
+    labels = teacher.label(states)
     queue.put((compiled, labels.controls, labels.iterations))
 
 
@@ -44,7 +45,7 @@ def test_a_cold_teacher_labels_before_its_compile_ends_and_the_same_after(bicycl
     before = teacher.label(states)
     assert not teacher.compiled and before.success.all()
     # a worker forked while the compile runs: its copy has no compile thread, and switches once
-    # the parent's thread has put the libraries into the cache
+    # the parent's thread has put the libraries into the cache (wait_compiled: once they are there)
     queue = mp.get_context("fork").Queue()
     worker = mp.get_context("fork").Process(target=_in_forked_worker, args=(teacher, states, queue))
     worker.start()

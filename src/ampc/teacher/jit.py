@@ -36,6 +36,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+import time
 import warnings
 from contextlib import contextmanager
 from pathlib import Path
@@ -279,11 +280,28 @@ class Compiles:
 
     def result(self, timeout: float | None = None) -> list[Path | None] | None:
         """Each library's path (``None`` where it failed), once the compile has ended; ``None``
-        if it has not within ``timeout`` seconds (in a forked process: if a library is missing)."""
+        if it has not within ``timeout`` seconds.  In a forked process: the paths once every
+        library is in the cache, polled until ``timeout`` or until the compiling process is gone."""
         if os.getpid() != self._pid:
-            return list(self.paths) if self.done() else None
+            deadline = None if timeout is None else time.monotonic() + timeout
+            while not self.done():
+                if (deadline is not None and time.monotonic() >= deadline) or not _alive(self._pid):
+                    return None
+                time.sleep(0.1)
+            return list(self.paths)
         self._thread.join(timeout)
         return None if self._thread.is_alive() else list(self.results)
+
+
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` exists."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # pragma: no cover - another user's process of that id
+        return True
+    return True
 
 
 def generate(sources: Callable[[], Sequence[str]]) -> list[str]:

@@ -507,9 +507,13 @@ class MPCTeacher(SharedTeacher):
         """Once a compile left running by the build has ended, its libraries replace CasADi's VM
         (between two solves; the same numbers)."""
         if self._compiling is not None and self._compiling[0].done():
-            libraries = self._compiled_libraries(self._compiling[0].result())
-            if libraries is not None:
-                self._install(libraries)
+            self._finish_compile(self._compiling[0].result())
+
+    def _finish_compile(self, compiled: list) -> None:
+        """Install the libraries of the compile that ended with ``compiled`` (the VM stays where one failed)."""
+        libraries = self._compiled_libraries(compiled)
+        if libraries is not None:
+            self._install(libraries)
 
     @property
     def compiling(self) -> "_jit.Compiles | None":
@@ -521,10 +525,8 @@ class MPCTeacher(SharedTeacher):
         with its libraries from then on; whether the teacher is compiled now."""
         if self._compiling is not None:
             compiled = self._compiling[0].result(timeout)
-            if compiled is not None or self._compiling[0].done():
-                libraries = self._compiled_libraries(compiled)
-                if libraries is not None:
-                    self._install(libraries)
+            if compiled is not None:
+                self._finish_compile(compiled)
         return self.compiled
 
     def _solver_options(self, solver: str, equality: list[bool], kind: str = "full") -> dict:
