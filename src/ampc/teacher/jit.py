@@ -164,7 +164,8 @@ def compile_cached(tag: str, key: Sequence[str], sources: Callable[[], Sequence[
 #: A C compiler's peak memory, estimated from the size of its sources: gcc 12 held 125 to 145
 #: bytes per byte of CasADi-generated source (peak resident memory at ``-O0`` and ``-O1`` of the
 #: quadrotor's and the 3-ball chain's NLP functions, 8 to 12 MB of C each), plus its own ~100 MB;
-#: the estimate errs high (by ~35% there).
+#: the estimate errs high (by ~35% there): the peak follows a file's largest function (the
+#: Hessian of the Lagrangian, about half of it), not the whole file.
 COMPILER_BYTES_PER_SOURCE_BYTE = 160
 COMPILER_BASE_BYTES = 200 * 2**20
 
