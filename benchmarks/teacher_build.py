@@ -62,7 +62,7 @@ def measure(system: str, horizon: int, samples: int, wait: float | None, seed: i
     plant = make_plant(system)
     ocp = OCP(plant, horizon=horizon)
     begin, cpu = time.perf_counter(), time.process_time()
-    teacher = MPCTeacher(ocp, MPCConfig(horizon=horizon))
+    teacher = MPCTeacher(ocp, MPCConfig())
     ready, ready_cpu = time.perf_counter() - begin, time.process_time() - cpu
     compiles = teacher.compiling  # what the build left compiling (None: nothing to compile)
     rng = np.random.default_rng(seed)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from ampc.data import sample_initial_states
+from ampc.ocp import OCP
 from ampc.teacher import MPCConfig, MPCTeacher
 from ampc.teacher import jit as teacher_jit
 
@@ -40,7 +41,7 @@ def test_a_cold_teacher_labels_before_its_compile_ends_and_the_same_after(bicycl
         return run(*args, **kwargs)
 
     monkeypatch.setattr(teacher_jit.subprocess, "run", held_compiler)
-    teacher = MPCTeacher(bicycle, MPCConfig(horizon=6))
+    teacher = MPCTeacher(OCP(bicycle, horizon=6), MPCConfig())
     states = sample_initial_states(bicycle, 12, "inside", np.random.default_rng(3))
     before = teacher.label(states)
     assert not teacher.compiled and before.success.all()
@@ -60,13 +61,13 @@ def test_a_cold_teacher_labels_before_its_compile_ends_and_the_same_after(bicycl
     np.testing.assert_array_equal(controls, before.controls)
     np.testing.assert_array_equal(iterations, before.iterations)
     # a later teacher of the same problem loads the cached libraries at once
-    assert MPCTeacher(bicycle, MPCConfig(horizon=6)).compiled
+    assert MPCTeacher(OCP(bicycle, horizon=6), MPCConfig()).compiled
 
 
 @needs_cc
 def test_jit_true_waits_for_the_compile(bicycle, tmp_path, monkeypatch):
     monkeypatch.setenv("AMPC_CACHE_DIR", str(tmp_path))
-    teacher = MPCTeacher(bicycle, MPCConfig(horizon=4, guesses=("zero",), jit=True))
+    teacher = MPCTeacher(OCP(bicycle, horizon=4), MPCConfig(guesses=("zero",), jit=True))
     assert teacher.compiled and teacher.wait_compiled(0)
     assert all(lib.is_file() for lib in teacher.libraries)
 
