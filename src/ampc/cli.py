@@ -61,7 +61,7 @@ SOLVER = typer.Option(None, "--solver", show_default=False, help=f"NLP solver of
 HORIZON = typer.Option(None, "--horizon", min=1, show_default=False, help="MPC prediction horizon N (control intervals; default: [ocp] horizon, see `ampc config show`).")
 MAX_ITER = typer.Option(None, "--max-iter", min=1, show_default=False, help=f"Iteration limit of one MPC solve (default: [mpc] max_iter, {_mpc_default('max_iter')}).")
 GUESSES = typer.Option(None, "--guesses", show_default=False, help=f"Comma-separated deterministic initial guesses (lqr, zero); the cheapest solution is kept (default: [mpc] guesses, {','.join(_mpc_default('guesses'))}).")
-JIT = typer.Option(None, "--jit/--no-jit", show_default=False, help="Compile the MPC's functions with the C compiler, cached on disk (default: [mpc] jit, when a compiler is found).")
+JIT = typer.Option(None, "--jit/--no-jit", show_default=False, help="Compile the MPC's functions with the C compiler, cached on disk, before the first label (default: [mpc] jit; unset: when a compiler is found, in the background while the first labels come from CasADi's VM, the same labels).")
 FALLBACK = typer.Option(None, "--fallback", show_default=False, help=f"Solver that retries a failed solve from the same guess, or 'none' (default: [mpc] fallback, {_mpc_default('fallback')}).")
 def _safety_default(name: str):
     from ampc.safety.config import SafetyConfig
