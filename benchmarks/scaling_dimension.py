@@ -11,9 +11,10 @@ Systems: the built-in ``bicycle`` (4 states, 2 controls), ``quadrotor`` (example
 system, horizon N and solver -- ``fast`` (ampc's default fatrop path: presolve, refine, IPOPT's
 polish and fallback) and ``ipopt`` (IPOPT alone) --
 
-* **build**: the wall time of ``MPCTeacher(OCP(plant, horizon=N), config)`` from an empty cache
-  (``AMPC_CACHE_DIR`` a fresh temporary folder per build, so the C compile is counted; with
-  ``--no-jit`` the interpreted build);
+* **ready** and **build**: the wall time of ``MPCTeacher(OCP(plant, horizon=N), config)`` from an
+  empty cache (``AMPC_CACHE_DIR`` a fresh temporary folder per build), when it can label (on
+  CasADi's virtual machine, while its C compiles in the background) and when its compiled
+  libraries are loaded (``wait_compiled``; with ``--no-jit`` the interpreted build);
 * **label**: the median and 95th percentile of each label's solve time (``Labels.solve_time_s``)
   on ``--samples`` states drawn uniformly in the training box (seeded), one core, and the share
   of successful solves.
@@ -89,6 +90,8 @@ def measure(system: str, horizon: int, solver: str, samples: int, jit: bool, see
         try:
             begin = time.perf_counter()
             teacher = MPCTeacher(OCP(plant, horizon=horizon), solver_config(solver, jit))
+            ready = time.perf_counter() - begin  # labels on CasADi's VM from here while the C compiles
+            teacher.wait_compiled()
             build = time.perf_counter() - begin
             rng = np.random.default_rng(seed)
             states = rng.uniform(plant.state_low, plant.state_high, (samples, plant.nx))
@@ -102,7 +105,7 @@ def measure(system: str, horizon: int, solver: str, samples: int, jit: bool, see
                 os.environ["AMPC_CACHE_DIR"] = before
     times = np.asarray(labels.solve_time_s, dtype=float)
     return {"system": system, "nx": plant.nx, "nu": plant.nu, "horizon": horizon, "solver": solver,
-            "compiled": bool(teacher.compiled), "build_s": build, "label_s": summarise(times),
+            "compiled": bool(teacher.compiled), "ready_s": ready, "build_s": build, "label_s": summarise(times),
             "label_wall_s": wall, "success": float(np.mean(labels.success)),
             "size": horizon * (plant.nx + plant.nu) ** 3,
             "solvers_used": {str(k): int(v) for k, v in zip(*np.unique(labels.solver.astype(str), return_counts=True))}}
@@ -135,6 +138,7 @@ def stage_costs(system: str, horizon: int, samples: int, train_rows: int, episod
     plant = make_plant(system)
     ocp = OCP(plant, horizon=horizon)
     teacher = MPCTeacher.shared(ocp, solver_config("fast", True))
+    teacher.wait_compiled()
     rng = np.random.default_rng(seed)
     states = rng.uniform(plant.state_low, plant.state_high, (samples, plant.nx))
     with make_executor(2) as executor:
@@ -226,9 +230,10 @@ def main(argv: list[str] | None = None) -> int:
     def show(res: dict) -> None:
         c = console()
         c.print(table("Teacher build (empty cache) and label time per system, horizon and solver (1 core)",
-                      ["system", "nx", "nu", "N", "solver", "compiled", "build s", "label ms median", "p95",
-                       "success", "N (nx+nu)^3"],
-                      [[r["system"], r["nx"], r["nu"], r["horizon"], r["solver"], r["compiled"], f"{r['build_s']:.1f}",
+                      ["system", "nx", "nu", "N", "solver", "compiled", "ready s", "build s", "label ms median",
+                       "p95", "success", "N (nx+nu)^3"],
+                      [[r["system"], r["nx"], r["nu"], r["horizon"], r["solver"], r["compiled"],
+                        f"{r.get('ready_s', r['build_s']):.1f}", f"{r['build_s']:.1f}",
                         f"{1e3 * r['label_s']['median']:.2f}", f"{1e3 * r['label_s']['p95']:.2f}",
                         f"{r['success']:.2f}", r["size"]] for r in res["rows"]]))
         if res["fit"]:
