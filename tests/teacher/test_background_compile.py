@@ -107,3 +107,30 @@ def test_compiler_memory_grows_with_the_source():
     assert large - small == teacher_jit.COMPILER_BYTES_PER_SOURCE_BYTE * (10**7 - 1000)
     available = teacher_jit.available_memory()
     assert available is None or available > 0
+
+
+@needs_cc
+def test_a_process_that_ends_while_its_compile_runs_says_so_and_leaves_the_cache_filled(tmp_path):
+    """A short job (a few labels on the VM) ends before the compile: the process says why it waits,
+    waits, and the next teacher of the problem loads the libraries without compiling."""
+    import os
+    import subprocess
+    import sys
+
+    from ampc.teacher.jit import EXIT_NOTICE
+
+    code = ("import numpy as np\n"
+            "from ampc.ocp import OCP\nfrom ampc.plants import make_bicycle\nfrom ampc.teacher import MPCConfig, MPCTeacher\n"
+            "t = MPCTeacher(OCP(make_bicycle(), horizon=4), MPCConfig())\n"
+            "assert t.compiling is not None and not t.compiled\n"
+            "assert t.label(np.zeros((1, 4))).success.all()\n")
+    env = {**os.environ, "AMPC_CACHE_DIR": str(tmp_path)}
+    first = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+    assert first.returncode == 0, first.stderr
+    assert EXIT_NOTICE in first.stderr
+    again = ("from ampc.ocp import OCP\nfrom ampc.plants import make_bicycle\nfrom ampc.teacher import MPCConfig, MPCTeacher\n"
+             "t = MPCTeacher(OCP(make_bicycle(), horizon=4), MPCConfig())\n"
+             "print(t.compiled, t.compiling is None)\n")
+    second = subprocess.run([sys.executable, "-c", again], env=env, capture_output=True, text=True, timeout=600)
+    assert second.returncode == 0, second.stderr
+    assert second.stdout.split() == ["True", "True"] and EXIT_NOTICE not in second.stderr

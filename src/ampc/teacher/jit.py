@@ -28,6 +28,7 @@ process or any other (forked workers, later runs), load the library in milliseco
 
 from __future__ import annotations
 
+import atexit
 import hashlib
 import os
 import platform
@@ -38,6 +39,7 @@ import tempfile
 import threading
 import time
 import warnings
+import weakref
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
@@ -231,8 +233,10 @@ class Compiles:
         #: the largest number of compilers and estimated bytes that ran at once
         self.peak = (0, 0)
         self._pid = os.getpid()
-        # not a daemon: at exit the interpreter waits for the compile, so that later runs find it cached
-        self._thread = threading.Thread(target=self._run, name="ampc-compile")
+        # a daemon, waited for at exit by _finish_at_exit (which says so, and lets Ctrl-C skip it)
+        self._thread = threading.Thread(target=self._run, name="ampc-compile", daemon=True)
+        _wait_at_exit()
+        _IN_FLIGHT.add(self)
         self._thread.start()
 
     def _fits(self, i: int, count: int, held: int) -> bool:
@@ -292,6 +296,40 @@ class Compiles:
             return list(self.paths)
         self._thread.join(timeout)
         return None if self._thread.is_alive() else list(self.results)
+
+
+#: The compiles started by this process, for :func:`_finish_at_exit`.
+_IN_FLIGHT: "weakref.WeakSet[Compiles]" = weakref.WeakSet()
+#: What a process that ends while its teacher's C compiles says before it waits for the compile.
+EXIT_NOTICE = ("ampc: the MPC's C functions are still compiling; waiting for them so that later runs find them "
+               "cached (Ctrl-C skips this: what was computed is written, only the cache is not)")
+
+
+def _wait_at_exit() -> None:
+    """Register :func:`_finish_at_exit` (once) after weakref's own exit hook, so that it runs first
+    (atexit runs in reverse order): that hook removes the compilers' temporary build folders."""
+    global _EXIT_REGISTERED
+    if not _EXIT_REGISTERED:
+        weakref.finalize(_wait_at_exit, lambda: None)  # registers weakref.finalize's exit hook, if not yet
+        atexit.register(_finish_at_exit)
+        _EXIT_REGISTERED = True
+
+
+_EXIT_REGISTERED = False
+
+
+def _finish_at_exit() -> None:
+    """At exit, wait for this process's compiles still in flight (later runs then load them from
+    the cache), saying so first; Ctrl-C ends the wait."""
+    running = [c for c in list(_IN_FLIGHT) if c._pid == os.getpid() and not c.done()]
+    if not running:
+        return
+    print(EXIT_NOTICE, file=sys.stderr, flush=True)
+    try:
+        for compiles in running:
+            compiles._thread.join()
+    except KeyboardInterrupt:
+        pass
 
 
 def _alive(pid: int) -> bool:
