@@ -121,15 +121,27 @@ def _default_data(name: str):
 
 
 def _preflight(config: Optional[Path], overrides: Optional[list[str]]) -> None:
-    """Refuse a config path that is not a TOML file and a malformed ``--set`` before any heavy import
-    (the run layer's config pulls in the learners): a typo answers at once."""
+    """Refuse a config path that is not a TOML file, a malformed ``--set`` and a bad ``[train]`` value
+    (the file's with ``--set``'s) before any heavy import (the run layer's config pulls in the
+    learners): a typo answers at once."""
     from ampc.files import read_toml
     from ampc.run.overrides import parse_assignment
 
-    for item in overrides or ():
-        parse_assignment(item)
-    if config is not None:
-        read_toml(config)
+    assignments = [parse_assignment(item) for item in overrides or ()]
+    doc = read_toml(config) if config is not None else {}
+    train = doc.get("train", {})
+    if isinstance(train, dict):
+        from ampc.learn.config import check_train_table
+
+        for key, value in assignments:
+            section, _, name = key.rpartition(".")
+            if section == "train":
+                train = {**train, name: value}
+        try:
+            check_train_table(train)
+        except AmpcError as exc:
+            source = "--set" if config is None else f"{config} with --set" if overrides else str(config)
+            raise AmpcError(f"{source}: [train] {exc}") from None
 
 
 def _job_config(config: Optional[Path], overrides: Optional[list[str]], *, plant: Optional[str],

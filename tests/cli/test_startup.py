@@ -23,15 +23,38 @@ def _imported(args, cwd):
     (["--help"], 0), (["--version"], 0), (["dagger", "--help"], 0), (["colect"], 2),
     (["dagger", "--config", "nowhere.toml", "--out", "r"], 2), (["collect", "--set", "oops", "--out", "d"], 2),
     (["train", "--config", "bad.toml", "--out", "r"], 2),
+    (["train", "--config", "epochs.toml", "--out", "r"], 2), (["dagger", "--config", "epochs.toml", "--out", "r"], 2),
 ])
 def test_answers_without_heavy_imports(tmp_path, args, code):
     (tmp_path / "bad.toml").write_text("[dagger\niterations = 3\n")
+    (tmp_path / "epochs.toml").write_text('learner = "dagger"\n[train]\nepochs = -1\nbatch_size = 64\n')
     out, heavy = _imported(args, tmp_path)
     assert out.returncode == code, out.stderr[-2000:]
     assert heavy == [], f"`ampc {' '.join(args)}` imported {heavy}"
     if code == 2 and args[0] != "colect":
         lines = [line for line in out.stderr.splitlines() if not line.startswith("import time:") and line.strip()]
         assert len(lines) == 1 and lines[0].startswith("error:"), lines
+        if "epochs.toml" in args:
+            assert "[train]" in lines[0] and "epochs must be at least 1" in lines[0], lines
+
+
+def test_a_bad_train_value_reads_the_same_after_the_heavy_imports(tmp_path):
+    """The start-up check of [train] says what the experiment's reader says, and leaves to it what
+    it does not check (an unknown key, a wrong type, a value --set mends)."""
+    from ampc.errors import AmpcError
+    from ampc.run.config import load_config
+    from tests.inprocess import run_ampc
+
+    for table, expected in [("epochs = -1", "epochs must be at least 1"), ("loss = 'l2'", "loss must be one of"),
+                            ("epochs = '3'", "train.epochs:"), ("epoch = 3", "did you mean 'epochs'"),
+                            ("validation_fraction = 2.0", "train.validation_fraction: unknown key")]:
+        (tmp_path / "c.toml").write_text(f"[train]\n{table}\n")
+        with pytest.raises(AmpcError) as full:
+            load_config(tmp_path / "c.toml")
+        rc, _, err = run_ampc("train", "--config", "c.toml", "--out", "r", cwd=tmp_path)
+        assert rc == 2 and expected in err and expected in str(full.value), (table, err, full.value)
+    (tmp_path / "c.toml").write_text("[train]\nepochs = -1\n")
+    assert load_config(tmp_path / "c.toml", ["train.epochs=2"]).train.epochs == 2
 
 
 def test_help_is_not_cut_at_80_columns(tmp_path):

@@ -1,8 +1,23 @@
-"""Learning: the single trainer behind BC, BC with perturbation and DAgger."""
+"""Learning: the single trainer behind BC, BC with perturbation and DAgger.
+
+The names load on first use: :mod:`ampc.learn.config` (the trainer's settings) needs no PyTorch,
+so the command line checks a ``[train]`` table before the trainer is imported.
+"""
 
 from __future__ import annotations
 
-from ampc.learn.trainer import (LOG_COLUMNS, LR_SCHEDULES, TrainConfig, TrainResult, resolve_device,
-                                train)
+from typing import TYPE_CHECKING
 
-__all__ = ["LOG_COLUMNS", "LR_SCHEDULES", "TrainConfig", "TrainResult", "resolve_device", "train"]
+from ampc.imports import lazy_exports
+
+if TYPE_CHECKING:
+    from ampc.learn.config import LOADINGS, LR_SCHEDULES, TrainConfig  # noqa: F401
+    from ampc.learn.trainer import LOG_COLUMNS, TrainResult, resolve_device, train  # noqa: F401
+
+_HOMES = {
+    **dict.fromkeys(("LOADINGS", "LR_SCHEDULES", "TrainConfig"), "config"),
+    **dict.fromkeys(("LOG_COLUMNS", "TrainResult", "resolve_device", "train"), "trainer"),
+}
+
+__all__ = sorted(_HOMES)
+__getattr__, __dir__ = lazy_exports(__name__, _HOMES)

@@ -19,110 +19,16 @@ import numpy as np
 import torch
 
 from ampc.errors import AmpcError, DataError
+from ampc.learn.config import LOSSES, LR_SCHEDULES, TrainConfig
 from ampc.policy.mlp import Policy
 
-LR_SCHEDULES = ("constant", "cosine", "step")
-#: The control terms of the loss (:attr:`TrainConfig.loss`).
-LOSSES = ("mse", "l1", "huber")
 LOG_COLUMNS = ("epoch", "train_loss", "val_loss", "lr", "seconds")
 #: Cosine decay ends at this fraction of the initial learning rate.
 COSINE_FLOOR = 0.01
 _EVAL_CHUNK = 65536
 
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Settings of one training run.
-
-    :param epochs: passes over the training split (the report uses 5).
-    :param batch_size: samples per Adam step.
-    :param learning_rate: Adam's initial step size.
-    :param lr_schedule: ``"constant"``; ``"cosine"`` (default), which decays per step from
-        ``learning_rate`` to ``0.01 * learning_rate`` at the last step; or ``"step"``, which
-        multiplies the rate by 0.1 after 50% and again after 75% of the steps.
-    :param weight_decay: Adam's L2 penalty on the weights.
-    :param validation_fraction: share of the samples held out at random for validation (ignored
-        when an explicit validation set is given); 0 disables validation.
-    :param seed: seeds the split, the shuffling and torch's global generator.
-    :param device: ``"cpu"`` or ``"cuda"`` (``"cuda:N"``); an unavailable device is an error.
-    :param sobolev_weight: ``lambda`` of the Jacobian term ``lambda * mean (J_n - d pi_n/d x_n)^2``
-        of Sobolev training, in the policy's normalised coordinates (:mod:`ampc.learn.sobolev`);
-        needs the labels' sensitivities (``train(..., jacobians=...)``); 0 (default): plain MSE.
-    :param augment_points: first-order augmented samples ``(x + d, clip(u + J d))`` per labelled
-        state with a sensitivity (:func:`ampc.learn.sobolev.augment`); 0 (default): none.
-    :param augment_radius: radius of the ball of ``d`` in normalised state units (fractions of the
-        box's half-widths).
-    :param augment_check: how many augmented samples are solved exactly when ``train`` is given the
-        teacher (:attr:`TrainResult.augmentation`); 0: none.
-    :param augment_tolerance: the largest ``|u_predicted - u_exact|`` (physical control units)
-        that :attr:`TrainResult.augmentation` counts as within tolerance.
-    :param loss: the control term of the loss, in normalised control units: ``"mse"`` (default,
-        the report's), ``"l1"`` (mean absolute error), or ``"huber"`` (squared below
-        ``huber_delta``, linear above).  Where nearby states' labels take two manoeuvres (a jump
-        of the MPC's control map), the MSE's minimiser is their mean, a control that does
-        neither; the absolute error's is their median, one of them.  The validation loss stays
-        the MSE, comparable across losses.
-    :param huber_delta: the Huber loss's threshold, in normalised control units (the bounds are
-        +-1).
-    :param max_bad_label_share: the largest share of a data set's labelled rows outside the
-        teacher's control bounds (or with a state or label beyond ``label_bound``) that training
-        accepts (default 0: such a label is a defect of the teacher or the file; checked as the
-        learners read the data, :func:`ampc.learners.common.label_check`).
-    :param label_bound: the largest magnitude of a state or a label that is not a defect.
-    :param allow_bad_labels: train even beyond ``max_bad_label_share`` (the override is recorded
-        in the data set's info).
-    """
-
-    epochs: int = 5
-    batch_size: int = 256
-    learning_rate: float = 1e-3
-    lr_schedule: str = "cosine"
-    weight_decay: float = 0.0
-    validation_fraction: float = 0.2
-    seed: int = 0
-    device: str = "cpu"
-    sobolev_weight: float = 0.0
-    augment_points: int = 0
-    augment_radius: float = 0.01
-    augment_check: int = 0
-    augment_tolerance: float = 0.05
-    loss: str = "mse"
-    huber_delta: float = 0.1
-    max_bad_label_share: float = 0.0
-    label_bound: float = 1e6
-    allow_bad_labels: bool = False
-
-    def __post_init__(self) -> None:
-        problems = []
-        if self.epochs < 1:
-            problems.append("epochs must be at least 1")
-        if self.batch_size < 1:
-            problems.append("batch_size must be at least 1")
-        if not self.learning_rate > 0:
-            problems.append("learning_rate must be positive")
-        if self.lr_schedule not in LR_SCHEDULES:
-            problems.append(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}")
-        if self.weight_decay < 0:
-            problems.append("weight_decay must be non-negative")
-        if not 0 <= self.validation_fraction < 1:
-            problems.append("validation_fraction must be in [0, 1)")
-        if not self.sobolev_weight >= 0:
-            problems.append("sobolev_weight must be non-negative")
-        if self.augment_points < 0 or self.augment_check < 0:
-            problems.append("augment_points and augment_check must be non-negative")
-        if not (self.augment_radius > 0 and self.augment_tolerance > 0):
-            problems.append("augment_radius and augment_tolerance must be positive")
-        if self.loss not in LOSSES:
-            problems.append(f"loss must be one of {', '.join(LOSSES)}, got {self.loss!r}")
-        if not self.huber_delta > 0:
-            problems.append("huber_delta must be positive")
-        if not 0 <= self.max_bad_label_share <= 1:
-            problems.append("max_bad_label_share must be in [0, 1]")
-        if not (self.label_bound > 0 and math.isfinite(self.label_bound)):
-            problems.append("label_bound must be a positive finite number")
-        if problems:
-            raise AmpcError("training config: " + "; ".join(problems))
-
+__all__ = ["COSINE_FLOOR", "LOG_COLUMNS", "LOSSES", "LR_SCHEDULES", "TrainConfig", "TrainResult", "resolve_device",
+           "train"]
 
 @dataclass(frozen=True)
 class TrainResult:
