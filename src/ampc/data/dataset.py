@@ -41,7 +41,7 @@ import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Sequence
+from typing import TYPE_CHECKING, Any, Iterator, NamedTuple, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -165,6 +165,21 @@ def _short(value: object) -> str:
 
 
 # ---------------------------------------------------------------------- the data set
+class RowGroup(NamedTuple):
+    """One Parquet row group of a chunk (:meth:`Dataset.row_groups`).
+
+    :param key: the chunk's key.
+    :param index: the row group's index in the chunk's file.
+    :param rows: its rows.
+    :param bytes: its uncompressed size (all columns).
+    """
+
+    key: str
+    index: int
+    rows: int
+    bytes: int
+
+
 @dataclass(eq=False, kw_only=True)
 class Dataset:
     """A data set directory; create (for writing) with :meth:`create`, read with :meth:`open`.
@@ -364,6 +379,9 @@ class Dataset:
         return DataError(f"chunk {self._file(key)} {problem}; rerun the command that wrote {self.path} with the "
                          "same options to collect it again (it verifies every chunk and replaces a bad one)")
 
+    def _unreadable(self, key: str, exc: Exception) -> DataError:
+        return self._damaged_chunk(key, f"is unreadable ({str(exc).splitlines()[0] if str(exc) else exc})")
+
     def verify(self) -> None:
         """Check every chunk in full (size and SHA-256 of the file) before training on the data.
 
@@ -448,7 +466,12 @@ class Dataset:
         if not keys:
             return pa.table({n: [] for n in names}).cast(pa.schema(
                 [pa.field(n, PROVENANCE.get(n, pa.float64())) for n in names]))
-        tables = []
+        return pa.concat_tables([table for _, table in self.chunk_tables(keys=keys, check=check)])
+
+    def chunk_tables(self, *, keys: Sequence[str] | None = None, check: Any = None) -> Iterator[tuple[str, pa.Table]]:
+        """``(key, table)`` of each chunk (or those of ``keys``) in chunk-key order, one in memory at a
+        time, checked as :meth:`table` checks them (``check`` finishes after the last chunk)."""
+        keys = list(self.manifest["chunks"]) if keys is None else sorted(keys)
         for key in keys:
             if key not in self.manifest["chunks"]:
                 raise DataError(f"{self.path} has no chunk {key!r}")
@@ -462,11 +485,11 @@ class Dataset:
             try:
                 table = pq.read_table(pa.BufferReader(data))
             except Exception as exc:
-                raise self._damaged_chunk(key, f"is unreadable ({str(exc).splitlines()[0] if str(exc) else exc})") from None
+                raise self._unreadable(key, exc) from None
             meta = {k: v for k, v in (table.schema.metadata or {}).items() if k != PROVENANCE_KEY}
-            tables.append(table.replace_schema_metadata(meta or None))
             if check is not None:
                 check.chunk(key, table)
+            yield key, table.replace_schema_metadata(meta or None)
         if check is not None:
             check.finish(str(self.path))
             if check.override is not None:
@@ -475,7 +498,31 @@ class Dataset:
                             check.override["worst_chunk"], check.override["column"], check.override["row"])
                 if self.writable:
                     self.set_info(bad_labels_allowed=check.override)
-        return pa.concat_tables(tables)
+
+    def row_groups(self, keys: Sequence[str] | None = None) -> list[RowGroup]:
+        """The Parquet row groups of the chunks (or those of ``keys``) in chunk-key order, from the
+        files' footers (no rows are read): what a reader that streams the data set reads one at a time."""
+        out = []
+        for key in (list(self.manifest["chunks"]) if keys is None else sorted(keys)):
+            try:
+                meta = pq.ParquetFile(self._file(key)).metadata
+            except Exception as exc:
+                raise self._unreadable(key, exc) from None
+            for i in range(meta.num_row_groups):
+                group = meta.row_group(i)
+                out.append(RowGroup(key, i, group.num_rows, group.total_byte_size))
+        return out
+
+    def read_row_group(self, group: RowGroup, columns: Sequence[str]) -> pa.Table:
+        """The ``columns`` of one row group (:meth:`row_groups`); its chunk's size is checked (its
+        SHA-256 is checked by :meth:`chunk_tables` and :meth:`verify`)."""
+        problem = self._size_problem(group.key)
+        if problem:
+            raise self._damaged_chunk(group.key, problem)
+        try:
+            return pq.ParquetFile(self._file(group.key)).read_row_group(group.index, columns=list(columns))
+        except Exception as exc:
+            raise self._unreadable(group.key, exc) from None
 
     def arrays(self, *, successful_only: bool = True, keys: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """``(states, controls)`` as float64 arrays; failed solves dropped by default."""
