@@ -12,11 +12,11 @@ from ampc.imports import lazy_exports
 
 if TYPE_CHECKING:
     from ampc.learn.config import LOADINGS, LR_SCHEDULES, TrainConfig  # noqa: F401
-    from ampc.learn.trainer import LOG_COLUMNS, TrainResult, resolve_device, train  # noqa: F401
+    from ampc.learn.trainer import LOG_COLUMNS, Stream, TrainResult, resolve_device, train, train_stream  # noqa: F401
 
 _HOMES = {
     **dict.fromkeys(("LOADINGS", "LR_SCHEDULES", "TrainConfig"), "config"),
-    **dict.fromkeys(("LOG_COLUMNS", "TrainResult", "resolve_device", "train"), "trainer"),
+    **dict.fromkeys(("LOG_COLUMNS", "Stream", "TrainResult", "resolve_device", "train", "train_stream"), "trainer"),
 }
 
 __all__ = sorted(_HOMES)

@@ -20,6 +20,10 @@ LR_SCHEDULES = ("constant", "cosine", "step")
 LOSSES = ("mse", "l1", "huber")
 #: How a data set reaches the trainer (:attr:`TrainConfig.loading`).
 LOADINGS = ("auto", "memory", "stream")
+#: Why a data set that is streamed cannot have the Jacobian terms, and what to do.
+STREAM_NEEDS_MEMORY = ("sobolev_weight and augment_points need the data set in memory, but it is streamed "
+                       "(loading = 'stream', or its size is above [train] memory_budget): raise memory_budget or set "
+                       "loading = 'memory', or set both to 0")
 #: The fields an experiment sets from its own keys (``seed``, ``[data] validation_fraction``),
 #: not from its ``[train]`` table.
 EXPERIMENT_FIELDS = ("seed", "validation_fraction")

@@ -13,22 +13,24 @@ import time
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable, Iterator, Protocol
 
 import numpy as np
 import torch
 
 from ampc.errors import AmpcError, DataError
-from ampc.learn.config import LOSSES, LR_SCHEDULES, TrainConfig
+from ampc.learn.config import LOSSES, LR_SCHEDULES, STREAM_NEEDS_MEMORY, TrainConfig
 from ampc.policy.mlp import Policy
 
-LOG_COLUMNS = ("epoch", "train_loss", "val_loss", "lr", "seconds")
+#: The columns of the training log; ``loading`` says how the data reached the trainer
+#: (:attr:`TrainResult.loading`).
+LOG_COLUMNS = ("epoch", "train_loss", "val_loss", "lr", "seconds", "loading")
 #: Cosine decay ends at this fraction of the initial learning rate.
 COSINE_FLOOR = 0.01
 _EVAL_CHUNK = 65536
 
-__all__ = ["COSINE_FLOOR", "LOG_COLUMNS", "LOSSES", "LR_SCHEDULES", "TrainConfig", "TrainResult", "resolve_device",
-           "train"]
+__all__ = ["COSINE_FLOOR", "LOG_COLUMNS", "LOSSES", "LR_SCHEDULES", "TrainConfig", "Stream", "TrainResult",
+           "resolve_device", "train", "train_stream"]
 
 @dataclass(frozen=True)
 class TrainResult:
@@ -41,6 +43,10 @@ class TrainResult:
     :param augmentation: the exact solves of a sample of the augmented samples
         (:class:`ampc.learn.sobolev.AugmentationCheck`), or ``None`` without them.
     :param augmented: how many augmented samples were trained on.
+    :param loading: how the data reached the trainer: ``"memory"`` (held as tensors) or
+        ``"stream"`` (read a row group at a time, :func:`train_stream`).
+    :param peak_rows: the most training rows the trainer held at once (all of them in memory;
+        streaming: the shuffle buffer with the row group being added).
     """
 
     history: list[dict] = field(default_factory=list)
@@ -49,26 +55,31 @@ class TrainResult:
     seconds: float = 0.0
     augmentation: object | None = None
     augmented: int = 0
+    loading: str = "memory"
+    peak_rows: int = 0
 
 
 def resolve_device(name: str) -> torch.device:
     """The torch device for ``name``, or an :class:`AmpcError` if it cannot be used.
 
-    :param name: e.g. ``"cpu"``, ``"cuda"``, ``"cuda:1"``.
+    :param name: e.g. ``"cpu"``, ``"cuda"``, ``"cuda:1"``, or ``"auto"``: CUDA where PyTorch
+        finds a GPU, else the CPU.
     """
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
         device = torch.device(name)
     except (RuntimeError, TypeError):
-        raise AmpcError(f"unknown training device {name!r}: use 'cpu' or 'cuda'") from None
+        raise AmpcError(f"unknown training device {name!r}: use 'cpu', 'cuda' or 'auto'") from None
     if device.type == "cuda":
         if not torch.cuda.is_available():
             raise AmpcError(f"training device {name!r} asked for, but CUDA is not available here; "
-                            "use device 'cpu'")
+                            "set [train] device = 'cpu' or 'auto' (e.g. --set train.device=auto)")
         if device.index is not None and device.index >= torch.cuda.device_count():
             raise AmpcError(f"training device {name!r} does not exist "
-                            f"({torch.cuda.device_count()} CUDA device(s))")
+                            f"({torch.cuda.device_count()} CUDA device(s)); use 'cuda' or 'auto'")
     elif device.type != "cpu":
-        raise AmpcError(f"training device {name!r} is not supported: use 'cpu' or 'cuda'")
+        raise AmpcError(f"training device {name!r} is not supported: use 'cpu', 'cuda' or 'auto'")
     return device
 
 
@@ -150,6 +161,34 @@ def _control_loss(config: TrainConfig) -> Callable[[torch.Tensor, torch.Tensor],
     return torch.nn.functional.mse_loss
 
 
+class Stream(Protocol):
+    """What :func:`train_stream` reads: a data set too large for memory, a block at a time.
+
+    Blocks are ``(inputs, controls)`` float64 arrays in physical units (the inputs ``[x, p]`` for
+    a policy with parameters), as :func:`train` takes them whole.
+    """
+
+    #: the training rows (the blocks of an epoch hold exactly these).
+    train_rows: int
+
+    def train_blocks(self, epoch: int) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """The training rows of epoch ``epoch`` (1, 2, ...): every one once, in an order of blocks
+        that the source draws from its seed and the epoch."""
+
+    def validation_blocks(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """The validation rows (none: no block), in a fixed order."""
+
+
+def _tensors(policy: Policy, dtype: torch.dtype, device: torch.device,
+             x: np.ndarray, u: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """Inputs and labels in the policy's normalised units, as tensors on ``device``."""
+    nx = policy.spec.nx
+    normalised = policy.normalise_inputs(x[:, :nx], x[:, nx:]) if policy.spec.np else policy.normalise_states(x)
+    xn = torch.as_tensor(normalised, dtype=dtype).to(device)
+    zn = torch.as_tensor(policy.normalise_controls(u), dtype=dtype).to(device)
+    return xn, zn
+
+
 def train(
     policy: Policy,
     states: np.ndarray,
@@ -166,6 +205,7 @@ def train(
 
     The loss is the MSE (or :attr:`TrainConfig.loss`) between the unsaturated network output and
     the labels, both in normalised control units (the bounds map to +-1), averaged over controls.
+    The data are held in memory; :func:`train_stream` reads a data set larger than memory.
 
     :param policy: the policy to train; it ends in eval mode on the device it started on.
     :param states: ``(n, nx)`` states in physical units; for a policy with parameters the
@@ -198,17 +238,12 @@ def train(
         if jacobians.shape != (len(states), nu, nx):
             raise DataError(f"jacobians must have shape ({len(states)}, {nu}, {nx}), got {jacobians.shape}")
     device = resolve_device(config.device)
-    home = next(policy.parameters()).device
     dtype = next(policy.parameters()).dtype
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
 
     def tensors(x: np.ndarray, u: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        nx = policy.spec.nx
-        normalised = policy.normalise_inputs(x[:, :nx], x[:, nx:]) if policy.spec.np else policy.normalise_states(x)
-        xn = torch.as_tensor(normalised, dtype=dtype).to(device)
-        zn = torch.as_tensor(policy.normalise_controls(u), dtype=dtype).to(device)
-        return xn, zn
+        return _tensors(policy, dtype, device, x, u)
 
     j_train: np.ndarray | None = None
     if validation is not None:
@@ -227,6 +262,7 @@ def train(
         train_part = (states[order][n_val:], controls[order][n_val:],
                       None if jacobians is None else jacobians[order][n_val:])
     augmentation, augmented = None, 0
+    jacobian_term = None
     if sobolev:
         from ampc.learn import sobolev as _sobolev
 
@@ -244,10 +280,106 @@ def train(
         jn = _sobolev.normalised_jacobians(policy, j_train)
         j_mask = torch.as_tensor(np.all(np.isfinite(jn.reshape(len(jn), -1)), axis=1), dtype=dtype).to(device)
         j_target = torch.as_tensor(np.nan_to_num(jn), dtype=dtype).to(device)
+        if config.sobolev_weight > 0:
+            def jacobian_term(xb: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+                diff = (_sobolev.network_jacobian(policy, xb) - j_target[idx]).pow(2)
+                per_row = diff.flatten(1).mean(dim=1) * j_mask[idx]
+                return config.sobolev_weight * per_row.sum() / len(idx)
     n = len(x_train)
     if n == 0:
         raise DataError("no training samples: the data set is empty")
 
+    def batches(epoch: int) -> Iterator[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        perm = torch.randperm(n, generator=generator).to(device)
+        for i in range(0, n, config.batch_size):
+            idx = perm[i:i + config.batch_size]
+            yield x_train[idx], z_train[idx], idx
+
+    history = _fit(policy, config, device, n, batches, lambda: _mse(policy, x_val, z_val) if len(x_val) else None,
+                   log_path=log_path, progress=progress, loading="memory", extra_loss=jacobian_term)
+    return TrainResult(history=history, train_loss=history[-1]["train_loss"],
+                       val_loss=history[-1]["val_loss"], seconds=time.perf_counter() - started,
+                       augmentation=augmentation, augmented=augmented, loading="memory", peak_rows=n)
+
+
+def train_stream(policy: Policy, stream: Stream, config: TrainConfig = TrainConfig(), *,
+                 log_path: Path | None = None, progress: bool = True) -> TrainResult:
+    """Fit ``policy`` as :func:`train` does, on a data set read a block at a time (:class:`Stream`).
+
+    Blocks enter a shuffle buffer of :attr:`TrainConfig.shuffle_buffer` rows; when it is full it is
+    shuffled (the seeded generator) and batches are taken from it until half of it is left, to be
+    mixed with the next blocks; after the last block the rest is shuffled and taken.  Every row is
+    trained on once per epoch, in ``ceil(rows / batch_size)`` steps (all full but the last), so the
+    learning-rate schedule is :func:`train`'s.  The same seed and the same source give the same
+    weights.  The validation MSE is exact: a pass over the validation blocks.  The Jacobian terms
+    (``sobolev_weight``, ``augment_points``) need the data in memory (:func:`train`).
+    """
+    started = time.perf_counter()
+    if config.sobolev_weight > 0 or config.augment_points > 0:
+        raise AmpcError(STREAM_NEEDS_MEMORY)
+    n = int(stream.train_rows)
+    if n == 0:
+        raise DataError("no training samples: the data set is empty")
+    device = resolve_device(config.device)
+    dtype = next(policy.parameters()).dtype
+    torch.manual_seed(config.seed)
+    generator = torch.Generator().manual_seed(config.seed)
+    peak = 0
+
+    def blocks(source: Iterator[tuple[np.ndarray, np.ndarray]], label: str) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+        for x, u in source:
+            x, u = np.asarray(x, dtype=np.float64), np.asarray(u, dtype=np.float64)
+            _check_pair(policy, x, u, label)
+            yield _tensors(policy, dtype, device, x, u)
+
+    def batches(epoch: int) -> Iterator[tuple[torch.Tensor, torch.Tensor, None]]:
+        nonlocal peak
+        xs, zs, held, seen = [], [], 0, 0
+        keep = config.shuffle_buffer // 2
+        for xb, zb in blocks(stream.train_blocks(epoch), "training"):
+            xs.append(xb)
+            zs.append(zb)
+            held += len(xb)
+            seen += len(xb)
+            peak = max(peak, held)
+            if held < config.shuffle_buffer:
+                continue
+            x, z = torch.cat(xs), torch.cat(zs)
+            perm = torch.randperm(held, generator=generator).to(device)
+            take = (held - keep) // config.batch_size * config.batch_size
+            for i in range(0, take, config.batch_size):
+                idx = perm[i:i + config.batch_size]
+                yield x[idx], z[idx], None
+            xs, zs, held = [x[perm[take:]]], [z[perm[take:]]], held - take
+        if seen != n:
+            raise DataError(f"the stream gave {seen} training rows in epoch {epoch}, not the {n} it announced")
+        if held:
+            x, z = torch.cat(xs), torch.cat(zs)
+            perm = torch.randperm(held, generator=generator).to(device)
+            for i in range(0, held, config.batch_size):
+                idx = perm[i:i + config.batch_size]
+                yield x[idx], z[idx], None
+
+    def validate() -> float | None:
+        total, count = 0.0, 0
+        for xv, zv in blocks(stream.validation_blocks(), "validation"):
+            total += _mse(policy, xv, zv) * zv.numel()
+            count += zv.numel()
+        return total / count if count else None
+
+    history = _fit(policy, config, device, n, batches, validate, log_path=log_path, progress=progress,
+                   loading="stream")
+    return TrainResult(history=history, train_loss=history[-1]["train_loss"], val_loss=history[-1]["val_loss"],
+                       seconds=time.perf_counter() - started, loading="stream", peak_rows=peak)
+
+
+def _fit(policy: Policy, config: TrainConfig, device: torch.device, n: int,
+         batches: Callable[[int], Iterator[tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]]],
+         validate: Callable[[], float | None], *, log_path: Path | None, progress: bool, loading: str,
+         extra_loss: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None) -> list[dict]:
+    """The epochs of Adam over ``batches(epoch)`` (``(inputs, labels, indices)``, ``n`` rows an
+    epoch), with the schedule, the log and the progress bar; the policy ends on its own device."""
+    home = next(policy.parameters()).device
     policy.to(device).train()
     optimiser = _adam(policy, config)
     control_loss = _control_loss(config)
@@ -269,26 +401,21 @@ def train(
         for epoch in range(1, config.epochs + 1):
             t0 = time.perf_counter()
             policy.train()
-            perm = torch.randperm(n, generator=generator).to(device)
             running = torch.zeros((), dtype=torch.float64, device=device)
-            for i in range(0, n, config.batch_size):
-                idx = perm[i:i + config.batch_size]
-                loss = control_loss(policy.forward_normalised(x_train[idx]), z_train[idx])
-                if sobolev and config.sobolev_weight > 0:
-                    diff = (_sobolev.network_jacobian(policy, x_train[idx]) - j_target[idx]).pow(2)
-                    per_row = diff.flatten(1).mean(dim=1) * j_mask[idx]
-                    loss = loss + config.sobolev_weight * per_row.sum() / len(idx)
+            for xb, zb, idx in batches(epoch):
+                loss = control_loss(policy.forward_normalised(xb), zb)
+                if extra_loss is not None:
+                    loss = loss + extra_loss(xb, idx)
                 optimiser.zero_grad(set_to_none=True)
                 loss.backward()
                 lr = optimiser.param_groups[0]["lr"]
                 optimiser.step()
                 scheduler.step()
-                running += loss.detach().double() * len(idx)
+                running += loss.detach().double() * len(xb)
                 bar.advance(task)
             policy.eval()
-            row = {"epoch": epoch, "train_loss": float(running) / n,
-                   "val_loss": _mse(policy, x_val, z_val) if len(x_val) else None,
-                   "lr": lr, "seconds": time.perf_counter() - t0}
+            row = {"epoch": epoch, "train_loss": float(running) / n, "val_loss": validate(),
+                   "lr": lr, "seconds": time.perf_counter() - t0, "loading": loading}
             history.append(row)
             if writer is not None:
                 writer.writerow({k: "" if v is None else v for k, v in row.items()})
@@ -297,6 +424,4 @@ def train(
             bar.update(task, description=f"epoch {min(epoch + 1, config.epochs)}/{config.epochs} "
                                          f"train {row['train_loss']:.3g} val {val_text}")
     policy.to(home).eval()
-    return TrainResult(history=history, train_loss=history[-1]["train_loss"],
-                       val_loss=history[-1]["val_loss"], seconds=time.perf_counter() - started,
-                       augmentation=augmentation, augmented=augmented)
+    return history

@@ -25,7 +25,7 @@ if TYPE_CHECKING:
     from ampc.learners.base import LearnerResult, LearnerSpec, RunContext  # noqa: F401
 
 #: Modules of this package that are shared parts, not learners.
-_PARTS = ("base", "common", "config", "rounds")
+_PARTS = ("base", "common", "config", "rounds", "streaming")
 
 
 def _module_names(extra: str) -> list[str]:

@@ -18,7 +18,7 @@ from ampc import jobs
 from ampc.data import Dataset
 from ampc.learn import TrainConfig, TrainResult
 from ampc.learners.base import LearnerResult, LearnerSpec, RunContext
-from ampc.learners.common import episodes_up_to, fit, label_check, needs_jacobians, split_by_episode
+from ampc.learners.common import episodes_up_to, fit, training_data
 from ampc.learners.config import DataConfig
 from ampc.parallel import Executor
 from ampc.policy import Policy
@@ -50,10 +50,9 @@ def behaviour_cloning(
     jobs.collect(teacher, dataset, episodes=data.episodes, steps=data.steps, region=data.region, seed=seed,
                  executor=executor, chunk_episodes=data.chunk_episodes, progress=progress)
     # 2. the visited states and their labels
-    table = dataset.table(keys=episodes_up_to(dataset, data.episodes), check=label_check(train_config, plant))
-    split = split_by_episode(table, plant.state_names, plant.control_names, data.validation_fraction,
-                             teacher_parameter_names(teacher),
-                             jacobians_of=plant if needs_jacobians(train_config) else None)
+    #    (in memory where they fit [train] memory_budget, else streamed from the chunks)
+    split = training_data(dataset, plant, train_config, data.validation_fraction, teacher_parameter_names(teacher),
+                          keys=episodes_up_to(dataset, data.episodes))
     # 3. supervised learning
     return fit(policy, split, train_config, log_path=log_path, progress=progress, teacher=teacher)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -12,10 +13,14 @@ import pyarrow as pa
 from ampc.data import Dataset, table_arrays, table_parameter_arrays
 from ampc.data.checks import LabelCheckConfig, LabelChecker
 from ampc.data.schema import table_jacobians
-from ampc.learn import TrainConfig, TrainResult, train
+from ampc.errors import AmpcError
+from ampc.learn import TrainConfig, TrainResult, train, train_stream
+from ampc.learn.config import STREAM_NEEDS_MEMORY, in_memory_bytes, memory_budget_bytes
+from ampc.learners.streaming import DatasetStream, held_out_episodes, held_out_rows
 from ampc.plants import Plant
 from ampc.policy import Policy, save_policy
 
+log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class Split:
@@ -84,12 +89,9 @@ def split_by_episode(table: pa.Table, state_names: Sequence[str], control_names:
         idx = np.flatnonzero(mask)
         eps = ep[idx]
         if (eps >= 0).all():
-            uniq = np.unique(eps)
-            n_val = int(round(len(uniq) * validation_fraction))
-            held = set(uniq[len(uniq) - n_val:].tolist()) if n_val else set()
-            val[idx] = np.isin(eps, list(held))
+            val[idx] = np.isin(eps, list(held_out_episodes(eps, validation_fraction)))
         else:
-            n_val = int(round(len(idx) * validation_fraction))
+            n_val = held_out_rows(len(idx), validation_fraction)
             if n_val:
                 val[idx[len(idx) - n_val:]] = True
         groups[key] = int(mask.sum())
@@ -129,11 +131,44 @@ def episodes_up_to(dataset: Dataset, episodes: int, prefix: str = "mpc_rollout")
     return keys
 
 
-def fit(policy: Policy, split: Split, config: TrainConfig, *, log_path: Path | None, progress: bool,
-        teacher: object | None = None) -> TrainResult:
+def training_data(dataset: Dataset, plant: Plant, config: TrainConfig, validation_fraction: float,
+                  parameter_names: Sequence[str] = (), *, keys: Sequence[str] | None = None,
+                  max_iteration: int | None = None) -> Split | DatasetStream:
+    """The training and validation rows of ``dataset`` (its ``keys``; rows of ``iteration <=
+    max_iteration``), split by episode (:func:`split_by_episode`) and checked (:func:`label_check`):
+    a :class:`Split` in memory where the estimated size (:func:`ampc.learn.config.in_memory_bytes`)
+    fits :attr:`TrainConfig.memory_budget` (or ``loading = "memory"``), else a
+    :class:`~ampc.learners.streaming.DatasetStream` (or ``loading = "stream"``); :func:`fit` trains
+    on either."""
+    groups = dataset.row_groups(keys)
+    width = len(plant.state_names) + len(parameter_names) + len(plant.control_names)
+    need = in_memory_bytes(sum(g.rows for g in groups), sum(g.bytes for g in groups), width)
+    budget = memory_budget_bytes(config)
+    stream = config.loading == "stream" or (config.loading == "auto" and need > budget)
+    log.info("ampc: %s: about %.0f MB in memory, budget %.0f MB: training %s", dataset.path, need / 1e6,
+             budget / 1e6, "streamed a row group at a time" if stream else "in memory")
+    check = label_check(config, plant)
+    if stream:
+        if needs_jacobians(config):
+            raise AmpcError(STREAM_NEEDS_MEMORY)
+        return DatasetStream(dataset, plant.state_names, plant.control_names, validation_fraction, parameter_names,
+                             keys=keys, max_iteration=max_iteration, seed=config.seed, check=check)
+    table = dataset.table(keys=keys, check=check)
+    if max_iteration is not None:
+        table = table.filter(pa.array(table.column("iteration").to_numpy() <= max_iteration))
+    return split_by_episode(table, plant.state_names, plant.control_names, validation_fraction, parameter_names,
+                            jacobians_of=plant if needs_jacobians(config) else None)
+
+
+def fit(policy: Policy, split: Split | DatasetStream, config: TrainConfig, *, log_path: Path | None,
+        progress: bool, teacher: object | None = None) -> TrainResult:
     """Train ``policy`` on a split with the one trainer (validation on the held-out episodes);
     with parameters the network's inputs are ``[x, p]``; with the split's Jacobians the trainer
-    gets them (Sobolev training; ``teacher`` checks augmented samples)."""
+    gets them (Sobolev training; ``teacher`` checks augmented samples).  A
+    :class:`~ampc.learners.streaming.DatasetStream` is trained on as it is read
+    (:func:`ampc.learn.train_stream`)."""
+    if isinstance(split, DatasetStream):
+        return train_stream(policy, split, config, log_path=log_path, progress=progress)
     validation = (split.inputs("val"), split.val_controls) if len(split.val_states) else None
     if split.train_jacobians is None:
         return train(policy, split.inputs("train"), split.train_controls, config, log_path=log_path,
@@ -152,4 +187,4 @@ def save(policy: Policy, directory: Path, *, dataset: Dataset, result: TrainResu
 
 
 __all__ = ["Split", "episodes_up_to", "fit", "label_check", "needs_jacobians", "save",
-           "split_by_episode"]
+           "split_by_episode", "training_data"]

@@ -25,14 +25,13 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-import pyarrow as pa
 
 from ampc import jobs
 from ampc.data import Dataset
 from ampc.files import atomic_write_text
 from ampc.errors import AmpcError
 from ampc.learn import TrainConfig
-from ampc.learners.common import fit, label_check, needs_jacobians, save, split_by_episode
+from ampc.learners.common import fit, save, training_data
 from ampc.learners.config import DataConfig
 from ampc.parallel import Executor
 from ampc.policy import Policy, load_policy
@@ -191,10 +190,7 @@ def learn_in_rounds(
             if loop.retrain == "scratch":
                 policy = new_policy()
         # 5. retrain on the aggregate
-        table = dataset.table(check=label_check(train_config, plant))
-        table = table.filter(pa.array(table.column("iteration").to_numpy() <= i))
-        split = split_by_episode(table, plant.state_names, plant.control_names, data.validation_fraction, names,
-                                 jacobians_of=plant if needs_jacobians(train_config) else None)
+        split = training_data(dataset, plant, train_config, data.validation_fraction, names, max_iteration=i)
         fitted = fit(policy, split, train_config, log_path=it_dir(i) / "train_log.csv", progress=progress,
                      teacher=teacher)
         info.update(train_size=split.sizes["train"], validation_size=split.sizes["validation"],

@@ -33,8 +33,9 @@ from ampc.data import Dataset, check_parameters, read_manifest
 from ampc.errors import AmpcError
 from ampc.evaluate import plot_rmse_by_iteration
 from ampc.files import atomic_write_text
+from ampc.learn import resolve_device
 from ampc.learners import LearnerResult, LearnerSpec, RunContext, registry
-from ampc.learners.common import fit, label_check, needs_jacobians, save, split_by_episode
+from ampc.learners.common import fit, needs_jacobians, save, training_data
 from ampc.learners.rounds import read_state
 from ampc.parallel import Executor, make_executor
 from ampc.policy import Policy, load_policy
@@ -96,6 +97,7 @@ def run_experiment(
     out = Path(out)
     same = lambda path: _same_config(path, config)  # noqa: E731
     prepare_run(out, config.to_toml(), same=same, force=force, check_only=True)  # refuse before slow work
+    resolve_device(config.train.device)  # [train] device = "cuda" where there is none: refused before the data
     if (spec.rounds is None and (out / "config.toml").is_file() and same(out / "config.toml")
             and (out / "metrics.json").exists() and (out / "policy").is_dir()):
         # a one-shot learner finished in an earlier run with this very config: nothing to redo
@@ -215,6 +217,7 @@ def train_on_dataset(config: ExperimentConfig, data: str | Path, out: str | Path
     config = _config_for_dataset(config, dataset, data)
     spec_text = config.to_toml() + f"\n# data = {Path(data).resolve()} ({dataset.content_hash})\n"
     prepare_run(out, spec_text, check_only=True)
+    resolve_device(config.train.device)
     teacher = build_teacher(config, progress=progress)
     plant = teacher.plant
     if dataset.manifest["plant"] != plant.describe():
@@ -225,15 +228,13 @@ def train_on_dataset(config: ExperimentConfig, data: str | Path, out: str | Path
     verify = getattr(dataset, "verify", None)
     if callable(verify):
         verify()
-    table = dataset.table(check=label_check(config.train_config(), plant))  # refused before the run folder exists
+    split = training_data(dataset, plant, config.train_config(), config.data.validation_fraction,
+                          [p.name for p in declared])  # bad labels are refused before the run folder exists
     new_run = prepare_run(out, spec_text)
     begin_wall_time(out, new_run=new_run)
     started = time.perf_counter()
     try:
         policy = new_policy_factory(plant, config, declared)()
-        split = split_by_episode(table, plant.state_names, plant.control_names,
-                                 config.data.validation_fraction, [p.name for p in declared],
-                                 jacobians_of=plant if needs_jacobians(config.train_config()) else None)
         result = fit(policy, split, config.train_config(), log_path=out / "train_log.csv", progress=progress,
                      teacher=teacher)
         save(policy, out / "policy", dataset=dataset, result=result)
