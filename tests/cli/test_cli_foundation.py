@@ -171,3 +171,16 @@ def test_a_stale_parts_folder_of_another_input_is_named_with_what_to_do(tmp_path
     rc, _, err = ampc("label", "--states", tmp_path / "s.csv", "--out", tmp_path / "o.parquet", "--quiet")
     one_line_error(rc, err, "partial labels of another labelling")
     assert "delete" in err and (tmp_path / "o.parquet.parts" / "manifest.json").is_file()  # nothing lost
+
+
+@pytest.mark.parametrize("args", [("dagger", "--set", "train.device=cuda"), ("train", "--set", "train.device=cuda:0"),
+                                  ("train", "--config", "gpu.toml")])
+def test_cuda_asked_for_where_there_is_none_is_one_line_before_any_work(tmp_path, monkeypatch, args):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # as on a machine without a GPU
+    (tmp_path / "gpu.toml").write_text('[train]\ndevice = "cuda"\n')
+    rc, _, err = ampc(*args, "--out", "run", cwd=tmp_path)
+    assert rc == 2
+    one_line_error(rc, err, "CUDA is not available here; set [train] device = 'cpu' or 'auto'")
+    assert [p.name for p in tmp_path.iterdir()] == ["gpu.toml"]  # refused before any data or run folder

@@ -134,3 +134,16 @@ def test_cuda_asked_but_missing(plant, data):
     policy = Policy.from_plant(plant, hidden=(8,))
     with pytest.raises(AmpcError, match="CUDA is not available"):
         train(policy, *data, TrainConfig(device="cuda"), progress=False)
+
+
+def test_auto_picks_cuda_where_torch_finds_it_else_the_cpu(monkeypatch):
+    import torch
+
+    from ampc.learn import resolve_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert resolve_device("auto") == torch.device("cuda")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert resolve_device("auto") == torch.device("cpu")
+    with pytest.raises(AmpcError, match="device must be 'cpu', 'cuda', 'cuda:N' or 'auto'"):
+        TrainConfig(device="gpu")
