@@ -135,7 +135,7 @@ def _show(results: dict) -> None:
         f"{results['shuffle_buffer']} (load at start {results['machine']['load_average_at_start']})",
         ("loading", "seed", "prepare s", "fit s", "steps", "steps/s", "peak rows held", "max RSS MB", "train loss"),
         [(r["loading"], r["seed"], f"{r['prepare_s']:.2f}", f"{r['fit_s']:.2f}", r["steps"],
-          f"{r['steps_per_s']:.0f}", r["peak_rows"], f"{r['max_rss_mb']:.0f}", f"{r['train_loss']:.3g}")
+          f"{r['steps_per_s']:.1f}", r["peak_rows"], f"{r['max_rss_mb']:.0f}", f"{r['train_loss']:.3g}")
          for r in results["runs"]]))
     for seed, ratio in results["stream_over_memory_steps_per_s"].items():
         print(f"seed {seed}: streaming steps/s = {ratio:.2f} x in memory")

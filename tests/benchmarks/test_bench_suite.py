@@ -125,10 +125,12 @@ def test_training_stream_small_run_trains_both_paths_on_the_same_rows(tmp_path):
     from benchmarks import training_stream
 
     res = training_stream.main(["--episodes", "8", "--steps", "20", "--chunk-episodes", "2", "--epochs", "1",
-                                "--seeds", "0", "--shuffle-buffer", "64", "--results-dir", str(tmp_path)])
+                                "--seeds", "0", "--shuffle-buffer", "64", "--batch-size", "16",
+                                "--results-dir", str(tmp_path)])
     saved = json.loads((tmp_path / "training_stream.json").read_text())
     assert [r["loading"] for r in saved["runs"]] == ["memory", "stream"]
     memory, stream = saved["runs"]
     assert memory["train_rows"] == stream["train_rows"] and memory["validation_rows"] == stream["validation_rows"]
-    assert memory["peak_rows"] == memory["train_rows"] and stream["peak_rows"] <= 64 + 40
+    assert memory["peak_rows"] == memory["train_rows"]
+    assert stream["peak_rows"] <= 64 + 40  # the buffer and one row group (2 episodes of 20 steps)
     assert set(res["stream_over_memory_steps_per_s"]) == {"0"}

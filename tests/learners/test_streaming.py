@@ -148,3 +148,14 @@ def test_the_jacobian_terms_are_refused_on_a_stream_with_what_to_do(collected):
     plant, ds = collected
     with pytest.raises(AmpcError, match="need the data set in memory.*loading = 'memory'"):
         training_data(ds, plant, TrainConfig(loading="stream", sobolev_weight=1.0), 0.2)
+
+
+def test_the_budget_is_a_share_of_the_available_memory_or_bytes():
+    assert memory_budget_bytes(TrainConfig(memory_budget=0.25), available=8_000_000_000) == 2_000_000_000
+    assert memory_budget_bytes(TrainConfig(memory_budget=3e8), available=8_000_000_000) == 300_000_000
+    assert memory_budget_bytes(TrainConfig()) > 0  # half of what this machine has free
+    for bad in (0.0, -1.0, float("inf")):
+        with pytest.raises(AmpcError, match="memory_budget must be a positive share"):
+            TrainConfig(memory_budget=bad)
+    with pytest.raises(AmpcError, match="loading must be one of auto, memory, stream"):
+        TrainConfig(loading="disk")
