@@ -55,11 +55,14 @@ def _collect(path: Path, episodes: int, steps: int, chunk_episodes: int) -> dict
                 "collect_s": time.perf_counter() - started}
 
 
-def _one(path: str, loading: str, seed: int, epochs: int, batch: int, buffer: int) -> dict:
+def _one(path: str, loading: str, seed: int, epochs: int, batch: int, buffer: int, threads: int) -> dict:
     """One training run (in this process): what the parent prints as JSON."""
     import math
 
     import torch
+
+    if threads:
+        torch.set_num_threads(threads)
 
     from ampc.data import Dataset
     from ampc.learn import TrainConfig
@@ -96,11 +99,12 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--shuffle-buffer", type=int, default=65536, help="rows of the streaming path's shuffle buffer")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    p.add_argument("--threads", type=int, default=0, help="torch's threads (default 0: torch's own choice)")
     p.add_argument("--one", nargs=2, metavar=("PATH", "LOADING"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.one:
         print(json.dumps(_one(args.one[0], args.one[1], args.seeds[0], args.epochs, args.batch_size,
-                              args.shuffle_buffer)))
+                              args.shuffle_buffer, args.threads)))
         return {}
     if args.quick:
         args.episodes, args.epochs, args.seeds = 80, 1, [0]
@@ -113,14 +117,14 @@ def main(argv: list[str] | None = None) -> dict:
             for loading in ("memory", "stream"):
                 cmd = [sys.executable, "-m", "benchmarks.training_stream", "--one", str(path), loading,
                        "--seeds", str(seed), "--epochs", str(args.epochs), "--batch-size", str(args.batch_size),
-                       "--shuffle-buffer", str(args.shuffle_buffer)]
+                       "--shuffle-buffer", str(args.shuffle_buffer), "--threads", str(args.threads)]
                 done = subprocess.run(cmd, capture_output=True, text=True, check=True, timeout=3600)
                 runs.append(json.loads(done.stdout.strip().splitlines()[-1]))
     ratios = {}
     for seed in args.seeds:
         by = {r["loading"]: r for r in runs if r["seed"] == seed}
         ratios[str(seed)] = by["stream"]["steps_per_s"] / by["memory"]["steps_per_s"]
-    results = {"data": data, "epochs": args.epochs, "batch_size": args.batch_size,
+    results = {"data": data, "epochs": args.epochs, "threads": args.threads, "batch_size": args.batch_size,
                "shuffle_buffer": args.shuffle_buffer, "seeds": args.seeds, "runs": runs,
                "stream_over_memory_steps_per_s": ratios}
     run.finish(results, show=_show)

@@ -77,8 +77,9 @@ class TrainConfig:
     :param memory_budget: the memory the in-memory path may take: a share of the memory
         available when training starts (a value up to 1; default 0.5) or a number of bytes
         (above 1, e.g. ``2e9``).
-    :param shuffle_buffer: rows held in the streaming path's shuffle buffer (its row groups are
-        read in a seeded random order and mixed in it); with a row group, the rows it holds.
+    :param shuffle_buffer: rows of the streaming path's shuffle buffer: the row groups, read in
+        a seeded random order, are mixed in it and the batches drawn from it, so streaming holds
+        about this many rows and a row group (at least a batch and a half).
     """
 
     epochs: int = 5
