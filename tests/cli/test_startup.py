@@ -24,6 +24,7 @@ def _imported(args, cwd):
     (["dagger", "--config", "nowhere.toml", "--out", "r"], 2), (["collect", "--set", "oops", "--out", "d"], 2),
     (["train", "--config", "bad.toml", "--out", "r"], 2),
     (["train", "--config", "epochs.toml", "--out", "r"], 2), (["dagger", "--config", "epochs.toml", "--out", "r"], 2),
+    (["dagger", "--set", "train.epochs=-1", "--out", "r"], 2),
 ])
 def test_answers_without_heavy_imports(tmp_path, args, code):
     (tmp_path / "bad.toml").write_text("[dagger\niterations = 3\n")
@@ -34,7 +35,7 @@ def test_answers_without_heavy_imports(tmp_path, args, code):
     if code == 2 and args[0] != "colect":
         lines = [line for line in out.stderr.splitlines() if not line.startswith("import time:") and line.strip()]
         assert len(lines) == 1 and lines[0].startswith("error:"), lines
-        if "epochs.toml" in args:
+        if "epochs.toml" in args or "train.epochs=-1" in args:
             assert "[train]" in lines[0] and "epochs must be at least 1" in lines[0], lines
 
 
@@ -55,6 +56,8 @@ def test_a_bad_train_value_reads_the_same_after_the_heavy_imports(tmp_path):
         assert rc == 2 and expected in err and expected in str(full.value), (table, err, full.value)
     (tmp_path / "c.toml").write_text("[train]\nepochs = -1\n")
     assert load_config(tmp_path / "c.toml", ["train.epochs=2"]).train.epochs == 2
+    rc, _, err = run_ampc("train", "--config", "c.toml", "--set", "train.epochs=0", "--out", "r", cwd=tmp_path)
+    assert rc == 2 and "c.toml with --set: [train] training config: epochs must be at least 1" in err, err
 
 
 def test_help_is_not_cut_at_80_columns(tmp_path):
