@@ -42,7 +42,7 @@ import tomli_w
 from ampc.errors import AmpcError
 from ampc.evaluate.config import EvaluationConfig
 from ampc.files import read_toml
-from ampc.learn import TrainConfig
+from ampc.learn.config import EXPERIMENT_FIELDS, TrainConfig
 from ampc.learners.config import DataConfig, PolicyConfig
 from ampc.ocp import Parameter
 from ampc.ocp.config import OCPConfig
@@ -55,7 +55,7 @@ CORE_SECTIONS: dict[str, tuple[type, tuple[str, ...]]] = {
     "mpc": (MPCConfig, ()),
     "data": (DataConfig, ()),
     "policy": (PolicyConfig, ()),
-    "train": (TrainConfig, ("seed", "validation_fraction")),
+    "train": (TrainConfig, EXPERIMENT_FIELDS),
     "evaluation": (EvaluationConfig, ("workers",)),
 }
 TOP_LEVEL = ("name", "learner", "plant", "teacher", "seed")
