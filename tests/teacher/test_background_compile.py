@@ -134,3 +134,18 @@ def test_a_process_that_ends_while_its_compile_runs_says_so_and_leaves_the_cache
     second = subprocess.run([sys.executable, "-c", again], env=env, capture_output=True, text=True, timeout=600)
     assert second.returncode == 0, second.stderr
     assert second.stdout.split() == ["True", "True"] and EXIT_NOTICE not in second.stderr
+
+
+@needs_cc
+def test_a_compile_that_would_not_fit_in_memory_is_not_started(bicycle, tmp_path, monkeypatch):
+    """The largest library's compiler, by its estimate, needs more than the memory there is: the
+    teacher says so with the estimate and labels on CasADi's VM (same labels), no compiler runs."""
+    monkeypatch.setenv("AMPC_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(teacher_jit, "available_memory", lambda: 100 * 2**20)  # 100 MiB
+    started = []
+    monkeypatch.setattr(teacher_jit.subprocess, "run", lambda *a, **k: started.append(a))
+    for jit in (None, True):
+        with pytest.warns(UserWarning, match=r"would need about .* GB \(estimated from its .* MB of C\) and 0.1 GB"):
+            teacher = MPCTeacher(OCP(bicycle, horizon=6), MPCConfig(jit=jit))
+        assert not teacher.compiled and teacher.compiling is None and not started
+        assert teacher.label(np.zeros((1, bicycle.nx))).success.all()

@@ -193,6 +193,20 @@ def available_memory() -> int | None:
         return None
 
 
+def memory_shortfall(jobs: Sequence[tuple[str, Sequence[str], Sequence[str]]]) -> str | None:
+    """Why the largest of ``jobs`` (``(tag, key, sources)``) cannot be compiled in the memory
+    available now (more than 80% of it by :func:`compiler_memory`'s estimate), or ``None``."""
+    available = available_memory()
+    if available is None or not jobs:
+        return None
+    sources = max((s for _, _, s in jobs), key=compiler_memory)
+    need = compiler_memory(sources)
+    if need <= 0.8 * available:
+        return None
+    return (f"compiling the MPC's largest library would need about {need / 2**30:.1f} GB (estimated from its "
+            f"{sum(len(s) for s in sources) / 2**20:.0f} MB of C) and {available / 2**30:.1f} GB are available")
+
+
 def _cores() -> int:
     try:
         return len(os.sched_getaffinity(0))

@@ -440,8 +440,17 @@ class MPCTeacher(SharedTeacher):
             return
         if not self.config.jit:
             self._install(None)  # label on the VM meanwhile
+        generated = [(tag, jobs[i][0], _jit.generate(jobs[i][1])) for i in missing]
+        shortfall = _jit.memory_shortfall(generated)
+        if shortfall is not None:  # refused before it starts (a compiler that runs out is killed, after minutes)
+            warnings.warn(f"ampc: {shortfall}: labelling on CasADi's virtual machine instead (the same labels, "
+                          "slower); a shorter horizon makes the problem smaller, [mpc] jit = false skips the "
+                          "compile", stacklevel=4)
+            if self.config.jit:
+                self._install(None)
+            return
         # the compilers run in parallel, as many as the cores and the memory allow
-        compiles = _jit.Compiles([(tag, jobs[i][0], _jit.generate(jobs[i][1])) for i in missing])
+        compiles = _jit.Compiles(generated)
         self._compiling = (compiles, missing, paths)
         if self.config.jit:
             self._install(self._compiled_libraries(compiles.result()))
