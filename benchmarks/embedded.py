@@ -4,14 +4,18 @@ Run from the repository root::
 
     python -m benchmarks.embedded            # about two minutes
     python -m benchmarks.embedded --quick    # a 4-64-64-2 network, seconds
+    python -m benchmarks.embedded --plant examples.quadrotor:make_plant --hidden 128 128   # the quadrotor's
 
 Needs make, a host C compiler and Debian's gcc-arm-none-eabi, libnewlib-arm-none-eabi and
 qemu-system-arm (``scripts/setup.sh`` installs them); a missing tool leaves its columns empty.
 
-For the 4-512-512-2 ReLU network of ``Policy.from_plant(make_bicycle())`` with random weights
-(``torch.manual_seed(0)``; a trained network of that architecture has the same size and the same
-instruction count), each precision is exported (``export_policy(..., precision=P)``, default
-calibration) and measured:
+For the 4-512-512-2 ReLU network of ``Policy.from_plant(make_bicycle())`` (or ``--plant``'s, with
+``--hidden``'s widths) with random weights (``torch.manual_seed(0)``; a trained network of that
+architecture has the same size and the same instruction count), each precision is exported
+(``export_policy(..., precision=P)``, default calibration) and measured:
+
+0. **Time per call on this machine**: the median of the C example program's ``--bench`` calls
+   timed one by one (the host build of the export's Makefile, ``-O2``, one core).
 
 1. **Flash and RAM** (``arm-none-eabi-size``) of ``make m4`` (Cortex-M4F, hard float) and
    ``make m0plus`` (Cortex-M0+, soft float), ``-O2``: of the policy alone (``ampc_policy.o``:
@@ -81,19 +85,24 @@ def _host_controls(folder: Path, states: np.ndarray) -> np.ndarray:
 def main(argv: list[str] | None = None) -> int:
     p = parser(__doc__, "a 4-64-64-2 network instead of 4-512-512-2")
     p.add_argument("--calls", type=int, default=10, help="timed calls per QEMU run (default 10)")
+    p.add_argument("--plant", default="bicycle", help="the plant whose policy is exported: a built-in name or "
+                                                      "module:factory (default bicycle)")
+    p.add_argument("--hidden", type=int, nargs="+", help="hidden widths (default 512 512; 64 64 with --quick)")
+    p.add_argument("--bench-calls", type=int, default=20_000, help="host --bench calls per precision (default 20000)")
     args = p.parse_args(argv)
     import torch
 
     from ampc.export import export_policy
     from ampc.export.manifest import read_manifest
     from ampc.export.quantized import quantize
-    from ampc.plants import make_bicycle
+    from ampc.plants import load_plant
     from ampc.policy import Policy, save_policy
 
-    run = Run("embedded-quick" if args.quick else "embedded", args.results_dir)
-    hidden = (64, 64) if args.quick else (512, 512)
+    name = "embedded" + ("" if args.plant == "bicycle" else "-" + args.plant.rpartition(":")[0].rpartition(".")[2])
+    run = Run(name + "-quick" if args.quick else name, args.results_dir)
+    hidden = tuple(args.hidden) if args.hidden else (64, 64) if args.quick else (512, 512)
     torch.manual_seed(0)
-    policy = Policy.from_plant(make_bicycle(), hidden=hidden, seed=None)
+    policy = Policy.from_plant(load_plant(args.plant), hidden=hidden, seed=None)
     spec = policy.spec
     box, bounds = np.asarray(spec.state_box), np.asarray(spec.control_bounds)
     centre, half = box.mean(axis=1), (box[:, 1] - box[:, 0]) / 2
@@ -115,14 +124,18 @@ def main(argv: list[str] | None = None) -> int:
                 controls = _host_controls(folder, states32)
             else:
                 controls = quantize(policy, precision).act(states)
+                _make(folder)
+            host_ns = _host_bench_ns(folder, args.bench_calls)
             error = np.abs(controls - reference) / (bounds[:, 1] - bounds[:, 0])
             inside = np.all(np.abs(states - centre) <= half, axis=1)
             row = {"precision": precision, "network": "-".join(map(str, manifest["architecture"]["widths"])),
-                   "stack_bytes": manifest["stack_bytes"],
+                   "stack_bytes": manifest["stack_bytes"], "host_us_per_call_median": host_ns / 1e3,
                    "error_vs_float": {"max": float(error.max()), "rms": float(np.sqrt(np.mean(error ** 2))),
                                       "states": len(states), "region": "uniform in 2x the training box",
-                                      "inside_box_max": float(error[inside].max()),
-                                      "inside_box_rms": float(np.sqrt(np.mean(error[inside] ** 2))),
+                                      # none inside in many dimensions (a share of 2^-nx of the states)
+                                      "inside_box_max": float(error[inside].max()) if inside.any() else None,
+                                      "inside_box_rms": (float(np.sqrt(np.mean(error[inside] ** 2)))
+                                                         if inside.any() else None),
                                       "inside_box_states": int(inside.sum())}}
             if have_arm:
                 for target in TARGETS:
@@ -145,11 +158,21 @@ def main(argv: list[str] | None = None) -> int:
                     row["qemu"][target] = entry
             rows.append(row)
             print(f"{precision}: done", flush=True)
-    results = {"network": "-".join(map(str, (spec.nx, *hidden, spec.nu))), "precisions": rows,
+    results = {"plant": args.plant, "network": "-".join(map(str, (spec.nx, *hidden, spec.nu))), "precisions": rows,
                "toolchain": _versions(), "clock_hz_for_bound": CLOCK_HZ,
                "goal": {"int8_policy_flash_kib_max": 300}}
     run.finish(results, show=_show)
     return 0
+
+
+def _host_bench_ns(folder: Path, calls: int) -> float:
+    """The median ns of the host example program's ``--bench`` calls, timed one by one."""
+    out = subprocess.run([str(folder / "ampc_policy_example"), "--bench", str(calls)], capture_output=True,
+                         text=True, timeout=900, check=True).stdout
+    found = re.search(r"one by one: median ([0-9.]+) ns", out)
+    if not found:
+        raise RuntimeError(f"unexpected --bench output: {out!r}")
+    return float(found.group(1))
 
 
 def _versions() -> dict[str, str | None]:
@@ -173,17 +196,19 @@ def _show(results: dict) -> None:
         q = r.get("qemu") or {}
         q4, q0 = q.get("m4") or {}, q.get("m0plus") or {}
         bound = q4.get("lower_bound_us_at_170MHz")
-        rows.append([r["precision"], _kib(m4.get("policy"), "flash"), _kib(m0.get("policy"), "flash"),
+        rows.append([r["precision"], f"{r['host_us_per_call_median']:.2f}", _kib(m4.get("policy"), "flash"),
+                     _kib(m0.get("policy"), "flash"),
                      _kib(m4.get("firmware"), "flash"), _kib(m4.get("firmware"), "ram"),
                      _kib(m0.get("firmware"), "flash"), f"{r['stack_bytes'] / 1024:.1f}",
                      f"{r['error_vs_float']['max']:.2e}", f"{r['error_vs_float']['rms']:.2e}",
-                     f"{r['error_vs_float']['inside_box_max']:.2e}",
+                     "-" if r["error_vs_float"]["inside_box_max"] is None
+                     else f"{r['error_vs_float']['inside_box_max']:.2e}",
                      q4.get("test_vectors_pass") and q0.get("test_vectors_pass"),
                      q4.get("instructions_per_call"), None if bound is None else f"{bound:.0f}",
                      q0.get("instructions_per_call")])
     console().print(table(
         f"C export of the {results['network']} policy on Cortex-M (arm-none-eabi-gcc -O2; sizes in KiB)",
-        ["precision", "policy flash M4", "policy flash M0+", "firmware flash M4", "firmware RAM M4",
+        ["precision", "host us/call", "policy flash M4", "policy flash M0+", "firmware flash M4", "firmware RAM M4",
          "firmware flash M0+", "stack", "error max 2x box", "error RMS 2x box", "error max in box", "QEMU vectors",
          "insns/call M4", ">= us @170MHz M4", "insns/call M0+"], rows))
 
