@@ -27,6 +27,12 @@ the same ``--episodes`` inside and outside starts (the evaluation's seeded start
 Output: a Rich table and ``benchmarks/results/finetune[-quick].json`` (the fine-tuning log
 included); ``--save DIR`` keeps each fine-tuned policy (``DIR/lambda-<w>``, ``ampc.policy.save_policy``) so that
 ``ampc validate --policy DIR`` can judge it on more starts.
+
+``--from-scratch`` is differentiable predictive control alone: a freshly initialised network of the
+run's policy's architecture and normalisation (weights seeded by ``--finetune-seed``) is trained on
+the closed-loop objective with no labels -- no imitation term and no data-set starts, the start
+mix is uniform samples (and the falsifier's) -- and saved as ``DIR/scratch``; the untrained
+network is not evaluated.
 """
 
 from __future__ import annotations
@@ -83,7 +89,20 @@ def _judge(evaluation, teacher, plant) -> dict:
     return out
 
 
-def main() -> None:
+def fresh_policy(policy, seed: int):
+    """A freshly initialised :class:`ampc.policy.Policy` with ``policy``'s spec (architecture,
+    normalisation boxes, plant), its weights drawn by PyTorch's default initialisation under ``seed``."""
+    import torch
+
+    from ampc.policy import Policy
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        fresh = Policy(policy.spec)
+    return fresh.to(next(policy.parameters()).dtype)
+
+
+def main(argv: list[str] | None = None) -> None:
     p = parser(__doc__, "20 + 20 starts of 100 steps, one short stage of fine-tuning")
     p.add_argument("--run", type=Path, default=Path("runs/bicycle-50k"), help="the run folder (config.toml, policy/, data/)")
     p.add_argument("--iteration", type=int, default=None, help="fine-tune iterations/itNN/'s policy instead of policy/")
@@ -102,7 +121,9 @@ def main() -> None:
     p.add_argument("--uniform-scale", type=float, default=1.0)
     p.add_argument("--finetune-seed", type=int, default=0)
     p.add_argument("--save", type=Path, default=None, help="save the fine-tuned policy here")
-    args = p.parse_args()
+    p.add_argument("--from-scratch", action="store_true",
+                   help="train a freshly initialised network with no labels (DPC alone) instead of the run's policy")
+    args = p.parse_args(argv)
     if args.quick:
         args.episodes, args.steps, args.horizons, args.epochs, args.starts = 20, 100, "5,10", "1", 256
     single_thread()
@@ -123,11 +144,14 @@ def main() -> None:
     plant = teacher.plant
     where = args.run / "policy" if args.iteration is None else args.run / "iterations" / f"it{args.iteration:02d}"
     base = load_policy(where)
-    dataset = Dataset.open(args.run / "data")
+    dataset = None if args.from_scratch else Dataset.open(args.run / "data")
     epochs = tuple(int(e) for e in args.epochs.split(","))
     run = Run("finetune-quick" if args.quick else "finetune", args.results_dir)
     candidates, logs = [("run", base)], {}
-    for weight in (float(w) for w in args.imitation_weight.split(",")):
+    weights = [float(w) for w in args.imitation_weight.split(",")]
+    if args.from_scratch:  # no labels: neither imitation nor data-set starts
+        base, candidates, weights = fresh_policy(base, args.finetune_seed), [], [0.0]
+    for weight in weights:
         settings = FinetuneConfig(horizons=tuple(int(h) for h in args.horizons.split(",")),
                                   epochs=epochs if len(epochs) > 1 else epochs[0], starts=args.starts,
                                   batch_size=args.batch_size, learning_rate=args.learning_rate,
@@ -136,13 +160,14 @@ def main() -> None:
                                   seed=args.finetune_seed)
         tuned, log = finetune(base, ocp=teacher, settings=settings, rng=np.random.default_rng(settings.seed),
                               dataset=dataset)
-        name = f"finetuned (lambda={weight:g})"
+        name = "from scratch (no labels)" if args.from_scratch else f"finetuned (lambda={weight:g})"
         print(f"{name} in {log.seconds:.0f} s; last epoch {log.history[-1]}", flush=True)
         candidates.append((name, tuned))
         logs[name] = log.to_dict()
         if args.save is not None:
-            save_policy(tuned, args.save / f"lambda-{weight:g}",
-                        extra={"finetune": {"from": str(where), "settings": log.settings}})
+            save_policy(tuned, args.save / ("scratch" if args.from_scratch else f"lambda-{weight:g}"),
+                        extra={"finetune": {"from": "a fresh network" if args.from_scratch else str(where),
+                                            "settings": log.settings}})
     ev = dataclasses.replace(config.evaluation_config(workers=args.workers), episodes_inside=args.episodes,
                              episodes_outside=args.episodes, steps=args.steps, seed=args.seed, timing_samples=10,
                              holdable_horizon=0)
