@@ -1,0 +1,110 @@
+"""Benchmark table: ``ampc validate`` results of several controllers on the same starts, paired
+start by start with the MPC's, and the wall times of the runs that made them.
+
+Run from the repository root, after the validations (``ampc validate --policy P --samples 1000
+--region {inside | outside} --out runs/val/NAME-{inside | outside}``, the MPC's as ``runs/val/mpc-*``)::
+
+    python -m benchmarks.finetune_seeds --entry dagger-s0=runs/val/dagger@runs/bicycle-50k \\
+        --entry finetune-s0=runs/val/finetune@runs/bicycle-finetune
+
+Each ``--entry NAME=PREFIX[@RUN]`` reads ``PREFIX-inside/validation.json`` and
+``PREFIX-outside/validation.json`` (with their ``failing_states.parquet``) and, with ``@RUN``, the
+run folder's ``wall_time.json`` (its whole wall time) and ``metrics.json`` (``finetune_seconds``
+of a fine-tuning run).  Every validation must share the MPC's plant, seed, steps and sample count
+(the same starts); each is compared with the MPC's on those starts: the starts it fails where
+the MPC succeeds, and the reverse.  Nothing is simulated here.
+
+Output: a Rich table and ``benchmarks/results/finetune_seeds.json``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from benchmarks._common import Run, console, parser, table
+
+REGIONS = ("inside", "outside")
+#: What must agree between two validations for their starts to be the same.
+SAME_STARTS = ("plant", "region", "seed", "samples", "steps")
+
+
+class ValidationMismatch(ValueError):
+    """Two validations were not made on the same starts."""
+
+
+def _failing(folder: Path) -> set[int]:
+    import pyarrow.parquet as pq
+
+    path = folder / "failing_states.parquet"
+    return set(pq.read_table(path, columns=["episode"]).column("episode").to_pylist()) if path.is_file() else set()
+
+
+def region_row(folder: Path, mpc: Path) -> dict:
+    """One validation's numbers, paired with the MPC's validation of the same starts."""
+    v = json.loads((folder / "validation.json").read_text())
+    ref = json.loads((mpc / "validation.json").read_text())
+    differ = [k for k in SAME_STARTS if v.get(k) != ref.get(k)]
+    if differ:
+        raise ValidationMismatch(f"{folder} and {mpc} differ in {', '.join(differ)}: not the same starts; "
+                                 "validate both with the same --samples, --region, --seed and --steps")
+    fails, mpc_fails = _failing(folder), _failing(mpc)
+    if len(fails) != v["samples"] - v["successes"] or len(mpc_fails) != ref["samples"] - ref["successes"]:
+        raise ValidationMismatch(f"{folder}: failing_states.parquet does not hold every failing start")
+    return {"samples": v["samples"], "successes": v["successes"], "success_rate": v["success_rate"],
+            "unholdable": v.get("unholdable"), "success_rate_holdable": v.get("success_rate_holdable"),
+            "clopper_pearson_lower_bound": v["clopper_pearson_lower_bound"], "failures": v["failures"],
+            "fails_where_mpc_succeeds": len(fails - mpc_fails), "succeeds_where_mpc_fails": len(mpc_fails - fails),
+            "validation_seconds": v.get("seconds"), "experiment": v.get("experiment"),
+            "policy": v.get("policy"), "folder": str(folder)}
+
+
+def run_times(run: Path) -> dict:
+    """A run folder's wall time (``wall_time.json``) and, of a fine-tuning run, its fine-tuning's."""
+    out: dict = {"run": str(run)}
+    wall = run / "wall_time.json"
+    if wall.is_file():
+        out["wall_seconds"] = json.loads(wall.read_text())["seconds"]
+    metrics = run / "metrics.json"
+    if metrics.is_file():
+        info = json.loads(metrics.read_text()).get("run", {})
+        for key in ("finetune_seconds", "labels"):
+            if key in info:
+                out[key] = info[key]
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = parser(__doc__, "(no effect: nothing is simulated)")
+    p.add_argument("--mpc", type=Path, default=Path("runs/val/mpc"), help="prefix of the MPC's validations")
+    p.add_argument("--entry", action="append", default=[], metavar="NAME=PREFIX[@RUN]",
+                   help="a controller's validations (PREFIX-inside, PREFIX-outside) and its run folder")
+    args = p.parse_args(argv)
+    run = Run("finetune_seeds", args.results_dir)
+    mpc = {r: Path(f"{args.mpc}-{r}") for r in REGIONS}
+    rows = {"mpc": {r: region_row(mpc[r], mpc[r]) for r in REGIONS}}
+    for spec in args.entry:
+        name, _, rest = spec.partition("=")
+        prefix, _, run_dir = rest.partition("@")
+        rows[name] = {r: region_row(Path(f"{prefix}-{r}"), mpc[r]) for r in REGIONS}
+        if run_dir:
+            rows[name]["times"] = run_times(Path(run_dir))
+
+    def show(results: dict) -> None:
+        body = []
+        for name, by in results["rows"].items():
+            times = by.get("times", {})
+            i, o = by["inside"], by["outside"]
+            held = f" ({i['success_rate_holdable']:.3f})" if i.get("success_rate_holdable") is not None else ""
+            body.append([name, f"{i['successes']}{held}", f"{i['fails_where_mpc_succeeds']} / {i['succeeds_where_mpc_fails']}",
+                         o["successes"], f"{o['fails_where_mpc_succeeds']} / {o['succeeds_where_mpc_fails']}",
+                         times.get("wall_seconds", "-"), times.get("finetune_seconds", "-")])
+        console().print(table(f"ampc validate on {results['rows']['mpc']['inside']['samples']} starts per region",
+                              ["controller", "inside successes (holdable)", "lost / gained vs MPC",
+                               "outside successes", "lost / gained vs MPC", "run wall s", "fine-tuning s"], body))
+
+    run.finish({"settings": {"mpc": str(args.mpc), "entries": args.entry}, "rows": rows}, show)
+
+
+if __name__ == "__main__":
+    main()
