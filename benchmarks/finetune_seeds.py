@@ -10,7 +10,8 @@ Run from the repository root, after the validations (``ampc validate --policy P 
 Each ``--entry NAME=PREFIX[@RUN]`` reads ``PREFIX-inside/validation.json`` and
 ``PREFIX-outside/validation.json`` (with their ``failing_states.parquet``) and, with ``@RUN``, the
 run folder's ``wall_time.json`` (its whole wall time) and ``metrics.json`` (``finetune_seconds``
-of a fine-tuning run).  Every validation must share the MPC's plant, seed, steps and sample count
+of a fine-tuning run); ``@RUN`` may instead be the JSON of ``benchmarks/finetune.py``.  Every
+validation must share the MPC's plant, seed, steps and sample count
 (the same starts); each is compared with the MPC's on those starts: the starts it fails where
 the MPC succeeds, and the reverse.  Nothing is simulated here.
 
@@ -60,8 +61,14 @@ def region_row(folder: Path, mpc: Path) -> dict:
 
 
 def run_times(run: Path) -> dict:
-    """A run folder's wall time (``wall_time.json``) and, of a fine-tuning run, its fine-tuning's."""
+    """A run folder's wall time (``wall_time.json``) and, of a fine-tuning run, its fine-tuning's;
+    or, given ``benchmarks/finetune.py``'s JSON, its wall time and each fine-tuning's."""
     out: dict = {"run": str(run)}
+    if run.suffix == ".json":
+        bench = json.loads(run.read_text())
+        out["wall_seconds"] = round(bench["total_runtime_s"], 1)
+        out["finetune_seconds"] = {name: log["seconds"] for name, log in bench.get("finetune", {}).items()}
+        return out
     wall = run / "wall_time.json"
     if wall.is_file():
         out["wall_seconds"] = json.loads(wall.read_text())["seconds"]
@@ -94,11 +101,13 @@ def main(argv: list[str] | None = None) -> None:
         body = []
         for name, by in results["rows"].items():
             times = by.get("times", {})
+            tuned = times.get("finetune_seconds", "-")
+            tuned = round(sum(tuned.values()), 1) if isinstance(tuned, dict) else tuned
             i, o = by["inside"], by["outside"]
             held = f" ({i['success_rate_holdable']:.3f})" if i.get("success_rate_holdable") is not None else ""
             body.append([name, f"{i['successes']}{held}", f"{i['fails_where_mpc_succeeds']} / {i['succeeds_where_mpc_fails']}",
                          o["successes"], f"{o['fails_where_mpc_succeeds']} / {o['succeeds_where_mpc_fails']}",
-                         times.get("wall_seconds", "-"), times.get("finetune_seconds", "-")])
+                         times.get("wall_seconds", "-"), tuned])
         console().print(table(f"ampc validate on {results['rows']['mpc']['inside']['samples']} starts per region",
                               ["controller", "inside successes (holdable)", "lost / gained vs MPC",
                                "outside successes", "lost / gained vs MPC", "run wall s", "fine-tuning s"], body))
