@@ -169,13 +169,13 @@ class RowGroup(NamedTuple):
     """One Parquet row group of a chunk (:meth:`Dataset.row_groups`).
 
     :param key: the chunk's key.
-    :param index: the row group's index in the chunk's file.
+    :param number: the row group's index in the chunk's file.
     :param rows: its rows.
     :param bytes: its uncompressed size (all columns).
     """
 
     key: str
-    index: int
+    number: int
     rows: int
     bytes: int
 
@@ -520,7 +520,7 @@ class Dataset:
         if problem:
             raise self._damaged_chunk(group.key, problem)
         try:
-            return pq.ParquetFile(self._file(group.key)).read_row_group(group.index, columns=list(columns))
+            return pq.ParquetFile(self._file(group.key)).read_row_group(group.number, columns=list(columns))
         except Exception as exc:
             raise self._unreadable(group.key, exc) from None
 
