@@ -22,7 +22,7 @@ PACKAGE = "ampc"
 #: Lowest first. A key is a module or package under ``ampc`` (``"teacher"`` covers ``ampc.teacher.*``).
 TIERS: list[list[str]] = [
     ["errors", "__init__"],
-    ["files", "imports", "progress", "parallel"],
+    ["files", "imports", "progress", "parallel", "resources"],
     ["plants"],
     ["ocp", "policy", "runtime", "statesio"],
     ["teacher", "data", "learn"],

@@ -7,12 +7,12 @@ the trainer (:mod:`ampc.learn.trainer`, which needs PyTorch) is imported.
 from __future__ import annotations
 
 import math
-import os
 import re
 import typing
 from dataclasses import dataclass, fields
 from typing import Any, Mapping
 
+from ampc import resources
 from ampc.errors import AmpcError
 
 LR_SCHEDULES = ("constant", "cosine", "step")
@@ -145,35 +145,10 @@ class TrainConfig:
 
 
 def available_memory() -> int:
-    """Bytes this process may still take: the system's available memory (``MemAvailable``), or
-    less where a cgroup (a container's limit) leaves less."""
-    found = []
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    found.append(int(line.split()[1]) * 1024)
-                    break
-    except (OSError, ValueError, IndexError):
-        pass
-    for limit_file, usage_file in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),  # cgroup v2
-                                   ("/sys/fs/cgroup/memory/memory.limit_in_bytes",  # v1
-                                    "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
-        try:
-            with open(limit_file) as f:
-                limit = f.read().strip()
-            with open(usage_file) as f:
-                usage = int(f.read().strip())
-            if limit != "max" and int(limit) < 2**60:  # v1 writes "no limit" as a huge number
-                found.append(max(int(limit) - usage, 0))
-        except (OSError, ValueError):
-            pass
-    if not found:
-        try:
-            found.append(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
-        except (OSError, ValueError, AttributeError):
-            found.append(2**31)
-    return min(found)
+    """Bytes this process may still take (:func:`ampc.resources.available_memory`; 2 GiB where
+    the machine does not say)."""
+    found = resources.available_memory()
+    return 2**31 if found is None else found
 
 
 def memory_budget_bytes(config: TrainConfig, available: int | None = None) -> int:

@@ -47,6 +47,8 @@ from typing import Callable, Iterator, Sequence
 import casadi as ca
 import numpy as np
 
+from ampc import resources
+
 #: Flags of the C compiler.  ``-O1`` compiles the ~25k lines of straight-line code of an N = 20
 #: problem in a few seconds; ``-O2`` takes 2.5x as long for no measurable speed-up.  No fused
 #: multiply-add contraction, so the compiled functions compute exactly what CasADi's virtual
@@ -178,19 +180,8 @@ def compiler_memory(sources: Sequence[str]) -> int:
 
 
 def available_memory() -> int | None:
-    """Bytes that new processes can use now (``MemAvailable`` in ``/proc/meminfo``, else the free
-    physical pages), or ``None`` where neither is known."""
-    try:
-        with open("/proc/meminfo") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (AttributeError, ValueError, OSError):
-        return None
+    """Bytes that new processes can use now (:func:`ampc.resources.available_memory`), or ``None``."""
+    return resources.available_memory()
 
 
 def memory_shortfall(jobs: Sequence[tuple[str, Sequence[str], Sequence[str]]]) -> str | None:
@@ -208,10 +199,7 @@ def memory_shortfall(jobs: Sequence[tuple[str, Sequence[str], Sequence[str]]]) -
 
 
 def _cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        return os.cpu_count() or 1
+    return resources.usable_cores()
 
 
 class Compiles:
