@@ -65,6 +65,25 @@ def test_check_starts_trusts_successes_and_checks_failures(di):
     assert out["success_upper_bound"] == pytest.approx(2 / 3)
 
 
+def test_check_starts_in_workers_equals_one_by_one(di):
+    """The failing starts' problems solved in a pool's workers give what the same solves give here,
+    in the starts' order (each start has its own seed), with one progress step per start."""
+    from ampc.parallel import make_executor
+
+    starts = np.array([[2.0, 2.0, 0.0, 0.0], [2.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0], [-2.0, -1.5, 1.0, 0.0],
+                       [1.9, 1.8, -1.0, 0.5]])
+    steps = 12
+    states = np.repeat(starts[:, None, :], steps + 1, axis=1)
+    controls = np.zeros((len(starts), steps, 2))
+    succeeded = np.array([False, False, True, False, False])
+    here = check_starts(di, states, controls, succeeded, horizon=steps, random_guesses=3, seed=4)
+    ticks = []
+    with make_executor(2) as executor:
+        pooled = check_starts(di, states, controls, succeeded, horizon=steps, random_guesses=3, seed=4,
+                              executor=executor, advance=ticks.append)
+    assert pooled == here and here["checked"] == [0, 1, 3, 4] and ticks == [1, 1, 1, 1]
+
+
 def test_check_starts_refuses_outside_starts(di):
     x = np.full((1, 3, 4), 3.0)
     with pytest.raises(ValueError, match="training box"):

@@ -224,7 +224,7 @@ _HOLDABLE: dict[tuple, tuple[dict, np.ndarray]] = {}
 def _reference_holdable(teacher: Teacher, x0: np.ndarray, ref: Rollout, target: np.ndarray,
                         config: EvaluationConfig, simulator: Plant | None, params: np.ndarray | None = None,
                         centre: np.ndarray | None = None, progress: bool = False,
-                        region: str = "") -> tuple[dict, np.ndarray]:
+                        region: str = "", executor: Executor | None = None) -> tuple[dict, np.ndarray]:
     """:func:`ampc.evaluate.holdable.check_starts` on the MPC reference ``ref`` from ``x0``: the
     check's dict (without its mask) and the ``(n,)`` holdable mask (with ``params``: each failing
     start checked with its own plant parameters, success around its ``centre``)."""
@@ -237,7 +237,7 @@ def _reference_holdable(teacher: Teacher, x0: np.ndarray, ref: Rollout, target: 
         with progress_bar(progress and not ok.all(), f"holdable check of the MPC's failed starts ({region})",
                           int(np.sum(~ok))) as advance:
             settings = dict(gain=lqr_gain(teacher), horizon=key[2], random_guesses=config.holdable_random_guesses,
-                            seed=config.seed, advance=advance)
+                            seed=config.seed, advance=advance, executor=executor)
             if params is None:
                 check = check_starts(sim, ref.states, ref.controls, ok, **settings)
             else:
@@ -255,11 +255,11 @@ def _reference_holdable(teacher: Teacher, x0: np.ndarray, ref: Rollout, target: 
 def _holdable(teacher: Teacher, x0: np.ndarray, runs: dict[str, Rollout], target: np.ndarray,
               config: EvaluationConfig, simulator: Plant | None, mpc_m: dict, pol_m: dict, fb_m: dict | None,
               params: np.ndarray | None = None, centre: np.ndarray | None = None, progress: bool = False,
-              region: str = "") -> None:
+              region: str = "", executor: Executor | None = None) -> None:
     """Which starts any controller could hold (:mod:`ampc.evaluate.holdable`), and each
     controller's success rate on those: the MPC's failures are told apart as the plant's or its own."""
     check, holdable = _reference_holdable(teacher, x0, runs["mpc"], target, config, simulator, params, centre,
-                                          progress, region)
+                                          progress, region, executor)
     mpc_m["holdable"] = check
     sim = simulator or teacher.plant
 
@@ -302,11 +302,11 @@ def success_upper_bound(
     executor = executor or make_executor(config.workers)
     try:
         ref = mpc_reference(teacher, x0, config.steps, executor, cache_dir=cache_dir, simulator=simulator, params=p)
+        target = target_half_widths(plant, target_set)
+        check, _ = _reference_holdable(teacher, x0, ref, target, config, simulator, p, centre, executor=executor)
     finally:
         if own:
             executor.close()
-    target = target_half_widths(plant, target_set)
-    check, _ = _reference_holdable(teacher, x0, ref, target, config, simulator, p, centre)
     ok = episode_success(simulator or plant, ref.states, target, centre=centre)
     return {**check, "mpc_success_rate": float(np.mean(ok)), "episodes": int(len(ok))}
 
@@ -532,7 +532,7 @@ def evaluate(
                                                p, centre), **run.summary()}
             if config.holdable_horizon > 0 and len(x0) and np.all(plant.in_box(x0)):
                 _holdable(teacher, x0, rollouts[region], target, config, simulator,
-                          mpc_m[region], pol_m[region], fb_m.get(region), p, centre, progress, region)
+                          mpc_m[region], pol_m[region], fb_m.get(region), p, centre, progress, region, executor)
     finally:
         if own:
             executor.close()

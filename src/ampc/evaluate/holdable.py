@@ -39,6 +39,7 @@ import casadi as ca
 import numpy as np
 
 from ampc.evaluate.config import DEFAULT_HORIZON, DEFAULT_RANDOM_GUESSES  # noqa: F401 (the defaults, once)
+from ampc.parallel import Executor
 from ampc.plants import Plant
 
 
@@ -191,6 +192,13 @@ def min_excursion(
     return Excursion(excursion=best, holdable=bool(best <= exit_scale), guess=best_guess, solves=solved)
 
 
+def _min_excursion_task(task: tuple) -> "Excursion":
+    """One failing start's :func:`min_excursion` (a picklable task for an executor)."""
+    plant, x0, guesses, steps, exit_scale, random_guesses, seed = task
+    return min_excursion(plant, x0, guesses=guesses, horizon=steps, exit_scale=exit_scale,
+                         random_guesses=random_guesses, seed=seed, stop_when_holdable=True)
+
+
 def check_starts(
     plant: Plant,
     states: np.ndarray,
@@ -203,6 +211,7 @@ def check_starts(
     exit_scale: float = 1.05,
     seed: int = 0,
     advance: Callable[[int], None] | None = None,
+    executor: Executor | None = None,
 ) -> dict:
     """Which starts of a set of episodes some controller could hold (module docstring).
 
@@ -216,6 +225,8 @@ def check_starts(
     :param succeeded: ``(n,)`` which episodes succeeded.
     :param gain: the LQR gain ``K`` of the linearisation (``u = -K x``), or ``None``.
     :param advance: called with 1 after each failing start is checked (a progress bar).
+    :param executor: solves the failing starts' problems in its workers (each start's result is
+        that of a solve in this process: every start has its own seed); default here, one by one.
     :returns: a JSON-ready dict: ``holdable`` (``(n,)`` booleans as a list), ``unholdable``
         (their indices), ``checked`` (indices of the failed episodes that were checked),
         ``excursion`` (of each checked start: ``t*`` where it is unholdable, else the first
@@ -230,20 +241,27 @@ def check_starts(
                          "1.05 x B before it first enters B)")
     steps = min(horizon, u.shape[1])
     holdable = ok.copy()
-    checked, excursion = [], []
-    for i in np.flatnonzero(~ok):
+    failing = np.flatnonzero(~ok)
+    tasks = []
+    for i in failing:
         guesses = []
         if np.all(np.isfinite(x[i, : steps + 1])) and np.all(np.isfinite(u[i, :steps])):
             guesses.append((x[i, : steps + 1], u[i, :steps]))
         if gain is not None:
             guesses.append(lqr_guess(plant, x[i, 0], gain, steps))
-        e = min_excursion(plant, x[i, 0], guesses=guesses, horizon=steps, exit_scale=exit_scale,
-                          random_guesses=random_guesses, seed=seed, stop_when_holdable=True)
-        holdable[i] = e.holdable
-        checked.append(int(i))
-        excursion.append(float(e.excursion))
+        tasks.append((plant, x[i, 0], guesses, steps, exit_scale, random_guesses, seed))
+    found: list[Excursion | None] = [None] * len(tasks)
+    solved = (executor.run(_min_excursion_task, tasks) if executor is not None and executor.workers > 1
+              and len(tasks) > 1 else ((k, _min_excursion_task(t)) for k, t in enumerate(tasks)))
+    for k, e in solved:
+        found[k] = e
         if advance is not None:
             advance(1)
+    checked = [int(i) for i in failing]
+    excursion = []
+    for i, e in zip(failing, found):
+        holdable[i] = e.holdable
+        excursion.append(float(e.excursion))
     n = len(ok)
     return {
         "horizon": int(steps), "random_guesses": int(random_guesses), "exit_scale": float(exit_scale),

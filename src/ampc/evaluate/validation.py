@@ -403,7 +403,7 @@ def validate(
         final[s] = ro.states[:, -1]
         if check:
             settings = dict(gain=lqr_gain(teacher), horizon=holdable_horizon, random_guesses=holdable_random_guesses,
-                            seed=seed)
+                            seed=seed, executor=executor)
             if params is None:
                 found = check_starts(sim, ro.states, ro.controls, success[s], **settings)
             else:  # each failing start with its own plant parameters
