@@ -98,9 +98,24 @@ def _as_from_a_terminal() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def _start(tmp_path, sleep: float) -> tuple[subprocess.Popen, list[int]]:
+#: What the command line does on SIGTERM (handled as Ctrl-C is), for :func:`_start`'s ``sigterm_handler``.
+SIGTERM_AS_CTRL_C = """
+    import signal
+
+    def _term(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _term)
+"""
+
+
+def _start(tmp_path, sleep: float, sigterm_handler: bool = False) -> tuple[subprocess.Popen, list[int]]:
     script = tmp_path / "pool.py"
-    script.write_text(textwrap.dedent(SCRIPT.format(src=SRC, sleep=sleep)))
+    text = textwrap.dedent(SCRIPT.format(src=SRC, sleep=sleep))
+    if sigterm_handler:
+        text = text.replace('if __name__ == "__main__":\n', 'if __name__ == "__main__":\n'
+                            + textwrap.indent(textwrap.dedent(SIGTERM_AS_CTRL_C).strip() + "\n", "    "))
+    script.write_text(text)
     proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, start_new_session=True, preexec_fn=_as_from_a_terminal)
     workers: set[int] = set()
@@ -156,6 +171,27 @@ def test_ctrl_c_of_the_process_group_is_quiet_and_prompt(tmp_path):
         assert proc.returncode == 130, err
         assert "finished chunks are saved; rerun" in out
         assert "Traceback" not in err and "Error" not in err, err
+        assert _gone(workers)
+    finally:
+        for pid in workers:
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+
+
+def test_sigterm_of_the_process_group_is_quiet_in_the_workers(tmp_path):
+    """The main process handles SIGTERM as Ctrl-C (as ampc's command line does); its workers, forked
+    with that handler, must not raise and print tracebacks when the whole group is terminated (an
+    idle worker, waiting for its next task, printed one: the error of a busy one goes back as its
+    task's result)."""
+    proc, workers = _start(tmp_path, sleep=0.1, sigterm_handler=True)  # the tasks done, the workers idle
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)  # what a service manager or `kill -- -PGID` does
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 130, err
+        assert "finished chunks are saved; rerun" in out
+        assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
         assert _gone(workers)
     finally:
         for pid in workers:

@@ -122,9 +122,12 @@ def _die_with_parent(parent: int, pdeathsig: bool) -> None:
 
 
 def _pool_worker_init(parent: int, pdeathsig: bool, notes: str | None = None) -> None:
-    """Initializer of a local pool worker: one thread of BLAS, no Ctrl-C, dies with its parent,
-    leaves the watchdog's note in ``notes`` when it ends a stalled solve."""
+    """Initializer of a local pool worker: one thread of BLAS, no Ctrl-C, SIGTERM's default action
+    (not the command line's handler, forked with it, which raised in every worker and printed its
+    traceback when the whole process group was terminated), dies with its parent, leaves the
+    watchdog's note in ``notes`` when it ends a stalled solve."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     single_thread()
     _die_with_parent(parent, pdeathsig)
     watchdog.notes_dir = notes
