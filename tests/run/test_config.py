@@ -178,3 +178,21 @@ def test_the_ocp_table_holds_what_is_optimised_and_older_mpc_keys_are_read_into_
     with pytest.raises(AmpcError, match=r"mpc.horizon = 12 and ocp.horizon = 30.*remove it from \[mpc\]"):
         parse_config({"mpc": {"horizon": 12}, "ocp": {"horizon": 30}})
     assert apply_overrides(cfg, ["ocp.horizon=7"]).ocp.horizon == 7
+
+
+def test_training_on_a_data_set_takes_the_ocp_and_solver_it_was_collected_with():
+    """`ampc train --data` evaluates with the teacher the data set's manifest records: its [ocp]
+    (the horizon) as well as its [mpc], also from a data set of before [ocp] (all in mpc)."""
+    from types import SimpleNamespace
+
+    from ampc.run.experiment import _config_for_dataset
+
+    now = {"job": "collect", "plant": "bicycle", "ocp": {"horizon": 6, "q": None, "state_bounds": "soft"},
+           "mpc": {"solver": "ipopt", "jit": None}}
+    before = {"job": "collect", "plant": "bicycle", "mpc": {"horizon": 6, "q": None, "slack_linear": 100.0,
+                                                            "solver": "ipopt", "jit": None}}
+    for recorded in (now, before):
+        cfg = _config_for_dataset(ExperimentConfig(), SimpleNamespace(manifest={"config": recorded}), "ds")
+        assert cfg.ocp.horizon == 6 and cfg.mpc.solver == "ipopt", recorded
+    given = ExperimentConfig().with_updates(ocp={"horizon": 9})  # the user's own choice wins
+    assert _config_for_dataset(given, SimpleNamespace(manifest={"config": now}), "ds").ocp.horizon == 9

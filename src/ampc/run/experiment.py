@@ -40,7 +40,7 @@ from ampc.learners.rounds import read_state
 from ampc.parallel import Executor, make_executor
 from ampc.policy import Policy, load_policy
 from ampc.run.build import build_teacher, labelling_teacher, new_policy_factory
-from ampc.run.config import CORE_SECTIONS, ExperimentConfig, load_config, parse_config, parse_section
+from ampc.run.config import CORE_SECTIONS, MOVED_TO_OCP, ExperimentConfig, load_config, parse_config, parse_section
 from ampc.run.folders import add_wall_time, begin_wall_time, prepare_run, release_run, wall_time
 from ampc.run.record import (
     dagger_table, evaluate_policy, round_labels, round_reference, round_table, write_run_report,
@@ -262,13 +262,19 @@ def _config_for_dataset(config: ExperimentConfig, dataset: Dataset, data: str | 
     elif (isinstance(plant_ref, str) and not config.teacher and config.plant == ExperimentConfig().plant
           and plant_ref != config.plant):
         updates["plant"] = plant_ref
-    mpc = recorded.get("mpc")
-    if isinstance(mpc, dict) and config.mpc == ExperimentConfig().mpc and not updates.get("teacher"):
-
-        try:
-            updates["mpc"] = parse_section(CORE_SECTIONS["mpc"][0], mpc, "mpc", ())
-        except AmpcError:
-            pass
+    mpc = recorded.get("mpc") if isinstance(recorded.get("mpc"), dict) else None
+    ocp = recorded.get("ocp") if isinstance(recorded.get("ocp"), dict) else {}
+    if mpc is not None and not updates.get("teacher"):
+        # a data set collected before [ocp] existed recorded the horizon, weights and slacks in mpc
+        ocp = {**{k: v for k, v in mpc.items() if k in MOVED_TO_OCP}, **ocp}
+        mpc = {k: v for k, v in mpc.items() if k not in MOVED_TO_OCP}
+        for name, given, raw in (("ocp", config.ocp, ocp), ("mpc", config.mpc, mpc)):
+            if given == getattr(ExperimentConfig(), name):
+                try:
+                    updates[name] = parse_section(CORE_SECTIONS[name][0], {k: v for k, v in raw.items()
+                                                                           if v is not None}, name, ())
+                except AmpcError:
+                    pass
     if not updates:
         return config
     import dataclasses
