@@ -146,6 +146,15 @@ def _gone(pids, within: float = 10.0) -> bool:
     return False
 
 
+def _kill(proc: subprocess.Popen, workers: list[int]) -> None:
+    """What a test leaves behind: its workers and its script's process group, killed."""
+    for pid in workers:
+        if _alive(pid):
+            os.kill(pid, signal.SIGKILL)
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
 def test_workers_end_with_a_killed_main_process(tmp_path, sig):
@@ -155,9 +164,7 @@ def test_workers_end_with_a_killed_main_process(tmp_path, sig):
         proc.wait(timeout=30)
         assert _gone(workers), "pool workers outlived the main process"
     finally:
-        for pid in workers:
-            if _alive(pid):
-                os.kill(pid, signal.SIGKILL)
+        _kill(proc, workers)
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
@@ -173,13 +180,10 @@ def test_ctrl_c_of_the_process_group_is_quiet_and_prompt(tmp_path):
         assert "Traceback" not in err and "Error" not in err, err
         assert _gone(workers)
     finally:
-        for pid in workers:
-            if _alive(pid):
-                os.kill(pid, signal.SIGKILL)
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
+        _kill(proc, workers)
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_sigterm_of_the_process_group_is_quiet_in_the_workers(tmp_path):
     """The main process handles SIGTERM as Ctrl-C (as ampc's command line does); its workers, forked
     with that handler, must not raise and print tracebacks when the whole group is terminated (an
@@ -194,11 +198,7 @@ def test_sigterm_of_the_process_group_is_quiet_in_the_workers(tmp_path):
         assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
         assert _gone(workers)
     finally:
-        for pid in workers:
-            if _alive(pid):
-                os.kill(pid, signal.SIGKILL)
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
+        _kill(proc, workers)
 
 
 def _in_session(sid: int) -> list[int]:
