@@ -655,6 +655,7 @@ def validate(
     fallback: bool = typer.Option(False, "--fallback", help="Validate the policy with the MPC as fallback (ampc.safety)."),
     lookahead: int = LOOKAHEAD,
     holdable_horizon: Optional[int] = typer.Option(None, "--holdable-horizon", help="Steps of the check whether any controller could hold a failing inside start in 1.05x the box (default: the config's; 0 skips)."),
+    against: Optional[Path] = typer.Option(None, "--against", help="Another validation's --out folder on the same starts (the MPC's): pair the two start by start (starts lost and gained, closed-loop cost ratios)."),
     config: Optional[Path] = CONFIG, teacher: Optional[str] = TEACHER,
     workers: Optional[int] = WORKERS, backend: str = BACKEND, address: Optional[str] = ADDRESS, quiet: bool = QUIET,
 ) -> None:
@@ -665,7 +666,7 @@ def validate(
     r = validate_run(policy, out, samples=samples, confidence=confidence, region=region, seed=seed, margin=margin,
                      fallback=fallback, steps=steps, config=config, workers=workers, backend=backend, address=address,
                      progress=not quiet, holdable_horizon=holdable_horizon, teacher=teacher,
-                     safety=SafetyConfig(lookahead=lookahead) if fallback else None)
+                     safety=SafetyConfig(lookahead=lookahead) if fallback else None, against=against)
     table = Table(title=f"validation of {policy} ({r['region']}, {r['steps']} steps)", title_justify="left")
     table.add_column("quantity")
     table.add_column("value", justify="right")
@@ -680,6 +681,21 @@ def validate(
     if r.get("fallback"):
         rows += [("MPC fallback rate (steps)", f"{r['fallback']['fallback_rate']:.4g}"),
                  ("episodes with fallback", r["fallback"]["episodes_with_fallback"])]
+    cost = r.get("closed_loop_cost")
+    if cost:
+        rows.append(("closed-loop cost: median / p95 / sum", f"{cost['median']:.4g} / {cost['p95']:.4g} / {cost['sum']:.4g}"))
+    for key, label in (("episodes_outside_box", "episodes outside the box after entering it"),
+                       ("episodes_violating_path", "episodes violating a path constraint")):
+        if key in (r.get("constraint_violations") or {}):
+            rows.append((label, r["constraint_violations"][key]))
+    cmp = r.get("comparison")
+    if cmp:
+        rows.append((f"starts lost / gained against {against}", f"{cmp['lost']} / {cmp['gained']}"))
+        ratio = cmp.get("cost_ratio") or {}
+        for label, part in (("cost ratio (median / p95 / of the sums)", ratio),
+                            ("... on the starts both succeed on", ratio.get("both_succeed") or {})):
+            if part.get("median") is not None:
+                rows.append((label, f"{part['median']:.4f} / {part['p95']:.4f} / {part['sum']:.4f}"))
     for name, entry in (r.get("by_parameter") or {}).items():  # per bin of each parameter's range
         for b in entry["bins"]:
             held = b.get("success_rate_holdable")

@@ -262,3 +262,104 @@ def test_validation_finds_the_starts_no_controller_holds():
     outside = validate(lambda x: np.zeros((len(x), 2)), MPCTeacher.shared(di, MPCConfig()), samples=5, seed=4, steps=30,
                        region="outside", executor=SerialExecutor())
     assert outside.holdable is None and outside.to_dict()["success_upper_bound"] is None
+
+
+# ---------------------------------------------------------------------- cost, constraints, pairing
+@pytest.mark.xdist_group("validation-mpc-runs")
+def test_validation_records_each_episodes_cost_and_time_outside_the_box(bicycle, mpc_runs):
+    """Each episode's closed-loop cost is sum_t x'Qx + u'Ru of the same episodes simulated by the
+    reference code, and its steps outside B after entering it a hand count; the summary and the
+    episodes file agree with them."""
+    from ampc.teacher import quadratic_weights
+
+    run = mpc_runs[0]
+    teacher = MPCTeacher.shared(bicycle, MPCConfig())
+    ref = mpc_reference(teacher, run.initial_states, STEPS, SerialExecutor(), cache=False)
+    q, r, _ = quadratic_weights(teacher)
+    cost = [sum(x @ q @ x + u @ r @ u for x, u in zip(ref.states[i, :-1], ref.controls[i])) for i in range(run.samples)]
+    np.testing.assert_allclose(run.cost, cost, rtol=1e-9)
+    counts = []
+    for states in ref.states:
+        inside = [bool(bicycle.in_box(x)) for x in states]
+        first = inside.index(True) if True in inside else len(inside)
+        counts.append(sum(not s for s in inside[first:]))
+    np.testing.assert_array_equal(run.outside_box_steps, counts)
+    bad = np.flatnonzero(~run.success)[0]  # the episode leaving 1.05 x B is outside B for some steps
+    assert run.outside_box_steps[bad] > 0 and run.path_steps is None
+    d = run.to_dict()
+    assert d["closed_loop_cost"]["sum"] == pytest.approx(sum(cost)) and d["closed_loop_cost"]["non_finite"] == 0
+    assert d["closed_loop_cost"]["median"] == pytest.approx(np.median(cost))
+    assert d["constraint_violations"] == {"episodes_outside_box": int(np.sum(np.array(counts) > 0)),
+                                          "steps_outside_box": int(sum(counts))}
+    table = run.episodes_table()
+    assert table.column("episode").to_pylist() == list(range(run.samples))
+    np.testing.assert_array_equal(table.column("success").to_numpy(zero_copy_only=False), run.success)
+
+
+def test_path_violations_are_counted_at_the_applied_steps(bicycle):
+    """``y <= 0.5``: a hand-made closed loop violates it at steps 2 and 3 by 0.1 and 0.3; the
+    measured start (step 0, at y = 0.9) is not counted unless the constraint says ``stages="all"``."""
+    import types
+
+    import casadi as ca
+    from ampc.evaluate.evaluator import path_violations
+    from ampc.ocp import OCP, PathConstraint
+
+    states = np.zeros((2, 6, bicycle.nx))
+    states[0, :, 0] = [0.9, 0.2, 0.6, 0.8, 0.5, 0.0]
+    states[1, 3] = np.nan
+    controls = np.zeros((2, 5, bicycle.nu))
+    for stages, steps0 in (("path", 2), ("all", 3)):
+        ocp = OCP(bicycle, constraints=(PathConstraint(lambda x, u, p: x[0] - 0.5, stages=stages),
+                                        PathConstraint(lambda x, u, p: ca.vertcat(u[0] - 9.0, -u[0] - 9.0))))
+        found = path_violations(types.SimpleNamespace(ocp=ocp), states, controls)
+        assert found["steps"].tolist() == [steps0, -1]  # the second episode is not finite
+        assert found["largest"][0] == pytest.approx(0.4 if stages == "all" else 0.3) and np.isnan(found["largest"][1])
+    assert path_violations(types.SimpleNamespace(ocp=OCP(bicycle)), states, controls) is None
+
+
+def _episodes(success, cost):
+    return {"episode": np.arange(len(success)), "success": np.asarray(success), "cost": np.asarray(cost, dtype=float)}
+
+
+def test_a_paired_comparison_counts_starts_and_ratios_of_costs():
+    from ampc.evaluate.validation import compare_validations
+
+    meta = {"plant": "bicycle", "region": "inside", "seed": 0, "samples": 4, "steps": 10}
+    mine = _episodes([True, False, True, True], [1.0, 9.0, 3.0, np.inf])
+    mpc = _episodes([True, True, False, True], [2.0, 3.0, 3.0, 1.0])
+    out = compare_validations({**meta, "constraint_violations": {"episodes_outside_box": 1}}, mine, meta, mpc)
+    assert (out["lost"], out["gained"]) == (1, 1)
+    ratio = out["cost_ratio"]  # the three starts with finite costs: ratios 0.5, 3, 1
+    assert ratio["starts"] == 3 and ratio["median"] == pytest.approx(1.0) and ratio["sum"] == pytest.approx(13 / 8)
+    assert ratio["both_succeed"] == {"starts": 1, "median": 0.5, "p95": 0.5, "sum": 0.5}
+    assert out["constraint_violations"] == {"this": {"episodes_outside_box": 1}, "reference": None}
+    with pytest.raises(AmpcError, match="differ in seed, steps"):
+        compare_validations(meta, mine, {**meta, "seed": 1, "steps": 20}, mpc)
+
+
+def test_cli_pairs_a_validation_with_the_mpcs_on_the_same_starts(tmp_path, bicycle):
+    from ampc.policy import Policy, save_policy
+
+    save_policy(Policy.from_plant(bicycle, hidden=(16, 16), seed=3), tmp_path / "pol")
+    common = ("--samples", 6, "--steps", 40, "--workers", 1, "--quiet")
+    rc, _, err = ampc("validate", "--policy", "mpc", *common, "--out", tmp_path / "mpc")
+    assert rc == 0, err
+    rc, stdout, err = ampc("validate", "--policy", tmp_path / "pol", *common, "--out", tmp_path / "pol-v",
+                           "--against", tmp_path / "mpc")
+    assert rc == 0, err
+    assert "starts lost / gained" in stdout
+    v, ref = (json.loads((tmp_path / d / "validation.json").read_text()) for d in ("pol-v", "mpc"))
+    ok, ref_ok = (pq.read_table(tmp_path / d / "episodes.parquet").column("success").to_numpy(zero_copy_only=False)
+                  for d in ("pol-v", "mpc"))
+    assert v["comparison"]["lost"] == int(np.sum(ref_ok & ~ok)) and v["comparison"]["gained"] == int(np.sum(ok & ~ref_ok))
+    assert "Paired start by start" in (tmp_path / "pol-v" / "report.html").read_text()
+    # other starts, or no validation there: one line, before any work
+    for args, message in ((("--samples", 7, "--workers", 1), "validated on other starts: samples (6 there)"),
+                          (("--samples", 6, "--steps", 41, "--workers", 1), "steps (40 there, 41 here)")):
+        rc, _, err = ampc("validate", "--policy", tmp_path / "pol", *args, "--out", tmp_path / "bad",
+                          "--against", tmp_path / "mpc")
+        assert rc == 2 and message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+        assert not (tmp_path / "bad" / "validation.json").exists()
+    rc, _, err = ampc("validate", "--policy", "mpc", "--samples", 6, "--out", tmp_path / "bad", "--against", tmp_path)
+    assert rc == 2 and "holds no validation.json" in err

@@ -78,8 +78,13 @@ def _policy_on(policy_act: Callable, plant: Plant, states: np.ndarray, batch: in
     return np.clip(u, plant.u_low, plant.u_high)
 
 
-def _cost(teacher: Teacher, states: np.ndarray, controls: np.ndarray, params: np.ndarray | None) -> np.ndarray:
-    """:func:`ampc.teacher.stage_cost`, with the OCP's ``l(x, u, p)`` at each step's parameters."""
+def episode_costs(teacher: Teacher, states: np.ndarray, controls: np.ndarray,
+                  params: np.ndarray | None = None) -> np.ndarray:
+    """Each episode's closed-loop cost ``sum_t l(x_t, u_t, p)`` over its applied steps
+    (:func:`ampc.teacher.stage_cost`; the OCP's ``l`` at each episode's parameters where given).
+
+    :returns: ``(n,)``; ``inf`` or NaN where an episode is not finite.
+    """
     ocp = getattr(teacher, "ocp", None)
     if params is None or ocp is None:
         return stage_cost(teacher, states, controls)
@@ -91,9 +96,45 @@ def _cost(teacher: Teacher, states: np.ndarray, controls: np.ndarray, params: np
     return values.reshape(n, t).sum(axis=1)
 
 
+#: A path constraint ``h(x, u, p) <= 0`` counts as violated at a step where ``h`` exceeds this.
+PATH_TOLERANCE = 1e-6
+
+
+def path_violations(teacher: Teacher, states: np.ndarray, controls: np.ndarray,
+                    params: np.ndarray | None = None, *, tolerance: float = PATH_TOLERANCE) -> dict | None:
+    """The closed loop against the OCP's path constraints ``h(x, u, p) <= 0``, per episode.
+
+    Each constraint is evaluated at the applied steps ``(x_t, u_t)``, t = 1..T-1 (the measured
+    ``x_0`` cannot be helped; t = 0 too for a constraint with ``stages="all"``).
+
+    :returns: ``{"steps": (n,) steps where some row exceeds tolerance, "largest": (n,) the largest
+        violation max(0, h)}`` (NaN where not finite), or ``None`` for an OCP without path
+        constraints (or a teacher without an OCP).
+    """
+    ocp = getattr(teacher, "ocp", None)
+    if ocp is None or not ocp.constraints:
+        return None
+    n, t = controls.shape[:2]
+    x = np.asarray(states, dtype=float)[:, :t, : ocp.nx]
+    u = np.asarray(controls, dtype=float)
+    p = np.repeat(ocp.nominal_parameters[None, :], n, axis=0) if params is None else np.asarray(params, dtype=float)
+    p_steps = par.per_step(p, t) if p.shape[-1] else np.zeros((n * t, 0))  # (n, np), or a schedule (n, T, np)
+    worst = np.zeros((n, t))
+    with np.errstate(all="ignore"):
+        for c, fn in zip(ocp.constraints, ocp.functions["constraints"]):
+            h = np.asarray(fn(x.reshape(-1, ocp.nx).T, u.reshape(-1, ocp.nu).T, p_steps.T)).reshape(-1, n * t)
+            v = np.maximum(h.max(axis=0), 0.0).reshape(n, t)
+            if c.stages != "all":
+                v[:, 0] = 0.0
+            worst = np.maximum(worst, v)  # NaN stays NaN
+    finite = np.all(np.isfinite(worst), axis=1)
+    return {"steps": np.where(finite, np.sum(worst > tolerance, axis=1), -1).astype(np.int64),
+            "largest": np.where(finite, worst.max(axis=1, initial=0.0), np.nan)}
+
+
 def _mpc_region(plant: Plant, ref: Rollout, target: np.ndarray, teacher: Teacher, scale: float,
                 params: np.ndarray | None = None, centre: np.ndarray | None = None) -> dict:
-    cost = _cost(teacher, ref.states, ref.controls, params)
+    cost = episode_costs(teacher, ref.states, ref.controls, params)
     judged = judge_episodes(plant, ref.states, target, centre=centre)
     return {
         "success_rate": float(np.mean(judged.success)),
@@ -117,8 +158,8 @@ def _closed_loop(plant: Plant, ref: Rollout, pol: Rollout, target: np.ndarray, t
     """Closed-loop metrics of a controller's rollout ``pol`` beside the MPC's ``ref`` (with the
     episodes' ``params``, success around each episode's ``centre``)."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        cost_ratio = (_cost(teacher, pol.states, pol.controls, params)
-                      / _cost(teacher, ref.states, ref.controls, params))
+        cost_ratio = (episode_costs(teacher, pol.states, pol.controls, params)
+                      / episode_costs(teacher, ref.states, ref.controls, params))
     both = np.all(np.isfinite(pol.states), axis=(1, 2)) & np.all(np.isfinite(ref.states), axis=(1, 2))
     with np.errstate(over="ignore", invalid="ignore"):
         sq = (pol.states[both] - ref.states[both]) ** 2

@@ -107,3 +107,18 @@ def json_ready(obj: object) -> object:
     if isinstance(obj, (float, np.floating)):
         return float(obj) if np.isfinite(obj) else None
     return obj
+
+
+def steps_outside_box(plant, states: np.ndarray) -> np.ndarray:
+    """Per episode, the steps at which the state lies outside the box B after the episode first
+    entered it (a start outside B is not counted until it has been in B; a non-finite state counts
+    as outside).
+
+    :param states: ``(n, T + 1, nx)``.
+    :returns: ``(n,)`` integer counts.
+    """
+    x = np.asarray(states, dtype=float)
+    with np.errstate(invalid="ignore"):
+        inside = plant.in_box(x) & np.all(np.isfinite(x), axis=-1)
+    entered = np.maximum.accumulate(inside, axis=1)
+    return np.sum(entered & ~inside, axis=1).astype(np.int64)

@@ -37,9 +37,9 @@ import numpy as np
 from ampc.data.sampling import REGIONS, sample_initial_states
 from ampc.errors import AmpcError
 from ampc.evaluate.config import EvaluationConfig
-from ampc.evaluate.evaluator import MPC, fallback_labeller
+from ampc.evaluate.evaluator import MPC, episode_costs, fallback_labeller, path_violations
 from ampc.evaluate.holdable import DEFAULT_HORIZON, DEFAULT_RANDOM_GUESSES, check_starts
-from ampc.evaluate.metrics import json_ready, target_half_widths
+from ampc.evaluate.metrics import json_ready, steps_outside_box, summary, target_half_widths
 from ampc.parallel import Executor, make_executor
 from ampc.plants import Plant
 from ampc.progress import progress_bar
@@ -53,6 +53,8 @@ from ampc.teacher import Teacher, cached_teacher, lqr_gain
 VALIDATION_STREAM = 0x76616C69
 
 Controller = Union[Callable[[np.ndarray], np.ndarray], str]
+#: Every episode of a validation, one row each (:meth:`Validation.episodes_table`).
+EPISODES_FILE = "episodes.parquet"
 
 
 # ---------------------------------------------------------------------- the bounds
@@ -170,6 +172,14 @@ class Validation:
     :ivar parameter_bins: bins of each range in ``by_parameter`` (3: thirds).
     :ivar left_step: ``(N,)`` the step at which a ``left_envelope`` episode left 1.05 x B (-1 for
         the others), or ``None``.
+    :ivar cost: ``(N,)`` each episode's closed-loop cost ``sum_t l(x_t, u_t, p)``
+        (:func:`ampc.evaluate.evaluator.episode_costs`), or ``None``.
+    :ivar outside_box_steps: ``(N,)`` steps outside B after the episode first entered it
+        (:func:`ampc.evaluate.metrics.steps_outside_box`), or ``None``.
+    :ivar path_steps: ``(N,)`` steps violating one of the OCP's path constraints
+        (:func:`ampc.evaluate.evaluator.path_violations`; -1 where not finite), or ``None`` (no
+        path constraint).
+    :ivar path_largest: ``(N,)`` each episode's largest path-constraint violation, or ``None``.
     """
 
     plant: str
@@ -192,6 +202,10 @@ class Validation:
     parameters: tuple = ()
     parameter_bins: int = 3
     left_step: np.ndarray | None = None
+    cost: np.ndarray | None = None
+    outside_box_steps: np.ndarray | None = None
+    path_steps: np.ndarray | None = None
+    path_largest: np.ndarray | None = None
 
     @property
     def samples(self) -> int:
@@ -234,7 +248,7 @@ class Validation:
             "failures": self.failures_by_reason(), "left_envelope_step": self._left_steps(),
             "fallback": self.fallback,
             "mpc_label_failures": self.mpc_label_failures, "seconds": round(self.seconds, 2),
-            **self._holdable_dict(),
+            **self._holdable_dict(), **self._closed_loop_dict(),
             **({} if self.params is None else {"parameters": {
                 "names": [p.name for p in self.parameters], "units": [p.unit for p in self.parameters],
                 "ranges": [[p.low, p.high] for p in self.parameters]}, "by_parameter": self.by_parameter()}),
@@ -271,6 +285,47 @@ class Validation:
         """``min`` / ``median`` / ``max`` step at which the ``left_envelope`` episodes left."""
         left = np.full(self.samples, -1) if self.left_step is None else np.asarray(self.left_step)
         return Outcomes(np.asarray(self.success, dtype=bool), np.asarray(self.reasons), left).left_steps()
+
+    def _closed_loop_dict(self) -> dict:
+        """``closed_loop_cost`` (median, p95, mean and sum over the finite episodes, and how many are
+        not finite) and ``constraint_violations`` (episodes and steps outside B after entering it;
+        with path constraints, episodes and steps violating one and the largest violation)."""
+        out: dict = {}
+        if self.cost is not None:
+            c = np.asarray(self.cost, dtype=float)
+            ok = np.isfinite(c)
+            out["closed_loop_cost"] = {**summary(c[ok]), "mean": float(np.mean(c[ok])) if ok.any() else None,
+                                       "sum": float(np.sum(c[ok])), "non_finite": int(np.sum(~ok))}
+        v: dict = {}
+        if self.outside_box_steps is not None:
+            b = np.asarray(self.outside_box_steps)
+            v.update(episodes_outside_box=int(np.sum(b > 0)), steps_outside_box=int(np.sum(b)))
+        if self.path_steps is not None:
+            ps = np.asarray(self.path_steps)
+            largest = np.asarray(self.path_largest, dtype=float)
+            v.update(episodes_violating_path=int(np.sum(ps > 0)), steps_violating_path=int(np.sum(ps[ps > 0])),
+                     largest_path_violation=float(np.nanmax(largest)) if np.isfinite(largest).any() else None)
+        if v:
+            out["constraint_violations"] = v
+        return out
+
+    def episodes_table(self):
+        """Every episode as an Arrow table (``episodes.parquet``): ``episode``, ``success``,
+        ``reason`` (empty where it succeeded) and, where recorded, ``cost``, ``steps_outside_box``,
+        ``path_violation_steps`` and ``path_violation_largest`` -- what a paired comparison of two
+        validations on the same starts reads (:func:`compare_validations`)."""
+        import pyarrow as pa
+
+        cols = {"episode": pa.array(np.arange(self.samples), type=pa.int64()),
+                "success": pa.array(np.asarray(self.success, dtype=bool), type=pa.bool_()),
+                "reason": pa.array([str(r) for r in self.reasons], type=pa.string())}
+        for name, values, kind in (("cost", self.cost, pa.float64()),
+                                   ("steps_outside_box", self.outside_box_steps, pa.int64()),
+                                   ("path_violation_steps", self.path_steps, pa.int64()),
+                                   ("path_violation_largest", self.path_largest, pa.float64())):
+            if values is not None:
+                cols[name] = pa.array(np.asarray(values), type=kind)
+        return pa.table(cols)
 
     def _holdable_dict(self) -> dict:
         if self.holdable is None:
@@ -389,6 +444,11 @@ def validate(
     reasons = np.full(samples, "", dtype=object)
     left_step = np.full(samples, -1, dtype=np.int64)
     final = np.empty((samples, plant.nx))
+    cost = np.full(samples, np.nan)
+    outside = np.zeros(samples, dtype=np.int64)
+    has_path = bool(getattr(getattr(teacher, "ocp", None), "constraints", ()))
+    path_steps = np.zeros(samples, dtype=np.int64) if has_path else None
+    path_largest = np.zeros(samples) if has_path else None
     fb_steps = None if monitor is None else np.zeros(samples, dtype=np.int64)
     fb_reasons, label_failures = {}, 0
     check = holdable_horizon > 0 and bool(np.all(plant.in_box(x0)))
@@ -401,6 +461,12 @@ def validate(
         judged = judge_episodes(plant, ro.states, target, centre=centre)
         success[s], reasons[s], left_step[s] = judged.success, judged.reasons, judged.left_step
         final[s] = ro.states[:, -1]
+        p_s = None if params is None else params[s]
+        cost[s] = episode_costs(teacher, ro.states, ro.controls, p_s)
+        outside[s] = steps_outside_box(plant, ro.states)
+        if has_path:
+            found_path = path_violations(teacher, ro.states, ro.controls, p_s)
+            path_steps[s], path_largest[s] = found_path["steps"], found_path["largest"]  # type: ignore[index]
         if check:
             settings = dict(gain=lqr_gain(teacher), horizon=holdable_horizon, random_guesses=holdable_random_guesses,
                             seed=seed, executor=executor)
@@ -458,7 +524,8 @@ def validate(
                       reasons=reasons, final_states=final, fallback_steps=fb_steps, fallback=fallback,
                       mpc_label_failures=label_failures if is_mpc or monitor is not None else None, seconds=seconds,
                       holdable=holdable, excursion=excursion, params=params, parameters=declared,
-                      parameter_bins=parameter_bins, left_step=left_step)
+                      parameter_bins=parameter_bins, left_step=left_step, cost=cost, outside_box_steps=outside,
+                      path_steps=path_steps, path_largest=path_largest)
 
 
 # ---------------------------------------------------------------------- files
@@ -488,6 +555,20 @@ def validation_tables(result: dict, failing: list[list[object]], state_names: Se
                            "success rate on holdable starts"],
                           [[f"[{b['low']:.4g}, {b['high']:.4g}]", b["samples"], b["successes"], b["success_rate"],
                             b.get("holdable"), b.get("success_rate_holdable")] for b in entry["bins"]]))
+    cost, viol = result.get("closed_loop_cost"), result.get("constraint_violations") or {}
+    if cost:
+        tables.append(("Closed-loop cost sum_t l(x_t, u_t) per episode, and the constraints",
+                       ["median", "p95", "sum", "non-finite episodes", *viol],
+                       [[cost["median"], cost["p95"], cost["sum"], cost["non_finite"], *viol.values()]]))
+    cmp = result.get("comparison")
+    if cmp:
+        ratio = cmp.get("cost_ratio") or {}
+        both = ratio.get("both_succeed") or {}
+        tables.append((f"Paired start by start with {cmp['against']} (the same starts)",
+                       ["starts lost", "starts gained", "cost ratio median", "p95", "ratio of the sums",
+                        "median where both succeed", "ratio of the sums where both succeed"],
+                       [[cmp["lost"], cmp["gained"], ratio.get("median"), ratio.get("p95"), ratio.get("sum"),
+                         both.get("median"), both.get("sum")]]))
     fb = result.get("fallback")
     if fb:
         tables.append(("Policy with the MPC as fallback (safety monitor)",
@@ -505,7 +586,7 @@ def validation_tables(result: dict, failing: list[list[object]], state_names: Se
 
 def write_validation(validation: Validation, out: str | Path, *, state_names: Sequence[str], provenance: dict,
                      config_toml_text: str, title: str) -> dict:
-    """Write ``validation.json``, ``failing_states.parquet`` and ``report.html`` into ``out``.
+    """Write ``validation.json``, ``failing_states.parquet``, ``episodes.parquet`` and ``report.html`` into ``out``.
 
     :param validation: the result of :func:`validate`.
     :param out: the directory (created if needed).
@@ -525,6 +606,7 @@ def write_validation(validation: Validation, out: str | Path, *, state_names: Se
     atomic_write_text(out / "validation.json", json.dumps(result, indent=2))
     table = validation.failing_table(state_names)
     write_parquet(table, out / "failing_states.parquet")
+    write_parquet(validation.episodes_table(), out / EPISODES_FILE)
     first = table.slice(0, 20).to_pylist()
     failing = [[row["episode"], *(row[n] for n in state_names), row["reason"], row.get("left_step")]
                + ([row["holdable"], row["excursion"]] if "holdable" in row else []) for row in first]
@@ -543,3 +625,70 @@ def write_validation(validation: Validation, out: str | Path, *, state_names: Se
     write_report(out, title=title, config_toml_text=config_toml_text,
                  metrics=validation_tables(result, failing, state_names), figures=[], extra_html=note)
     return result
+
+
+# ---------------------------------------------------------------------- paired comparison
+#: What two validations must share for their starts to be the same.
+SAME_STARTS = ("plant", "region", "seed", "samples", "steps")
+
+
+def read_validation(folder: str | Path) -> tuple[dict, dict[str, np.ndarray]]:
+    """``validation.json`` and the columns of ``episodes.parquet`` of a validation folder, checked
+    (every episode present, in order)."""
+    import pyarrow.parquet as pq
+
+    folder = Path(folder)
+    path = folder / "validation.json"
+    if not path.is_file():
+        raise AmpcError(f"{folder} holds no validation.json: give the --out folder of an `ampc validate` run")
+    try:
+        result = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise AmpcError(f"{path} is not readable JSON ({exc}): validate again") from None
+    episodes = folder / EPISODES_FILE
+    if not episodes.is_file():
+        raise AmpcError(f"{folder} has no {EPISODES_FILE} (validated by an older ampc): validate it again")
+    try:
+        table = pq.read_table(episodes)
+    except Exception as exc:  # pyarrow raises several types for a damaged file
+        raise AmpcError(f"{episodes} is not a readable Parquet file ({exc}): validate again") from None
+    cols = {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
+    n = result.get("samples")
+    if ("episode" not in cols or "success" not in cols or len(cols["episode"]) != n
+            or not np.array_equal(cols["episode"], np.arange(n))
+            or int(np.sum(cols["success"])) != result.get("successes")):
+        raise AmpcError(f"{episodes} does not match {path} (episodes missing or out of order): validate again")
+    return result, cols
+
+
+def compare_validations(result: dict, episodes: dict[str, np.ndarray], reference: dict,
+                        reference_episodes: dict[str, np.ndarray]) -> dict:
+    """A controller's validation paired start by start with another's (the MPC's) on the same starts.
+
+    :returns: ``lost`` (starts it fails where the reference succeeds) and ``gained`` (the reverse);
+        ``cost_ratio``: the per-start ratio of closed-loop costs, ``median`` and ``p95``, and
+        ``sum``, the ratio of the summed costs -- over the starts where both costs are finite
+        (``starts``), and again over the starts both succeed on (``both_succeed``); and both
+        validations' ``constraint_violations``.
+    :raises AmpcError: when the validations were not made on the same starts.
+    """
+    differ = [k for k in SAME_STARTS if result.get(k) != reference.get(k)]
+    if differ:
+        raise AmpcError(f"the two validations differ in {', '.join(differ)}: not the same starts; validate both "
+                        "with the same --samples, --region, --seed and --steps")
+    ok, ref_ok = episodes["success"].astype(bool), reference_episodes["success"].astype(bool)
+    out: dict = {"samples": int(len(ok)), "lost": int(np.sum(~ok & ref_ok)), "gained": int(np.sum(ok & ~ref_ok))}
+    if "cost" in episodes and "cost" in reference_episodes:
+        c, r = episodes["cost"].astype(float), reference_episodes["cost"].astype(float)
+        finite = np.isfinite(c) & np.isfinite(r) & (r > 0)
+
+        def ratios(mask: np.ndarray) -> dict:
+            if not mask.any():
+                return {"starts": 0, "median": None, "p95": None, "sum": None}
+            return {"starts": int(mask.sum()), **summary(c[mask] / r[mask]),
+                    "sum": float(np.sum(c[mask]) / np.sum(r[mask]))}
+
+        out["cost_ratio"] = {**ratios(finite), "both_succeed": ratios(finite & ok & ref_ok)}
+    out["constraint_violations"] = {"this": result.get("constraint_violations"),
+                                    "reference": reference.get("constraint_violations")}
+    return json_ready(out)  # type: ignore[return-value]

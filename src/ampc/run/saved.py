@@ -10,7 +10,8 @@ from ampc.data.sampling import REGIONS
 from ampc.errors import AmpcError, DataError
 from ampc.evaluate.evaluator import MPC
 from ampc.evaluate.parameters import in_policy_order
-from ampc.evaluate.validation import check_confidence, samples_needed, validate, write_validation
+from ampc.evaluate.validation import (check_confidence, compare_validations, read_validation, samples_needed, validate,
+                                     write_validation)
 from ampc.export.quantized import PRECISIONS, quantize
 from ampc.files import atomic_write_text
 from ampc.parallel import make_executor
@@ -194,7 +195,7 @@ def validate_run(
     seed: int = 0, margin: float = 0.01, fallback: bool = False, steps: int | None = None,
     config: str | Path | None = None, workers: int | None = None, backend: str = "local",
     address: str | None = None, progress: bool = False, holdable_horizon: int | None = None,
-    teacher: str | None = None, safety=None,
+    teacher: str | None = None, safety=None, against: str | Path | None = None,
 ) -> dict:
     """Validate a saved policy (or the MPC) and write the validation files into ``out``.
 
@@ -217,6 +218,10 @@ def validate_run(
     :param holdable_horizon: steps of the check of failing inside starts (0 skips it; default the
         config's ``[evaluation] holdable_horizon``, see :func:`ampc.evaluate.validation.validate`).
     :param teacher: ``module:function`` of a teacher, replacing the config's.
+    :param against: the folder of another validation on the same starts (the MPC's, typically):
+        the result's ``comparison`` pairs the two start by start
+        (:func:`ampc.evaluate.validation.compare_validations`: starts lost and gained, closed-loop
+        cost ratios, constraint violations).
     :returns: the ``validation.json`` dict.
     """
     import ampc
@@ -234,6 +239,13 @@ def validate_run(
         raise AmpcError(f"holdable horizon must be >= 0 (0 skips the check), got {holdable_horizon}")
     if str(policy) == MPC and fallback:
         raise AmpcError("the MPC fallback wraps a policy; the MPC itself needs none (drop --fallback)")
+    reference = None
+    if against is not None:
+        reference = read_validation(against)
+        differ = [f"{k} ({reference[0].get(k)} there)" for k, v in (("region", region), ("seed", seed), ("samples", samples))
+                  if reference[0].get(k) != v]
+        if differ:
+            raise AmpcError(f"--against {against} was validated on other starts: {', '.join(differ)}")
     with writing(out, "validation"):
         pass  # refused now, before any work, if another process writes the folder
 
@@ -251,6 +263,12 @@ def validate_run(
             controller = in_policy_order(net.act, net, built)
         policy_info = {"path": str(Path(policy_dir).resolve()), "sha256": sha256_file(Path(policy_dir) / WEIGHTS_FILE),
                        "sha256_of": WEIGHTS_FILE}
+    if reference is not None:
+        n_steps = steps if steps is not None else cfg.evaluation.steps
+        differ = [f"{k} ({reference[0].get(k)} there, {v} here)" for k, v in (("steps", n_steps), ("plant", built.plant.name))
+                  if reference[0].get(k) != v]
+        if differ:
+            raise AmpcError(f"--against {against} was validated on other starts: {', '.join(differ)}")
     with make_executor(workers, backend, address) as executor:
         result = validate(controller, built, samples=samples, confidence=confidence, region=region,
                           seed=seed, steps=steps if steps is not None else cfg.evaluation.steps, margin=margin,
@@ -262,6 +280,11 @@ def validate_run(
                           parameter_bins=cfg.evaluation.parameter_bins)
     provenance = {"policy": policy_info, "teacher": built.describe(), "ampc": ampc.__version__,
                   "experiment": cfg.name}
+    if reference is not None:
+        table = result.episodes_table()
+        mine = {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
+        provenance["comparison"] = {"against": str(Path(against).resolve()),  # type: ignore[arg-type]
+                                    **compare_validations(result.to_dict(), mine, *reference)}
     what = "the MPC" if str(policy) == MPC else f"{cfg.name}{' with MPC fallback' if fallback else ''}"
     with writing(out, "validation"):
         return write_validation(result, out, state_names=built.plant.state_names, provenance=provenance,
