@@ -8,12 +8,13 @@ Run from the repository root, after the validations (``ampc validate --policy P 
         --entry finetune-s0=runs/val/finetune@runs/bicycle-finetune
 
 Each ``--entry NAME=PREFIX[@RUN]`` reads ``PREFIX-inside/validation.json`` and
-``PREFIX-outside/validation.json`` (with their ``failing_states.parquet``) and, with ``@RUN``, the
+``PREFIX-outside/validation.json`` (with their ``episodes.parquet``) and, with ``@RUN``, the
 run folder's ``wall_time.json`` (its whole wall time) and ``metrics.json`` (``finetune_seconds``
 of a fine-tuning run); ``@RUN`` may instead be the JSON of ``benchmarks/finetune.py``.  Every
 validation must share the MPC's plant, seed, steps and sample count
 (the same starts); each is compared with the MPC's on those starts: the starts it fails where
-the MPC succeeds, and the reverse.  Nothing is simulated here.
+the MPC succeeds, and the reverse, and the closed-loop cost ratio per start (median, p95) and of
+the summed costs.  Nothing is simulated here.
 
 Output: a Rich table and ``benchmarks/results/finetune_seeds.json``.
 """
@@ -26,36 +27,22 @@ from pathlib import Path
 from benchmarks._common import Run, console, parser, table
 
 REGIONS = ("inside", "outside")
-#: What must agree between two validations for their starts to be the same.
-SAME_STARTS = ("plant", "region", "seed", "samples", "steps")
-
-
-class ValidationMismatch(ValueError):
-    """Two validations were not made on the same starts."""
-
-
-def _failing(folder: Path) -> set[int]:
-    import pyarrow.parquet as pq
-
-    path = folder / "failing_states.parquet"
-    return set(pq.read_table(path, columns=["episode"]).column("episode").to_pylist()) if path.is_file() else set()
 
 
 def region_row(folder: Path, mpc: Path) -> dict:
-    """One validation's numbers, paired with the MPC's validation of the same starts."""
-    v = json.loads((folder / "validation.json").read_text())
-    ref = json.loads((mpc / "validation.json").read_text())
-    differ = [k for k in SAME_STARTS if v.get(k) != ref.get(k)]
-    if differ:
-        raise ValidationMismatch(f"{folder} and {mpc} differ in {', '.join(differ)}: not the same starts; "
-                                 "validate both with the same --samples, --region, --seed and --steps")
-    fails, mpc_fails = _failing(folder), _failing(mpc)
-    if len(fails) != v["samples"] - v["successes"] or len(mpc_fails) != ref["samples"] - ref["successes"]:
-        raise ValidationMismatch(f"{folder}: failing_states.parquet does not hold every failing start")
+    """One validation's numbers, paired start by start with the MPC's validation of the same starts
+    (:func:`ampc.evaluate.validation.compare_validations`)."""
+    from ampc.evaluate.validation import compare_validations, read_validation
+
+    v, episodes = read_validation(folder)
+    ref, ref_episodes = read_validation(mpc)
+    paired = compare_validations(v, episodes, ref, ref_episodes)
     return {"samples": v["samples"], "successes": v["successes"], "success_rate": v["success_rate"],
             "unholdable": v.get("unholdable"), "success_rate_holdable": v.get("success_rate_holdable"),
             "clopper_pearson_lower_bound": v["clopper_pearson_lower_bound"], "failures": v["failures"],
-            "fails_where_mpc_succeeds": len(fails - mpc_fails), "succeeds_where_mpc_fails": len(mpc_fails - fails),
+            "fails_where_mpc_succeeds": paired["lost"], "succeeds_where_mpc_fails": paired["gained"],
+            "cost_ratio": paired.get("cost_ratio"), "closed_loop_cost": v.get("closed_loop_cost"),
+            "constraint_violations": v.get("constraint_violations"),
             "validation_seconds": v.get("seconds"), "experiment": v.get("experiment"),
             "policy": v.get("policy"), "folder": str(folder)}
 
@@ -79,6 +66,15 @@ def run_times(run: Path) -> dict:
             if key in info:
                 out[key] = info[key]
     return out
+
+
+def _ratios(row: dict) -> str:
+    r = row.get("cost_ratio") or {}
+    return "-" if r.get("median") is None else f"{r['median']:.4f} / {r['p95']:.4f} / {r['sum']:.4f}"
+
+
+def _outside(row: dict) -> object:
+    return (row.get("constraint_violations") or {}).get("episodes_outside_box", "-")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -106,11 +102,14 @@ def main(argv: list[str] | None = None) -> None:
             i, o = by["inside"], by["outside"]
             held = f" ({i['success_rate_holdable']:.3f})" if i.get("success_rate_holdable") is not None else ""
             body.append([name, f"{i['successes']}{held}", f"{i['fails_where_mpc_succeeds']} / {i['succeeds_where_mpc_fails']}",
-                         o["successes"], f"{o['fails_where_mpc_succeeds']} / {o['succeeds_where_mpc_fails']}",
+                         _ratios(i), _outside(i), o["successes"],
+                         f"{o['fails_where_mpc_succeeds']} / {o['succeeds_where_mpc_fails']}", _ratios(o), _outside(o),
                          times.get("wall_seconds", "-"), tuned])
         console().print(table(f"ampc validate on {results['rows']['mpc']['inside']['samples']} starts per region",
                               ["controller", "inside successes (holdable)", "lost / gained vs MPC",
-                               "outside successes", "lost / gained vs MPC", "run wall s", "fine-tuning s"], body))
+                               "cost ratio median / p95 / sums", "episodes outside B",
+                               "outside successes", "lost / gained vs MPC", "cost ratio median / p95 / sums",
+                               "episodes outside B", "run wall s", "fine-tuning s"], body))
 
     run.finish({"settings": {"mpc": str(args.mpc), "entries": args.entry}, "rows": rows}, show)
 
