@@ -690,7 +690,7 @@ def validate(
             rows.append((label, r["constraint_violations"][key]))
     cmp = r.get("comparison")
     if cmp:
-        rows.append((f"starts lost / gained against {against}", f"{cmp['lost']} / {cmp['gained']}"))
+        rows.append(("starts lost / gained (against --against)", f"{cmp['lost']} / {cmp['gained']}"))
         ratio = cmp.get("cost_ratio") or {}
         for label, part in (("cost ratio (median / p95 / of the sums)", ratio),
                             ("... on the starts both succeed on", ratio.get("both_succeed") or {})):
