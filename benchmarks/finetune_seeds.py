@@ -41,7 +41,8 @@ def region_row(folder: Path, mpc: Path) -> dict:
             "unholdable": v.get("unholdable"), "success_rate_holdable": v.get("success_rate_holdable"),
             "clopper_pearson_lower_bound": v["clopper_pearson_lower_bound"], "failures": v["failures"],
             "fails_where_mpc_succeeds": paired["lost"], "succeeds_where_mpc_fails": paired["gained"],
-            "cost_ratio": paired.get("cost_ratio"), "closed_loop_cost": v.get("closed_loop_cost"),
+            "cost_ratio": paired.get("cost_ratio"), "cost_with_penalty_ratio": paired.get("cost_with_penalty_ratio"),
+            "closed_loop_cost": v.get("closed_loop_cost"),
             "constraint_violations": v.get("constraint_violations"),
             "validation_seconds": v.get("seconds"), "experiment": v.get("experiment"),
             "policy": v.get("policy"), "folder": str(folder)}
@@ -68,8 +69,8 @@ def run_times(run: Path) -> dict:
     return out
 
 
-def _ratios(row: dict) -> str:
-    r = row.get("cost_ratio") or {}
+def _ratios(row: dict, key: str = "cost_ratio") -> str:
+    r = row.get(key) or {}
     return "-" if r.get("median") is None else f"{r['median']:.4f} / {r['p95']:.4f} / {r['sum']:.4f}"
 
 
@@ -102,14 +103,15 @@ def main(argv: list[str] | None = None) -> None:
             i, o = by["inside"], by["outside"]
             held = f" ({i['success_rate_holdable']:.3f})" if i.get("success_rate_holdable") is not None else ""
             body.append([name, f"{i['successes']}{held}", f"{i['fails_where_mpc_succeeds']} / {i['succeeds_where_mpc_fails']}",
-                         _ratios(i), _outside(i), o["successes"],
-                         f"{o['fails_where_mpc_succeeds']} / {o['succeeds_where_mpc_fails']}", _ratios(o), _outside(o),
+                         _ratios(i), _ratios(i, "cost_with_penalty_ratio"), _outside(i), o["successes"],
+                         f"{o['fails_where_mpc_succeeds']} / {o['succeeds_where_mpc_fails']}", _ratios(o),
+                         _ratios(o, "cost_with_penalty_ratio"), _outside(o),
                          times.get("wall_seconds", "-"), tuned])
         console().print(table(f"ampc validate on {results['rows']['mpc']['inside']['samples']} starts per region",
                               ["controller", "inside successes (holdable)", "lost / gained vs MPC",
-                               "cost ratio median / p95 / sums", "episodes outside B",
+                               "cost ratio median / p95 / sums", "with penalties", "episodes outside B",
                                "outside successes", "lost / gained vs MPC", "cost ratio median / p95 / sums",
-                               "episodes outside B", "run wall s", "fine-tuning s"], body))
+                               "with penalties", "episodes outside B", "run wall s", "fine-tuning s"], body))
 
     run.finish({"settings": {"mpc": str(args.mpc), "entries": args.entry}, "rows": rows}, show)
 

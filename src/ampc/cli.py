@@ -692,8 +692,10 @@ def validate(
     if cmp:
         rows.append(("starts lost / gained (against --against)", f"{cmp['lost']} / {cmp['gained']}"))
         ratio = cmp.get("cost_ratio") or {}
+        priced = cmp.get("cost_with_penalty_ratio") or {}
         for label, part in (("cost ratio (median / p95 / of the sums)", ratio),
-                            ("... on the starts both succeed on", ratio.get("both_succeed") or {})):
+                            ("... on the starts both succeed on", ratio.get("both_succeed") or {}),
+                            ("cost + soft-constraint penalties, ratio", priced)):
             if part.get("median") is not None:
                 rows.append((label, f"{part['median']:.4f} / {part['p95']:.4f} / {part['sum']:.4f}"))
     for name, entry in (r.get("by_parameter") or {}).items():  # per bin of each parameter's range

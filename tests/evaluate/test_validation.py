@@ -334,6 +334,9 @@ def test_a_paired_comparison_counts_starts_and_ratios_of_costs():
     assert ratio["starts"] == 3 and ratio["median"] == pytest.approx(1.0) and ratio["sum"] == pytest.approx(13 / 8)
     assert ratio["both_succeed"] == {"starts": 1, "median": 0.5, "p95": 0.5, "sum": 0.5}
     assert out["constraint_violations"] == {"this": {"episodes_outside_box": 1}, "reference": None}
+    mine["penalty"], mpc["penalty"] = np.array([1.0, 0.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0, 1.0])
+    priced = compare_validations(meta, mine, meta, mpc)["cost_with_penalty_ratio"]  # 2/2, 9/3, 3/4
+    assert priced["starts"] == 3 and priced["median"] == pytest.approx(1.0) and priced["sum"] == pytest.approx(14 / 9)
     with pytest.raises(AmpcError, match="differ in seed, steps"):
         compare_validations(meta, mine, {**meta, "seed": 1, "steps": 20}, mpc)
 
@@ -363,3 +366,27 @@ def test_cli_pairs_a_validation_with_the_mpcs_on_the_same_starts(tmp_path, bicyc
         assert not (tmp_path / "bad" / "validation.json").exists()
     rc, _, err = ampc("validate", "--policy", "mpc", "--samples", 6, "--out", tmp_path / "bad", "--against", tmp_path)
     assert rc == 2 and "holds no validation.json" in err
+
+
+def test_soft_penalties_price_the_closed_loop_as_the_ocp_does(bicycle):
+    """The soft box (1e3 s^2 + 1e2 s) on x_1..x_T and a soft path constraint with its own weights:
+    a hand-made episode is outside B by 0.1 in y at step 2 only (its start, far outside, does not
+    count) and violates ``y <= 0.5`` by 1.6 and 0.3 at steps 2 and 3 (``stages="path"``: not at
+    the start)."""
+    import types
+
+    from ampc.evaluate.evaluator import episode_penalties
+    from ampc.ocp import OCP, PathConstraint
+
+    states = np.zeros((1, 6, bicycle.nx))
+    states[0, :, 0] = [3.0, 0.2, 2.1, 0.8, 0.5, 0.0]
+    controls = np.zeros((1, 5, bicycle.nu))
+    box = 1e3 * 0.1 ** 2 + 1e2 * 0.1
+    ocp = OCP(bicycle)
+    assert episode_penalties(types.SimpleNamespace(ocp=ocp), states, controls) == pytest.approx([box])
+    wall = PathConstraint(lambda x, u, p: x[0] - 0.5, soft=True, slack_quadratic=10.0, slack_linear=1.0)
+    ocp = OCP(bicycle, constraints=(wall,))
+    path = 10.0 * (1.6 ** 2 + 0.3 ** 2) + 1.0 * (1.6 + 0.3)  # steps 2 (y = 2.1) and 3 (y = 0.8)
+    assert episode_penalties(types.SimpleNamespace(ocp=ocp), states, controls) == pytest.approx([box + path])
+    hard = OCP(bicycle, state_bounds="hard", constraints=(PathConstraint(lambda x, u, p: x[0] - 0.5),))
+    assert episode_penalties(types.SimpleNamespace(ocp=hard), states, controls) is None

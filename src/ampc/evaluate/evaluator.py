@@ -96,6 +96,43 @@ def episode_costs(teacher: Teacher, states: np.ndarray, controls: np.ndarray,
     return values.reshape(n, t).sum(axis=1)
 
 
+def episode_penalties(teacher: Teacher, states: np.ndarray, controls: np.ndarray,
+                      params: np.ndarray | None = None) -> np.ndarray | None:
+    """Each episode's soft-constraint penalty as the OCP prices it, along the closed loop: the
+    soft box's ``slack_quadratic * s^2 + slack_linear * s`` on ``x_1..x_T`` (``s`` the distance
+    outside B per coordinate, in the state's units) and each soft path constraint's on its
+    violation ``max(0, h)`` at the applied steps (as :func:`path_violations`).  Added to
+    :func:`episode_costs` it is the OCP's own objective over the episode, so that a controller
+    cannot look cheaper than the MPC by leaving a bound the MPC pays to respect.
+
+    :returns: ``(n,)``, or ``None`` where the OCP has no soft box and no soft path constraint (or
+        the teacher no OCP).
+    """
+    ocp = getattr(teacher, "ocp", None)
+    soft_paths = [] if ocp is None else [(c, fn) for c, fn in zip(ocp.constraints, ocp.functions["constraints"]) if c.soft]
+    if ocp is None or (ocp.state_bounds != "soft" and not soft_paths):
+        return None
+    n, t = controls.shape[:2]
+    x = np.asarray(states, dtype=float)[..., : ocp.nx]
+    total = np.zeros(n)
+    with np.errstate(all="ignore"):
+        if ocp.state_bounds == "soft":
+            lo, hi = np.asarray(ocp.plant.state_low, dtype=float), np.asarray(ocp.plant.state_high, dtype=float)
+            gap = np.maximum(0.0, np.maximum(x[:, 1:] - hi, lo - x[:, 1:]))
+            total += np.sum(ocp.slack_quadratic * gap ** 2 + ocp.slack_linear * gap, axis=(1, 2))
+        if soft_paths:
+            u = np.asarray(controls, dtype=float)
+            p = np.repeat(ocp.nominal_parameters[None, :], n, axis=0) if params is None else np.asarray(params, dtype=float)
+            p_steps = par.per_step(p, t) if p.shape[-1] else np.zeros((n * t, 0))
+            for c, fn in soft_paths:
+                h = np.asarray(fn(x[:, :t].reshape(-1, ocp.nx).T, u.reshape(-1, ocp.nu).T, p_steps.T)).reshape(-1, n * t)
+                v = np.maximum(h, 0.0).T.reshape(n, t, -1)
+                if c.stages != "all":
+                    v[:, 0] = 0.0
+                total += np.sum(c.slack_quadratic * v ** 2 + c.slack_linear * v, axis=(1, 2))
+    return total
+
+
 #: A path constraint ``h(x, u, p) <= 0`` counts as violated at a step where ``h`` exceeds this.
 PATH_TOLERANCE = 1e-6
 

@@ -37,7 +37,7 @@ import numpy as np
 from ampc.data.sampling import REGIONS, sample_initial_states
 from ampc.errors import AmpcError
 from ampc.evaluate.config import EvaluationConfig
-from ampc.evaluate.evaluator import MPC, episode_costs, fallback_labeller, path_violations
+from ampc.evaluate.evaluator import MPC, episode_costs, episode_penalties, fallback_labeller, path_violations
 from ampc.evaluate.holdable import DEFAULT_HORIZON, DEFAULT_RANDOM_GUESSES, check_starts
 from ampc.evaluate.metrics import json_ready, steps_outside_box, summary, target_half_widths
 from ampc.parallel import Executor, make_executor
@@ -180,6 +180,9 @@ class Validation:
         (:func:`ampc.evaluate.evaluator.path_violations`; -1 where not finite), or ``None`` (no
         path constraint).
     :ivar path_largest: ``(N,)`` each episode's largest path-constraint violation, or ``None``.
+    :ivar penalty: ``(N,)`` each episode's soft-constraint penalty as the OCP prices it
+        (:func:`ampc.evaluate.evaluator.episode_penalties`; ``cost + penalty`` is the OCP's
+        objective over the episode), or ``None`` (no soft constraint).
     """
 
     plant: str
@@ -206,6 +209,7 @@ class Validation:
     outside_box_steps: np.ndarray | None = None
     path_steps: np.ndarray | None = None
     path_largest: np.ndarray | None = None
+    penalty: np.ndarray | None = None
 
     @property
     def samples(self) -> int:
@@ -296,6 +300,11 @@ class Validation:
             ok = np.isfinite(c)
             out["closed_loop_cost"] = {**summary(c[ok]), "mean": float(np.mean(c[ok])) if ok.any() else None,
                                        "sum": float(np.sum(c[ok])), "non_finite": int(np.sum(~ok))}
+            if self.penalty is not None:
+                pen = np.asarray(self.penalty, dtype=float)
+                ok = ok & np.isfinite(pen)
+                out["closed_loop_cost"]["penalty_sum"] = float(np.sum(pen[ok]))
+                out["closed_loop_cost"]["with_penalty"] = {**summary((c + pen)[ok]), "sum": float(np.sum((c + pen)[ok]))}
         v: dict = {}
         if self.outside_box_steps is not None:
             b = np.asarray(self.outside_box_steps)
@@ -311,7 +320,7 @@ class Validation:
 
     def episodes_table(self):
         """Every episode as an Arrow table (``episodes.parquet``): ``episode``, ``success``,
-        ``reason`` (empty where it succeeded) and, where recorded, ``cost``, ``steps_outside_box``,
+        ``reason`` (empty where it succeeded) and, where recorded, ``cost``, ``penalty``, ``steps_outside_box``,
         ``path_violation_steps`` and ``path_violation_largest`` -- what a paired comparison of two
         validations on the same starts reads (:func:`compare_validations`)."""
         import pyarrow as pa
@@ -319,7 +328,7 @@ class Validation:
         cols = {"episode": pa.array(np.arange(self.samples), type=pa.int64()),
                 "success": pa.array(np.asarray(self.success, dtype=bool), type=pa.bool_()),
                 "reason": pa.array([str(r) for r in self.reasons], type=pa.string())}
-        for name, values, kind in (("cost", self.cost, pa.float64()),
+        for name, values, kind in (("cost", self.cost, pa.float64()), ("penalty", self.penalty, pa.float64()),
                                    ("steps_outside_box", self.outside_box_steps, pa.int64()),
                                    ("path_violation_steps", self.path_steps, pa.int64()),
                                    ("path_violation_largest", self.path_largest, pa.float64())):
@@ -447,6 +456,9 @@ def validate(
     cost = np.full(samples, np.nan)
     outside = np.zeros(samples, dtype=np.int64)
     has_path = bool(getattr(getattr(teacher, "ocp", None), "constraints", ()))
+    ocp = getattr(teacher, "ocp", None)
+    has_soft = ocp is not None and (ocp.state_bounds == "soft" or any(c.soft for c in ocp.constraints))
+    penalty = np.full(samples, np.nan) if has_soft else None
     path_steps = np.zeros(samples, dtype=np.int64) if has_path else None
     path_largest = np.zeros(samples) if has_path else None
     fb_steps = None if monitor is None else np.zeros(samples, dtype=np.int64)
@@ -463,6 +475,8 @@ def validate(
         final[s] = ro.states[:, -1]
         p_s = None if params is None else params[s]
         cost[s] = episode_costs(teacher, ro.states, ro.controls, p_s)
+        if penalty is not None:
+            penalty[s] = episode_penalties(teacher, ro.states, ro.controls, p_s)
         outside[s] = steps_outside_box(plant, ro.states)
         if has_path:
             found_path = path_violations(teacher, ro.states, ro.controls, p_s)
@@ -525,7 +539,7 @@ def validate(
                       mpc_label_failures=label_failures if is_mpc or monitor is not None else None, seconds=seconds,
                       holdable=holdable, excursion=excursion, params=params, parameters=declared,
                       parameter_bins=parameter_bins, left_step=left_step, cost=cost, outside_box_steps=outside,
-                      path_steps=path_steps, path_largest=path_largest)
+                      path_steps=path_steps, path_largest=path_largest, penalty=penalty)
 
 
 # ---------------------------------------------------------------------- files
@@ -689,6 +703,10 @@ def compare_validations(result: dict, episodes: dict[str, np.ndarray], reference
                     "sum": float(np.sum(c[mask]) / np.sum(r[mask]))}
 
         out["cost_ratio"] = {**ratios(finite), "both_succeed": ratios(finite & ok & ref_ok)}
+        if "penalty" in episodes and "penalty" in reference_episodes:  # the OCP's objective: cost + soft penalties
+            c, r = c + episodes["penalty"].astype(float), r + reference_episodes["penalty"].astype(float)
+            finite = np.isfinite(c) & np.isfinite(r) & (r > 0)
+            out["cost_with_penalty_ratio"] = {**ratios(finite), "both_succeed": ratios(finite & ok & ref_ok)}
     out["constraint_violations"] = {"this": result.get("constraint_violations"),
                                     "reference": reference.get("constraint_violations")}
     return json_ready(out)  # type: ignore[return-value]
