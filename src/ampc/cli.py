@@ -658,6 +658,7 @@ def validate(
     against: Optional[Path] = typer.Option(None, "--against", help="Another validation's --out folder on the same starts (the MPC's): pair the two start by start (starts lost and gained, closed-loop cost ratios)."),
     config: Optional[Path] = CONFIG, teacher: Optional[str] = TEACHER,
     workers: Optional[int] = WORKERS, backend: str = BACKEND, address: Optional[str] = ADDRESS, quiet: bool = QUIET,
+    force: bool = typer.Option(False, "--force", help="Replace a validation already in --out instead of refusing."),
 ) -> None:
     """Statistical validation: success rate from N random initial states, with Hoeffding and Clopper-Pearson lower bounds."""
     from ampc.run.saved import validate_run
@@ -666,7 +667,7 @@ def validate(
     r = validate_run(policy, out, samples=samples, confidence=confidence, region=region, seed=seed, margin=margin,
                      fallback=fallback, steps=steps, config=config, workers=workers, backend=backend, address=address,
                      progress=not quiet, holdable_horizon=holdable_horizon, teacher=teacher,
-                     safety=SafetyConfig(lookahead=lookahead) if fallback else None, against=against)
+                     safety=SafetyConfig(lookahead=lookahead) if fallback else None, against=against, force=force)
     table = Table(title=f"validation of {policy} ({r['region']}, {r['steps']} steps)", title_justify="left")
     table.add_column("quantity")
     table.add_column("value", justify="right")

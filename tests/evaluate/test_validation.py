@@ -366,6 +366,14 @@ def test_cli_pairs_a_validation_with_the_mpcs_on_the_same_starts(tmp_path, bicyc
         assert not (tmp_path / "bad" / "validation.json").exists()
     rc, _, err = ampc("validate", "--policy", "mpc", "--samples", 6, "--out", tmp_path / "bad", "--against", tmp_path)
     assert rc == 2 and "holds no validation.json" in err
+    # a validation already there is not replaced silently
+    before = (tmp_path / "pol-v" / "validation.json").read_text()
+    rc, _, err = ampc("validate", "--policy", "mpc", *common, "--out", tmp_path / "pol-v")
+    assert rc == 2 and "already holds a validation" in err and "--force" in err, err
+    assert (tmp_path / "pol-v" / "validation.json").read_text() == before
+    rc, _, err = ampc("validate", "--policy", "mpc", *common, "--out", tmp_path / "pol-v", "--force")
+    assert rc == 0, err
+    assert json.loads((tmp_path / "pol-v" / "validation.json").read_text())["policy"]["path"] == "mpc"
 
 
 def test_soft_penalties_price_the_closed_loop_as_the_ocp_does(bicycle):

@@ -195,7 +195,7 @@ def validate_run(
     seed: int = 0, margin: float = 0.01, fallback: bool = False, steps: int | None = None,
     config: str | Path | None = None, workers: int | None = None, backend: str = "local",
     address: str | None = None, progress: bool = False, holdable_horizon: int | None = None,
-    teacher: str | None = None, safety=None, against: str | Path | None = None,
+    teacher: str | None = None, safety=None, against: str | Path | None = None, force: bool = False,
 ) -> dict:
     """Validate a saved policy (or the MPC) and write the validation files into ``out``.
 
@@ -222,6 +222,7 @@ def validate_run(
         the result's ``comparison`` pairs the two start by start
         (:func:`ampc.evaluate.validation.compare_validations`: starts lost and gained, closed-loop
         cost ratios, constraint violations).
+    :param force: replace a validation already in ``out`` (else refused).
     :returns: the ``validation.json`` dict.
     """
     import ampc
@@ -246,6 +247,8 @@ def validate_run(
                   if reference[0].get(k) != v]
         if differ:
             raise AmpcError(f"--against {against} was validated on other starts: {', '.join(differ)}")
+    if (Path(out) / "validation.json").exists() and not force:
+        raise AmpcError(f"{out} already holds a validation: choose another --out, or pass --force to replace it")
     with writing(out, "validation"):
         pass  # refused now, before any work, if another process writes the folder
 
