@@ -485,6 +485,23 @@ def finetune(
     console.print(f"report: {out / 'report.html'}")
 
 
+@app.command()
+def dpc(
+    out: Path = typer.Option(..., "--out", help="Run directory to write (config.toml, policy/, dpc.json, metrics.json, report.html)."),
+    config: Optional[Path] = CONFIG, teacher: Optional[str] = TEACHER, set_: Optional[list[str]] = SET,
+    force: bool = FORCE,
+    workers: Optional[int] = WORKERS, backend: str = BACKEND, address: Optional[str] = ADDRESS, quiet: bool = QUIET,
+) -> None:
+    """Differentiable predictive control: train a fresh policy on the closed loop of the plant's differentiable model (the OCP's costs and penalties; no MPC solve, no label), then evaluate it against the MPC."""
+    cfg = _load_experiment(config, "dpc", teacher=teacher, overrides=set_)
+    from ampc.run.experiment import run_experiment
+
+    metrics = run_experiment(cfg, out, workers=workers, backend=backend, address=address, progress=not quiet,
+                             force=force)
+    console.print(_summary_table(metrics, f"{cfg.name} (DPC): {out}"))
+    console.print(f"report: {out / 'report.html'}")
+
+
 def _rows_table(title: str, rows: list[dict], columns: dict[str, str]) -> Table:
     """A per-iteration (or per-round) table: ``columns`` maps row keys to headers."""
     table = Table(title=title, title_justify="left")

@@ -117,9 +117,11 @@ def project(tmp_path):
 
 #: Learners that start from a finished run (`ampc finetune --policy RUN`), not from a config alone.
 FROM_A_RUN = ("finetune",)
+#: Learners that train on the OCP's costs, which a callable teacher has not.
+NEED_AN_OCP = ("dpc",)
 
 
-@pytest.mark.parametrize("learner", sorted(set(registry()) - set(FROM_A_RUN)))
+@pytest.mark.parametrize("learner", sorted(set(registry()) - set(FROM_A_RUN) - set(NEED_AN_OCP)))
 def test_every_learner_runs_with_a_callable_teacher_through_the_cli(project, learner):
     (project / "c.toml").write_text(CONFIG.format(learner=learner))
     command = registry()[learner].command
@@ -256,7 +258,7 @@ def _repo_root():
     return Path(package.__file__).resolve().parents[2]
 
 
-@pytest.mark.parametrize("learner", sorted(set(registry()) - set(FROM_A_RUN)))
+@pytest.mark.parametrize("learner", sorted(set(registry()) - set(FROM_A_RUN) - set(NEED_AN_OCP)))
 def test_every_learner_runs_with_a_do_mpc_teacher_through_the_cli(tmp_path, learner):
     """do-mpc's CSTR (examples/cstr_do_mpc.py) as the teacher, by import path, at a tiny size."""
     pytest.importorskip("do_mpc")
@@ -289,3 +291,7 @@ def test_finetune_refuses_a_teacher_without_an_ocp_in_one_line(project):
     rc, out, err = ampc("finetune", "--policy", "run", "--out", "ft", "--workers", "1", "--quiet", cwd=project)
     lines = [line for line in err.splitlines() if line.strip()]
     assert rc == 2 and len(lines) == 1 and lines[0].startswith("error:") and "OCP" in lines[0], err
+    (project / "d.toml").write_text(CONFIG.format(learner="dpc"))  # nor DPC from scratch
+    rc, out, err = ampc("dpc", "--config", "d.toml", "--out", "dpc", "--workers", "1", "--quiet", cwd=project)
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert rc == 2 and len(lines) == 1 and "has no OCP" in lines[0], err

@@ -365,21 +365,24 @@ def default_toml(learner: str | None = None) -> str:
 
 def field_docs(cls: type) -> dict[str, str]:
     """Each field's meaning, one line: the first sentence of its ``:param name:`` in ``cls``'s
-    docstring (the dataclasses document every field so)."""
+    docstring (the dataclasses document every field so), or in a base class's for a field that
+    ``cls`` inherits without documenting it again."""
     import inspect
     import re
 
     docs: dict[str, str] = {}
-    current = None
-    for line in inspect.getdoc(cls).splitlines() if cls.__doc__ else []:
-        m = re.match(r"\s*:param (\w+):\s*(.*)", line)
-        if m:
-            current = m.group(1)
-            docs[current] = m.group(2)
-        elif current and line.strip() and not line.lstrip().startswith(":"):
-            docs[current] += " " + line.strip()
-        else:
-            current = None
+    for klass in reversed(cls.__mro__):
+        own = klass.__dict__.get("__doc__")
+        current = None
+        for line in inspect.cleandoc(own).splitlines() if isinstance(own, str) else []:
+            m = re.match(r"\s*:param (\w+):\s*(.*)", line)
+            if m:
+                current = m.group(1)
+                docs[current] = m.group(2)
+            elif current and line.strip() and not line.lstrip().startswith(":"):
+                docs[current] += " " + line.strip()
+            else:
+                current = None
     for name, text in docs.items():
         docs[name] = _first_sentence(text)
     return docs
