@@ -63,7 +63,7 @@ def run_times(run: Path) -> dict:
     metrics = run / "metrics.json"
     if metrics.is_file():
         info = json.loads(metrics.read_text()).get("run", {})
-        for key in ("finetune_seconds", "labels"):
+        for key in ("finetune_seconds", "dpc_seconds", "labels"):
             if key in info:
                 out[key] = info[key]
     return out
@@ -83,6 +83,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--mpc", type=Path, default=Path("runs/val/mpc"), help="prefix of the MPC's validations")
     p.add_argument("--entry", action="append", default=[], metavar="NAME=PREFIX[@RUN]",
                    help="a controller's validations (PREFIX-inside, PREFIX-outside) and its run folder")
+    p.add_argument("--markdown", type=Path, default=None,
+                   help="also write the table as Markdown to this file (for docs/results/)")
     args = p.parse_args(argv)
     run = Run("finetune_seeds", args.results_dir)
     mpc = {r: Path(f"{args.mpc}-{r}") for r in REGIONS}
@@ -114,6 +116,27 @@ def main(argv: list[str] | None = None) -> None:
                                "with penalties", "episodes outside B", "run wall s", "fine-tuning s"], body))
 
     run.finish({"settings": {"mpc": str(args.mpc), "entries": args.entry}, "rows": rows}, show)
+    if args.markdown is not None:
+        args.markdown.write_text(markdown(rows))
+        print(f"wrote {args.markdown}")
+
+
+def markdown(rows: dict) -> str:
+    """The table as Markdown: per region the successes, the starts lost and gained against the MPC,
+    the per-start cost ratio (median / p95 / of the sums), the same with the OCP's soft penalties,
+    and the episodes that were outside B after entering it."""
+    head = ("| controller | inside successes (holdable) | lost / gained | cost ratio | with penalties | outside B "
+            "| outside successes | lost / gained | cost ratio | with penalties | outside B |")
+    lines = [head, "|" + "---|" * 11]
+    for name, by in rows.items():
+        cells = [name]
+        for region in REGIONS:
+            r = by[region]
+            held = f" ({r['success_rate_holdable']:.3f})" if r.get("success_rate_holdable") is not None else ""
+            cells += [f"{r['successes']}{held}", f"{r['fails_where_mpc_succeeds']} / {r['succeeds_where_mpc_fails']}",
+                      _ratios(r), _ratios(r, "cost_with_penalty_ratio"), str(_outside(r))]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

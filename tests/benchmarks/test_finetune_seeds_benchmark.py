@@ -50,3 +50,14 @@ def test_refuses_validations_of_other_starts_or_files_that_disagree(tmp_path):
     (broken / "episodes.parquet").unlink()
     with pytest.raises(AmpcError, match="validate it again"):
         region_row(broken, mpc)
+
+
+def test_the_markdown_table_has_a_row_per_controller(tmp_path):
+    from benchmarks.finetune_seeds import markdown, region_row
+
+    mpc = _validation(tmp_path / "mpc", {1})
+    pol = _validation(tmp_path / "pol", {1, 2}, cost=np.full(10, 2.0))
+    rows = {"mpc": {r: region_row(mpc, mpc) for r in ("inside", "outside")},
+            "pol": {r: region_row(pol, mpc) for r in ("inside", "outside")}}
+    lines = markdown(rows).splitlines()
+    assert len(lines) == 4 and lines[3].startswith("| pol | 8 | 1 / 0 | 2.0000 / 2.0000 / 2.0000 |")
