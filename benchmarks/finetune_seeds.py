@@ -140,4 +140,11 @@ def markdown(rows: dict) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    import sys
+
+    from ampc.errors import AmpcError
+
+    try:
+        main()
+    except AmpcError as exc:  # a missing or mismatched validation: one line, no traceback
+        sys.exit(f"error: {exc}")
