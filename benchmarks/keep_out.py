@@ -76,7 +76,8 @@ def main(argv: list[str] | None = None) -> None:
     plant = teacher.plant
     states = {r: validation_states(plant, args.episodes, r, args.seed) for r in ("inside", "outside")}
     ev = dataclasses.replace(config.evaluation_config(workers=args.workers), episodes_inside=args.episodes,
-                             episodes_outside=args.episodes, steps=args.steps, timing_samples=10, holdable_horizon=0)
+                             episodes_outside=args.episodes, steps=args.steps, timing_samples=10, holdable_horizon=0,
+                             rmse_states=1)  # no RMSE is reported: label one visited state, not the run's label count
     run = Run("keep_out-quick" if args.quick else "keep_out", args.results_dir)
     rows: dict = {}
     for spec in args.policy:
