@@ -109,28 +109,40 @@ def episode_penalties(teacher: Teacher, states: np.ndarray, controls: np.ndarray
         the teacher no OCP).
     """
     ocp = getattr(teacher, "ocp", None)
-    soft_paths = [] if ocp is None else [(c, fn) for c, fn in zip(ocp.constraints, ocp.functions["constraints"]) if c.soft]
-    if ocp is None or (ocp.state_bounds != "soft" and not soft_paths):
+    if ocp is None or (ocp.state_bounds != "soft" and not any(c.soft for c in ocp.constraints)):
         return None
-    n, t = controls.shape[:2]
     x = np.asarray(states, dtype=float)[..., : ocp.nx]
-    total = np.zeros(n)
+    total = np.zeros(controls.shape[0])
     with np.errstate(all="ignore"):
         if ocp.state_bounds == "soft":
             lo, hi = np.asarray(ocp.plant.state_low, dtype=float), np.asarray(ocp.plant.state_high, dtype=float)
             gap = np.maximum(0.0, np.maximum(x[:, 1:] - hi, lo - x[:, 1:]))
             total += np.sum(ocp.slack_quadratic * gap ** 2 + ocp.slack_linear * gap, axis=(1, 2))
-        if soft_paths:
-            u = np.asarray(controls, dtype=float)
-            p = np.repeat(ocp.nominal_parameters[None, :], n, axis=0) if params is None else np.asarray(params, dtype=float)
-            p_steps = par.per_step(p, t) if p.shape[-1] else np.zeros((n * t, 0))
-            for c, fn in soft_paths:
-                h = np.asarray(fn(x[:, :t].reshape(-1, ocp.nx).T, u.reshape(-1, ocp.nu).T, p_steps.T)).reshape(-1, n * t)
-                v = np.maximum(h, 0.0).T.reshape(n, t, -1)
-                if c.stages != "all":
-                    v[:, 0] = 0.0
-                total += np.sum(c.slack_quadratic * v ** 2 + c.slack_linear * v, axis=(1, 2))
+        for c, v in _constraint_violations(ocp, states, controls, params, soft_only=True):
+            total += np.sum(c.slack_quadratic * v ** 2 + c.slack_linear * v, axis=(1, 2))
     return total
+
+
+def _constraint_violations(ocp, states: np.ndarray, controls: np.ndarray, params: np.ndarray | None, *,
+                           soft_only: bool = False) -> list:
+    """``(constraint, max(0, h))`` of each path constraint at the applied steps, ``(n, T, rows)``:
+    zero at t = 0 unless the constraint has ``stages="all"`` (the measured start cannot be helped)."""
+    n, t = controls.shape[:2]
+    x = np.asarray(states, dtype=float)[:, :t, : ocp.nx].reshape(-1, ocp.nx)
+    u = np.asarray(controls, dtype=float).reshape(-1, ocp.nu)
+    p = np.repeat(ocp.nominal_parameters[None, :], n, axis=0) if params is None else np.asarray(params, dtype=float)
+    p_steps = par.per_step(p, t) if p.shape[-1] else np.zeros((n * t, 0))  # (n, np), or a schedule (n, T, np)
+    out = []
+    with np.errstate(all="ignore"):
+        for c, fn in zip(ocp.constraints, ocp.functions["constraints"]):
+            if soft_only and not c.soft:
+                continue
+            h = np.asarray(fn(x.T, u.T, p_steps.T)).reshape(-1, n * t)
+            v = np.maximum(h, 0.0).T.reshape(n, t, -1)  # NaN stays NaN
+            if c.stages != "all":
+                v[:, 0] = 0.0
+            out.append((c, v))
+    return out
 
 
 #: A path constraint ``h(x, u, p) <= 0`` counts as violated at a step where ``h`` exceeds this.
@@ -151,19 +163,9 @@ def path_violations(teacher: Teacher, states: np.ndarray, controls: np.ndarray,
     ocp = getattr(teacher, "ocp", None)
     if ocp is None or not ocp.constraints:
         return None
-    n, t = controls.shape[:2]
-    x = np.asarray(states, dtype=float)[:, :t, : ocp.nx]
-    u = np.asarray(controls, dtype=float)
-    p = np.repeat(ocp.nominal_parameters[None, :], n, axis=0) if params is None else np.asarray(params, dtype=float)
-    p_steps = par.per_step(p, t) if p.shape[-1] else np.zeros((n * t, 0))  # (n, np), or a schedule (n, T, np)
-    worst = np.zeros((n, t))
-    with np.errstate(all="ignore"):
-        for c, fn in zip(ocp.constraints, ocp.functions["constraints"]):
-            h = np.asarray(fn(x.reshape(-1, ocp.nx).T, u.reshape(-1, ocp.nu).T, p_steps.T)).reshape(-1, n * t)
-            v = np.maximum(h.max(axis=0), 0.0).reshape(n, t)
-            if c.stages != "all":
-                v[:, 0] = 0.0
-            worst = np.maximum(worst, v)  # NaN stays NaN
+    worst = np.zeros(controls.shape[:2])
+    for _, v in _constraint_violations(ocp, states, controls, params):
+        worst = np.maximum(worst, v.max(axis=2))  # NaN stays NaN
     finite = np.all(np.isfinite(worst), axis=1)
     return {"steps": np.where(finite, np.sum(worst > tolerance, axis=1), -1).astype(np.int64),
             "largest": np.where(finite, worst.max(axis=1, initial=0.0), np.nan)}

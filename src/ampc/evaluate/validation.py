@@ -455,8 +455,8 @@ def validate(
     final = np.empty((samples, plant.nx))
     cost = np.full(samples, np.nan)
     outside = np.zeros(samples, dtype=np.int64)
-    has_path = bool(getattr(getattr(teacher, "ocp", None), "constraints", ()))
     ocp = getattr(teacher, "ocp", None)
+    has_path = ocp is not None and bool(ocp.constraints)
     has_soft = ocp is not None and (ocp.state_bounds == "soft" or any(c.soft for c in ocp.constraints))
     penalty = np.full(samples, np.nan) if has_soft else None
     path_steps = np.zeros(samples, dtype=np.int64) if has_path else None
